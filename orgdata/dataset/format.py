@@ -1,0 +1,191 @@
+"""The orgdata row format: one Parquet row per view, float maps in one multi-channel EXR.
+
+See docs/format.md for the user-facing description. This module is the single place that
+encodes and decodes rows: the renderer, ``validate``, ``preview``, the torch loader and
+``eval`` all go through it.
+"""
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+
+__all__ = [
+    "FORMAT_VERSION", "SCHEMA", "REQUIRED_COLUMNS", "LABEL_CHANNELS", "ViewRow",
+    "encode_labels", "decode_labels", "encode_png", "decode_png", "row_to_record",
+    "record_to_row", "camera_of",
+]
+
+FORMAT_VERSION = 1
+
+#: EXR channel → pixel type. The file uses PXR24 compression: lossless for HALF channels,
+#: 24-bit floats for FLOAT channels (relative error ≤ 1.6e-5, i.e. ≤ 0.01 px of pixel height
+#: at 512²), ~6× smaller than ZIP on full float32.
+LABEL_CHANNELS: dict[str, str] = {
+    "ph_front": "FLOAT",     # pixels
+    "ph_back": "FLOAT",      # pixels
+    "depth_front": "FLOAT",  # camera z-depth, world units
+    "depth_back": "FLOAT",
+    "latitude": "FLOAT",     # radians
+    "up_x": "HALF",          # unit vector, image axes (y down)
+    "up_y": "HALF",
+    "mask": "HALF",          # 1 object / 0 background
+}
+
+_f64 = pa.float64()
+SCHEMA = pa.schema([
+    ("object_id", pa.string()),
+    ("view", pa.int32()),
+    ("source", pa.string()),
+    ("seed", pa.int64()),
+    ("width", pa.int32()),
+    ("height", pa.int32()),
+    ("vfov_deg", _f64),
+    ("pitch_deg", _f64),
+    ("roll_deg", _f64),
+    ("yaw_deg", _f64),
+    ("K", pa.list_(_f64, 9)),
+    ("R", pa.list_(_f64, 9)),
+    ("camera_position", pa.list_(_f64, 3)),
+    ("object_to_world", pa.list_(_f64, 16)),
+    ("rgb_png", pa.binary()),
+    ("labels_exr", pa.binary()),
+    # extras: useful for filtering without decoding
+    ("elevation_deg", _f64),
+    ("fill", _f64),
+    ("attempts", pa.int32()),
+    ("mask_fraction", pa.float32()),
+    ("ph_max_px", pa.float32()),
+    ("lights_json", pa.string()),
+    ("spec_hash", pa.string()),
+], metadata={"orgdata_format": str(FORMAT_VERSION)})
+
+REQUIRED_COLUMNS = [f.name for f in SCHEMA][:16]
+
+
+@dataclass
+class ViewRow:
+    """One rendered view with its labels (arrays decoded)."""
+
+    object_id: str
+    view: int
+    source: str
+    seed: int
+    width: int
+    height: int
+    vfov_deg: float
+    pitch_deg: float
+    roll_deg: float
+    yaw_deg: float
+    K: np.ndarray
+    R: np.ndarray
+    camera_position: np.ndarray
+    object_to_world: np.ndarray
+    rgba: np.ndarray  # (H, W, 4) uint8
+    labels: dict[str, np.ndarray]  # LABEL_CHANNELS → (H, W) float32
+    elevation_deg: float = float("nan")
+    fill: float = float("nan")
+    attempts: int = 1
+    lights: list = field(default_factory=list)
+    spec_hash: str = ""
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.labels["mask"] > 0.5
+
+
+def encode_labels(labels: dict[str, np.ndarray]) -> bytes:
+    """Encode the label maps (``(H, W)`` each, NaN = no value) as one PXR24 EXR."""
+    import OpenEXR
+
+    missing = set(LABEL_CHANNELS) - set(labels)
+    if missing:
+        raise ValueError(f"labels missing channels {sorted(missing)}")
+    chans = {}
+    for name, kind in LABEL_CHANNELS.items():
+        a = np.asarray(labels[name])
+        chans[name] = np.ascontiguousarray(a, dtype=np.float16 if kind == "HALF" else np.float32)
+    header = {"compression": OpenEXR.PXR24_COMPRESSION, "type": OpenEXR.scanlineimage}
+    buf = io.BytesIO()
+    OpenEXR.File(header, chans).write(buf)
+    return buf.getvalue()
+
+
+def decode_labels(data: bytes, channels=None) -> dict[str, np.ndarray]:
+    """Decode an EXR payload into ``{channel: (H, W) array}`` in the stored pixel type."""
+    import OpenEXR
+
+    f = OpenEXR.File(io.BytesIO(data), separate_channels=True)
+    out = {}
+    for name, ch in f.channels().items():
+        if channels is None or name in channels:
+            out[name] = ch.pixels
+    return out
+
+
+def encode_png(rgba: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgba, dtype=np.uint8), mode="RGBA").save(buf, format="PNG", compress_level=6)
+    return buf.getvalue()
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as im:
+        return np.asarray(im.convert("RGBA"))
+
+
+def row_to_record(row: ViewRow) -> dict:
+    """A ``ViewRow`` as a dict matching :data:`SCHEMA` (payloads encoded)."""
+    m = row.labels["mask"] > 0.5
+    ph = row.labels["ph_front"]
+    ph_max = float(np.nanmax(np.where(m, np.fmax(ph, row.labels["ph_back"]), np.nan))) if m.any() else 0.0
+    return {
+        "object_id": row.object_id, "view": int(row.view), "source": row.source,
+        "seed": int(row.seed), "width": int(row.width), "height": int(row.height),
+        "vfov_deg": float(row.vfov_deg), "pitch_deg": float(row.pitch_deg),
+        "roll_deg": float(row.roll_deg), "yaw_deg": float(row.yaw_deg),
+        "K": np.asarray(row.K, dtype=np.float64).ravel().tolist(),
+        "R": np.asarray(row.R, dtype=np.float64).ravel().tolist(),
+        "camera_position": np.asarray(row.camera_position, dtype=np.float64).ravel().tolist(),
+        "object_to_world": np.asarray(row.object_to_world, dtype=np.float64).ravel().tolist(),
+        "rgb_png": encode_png(row.rgba),
+        "labels_exr": encode_labels(row.labels),
+        "elevation_deg": float(row.elevation_deg), "fill": float(row.fill),
+        "attempts": int(row.attempts), "mask_fraction": float(m.mean()),
+        "ph_max_px": ph_max, "lights_json": json.dumps(row.lights),
+        "spec_hash": row.spec_hash,
+    }
+
+
+def record_to_row(rec: dict, decode: bool = True) -> ViewRow:
+    """Inverse of :func:`row_to_record` (a dict from ``pyarrow.Table.to_pylist()``)."""
+    return ViewRow(
+        object_id=rec["object_id"], view=int(rec["view"]), source=rec["source"],
+        seed=int(rec["seed"]), width=int(rec["width"]), height=int(rec["height"]),
+        vfov_deg=rec["vfov_deg"], pitch_deg=rec["pitch_deg"], roll_deg=rec["roll_deg"],
+        yaw_deg=rec["yaw_deg"], K=np.asarray(rec["K"], dtype=np.float64).reshape(3, 3),
+        R=np.asarray(rec["R"], dtype=np.float64).reshape(3, 3),
+        camera_position=np.asarray(rec["camera_position"], dtype=np.float64),
+        object_to_world=np.asarray(rec["object_to_world"], dtype=np.float64).reshape(4, 4),
+        rgba=decode_png(rec["rgb_png"]) if decode else None,
+        labels=decode_labels(rec["labels_exr"]) if decode else {},
+        elevation_deg=rec.get("elevation_deg", float("nan")), fill=rec.get("fill", float("nan")),
+        attempts=int(rec.get("attempts", 1) or 1),
+        lights=json.loads(rec.get("lights_json") or "[]"), spec_hash=rec.get("spec_hash") or "",
+    )
+
+
+def camera_of(row) -> "Camera":
+    """The :class:`~orgdata.geometry.camera.Camera` of a row (``ViewRow`` or record dict)."""
+    from ..geometry.camera import Camera
+
+    get = (lambda k: getattr(row, k)) if isinstance(row, ViewRow) else row.__getitem__
+    return Camera(get("width"), get("height"), np.asarray(get("K")).reshape(3, 3),
+                  np.asarray(get("R")).reshape(3, 3), np.asarray(get("camera_position")))

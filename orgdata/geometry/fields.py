@@ -1,0 +1,108 @@
+"""Perspective fields (latitude and up-vector per pixel), closed form from K and R.
+
+geometry.md §3. With ``a = R (0,0,1)`` and ``r = K⁻¹ (u, v, 1)``:
+
+- latitude ``λ = asin(a·r / |r|)`` in radians, 0 on the horizon, positive above it;
+- up vector ``g = f (a_x, a_y) - a_z (p - c)``, ``U = g / |g|`` in image axes (y down).
+
+The up field is singular at the vertical vanishing point; pixels with ``cos λ < eps`` are flagged
+in :attr:`PerspectiveFields.singular` and their up vector is set to NaN (never silently garbage).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera, world_up_in_camera
+
+__all__ = [
+    "PerspectiveFields",
+    "latitude_at",
+    "up_at",
+    "perspective_fields",
+    "vertical_vanishing_point",
+    "horizon_line",
+    "SINGULAR_COS_EPS",
+]
+
+#: Pixels whose ray is within ~0.57° of vertical (``cos λ < 0.01``) have no usable up vector.
+SINGULAR_COS_EPS = 1e-2
+
+
+def _unpack_K(K):
+    K = np.asarray(K, dtype=np.float64)
+    return K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+
+
+def latitude_at(K, R, u, v) -> np.ndarray:
+    """Latitude (radians) of the rays through pixel coordinates ``(u, v)`` (any broadcastable shape)."""
+    fx, fy, cx, cy = _unpack_K(K)
+    a = world_up_in_camera(R)
+    x = (np.asarray(u, dtype=np.float64) - cx) / fx
+    y = (np.asarray(v, dtype=np.float64) - cy) / fy
+    dot = a[0] * x + a[1] * y + a[2]
+    return np.arcsin(np.clip(dot / np.sqrt(x * x + y * y + 1.0), -1.0, 1.0))
+
+
+def up_at(K, R, u, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit up vectors at ``(u, v)``: returns ``(up_x, up_y, norm_g)`` with ``g = f (a_x, a_y) - a_z (p - c)``.
+
+    ``norm_g`` is ``|g|`` in pixels (0 at the vertical vanishing point): callers mask on it or on latitude.
+    Where ``|g| == 0`` the returned components are NaN."""
+    fx, fy, cx, cy = _unpack_K(K)
+    a = world_up_in_camera(R)
+    du = np.asarray(u, dtype=np.float64) - cx
+    dv = np.asarray(v, dtype=np.float64) - cy
+    gx = fx * a[0] - a[2] * du
+    gy = fy * a[1] - a[2] * dv
+    n = np.hypot(gx, gy)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = np.where(n > 0, gx / n, np.nan)
+        uy = np.where(n > 0, gy / n, np.nan)
+    return ux, uy, n
+
+
+@dataclass(frozen=True)
+class PerspectiveFields:
+    """Per-pixel fields of one camera, each ``(H, W)``: ``latitude`` (radians), ``up_x``, ``up_y``
+    (unit, image axes, y down) and ``singular`` (True near the vertical vanishing point, where
+    ``up_x``/``up_y`` are NaN)."""
+
+    latitude: np.ndarray
+    up_x: np.ndarray
+    up_y: np.ndarray
+    singular: np.ndarray
+
+    @property
+    def up(self) -> np.ndarray:
+        return np.stack([self.up_x, self.up_y], axis=-1)
+
+    @property
+    def up_angle(self) -> np.ndarray:
+        """``atan2(up_y, up_x)`` in radians (image axes, y down; upright camera gives -π/2)."""
+        return np.arctan2(self.up_y, self.up_x)
+
+
+def perspective_fields(camera: Camera, eps: float = SINGULAR_COS_EPS) -> PerspectiveFields:
+    """Latitude and up fields at every pixel centre of ``camera``."""
+    u, v = camera.pixel_grid()
+    lat = latitude_at(camera.K, camera.R, u, v)
+    ux, uy, _ = up_at(camera.K, camera.R, u, v)
+    singular = np.cos(lat) < eps
+    ux = np.where(singular, np.nan, ux)
+    uy = np.where(singular, np.nan, uy)
+    return PerspectiveFields(lat, ux, uy, singular)
+
+
+def vertical_vanishing_point(camera: Camera) -> np.ndarray:
+    """Homogeneous vertical vanishing point ``K a`` (3,). Finite (w != 0) when pitch != 0;
+    then its pixel is ``c - (f / tan θ)(sin φ, cos φ)``."""
+    return camera.K @ camera.up
+
+
+def horizon_line(camera: Camera) -> np.ndarray:
+    """Horizon as a homogeneous line ``l`` (``l · (u, v, 1) = 0``): the image of the plane through
+    the camera centre normal to world up, ``l = K⁻ᵀ a``. Equivalent to
+    ``sin φ (u - cx) + cos φ (v - cy) = f tan θ`` for square pixels."""
+    return np.linalg.inv(camera.K).T @ camera.up
