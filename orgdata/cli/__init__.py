@@ -1,0 +1,78 @@
+"""Thin command-line front end. Each command lives in its own module and is imported only
+when it runs, so ``orgdata --help`` stays fast and never imports bpy or torch."""
+from __future__ import annotations
+
+import importlib
+
+import click
+
+#: command name → "module:function" (a click.Command) inside orgdata.cli
+COMMANDS = {
+    "render": "render:render",
+    "plan": "cluster:plan",
+    "merge": "cluster:merge",
+    "validate": "validate:validate",
+    "preview": "preview:preview",
+    "stats": "stats:stats",
+    "export": "export:export",
+    "reconstruct": "reconstruct:reconstruct",
+    "eval": "evaluate:evaluate",
+    "train": "train:train",
+    "predict": "predict:predict",
+    "shadow": "shadow:shadow",
+}
+
+_HELP = {
+    "render": "Render OBJ/GLB folders into a sharded Parquet dataset.",
+    "plan": "Write the deterministic object→shard plan of a render.",
+    "merge": "Combine rendered slices into one dataset manifest.",
+    "validate": "Check a dataset: manifest, schema, values and physics.",
+    "preview": "Draw a contact sheet of dataset views.",
+    "stats": "Counts and distributions of a dataset.",
+    "export": "Write one view as plain PNG/EXR files.",
+    "reconstruct": "Camera, depth and point cloud of one view.",
+    "eval": "Compare predictions with ground truth (the paper's metrics).",
+    "train": "Train the ORG network on shards.",
+    "predict": "Run a trained network on images.",
+    "shadow": "Cast ground-touching shadows and reflections.",
+}
+
+
+class LazyGroup(click.Group):
+    def list_commands(self, ctx):
+        return sorted(COMMANDS)
+
+    def get_command(self, ctx, name):
+        target = COMMANDS.get(name)
+        if target is None:
+            return None
+        mod_name, attr = target.split(":")
+        try:
+            mod = importlib.import_module(f"orgdata.cli.{mod_name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"orgdata.cli.{mod_name}":
+                return _missing(name)
+            raise
+        return getattr(mod, attr)
+
+    def format_commands(self, ctx, formatter):
+        rows = [(n, _HELP.get(n, "")) for n in self.list_commands(ctx)]
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
+
+
+def _missing(name):
+    @click.command(name=name, help=_HELP.get(name, ""))
+    def cmd():
+        raise click.ClickException(f"'{name}' is not available in this build")
+    return cmd
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="orgdata")
+def main():
+    """orgdata: object-ground reconstruction data (pixel height + perspective fields)."""
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
