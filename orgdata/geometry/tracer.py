@@ -29,7 +29,8 @@ class TraceResult:
     of the point's foot ``(x, y, 0)``. ``foot_front_uv`` / ``foot_back_uv`` ``(H, W, 2)``: those
     projected feet. ``bbox``: traced pixel box ``(u0, v0, u1, v1)`` (end exclusive).
     ``invalid_feet``: number of hit pixels whose foot is not in front of the camera (their pixel
-    height is NaN; a valid label set has 0)."""
+    height is NaN; a valid label set has 0). ``prim_front``: index of the first-hit triangle
+    (-1 on background)."""
 
     mask: np.ndarray
     point_front: np.ndarray
@@ -43,6 +44,7 @@ class TraceResult:
     bbox: tuple[int, int, int, int]
     rays_traced: int
     invalid_feet: int
+    prim_front: np.ndarray | None = None
 
 
 def pixel_heights(camera: Camera, uv: np.ndarray, points: np.ndarray):
@@ -178,6 +180,8 @@ class Tracer:
             out[v0:v1, u0:u1] = x.reshape((v1 - v0, u1 - u0) + (() if ch is None else (ch,)))
             return out
 
+        prim = np.full((H, W), -1, dtype=np.int64)
+        prim[v0:v1, u0:u1] = prim_f.reshape(v1 - v0, u1 - u0)
         mask = np.zeros((H, W), dtype=bool)
         mask[v0:v1, u0:u1] = hit.reshape(v1 - v0, u1 - u0)
         return TraceResult(
@@ -188,5 +192,5 @@ class Tracer:
             ph_back_px=full(np.where(hit, ph_b, np.nan)),
             foot_front_uv=full(np.where(hit[:, None], foot_f, np.nan), 2),
             foot_back_uv=full(np.where(hit[:, None], foot_b, np.nan), 2),
-            bbox=(u0, v0, u1, v1), rays_traced=n, invalid_feet=invalid,
+            bbox=(u0, v0, u1, v1), rays_traced=n, invalid_feet=invalid, prim_front=prim,
         )

@@ -1,0 +1,464 @@
+"""One long-lived in-process Blender (bpy) per worker: import, check, normalise, render.
+
+``bpy`` is imported lazily (in :class:`BlenderSession`), so ``import orgdata.blender`` is cheap
+and works without the render extra. See docs/blender.md for the conventions.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._inputs import AssetError, prepare_input
+
+__all__ = ["AssetError", "LoadedObject", "RenderOutput", "BlenderSession", "blender_camera_matrix"]
+
+#: Object types that Cycles can render; anything of these types we do not keep is deleted.
+_RENDERABLE = {"MESH", "CURVE", "CURVES", "SURFACE", "META", "FONT", "POINTCLOUD", "VOLUME",
+               "GREASEPENCIL", "GPENCIL", "LIGHT", "CAMERA", "LIGHT_PROBE"}
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass
+class LoadedObject:
+    """An imported, checked and normalised object.
+
+    ``triangles`` ``(n, 3, 3)`` float64 are world coordinates from the evaluated depsgraph (what
+    Cycles renders); ``object_to_world`` ``(4, 4)`` is the normalisation applied to the file's
+    Blender-space coordinates (uniform scale so the largest extent is 1, centred in x/y, lowest
+    point at z = 0)."""
+
+    source: str
+    triangles: np.ndarray
+    object_to_world: np.ndarray
+    warnings: list[str] = field(default_factory=list)
+    n_meshes: int = 0
+
+
+@dataclass
+class RenderOutput:
+    """``rgba`` (H, W, 4) uint8, straight alpha, row 0 = top; ``depth`` (H, W) float32 camera
+    z-depth from Blender's Z pass (NaN on background) or None."""
+
+    rgba: np.ndarray
+    depth: np.ndarray | None = None
+
+
+def blender_camera_matrix(camera) -> np.ndarray:
+    """Blender camera ``matrix_world`` (4x4, camera→world, camera looks along -Z, +Y up) for an
+    OpenCV camera: ``R_opencv = diag(1,-1,-1) · R_blender(world→camera)`` (geometry.md §2)."""
+    Rb = _FLIP_YZ @ np.asarray(camera.R, dtype=np.float64)
+    M = np.eye(4)
+    M[:3, :3] = Rb.T
+    M[:3, 3] = camera.position
+    return M
+
+
+def _check_intrinsics(camera) -> None:
+    K = camera.K
+    W, H = camera.width, camera.height
+    if abs(K[0, 0] - K[1, 1]) > 1e-9 * K[1, 1] or abs(K[0, 1]) > 1e-12:
+        raise ValueError(f"Blender camera needs square pixels and no skew, got K={K.tolist()}")
+    c = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
+    if np.abs(K[:2, 2] - c).max() > 1e-6:
+        raise ValueError(f"principal point {K[:2, 2].tolist()} is not the image centre {c.tolist()}: "
+                         "Blender renders uncropped views only (crop afterwards, geometry.md §7)")
+
+
+@contextlib.contextmanager
+def _capture_fds(log_path: str | None):
+    """Send C-level stdout/stderr (Blender's own logging) to ``log_path`` (appended)."""
+    if log_path is None:
+        yield
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    saved = (os.dup(1), os.dup(2))
+    try:
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        try:
+            ctypes.CDLL(None).fflush(None)
+        except Exception:
+            pass
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for f in (fd, *saved):
+            os.close(f)
+
+
+class BlenderSession:
+    """A Blender scene reused for many objects and views in one process.
+
+    ``device``: ``"cpu"``, ``"gpu"`` (error if Cycles finds no CUDA/OptiX device) or ``"auto"``.
+    ``log_path``: where Blender's C-level output goes during import and render (None: untouched).
+    """
+
+    def __init__(self, device: str = "cpu", log_path: str | None = None):
+        if device not in ("cpu", "gpu", "auto"):
+            raise ValueError(f"device must be cpu, gpu or auto, got {device!r}")
+        self.log_path = log_path
+        self.objects_loaded = 0
+        self._tmp = Path(tempfile.mkdtemp(prefix="orgdata_blender_"))
+        self._loaded: LoadedObject | None = None
+        self._job_tmp: Path | None = None
+        self._views_of_object = 0
+        with _capture_fds(log_path):
+            import bpy  # noqa: F401  (heavy: 0.5–2 s)
+            self._reset_scene()
+        self.gpu_backend = None  # "OPTIX" | "CUDA" when a GPU is used
+        if device != "cpu":
+            self.gpu_backend = self._probe_gpu()
+            if device == "gpu" and self.gpu_backend is None:
+                raise RuntimeError("device='gpu' but Cycles finds no CUDA/OptiX device")
+
+    # ---------------------------------------------------------------------------------------
+    @property
+    def device(self) -> str:
+        return "gpu" if self.gpu_backend else "cpu"
+
+    def _probe_gpu(self) -> str | None:
+        import bpy
+        prefs = bpy.context.preferences.addons["cycles"].preferences
+        for backend in ("OPTIX", "CUDA"):
+            try:
+                prefs.compute_device_type = backend
+                prefs.refresh_devices()
+                devs = [d for d in prefs.get_devices_for_type(backend) if d.type != "CPU"]
+            except Exception:
+                continue
+            if devs:
+                return backend
+        prefs.compute_device_type = "NONE"
+        return None
+
+    def _enable_gpu(self, scene) -> None:
+        import bpy
+        prefs = bpy.context.preferences.addons["cycles"].preferences
+        if prefs.compute_device_type != self.gpu_backend:
+            prefs.compute_device_type = self.gpu_backend
+            prefs.refresh_devices()
+        for d in prefs.get_devices_for_type(self.gpu_backend):
+            d.use = d.type != "CPU"
+        scene.cycles.device = "GPU"
+
+    def _reset_scene(self) -> None:
+        """Empty factory scene; frees every mesh/material/image of the previous object."""
+        import bpy
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+        self._loaded = None
+        self._views_of_object = 0
+
+    # ---------------------------------------------------------------------------------------
+    def load_object(self, path) -> LoadedObject:
+        """Reset the scene, import ``path``, check it and normalise it onto the ground.
+
+        Raises :class:`AssetError` (one-line reason) for bad input."""
+        import bpy
+        path = Path(path)
+        # The import copy stays until the next load: Blender reads image files lazily.
+        if self._job_tmp is not None:
+            shutil.rmtree(self._job_tmp, ignore_errors=True)
+        job_tmp = self._job_tmp = Path(tempfile.mkdtemp(dir=self._tmp))
+        try:
+            with _capture_fds(self.log_path):
+                self._reset_scene()
+                prep = prepare_input(path, job_tmp)
+                self._import(prep)
+                warnings = list(prep.warnings)
+                keep = self._select_meshes(warnings)
+                loaded = self._normalise(path, keep, warnings)
+        except AssetError as e:
+            e.path = e.path or str(path)
+            raise
+        finally:
+            self.objects_loaded += 1
+        self._loaded = loaded
+        return loaded
+
+    def _import(self, prep) -> None:
+        import bpy
+        p = str(prep.import_path)
+        try:
+            if prep.kind == "obj":
+                r = bpy.ops.wm.obj_import(filepath=p, forward_axis="NEGATIVE_Z", up_axis="Y")
+            elif prep.kind == "gltf":
+                r = bpy.ops.import_scene.gltf(filepath=p)
+            elif prep.kind == "ply":
+                r = bpy.ops.wm.ply_import(filepath=p, forward_axis="NEGATIVE_Z", up_axis="Y")
+            else:
+                r = bpy.ops.wm.stl_import(filepath=p, forward_axis="NEGATIVE_Z", up_axis="Y")
+        except Exception as e:  # the importers raise RuntimeError with Blender's report
+            msg = " ".join(str(e).split())[:200]
+            raise AssetError(f"import failed: {msg}") from None
+        if "FINISHED" not in r:
+            raise AssetError(f"import failed: importer returned {sorted(r)}")
+
+    def _select_meshes(self, warnings: list[str]):
+        """Keep visible, renderable mesh objects; delete helpers (e.g. glTF's hidden bone-shape
+        ``Icosphere`` in ``glTF_not_exported``), imported lights and cameras; fix missing textures."""
+        import bpy
+        keep, drop = [], []
+        for ob in bpy.data.objects:
+            helper = any(c.name.startswith("glTF_not_exported") for c in ob.users_collection)
+            if ob.type == "MESH" and not helper and not ob.hide_render and ob.visible_get():
+                keep.append(ob)
+            elif ob.type in _RENDERABLE or helper:
+                drop.append(ob)
+        for ob in drop:
+            bpy.data.objects.remove(ob, do_unlink=True)
+        if not keep:
+            raise AssetError("imports no mesh")
+        self._fix_missing_textures(warnings)
+        return keep
+
+    def _fix_missing_textures(self, warnings: list[str]) -> None:
+        """Image nodes whose image has no pixels render magenta: remove them (flat material)."""
+        import bpy
+        for mat in bpy.data.materials:
+            nt = mat.node_tree
+            if nt is None:
+                continue
+            for node in list(nt.nodes):
+                if node.bl_idname != "ShaderNodeTexImage":
+                    continue
+                img = node.image
+                ok = img is not None and (img.packed_file is not None or img.source != "FILE"
+                                          or img.size[0] > 0)
+                if not ok:
+                    name = img.filepath if img is not None else "<none>"
+                    msg = f"missing texture {os.path.basename(name) or name}: flat material used"
+                    if not any(os.path.basename(name) in w and "texture" in w for w in warnings):
+                        warnings.append(msg)
+                    nt.nodes.remove(node)
+
+    def _evaluated_vertices(self, objects) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """World vertex coordinates (float64) and triangle vertex indices of each evaluated mesh."""
+        import bpy
+        dg = bpy.context.evaluated_depsgraph_get()
+        dg.update()
+        verts, tris = [], []
+        for ob in objects:
+            ev = ob.evaluated_get(dg)
+            me = ev.to_mesh()
+            try:
+                n = len(me.vertices)
+                co = np.empty(n * 3, dtype=np.float32)
+                me.vertices.foreach_get("co", co)
+                me.calc_loop_triangles()
+                t = np.empty(len(me.loop_triangles) * 3, dtype=np.int32)
+                me.loop_triangles.foreach_get("vertices", t)
+                M = np.array(ev.matrix_world, dtype=np.float64)
+            finally:
+                ev.to_mesh_clear()
+            co = co.reshape(-1, 3).astype(np.float64)
+            verts.append(co @ M[:3, :3].T + M[:3, 3])
+            tris.append(t.reshape(-1, 3))
+        return verts, tris
+
+    def _normalise(self, path: Path, keep, warnings: list[str]) -> LoadedObject:
+        import bpy
+        verts, tris = self._evaluated_vertices(keep)
+        n_tri = sum(len(t) for t in tris)
+        if n_tri == 0:
+            raise AssetError("zero triangles (no faces)")
+        used = np.concatenate([v[np.unique(t)] for v, t in zip(verts, tris) if len(t)])
+        if not np.isfinite(used).all():
+            raise AssetError("NaN/inf vertex coordinates")
+        lo, hi = used.min(axis=0), used.max(axis=0)
+        extent = float((hi - lo).max())
+        if not extent > 0:
+            raise AssetError("degenerate geometry (zero size)")
+        s = 1.0 / extent
+        N = np.diag([s, s, s, 1.0])
+        N[:3, 3] = [-s * (lo[0] + hi[0]) / 2, -s * (lo[1] + hi[1]) / 2, -s * lo[2]]
+        # Parent every root object to one empty carrying N: armatures, skinned children and
+        # node hierarchies follow, and the depsgraph gives exactly what Cycles renders.
+        root = bpy.data.objects.new("orgdata_normalise", None)
+        bpy.context.scene.collection.objects.link(root)
+        for ob in list(bpy.data.objects):
+            if ob is not root and ob.parent is None:
+                ob.parent = root
+                ob.matrix_parent_inverse.identity()
+        from mathutils import Matrix
+        root.matrix_world = Matrix(N.tolist())
+        bpy.context.view_layer.update()
+        N_used = np.array(root.matrix_world, dtype=np.float64)
+        verts, tris = self._evaluated_vertices(keep)
+        triangles = np.concatenate([v[t] for v, t in zip(verts, tris) if len(t)])
+        return LoadedObject(source=str(path), triangles=triangles, object_to_world=N_used,
+                            warnings=warnings, n_meshes=len(keep))
+
+    # ---------------------------------------------------------------------------------------
+    def _setup_render(self, scene, camera, settings, want_depth: bool) -> None:
+        import bpy
+        r = scene.render
+        r.engine = settings.engine
+        r.resolution_x, r.resolution_y = camera.width, camera.height
+        r.resolution_percentage = 100
+        r.pixel_aspect_x = r.pixel_aspect_y = 1.0
+        r.film_transparent = True
+        r.use_persistent_data = True  # views 2..N of one object reuse the synced scene
+        vs = scene.view_settings
+        vs.view_transform = settings.view_transform
+        vs.look = "None"
+        vs.exposure = 0.0
+        vs.gamma = 1.0
+        scene.display_settings.display_device = "sRGB"
+        scene.view_layers[0].use_pass_z = bool(want_depth)
+        if settings.engine == "CYCLES":
+            c = scene.cycles
+            c.samples = int(settings.samples)
+            c.use_adaptive_sampling = False
+            c.use_denoising = bool(settings.denoise)
+            c.seed = 0
+            c.use_animated_seed = False
+            c.max_bounces = int(settings.max_bounces)
+            for k in ("diffuse_bounces", "glossy_bounces", "transmission_bounces",
+                      "volume_bounces", "transparent_max_bounces"):
+                setattr(c, k, min(getattr(c, k), int(settings.max_bounces)) if k != "transparent_max_bounces"
+                        else max(8, int(settings.max_bounces)))
+            if self.gpu_backend and settings.device != "cpu":
+                self._enable_gpu(scene)
+            else:
+                c.device = "CPU"
+        else:
+            sh = scene.display.shading
+            sh.light = "STUDIO"
+            sh.color_type = "TEXTURE"
+
+    def _setup_camera(self, scene, camera) -> None:
+        import bpy
+        from mathutils import Matrix
+        _check_intrinsics(camera)
+        ob = scene.camera
+        if ob is None:
+            data = bpy.data.cameras.new("orgdata_camera")
+            ob = bpy.data.objects.new("orgdata_camera", data)
+            scene.collection.objects.link(ob)
+            scene.camera = ob
+        d = ob.data
+        d.type = "PERSP"
+        d.sensor_fit = "VERTICAL"
+        d.angle_y = 2.0 * float(np.arctan(camera.height / (2.0 * camera.K[1, 1])))
+        d.shift_x = d.shift_y = 0.0
+        d.clip_start = 1e-4
+        d.clip_end = 1e5
+        ob.matrix_world = Matrix(blender_camera_matrix(camera).tolist())
+
+    def _setup_lights(self, scene, lights, world_strength: float) -> None:
+        import bpy
+        from mathutils import Vector
+        for ob in [o for o in scene.objects if o.type == "LIGHT"]:
+            data = ob.data
+            bpy.data.objects.remove(ob, do_unlink=True)
+            if data.users == 0:
+                bpy.data.lights.remove(data)
+        for i, ls in enumerate(lights):
+            data = bpy.data.lights.new(f"orgdata_light_{i}", ls.type)
+            data.energy = float(ls.energy)
+            if ls.type == "AREA":
+                data.size = float(ls.size)
+            elif ls.type in ("POINT", "SPOT"):
+                data.shadow_soft_size = float(ls.size)
+            ob = bpy.data.objects.new(f"orgdata_light_{i}", data)
+            scene.collection.objects.link(ob)
+            ob.location = tuple(map(float, ls.position))
+            # Blender lights shine along their local -Z.
+            ob.rotation_mode = "QUATERNION"
+            ob.rotation_quaternion = Vector(tuple(map(float, ls.direction))).to_track_quat("-Z", "Y")
+        world = scene.world
+        if world is None:
+            world = bpy.data.worlds.new("orgdata_world")
+            scene.world = world
+        nt = world.node_tree
+        bg = next((n for n in nt.nodes if n.bl_idname == "ShaderNodeBackground"), None)
+        if bg is None:
+            bg = nt.nodes.new("ShaderNodeBackground")
+            out = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputWorld")
+            nt.links.new(bg.outputs[0], out.inputs[0])
+        bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+        bg.inputs["Strength"].default_value = float(world_strength)
+
+    def render_view(self, camera, lights, world_strength, settings, want_depth: bool = False) -> RenderOutput:
+        """Render the loaded object from ``camera`` (orgdata Camera, uncropped) with ``lights``
+        (LightSample list), a uniform world of ``world_strength`` and ``settings``
+        (orgdata.spec.RenderSettings)."""
+        import bpy
+        if self._loaded is None:
+            raise RuntimeError("render_view: no object loaded (call load_object first)")
+        scene = bpy.context.scene
+        self._setup_render(scene, camera, settings, want_depth)
+        self._setup_camera(scene, camera)
+        self._setup_lights(scene, lights, world_strength)
+        img_settings = scene.render.image_settings
+        png = self._tmp / "view.png"
+        exr = self._tmp / "view.exr"
+        with _capture_fds(self.log_path):
+            bpy.ops.render.render(write_still=False)
+            result = bpy.data.images["Render Result"]
+            img_settings.media_type = "IMAGE"
+            img_settings.file_format = "PNG"
+            img_settings.color_mode = "RGBA"
+            img_settings.color_depth = "8"
+            img_settings.compression = 0
+            result.save_render(str(png), scene=scene)
+            if want_depth:
+                img_settings.media_type = "MULTI_LAYER_IMAGE"
+                img_settings.file_format = "OPEN_EXR_MULTILAYER"
+                img_settings.color_depth = "32"
+                img_settings.exr_codec = "NONE"
+                result.save_render(str(exr), scene=scene)
+        self._views_of_object += 1
+        from PIL import Image
+        with Image.open(png) as im:
+            rgba = np.array(im.convert("RGBA"), dtype=np.uint8)
+        depth = None
+        if want_depth:
+            depth = self._read_depth(exr)
+        return RenderOutput(rgba=rgba, depth=depth)
+
+    @staticmethod
+    def _read_depth(path: Path) -> np.ndarray:
+        import OpenEXR
+        with OpenEXR.File(str(path)) as f:
+            for part in f.parts:
+                for name, ch in part.channels.items():
+                    if name.endswith("Depth.Z") or name.endswith(".Z") or name == "Z":
+                        z = np.array(ch.pixels, dtype=np.float32)
+                        z[~np.isfinite(z) | (z >= 1e9)] = np.nan
+                        return z
+        raise RuntimeError(f"{path}: Blender wrote no Z pass")
+
+    def close(self) -> None:
+        """Free the scene and temporary files (the bpy module itself stays loaded)."""
+        if self._tmp is None:
+            return
+        try:
+            import bpy
+            with _capture_fds(self.log_path):
+                bpy.ops.wm.read_factory_settings(use_empty=True)
+        except Exception:
+            pass
+        shutil.rmtree(self._tmp, ignore_errors=True)
+        self._tmp = None
+        self._loaded = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

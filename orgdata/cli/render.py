@@ -1,0 +1,54 @@
+"""`orgdata render`: OBJ/GLB folders → Blender RGB + aligned labels → Parquet shards."""
+from __future__ import annotations
+
+import sys
+
+import click
+
+
+@click.command(name="render")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset directory.")
+@click.option("--spec", "spec_path", default="preview", show_default=True,
+              help="Render spec: a TOML path or a built-in name (paper, preview, test).")
+@click.option("--views", type=int, default=None, help="Views per object (overrides the spec).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Global seed of the camera/light sampler.")
+@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (one Blender each).")
+@click.option("--limit", type=int, default=None, help="Render only the first N objects (sorted by id).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default=None,
+              help="Cycles device (default: the spec's).")
+@click.option("--renderer", type=click.Choice(["blender", "embree"]), default="blender", show_default=True,
+              help="blender = Cycles RGB; embree = no Blender, shaded RGB (labels identical in kind).")
+@click.option("--backend", type=click.Choice(["loky", "dask", "ray"]), default="loky", show_default=True,
+              help="Where workers run: local processes, a Dask cluster or a Ray cluster.")
+@click.option("--address", default=None, help="Dask scheduler / Ray cluster address.")
+@click.option("--shard-index", type=int, default=None, help="Render only this slice of the plan (0-based).")
+@click.option("--num-shards", type=int, default=None, help="Number of slices the plan is cut into.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def render(inputs, out, spec_path, views, seed, workers, limit, device, renderer, backend, address,
+           shard_index, num_shards, quiet):
+    """Render every .obj/.glb/.gltf/.ply/.stl under INPUTS into the dataset at --out.
+
+    Rerunning the same command resumes; a different spec or seed into the same directory is refused."""
+    from ..dataset.store import PlanMismatch
+    from ..pipeline.run import render_dataset
+    from ..spec import SpecError, load_spec
+
+    if (shard_index is None) != (num_shards is None):
+        raise click.UsageError("--shard-index and --num-shards go together")
+    try:
+        spec = load_spec(spec_path).with_overrides(views=views, device=device)
+    except SpecError as e:
+        raise click.ClickException(str(e)) from None
+    if workers < 1:
+        raise click.UsageError("--workers must be ≥ 1")
+    try:
+        summary = render_dataset(list(inputs), out, spec, seed=seed, workers=workers, limit=limit,
+                                 device=spec.render.device, renderer=renderer, backend=backend,
+                                 address=address, shard_index=shard_index, num_shards=num_shards,
+                                 progress=not quiet)
+    except (PlanMismatch, FileNotFoundError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"render summary for {out}:")
+    click.echo(summary.table())
+    sys.exit(0)

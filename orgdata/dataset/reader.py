@@ -1,0 +1,81 @@
+"""Read an orgdata dataset directory (or any folder of orgdata-format shards)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Iterator
+
+import pyarrow.parquet as pq
+
+from .format import ViewRow, record_to_row
+
+__all__ = ["Dataset", "parse_row_ref"]
+
+
+def parse_row_ref(ref: str) -> tuple[str, int]:
+    """``OBJECT_ID:VIEW`` → (object_id, view); the object id may itself contain ':'."""
+    obj, sep, view = ref.rpartition(":")
+    if not sep or not obj or not view.lstrip("-").isdigit():
+        raise ValueError(f"row reference {ref!r} must look like OBJECT_ID:VIEW (e.g. chair/0001:3)")
+    return obj, int(view)
+
+
+class Dataset:
+    """A dataset directory: ``manifest.json`` (optional for prediction sets) plus ``shards/*.parquet``.
+
+    >>> ds = Dataset("demo-out")            # doctest: +SKIP
+    >>> row = ds.get("spot", 0)             # doctest: +SKIP
+    """
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"{self.root}: not a dataset directory")
+        mp = self.root / "manifest.json"
+        self.manifest = json.loads(mp.read_text()) if mp.exists() else {}
+        if self.manifest.get("shards"):
+            self.shard_paths = [self.root / s["file"] for s in self.manifest["shards"]]
+        else:
+            self.shard_paths = sorted((self.root / "shards").glob("*.parquet"))
+        self._index: dict[tuple[str, int], tuple[int, int, int]] | None = None
+
+    def __len__(self) -> int:
+        return sum(pq.ParquetFile(p).metadata.num_rows for p in self.shard_paths)
+
+    def index(self) -> dict[tuple[str, int], tuple[int, int, int]]:
+        """(object_id, view) → (shard number, row group, row within group), from two small columns."""
+        if self._index is None:
+            idx = {}
+            for si, p in enumerate(self.shard_paths):
+                pf = pq.ParquetFile(p)
+                for g in range(pf.num_row_groups):
+                    t = pf.read_row_group(g, columns=["object_id", "view"])
+                    for r, (o, v) in enumerate(zip(t.column(0).to_pylist(), t.column(1).to_pylist())):
+                        idx[(o, int(v))] = (si, g, r)
+            self._index = idx
+        return self._index
+
+    def keys(self) -> list[tuple[str, int]]:
+        return list(self.index())
+
+    def records(self, columns=None) -> Iterator[dict]:
+        """Every row as a plain dict (payloads still encoded), shard by shard."""
+        for p in self.shard_paths:
+            pf = pq.ParquetFile(p)
+            for g in range(pf.num_row_groups):
+                yield from pf.read_row_group(g, columns=columns).to_pylist()
+
+    def rows(self, decode: bool = True) -> Iterator[ViewRow]:
+        for rec in self.records():
+            yield record_to_row(rec, decode=decode)
+
+    def get_record(self, object_id: str, view: int) -> dict:
+        try:
+            si, g, r = self.index()[(object_id, int(view))]
+        except KeyError:
+            raise KeyError(f"{self.root}: no row {object_id}:{view}") from None
+        t = pq.ParquetFile(self.shard_paths[si]).read_row_group(g)
+        return t.slice(r, 1).to_pylist()[0]
+
+    def get(self, object_id: str, view: int, decode: bool = True) -> ViewRow:
+        return record_to_row(self.get_record(object_id, view), decode=decode)

@@ -1,0 +1,265 @@
+"""On-disk dataset state: plan, per-object staging, atomic shards and the manifest.
+
+Layout of ``DATASET_DIR``::
+
+    plan.json                 objects (sorted ids) → shard index, spec, seed (written once)
+    manifest.json             what is done: shards with sha256/rows/bytes, objects done, failures
+    shards/shard-00000.parquet  complete shards only (written under .tmp/, then renamed)
+    staging/<key>.parquet     one finished object's rows, waiting for its shard to complete
+    staging/<key>.fail.json   one failed object's reason
+    staging/<key>.run.json    object in progress (pid, attempt); crash bookkeeping
+    logs/<key>.log            Blender's log of a failed object
+    .tmp/  .lock
+
+Every write is temp-file + ``os.replace``; the manifest is read-modified-written under an
+``fcntl`` lock, so several processes (workers, Slurm array slices) can commit at once.
+A kill at any moment leaves either the old or the new state, never a partial file under
+``shards/``: the worst case is redoing one object.
+"""
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .format import FORMAT_VERSION, SCHEMA
+
+__all__ = ["DatasetStore", "PlanMismatch", "object_key", "sha256_file", "atomic_write_bytes",
+           "atomic_write_json", "ObjectEntry"]
+
+
+class PlanMismatch(RuntimeError):
+    """The directory holds a dataset made with another spec, seed or object set."""
+
+
+def object_key(object_id: str) -> str:
+    """A file-name-safe key for an object id (stable across machines)."""
+    return hashlib.blake2b(object_id.encode("utf-8"), digest_size=10).hexdigest()
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while b := f.read(chunk):
+            h.update(b)
+    return h.hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes, tmp_dir: Path | None = None) -> None:
+    path = Path(path)
+    tmp_dir = Path(tmp_dir or path.parent)
+    tmp_dir.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_dir / f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.part"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def atomic_write_json(path: Path, obj, tmp_dir: Path | None = None) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=False) + "\n").encode(), tmp_dir)
+
+
+@dataclass(frozen=True)
+class ObjectEntry:
+    object_id: str
+    source: str
+    shard: int
+
+
+class DatasetStore:
+    """All reads and writes of a dataset directory's bookkeeping."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.shards_dir = self.root / "shards"
+        self.staging_dir = self.root / "staging"
+        self.logs_dir = self.root / "logs"
+        self.tmp_dir = self.root / ".tmp"
+        self.plan_path = self.root / "plan.json"
+        self.manifest_path = self.root / "manifest.json"
+
+    # --- setup ---------------------------------------------------------------------------
+    def ensure_dirs(self) -> None:
+        for d in (self.shards_dir, self.staging_dir, self.logs_dir, self.tmp_dir):
+            d.mkdir(parents=True, exist_ok=True)
+
+    @contextlib.contextmanager
+    def lock(self):
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".lock", "a+") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    # --- plan ------------------------------------------------------------------------------
+    def read_plan(self) -> dict | None:
+        if not self.plan_path.exists():
+            return None
+        return json.loads(self.plan_path.read_text())
+
+    def write_or_check_plan(self, plan: dict) -> dict:
+        """Write ``plan`` if none exists; otherwise refuse unless spec hash, seed and objects match."""
+        self.ensure_dirs()
+        with self.lock():
+            old = self.read_plan()
+            if old is None:
+                atomic_write_json(self.plan_path, plan, self.tmp_dir)
+                return plan
+            problems = []
+            if old["spec_hash"] != plan["spec_hash"]:
+                problems.append(f"spec '{old['spec']['name']}' (hash {old['spec_hash'][:12]}) "
+                                f"differs from the requested spec '{plan['spec']['name']}' "
+                                f"(hash {plan['spec_hash'][:12]})")
+            if old["seed"] != plan["seed"]:
+                problems.append(f"seed {old['seed']} differs from the requested seed {plan['seed']}")
+            if old.get("renderer", "blender") != plan.get("renderer", "blender"):
+                problems.append(f"renderer {old.get('renderer')} differs from {plan.get('renderer')}")
+            if not problems and old["objects"] != plan["objects"]:
+                a = {o[0] for o in old["objects"]}
+                b = {o[0] for o in plan["objects"]}
+                problems.append(f"the object set changed ({len(b - a)} new, {len(a - b)} missing, "
+                                f"{len(old['objects'])} planned before)")
+            if problems:
+                raise PlanMismatch(f"{self.root} already holds a dataset made differently: "
+                                   + "; ".join(problems) + ". Use another --out directory "
+                                   "(or the original settings to resume).")
+            return old
+
+    @staticmethod
+    def entries(plan: dict) -> list[ObjectEntry]:
+        return [ObjectEntry(o[0], o[1], int(o[2])) for o in plan["objects"]]
+
+    # --- manifest ---------------------------------------------------------------------------
+    def read_manifest(self) -> dict:
+        if not self.manifest_path.exists():
+            return {}
+        return json.loads(self.manifest_path.read_text())
+
+    def _new_manifest(self, plan: dict) -> dict:
+        from .. import __version__
+        return {"orgdata_version": __version__, "format_version": FORMAT_VERSION,
+                "spec": plan["spec"], "spec_hash": plan["spec_hash"], "seed": plan["seed"],
+                "views": plan["views"], "renderer": plan.get("renderer", "blender"),
+                "objects_planned": len(plan["objects"]), "num_shards": plan["num_shards"],
+                "shards": [], "empty_shards": [], "objects_done": [], "failures": [],
+                "complete": False, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+    # --- staging ------------------------------------------------------------------------------
+    def staged_rows_path(self, object_id: str) -> Path:
+        return self.staging_dir / f"{object_key(object_id)}.parquet"
+
+    def staged_fail_path(self, object_id: str) -> Path:
+        return self.staging_dir / f"{object_key(object_id)}.fail.json"
+
+    def run_marker_path(self, object_id: str) -> Path:
+        return self.staging_dir / f"{object_key(object_id)}.run.json"
+
+    def log_path(self, object_id: str) -> Path:
+        return self.logs_dir / f"{object_key(object_id)}.log"
+
+    def stage_rows(self, object_id: str, records: list[dict]) -> None:
+        table = pa.Table.from_pylist(records, schema=SCHEMA)
+        tmp = self.tmp_dir / f"{object_key(object_id)}.{os.getpid()}.parquet.part"
+        pq.write_table(table, tmp, compression="zstd")
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, self.staged_rows_path(object_id))
+
+    def stage_failure(self, object_id: str, source: str, reason: str, log: str | None) -> None:
+        atomic_write_json(self.staged_fail_path(object_id),
+                          {"object_id": object_id, "source": source, "reason": reason,
+                           "log": log}, self.tmp_dir)
+
+    def is_staged(self, object_id: str) -> bool:
+        return self.staged_rows_path(object_id).exists() or self.staged_fail_path(object_id).exists()
+
+    # --- shards -------------------------------------------------------------------------------
+    @staticmethod
+    def shard_name(index: int) -> str:
+        return f"shard-{index:05d}.parquet"
+
+    def committed_shards(self, manifest: dict | None = None) -> set[int]:
+        m = self.read_manifest() if manifest is None else manifest
+        return {int(s["index"]) for s in m.get("shards", [])} | set(m.get("empty_shards", []))
+
+    def finalize_shard(self, plan: dict, index: int, row_group_rows: int) -> bool:
+        """Assemble shard ``index`` from staging if all its objects are staged. Returns True
+        if the shard is (now) committed. Safe to call from several processes."""
+        members = [e for e in self.entries(plan) if e.shard == index]
+        if not all(self.is_staged(e.object_id) for e in members):
+            return False
+        with self.lock():
+            manifest = self.read_manifest() or self._new_manifest(plan)
+            if index in self.committed_shards(manifest):
+                return True
+            tables, done, failures = [], [], []
+            for e in members:
+                p = self.staged_rows_path(e.object_id)
+                if p.exists():
+                    t = pq.read_table(p, schema=SCHEMA)
+                    tables.append(t.sort_by("view"))
+                    done.append(e.object_id)
+                else:
+                    failures.append(json.loads(self.staged_fail_path(e.object_id).read_text()))
+            if tables:
+                table = pa.concat_tables(tables)
+                name = self.shard_name(index)
+                tmp = self.tmp_dir / f"{name}.part"
+                pq.write_table(table, tmp, row_group_size=row_group_rows, compression="zstd",
+                               write_page_checksum=True,
+                               # payload columns are already compressed (PNG, EXR)
+                               use_dictionary=["object_id", "source", "spec_hash"])
+                with open(tmp, "rb") as f:
+                    os.fsync(f.fileno())
+                final = self.shards_dir / name
+                os.replace(tmp, final)
+                _fsync_dir(self.shards_dir)
+                manifest["shards"].append({
+                    "index": index, "file": f"shards/{name}", "rows": table.num_rows,
+                    "bytes": final.stat().st_size, "sha256": sha256_file(final),
+                    "objects": done})
+                manifest["shards"].sort(key=lambda s: s["index"])
+            else:
+                manifest["empty_shards"] = sorted(set(manifest["empty_shards"]) | {index})
+            manifest["objects_done"] = sorted(set(manifest["objects_done"]) | set(done))
+            known = {f["object_id"] for f in manifest["failures"]}
+            manifest["failures"] += [f for f in failures if f["object_id"] not in known]
+            manifest["failures"].sort(key=lambda f: f["object_id"])
+            manifest["complete"] = len(self.committed_shards(manifest)) == plan["num_shards"]
+            manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+            atomic_write_json(self.manifest_path, manifest, self.tmp_dir)
+            for e in members:
+                for p in (self.staged_rows_path(e.object_id), self.staged_fail_path(e.object_id),
+                          self.run_marker_path(e.object_id)):
+                    p.unlink(missing_ok=True)
+            return True
+
+    def ensure_manifest(self, plan: dict) -> dict:
+        with self.lock():
+            m = self.read_manifest()
+            if not m:
+                m = self._new_manifest(plan)
+                atomic_write_json(self.manifest_path, m, self.tmp_dir)
+            return m

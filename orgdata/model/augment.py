@@ -1,0 +1,152 @@
+"""Augmentations that keep the ground truth exact (geometry.md §7). Pure numpy + Pillow.
+
+A :class:`View` carries the picture, the ray-dependent labels (pixel heights, mask) and the
+camera. Every geometric op transforms the camera with :meth:`Camera.flipped` / ``.cropped`` /
+``.resized``; latitude and up are then recomputed in closed form from the transformed camera
+(:func:`View.fields`), so they are exact at every output pixel centre. Pixel heights are
+resampled with nearest neighbour (the label of the nearest source ray, never a blend across the
+object's silhouette) and multiplied by the resize scale.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..geometry.camera import Camera
+from ..geometry.fields import perspective_fields
+
+__all__ = ["View", "AugmentConfig", "flip", "crop", "resize", "color_jitter", "augment",
+           "center_square"]
+
+
+@dataclass(frozen=True)
+class View:
+    """``rgba`` (H, W, 4) uint8; ``ph_front_px``/``ph_back_px`` (H, W) float32 pixels (NaN off
+    the object); ``mask`` (H, W) bool; ``camera`` of exactly this image. ``latitude``/``up_x``/
+    ``up_y`` are optional stored fields (used only when not recomputing)."""
+
+    rgba: np.ndarray
+    ph_front_px: np.ndarray
+    ph_back_px: np.ndarray
+    mask: np.ndarray
+    camera: Camera
+    latitude: np.ndarray | None = None
+    up_x: np.ndarray | None = None
+    up_y: np.ndarray | None = None
+
+    def fields(self, recompute: bool = True):
+        """(latitude, up_x, up_y) of this view; closed form from the camera when ``recompute``."""
+        if recompute or self.latitude is None:
+            pf = perspective_fields(self.camera)
+            return pf.latitude, pf.up_x, pf.up_y
+        return self.latitude, self.up_x, self.up_y
+
+
+def _map(v: View, fn, up_x_sign: float = 1.0, **cam) -> dict:
+    out = {k: fn(getattr(v, k)) for k in ("rgba", "ph_front_px", "ph_back_px", "mask")}
+    for k in ("latitude", "up_y"):
+        a = getattr(v, k)
+        out[k] = None if a is None else fn(a)
+    out["up_x"] = None if v.up_x is None else up_x_sign * fn(v.up_x)
+    return out
+
+
+def flip(v: View) -> View:
+    """Horizontal mirror: every map mirrored, ``up_x`` negated (roll negates in the camera)."""
+    return View(camera=v.camera.flipped(), **_map(v, lambda a: a[:, ::-1], up_x_sign=-1.0))
+
+
+def crop(v: View, x0: int, y0: int, width: int, height: int) -> View:
+    """Crop with top-left pixel ``(x0, y0)``: maps sliced, principal point moves to ``c - (x0, y0)``."""
+    H, W = v.mask.shape
+    if not (0 <= x0 and 0 <= y0 and x0 + width <= W and y0 + height <= H and width > 0 and height > 0):
+        raise ValueError(f"crop ({x0}, {y0}, {width}, {height}) outside the {W}x{H} image")
+    sl = (slice(y0, y0 + height), slice(x0, x0 + width))
+    return View(camera=v.camera.cropped(x0, y0, width, height), **_map(v, lambda a: a[sl]))
+
+
+def _nearest_index(n_out: int, scale: float, n_in: int) -> np.ndarray:
+    """Source pixel nearest to each output pixel centre: ``u = (u' + ½) / s - ½``."""
+    src = np.rint((np.arange(n_out) + 0.5) / scale - 0.5).astype(np.int64)
+    return np.clip(src, 0, n_in - 1)
+
+
+def resize(v: View, scale: float) -> View:
+    """Isotropic resize by ``scale`` (output size ``round(W s) x round(H s)``): picture by
+    Pillow bilinear (antialiased when shrinking), ph and mask by nearest neighbour with ph × s,
+    camera by :meth:`Camera.resized`. Stored fields (if any) are resampled nearest: recompute
+    them from the camera for exact values."""
+    from PIL import Image
+
+    cam = v.camera.resized(scale)
+    H, W = v.mask.shape
+    iy = _nearest_index(cam.height, scale, H)
+    ix = _nearest_index(cam.width, scale, W)
+
+    def near(a):
+        return a[iy[:, None], ix[None, :]]
+
+    rgba = np.asarray(Image.fromarray(np.ascontiguousarray(v.rgba)).resize(
+        (cam.width, cam.height), Image.BILINEAR))
+    out = _map(v, near)
+    out["rgba"] = rgba
+    out["ph_front_px"] = out["ph_front_px"] * np.float32(scale)
+    out["ph_back_px"] = out["ph_back_px"] * np.float32(scale)
+    return View(camera=cam, **out)
+
+
+def color_jitter(rgb: np.ndarray, rng: np.random.Generator, brightness: float = 0.3,
+                 contrast: float = 0.3, saturation: float = 0.3) -> np.ndarray:
+    """Random brightness / contrast / saturation on float RGB in [0, 1] ``(H, W, 3)``; labels untouched."""
+    x = rgb.astype(np.float32, copy=True)
+    x *= np.float32(rng.uniform(1 - brightness, 1 + brightness))
+    gray = x @ np.array([0.299, 0.587, 0.114], np.float32)
+    c = np.float32(rng.uniform(1 - contrast, 1 + contrast))
+    x = (x - gray.mean()) * c + gray.mean()
+    s = np.float32(rng.uniform(1 - saturation, 1 + saturation))
+    g = (x @ np.array([0.299, 0.587, 0.114], np.float32))[..., None]
+    x = (x - g) * s + g
+    return np.clip(x, 0.0, 1.0, out=x)
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """``flip_p``: mirror probability; ``crop_scale``: side of the random square crop as a
+    fraction of the shorter image side; jitter strengths (0 disables)."""
+
+    flip_p: float = 0.5
+    crop_scale: tuple[float, float] = (0.7, 1.0)
+    brightness: float = 0.3
+    contrast: float = 0.3
+    saturation: float = 0.3
+
+
+def center_square(v: View, size: int) -> View:
+    """Deterministic: the largest centred square, resized to ``size`` (validation/prediction)."""
+    H, W = v.mask.shape
+    c = min(H, W)
+    if (H, W) != (c, c):
+        v = crop(v, (W - c) // 2, (H - c) // 2, c, c)
+    return v if c == size else resize(v, size / c)
+
+
+def augment(v: View, size: int, rng: np.random.Generator, cfg: AugmentConfig = AugmentConfig()):
+    """Random flip → random square crop → resize to ``size``². Returns ``(view, rgb_float)``
+    where ``rgb_float`` (size, size, 3) is the colour-jittered picture in [0, 1] (not
+    premultiplied)."""
+    if rng.uniform() < cfg.flip_p:
+        v = flip(v)
+    H, W = v.mask.shape
+    short = min(H, W)
+    c = int(np.clip(round(short * rng.uniform(*cfg.crop_scale)), 1, short))
+    x0 = int(rng.integers(0, W - c + 1))
+    y0 = int(rng.integers(0, H - c + 1))
+    if (c, c) != (H, W):
+        v = crop(v, x0, y0, c, c)
+    if c != size:
+        v = resize(v, size / c)
+    rgb = v.rgba[..., :3].astype(np.float32) / 255.0
+    if cfg.brightness or cfg.contrast or cfg.saturation:
+        rgb = color_jitter(rgb, rng, cfg.brightness, cfg.contrast, cfg.saturation)
+    return v, rgb

@@ -1,0 +1,111 @@
+"""Renderers behind one small interface, so the pipeline does not care which one runs.
+
+- ``blender``: Cycles through ``orgdata.blender`` (bpy imported lazily, in the worker).
+- ``embree``: no Blender at all; trimesh import and a Lambert shading of the traced hits.
+  Labels are identical in kind (same tracer); the RGB is a plain shaded image. Used for
+  label-only datasets, CI-speed tests and machines without bpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["LoadedMesh", "get_renderer", "RENDERERS"]
+
+RENDERERS = ("blender", "embree")
+
+
+@dataclass
+class LoadedMesh:
+    triangles: np.ndarray  # (n, 3, 3) world coordinates, resting on z = 0
+    object_to_world: np.ndarray  # (4, 4)
+    warnings: list[str] = field(default_factory=list)
+
+
+class EmbreeRenderer:
+    name = "embree"
+
+    def __init__(self, device: str = "cpu"):
+        self.objects_loaded = 0
+        self._tris = None
+
+    def load(self, path: str, log_path: str | None = None) -> LoadedMesh:
+        import trimesh
+
+        from ..geometry.normalize import YUP_TO_ZUP, apply_transform, ground_normalisation
+
+        try:
+            scene = trimesh.load(path, force="scene")
+        except Exception as e:  # trimesh raises many types for bad files
+            raise ValueError(f"failed to import: {type(e).__name__}: {e}") from None
+        geoms = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh)] if scene.geometry else []
+        if not geoms:
+            raise ValueError("imports no mesh")
+        tris = np.concatenate([g.triangles for g in geoms])
+        if len(tris) == 0:
+            raise ValueError("mesh has no faces")
+        if not np.isfinite(tris).all():
+            raise ValueError("NaN/inf vertex coordinates")
+        up = YUP_TO_ZUP if path.lower().endswith((".obj", ".glb", ".gltf")) else np.eye(4)
+        tris = apply_transform(tris, up)
+        T = ground_normalisation(tris)
+        self._tris = apply_transform(tris, T)
+        self.objects_loaded += 1
+        return LoadedMesh(self._tris, T @ up, [])
+
+    def render(self, camera, lights, world_strength, settings, trace=None) -> np.ndarray:
+        """Lambert-shaded RGBA of the traced first hits (``trace`` is the view's TraceResult)."""
+        H, W = camera.height, camera.width
+        rgba = np.zeros((H, W, 4), dtype=np.uint8)
+        prim = trace.prim_front
+        hit = prim >= 0
+        t = self._tris[prim[hit]]
+        n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-300
+        view = camera.position - trace.point_front[hit]
+        n *= np.sign(np.einsum("ij,ij->i", n, view))[:, None]  # face the camera
+        shade = np.full(len(n), float(world_strength) * 0.35)
+        for lt in lights:
+            ldir = -np.asarray(lt.direction)
+            shade += 0.6 * np.clip(n @ ldir, 0, None)
+        base = np.array([0.8, 0.75, 0.7])
+        col = np.clip(shade[:, None] * base, 0, 1)
+        rgba[hit, :3] = np.round(col * 255).astype(np.uint8)
+        rgba[hit, 3] = 255
+        return rgba
+
+    def close(self):
+        pass
+
+
+class BlenderRenderer:
+    name = "blender"
+
+    def __init__(self, device: str = "cpu"):
+        from ..blender import BlenderSession
+
+        self.session = BlenderSession(device=device)
+        self.objects_loaded = 0
+
+    def load(self, path: str, log_path: str | None = None) -> LoadedMesh:
+        if log_path is not None and hasattr(self.session, "log_path"):
+            self.session.log_path = log_path
+        obj = self.session.load_object(path)
+        self.objects_loaded += 1
+        return LoadedMesh(np.asarray(obj.triangles, dtype=np.float64),
+                          np.asarray(obj.object_to_world, dtype=np.float64), list(obj.warnings))
+
+    def render(self, camera, lights, world_strength, settings, trace=None) -> np.ndarray:
+        return self.session.render_view(camera, lights, world_strength, settings).rgba
+
+    def close(self):
+        self.session.close()
+
+
+def get_renderer(name: str, device: str = "cpu"):
+    if name == "embree":
+        return EmbreeRenderer(device)
+    if name == "blender":
+        return BlenderRenderer(device)
+    raise ValueError(f"unknown renderer {name!r} (choose from {', '.join(RENDERERS)})")

@@ -1,0 +1,175 @@
+"""The unit of work: one object, all its views, committed to staging. Runs inside a worker
+process (loky, Dask or Ray); the renderer (one Blender) is created once per process and reused.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..dataset.format import ViewRow, row_to_record
+from ..dataset.store import DatasetStore, atomic_write_json
+from ..spec import spec_from_dict
+
+__all__ = ["ObjectTask", "ObjectResult", "render_object", "TIMEOUT_EXIT_CODE"]
+
+TIMEOUT_EXIT_CODE = 75
+
+# One renderer per worker process: importing bpy and warming Cycles costs seconds, so it is
+# created on first use and kept for the life of the process (the pool recycles processes).
+_RENDERER: dict = {}
+
+
+@dataclass(frozen=True)
+class ObjectTask:
+    root: str
+    object_id: str
+    source: str
+    spec: dict
+    seed: int
+    renderer: str = "blender"
+    device: str = "cpu"
+
+
+@dataclass
+class ObjectResult:
+    object_id: str
+    status: str  # "done" | "failed"
+    views: int = 0
+    reason: str = ""
+    seconds: float = 0.0
+    load_s: float = 0.0
+    render_s: float = 0.0
+    label_s: float = 0.0
+    pid: int = 0
+
+
+def _renderer(name: str, device: str):
+    key = (name, device)
+    if key not in _RENDERER:
+        from .renderers import get_renderer
+
+        _RENDERER.clear()
+        _RENDERER[key] = get_renderer(name, device)
+    return _RENDERER[key]
+
+
+def _rss_mb() -> float:
+    try:
+        import psutil
+
+        return psutil.Process().memory_info().rss / 2 ** 20
+    except Exception:  # pragma: no cover - psutil is a dependency
+        return 0.0
+
+
+def _request_recycle() -> None:
+    """Ask loky to replace this worker after the current task: its worker loop retires a
+    process whose memory grew past ``_MAX_MEMORY_LEAK_SIZE``; a negative bound makes that
+    check fire at once. No effect under Dask/Ray workers."""
+    try:
+        from joblib.externals.loky import process_executor as pe
+
+        pe._MAX_MEMORY_LEAK_SIZE = -1
+        pe._MEMORY_LEAK_CHECK_DELAY = -1.0
+    except Exception:  # pragma: no cover
+        pass
+
+
+def render_object(task: ObjectTask) -> ObjectResult:
+    """Render, trace and stage every view of one object. Never raises for bad input: the
+    failure is staged with a one-line reason (and Blender's log kept)."""
+    from ..geometry.labels import view_labels
+    from ..geometry.sampler import sample_lights, sample_view
+    from ..geometry.tracer import Tracer
+
+    t0 = time.perf_counter()
+    store = DatasetStore(task.root)
+    spec = spec_from_dict(task.spec, where="<plan spec>")
+    res = ObjectResult(task.object_id, "failed", pid=os.getpid())
+    marker = store.run_marker_path(task.object_id)
+    prev = {}
+    if marker.exists():
+        try:
+            import json
+
+            prev = json.loads(marker.read_text())
+        except Exception:
+            prev = {}
+    info = {"object_id": task.object_id, "pid": os.getpid(), "started": time.time(),
+            "crashes": int(prev.get("crashes", 0)), "timeout_s": spec.job.timeout_s}
+    atomic_write_json(marker, info, store.tmp_dir)
+
+    def on_timeout():
+        atomic_write_json(marker, {**info, "timed_out": True}, store.tmp_dir)
+        os._exit(TIMEOUT_EXIT_CODE)
+
+    watchdog = threading.Timer(spec.job.timeout_s, on_timeout)
+    watchdog.daemon = True
+    watchdog.start()
+    # A render holding the GIL would starve the timer thread: SIGALRM's default action ends
+    # the process regardless (main thread only; Dask runs tasks in threads and skips this).
+    use_alarm = threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGALRM")
+    if use_alarm:
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.setitimer(signal.ITIMER_REAL, spec.job.timeout_s + 5.0)
+    log_path = store.log_path(task.object_id)
+    try:
+        renderer = _renderer(task.renderer, task.device)
+        tl = time.perf_counter()
+        mesh = renderer.load(task.source, log_path=str(log_path))
+        res.load_s = time.perf_counter() - tl
+        tracer = Tracer(mesh.triangles)
+        center, radius = tracer.origin, tracer.radius
+        W, H = spec.image.width, spec.image.height
+        records = []
+        for v in range(spec.job.views):
+            sv = sample_view(spec.camera, W, H, task.seed, task.object_id, v, center, radius)
+            lights, world = sample_lights(spec.lights, task.seed, task.object_id, v, center, radius)
+            cam = sv.camera
+            ts = time.perf_counter()
+            trace = tracer.trace(cam)
+            if trace.invalid_feet:
+                raise RuntimeError(f"view {v}: {trace.invalid_feet} foot points behind the camera")
+            labels = view_labels(trace, cam)
+            res.label_s += time.perf_counter() - ts
+            tr = time.perf_counter()
+            rgba = renderer.render(cam, lights, world, spec.render, trace=trace)
+            res.render_s += time.perf_counter() - tr
+            row = ViewRow(
+                object_id=task.object_id, view=v, source=task.source, seed=task.seed,
+                width=W, height=H, vfov_deg=sv.vfov_deg, pitch_deg=cam.pitch_deg,
+                roll_deg=cam.roll_deg, yaw_deg=cam.yaw_deg, K=cam.K, R=cam.R,
+                camera_position=cam.position, object_to_world=mesh.object_to_world,
+                rgba=rgba, labels=labels, elevation_deg=sv.elevation_deg, fill=sv.fill,
+                attempts=sv.attempts, lights=[l.__dict__ for l in lights] + [{"world": world}],
+                spec_hash=spec.hash)
+            records.append(row_to_record(row))
+        store.stage_rows(task.object_id, records)
+        res.status, res.views = "done", len(records)
+        log_path.unlink(missing_ok=True)  # logs are kept for failures only
+    except Exception as e:  # bad input or a bug: this object fails, the run goes on
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if not isinstance(e, (ValueError, RuntimeError)) or type(e).__name__ not in (
+                "AssetError", "ValueError", "RuntimeError", "SamplingError"):
+            reason = f"{type(e).__name__}: {reason}"
+        with open(log_path, "a") as f:
+            f.write("\n--- orgdata traceback ---\n" + traceback.format_exc())
+        store.stage_failure(task.object_id, task.source, reason, str(log_path.relative_to(store.root)))
+        res.reason = reason
+    finally:
+        watchdog.cancel()
+        if use_alarm:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+    marker.unlink(missing_ok=True)
+    res.seconds = time.perf_counter() - t0
+    renderer = _RENDERER.get((task.renderer, task.device))
+    if renderer is not None and (renderer.objects_loaded >= spec.job.worker_max_objects
+                                 or _rss_mb() > spec.job.worker_max_rss_mb):
+        _request_recycle()
+    return res
