@@ -1,0 +1,327 @@
+"""Real bpy/Cycles tests of orgdata.blender: alignment of Blender's pixels with the traced labels,
+bad-input rules, determinism and scene reset. Run with ``-s`` to see the measured numbers."""
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.blender
+bpy = pytest.importorskip("bpy")
+trimesh = pytest.importorskip("trimesh")
+from scipy.ndimage import binary_dilation, binary_erosion  # noqa: E402
+
+from orgdata.blender import AssetError, BlenderSession  # noqa: E402
+from orgdata.geometry.camera import Camera  # noqa: E402
+from orgdata.geometry.sampler import sample_lights, sample_view  # noqa: E402
+from orgdata.geometry.tracer import Tracer  # noqa: E402
+from orgdata.spec import load_spec  # noqa: E402
+
+ASSETS = Path(__file__).parents[2] / "shared" / "assets"
+ASSET_FILES = ["spot.obj", "penguin.obj", "hand_lowres.obj", "sword.obj", "Fox.glb",
+               "BoxTextured.glb", "alien.glb"]
+SPEC = load_spec("test")
+SIZE = 256
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    log = tmp_path_factory.mktemp("blog") / "blender.log"
+    s = BlenderSession(device="cpu", log_path=str(log))
+    yield s
+    s.close()
+
+
+def _sphere(tris: np.ndarray):
+    P = tris.reshape(-1, 3)
+    c = (P.min(0) + P.max(0)) / 2
+    return c, float(np.linalg.norm(P - c, axis=1).max())
+
+
+def _procedural(tmp_path: Path, name: str) -> tuple[Path, np.ndarray]:
+    """Export a trimesh primitive; returns the path and its expected normalised extents."""
+    kind, ext = name.split(".")
+    if kind == "box":
+        m = trimesh.creation.box(extents=(1.0, 0.6, 0.4))
+    elif kind == "cylinder":
+        m = trimesh.creation.cylinder(radius=0.3, height=1.2, sections=48)
+    else:
+        m = trimesh.creation.icosphere(subdivisions=3, radius=0.7)
+    p = tmp_path / f"{kind}.{ext}"
+    m.export(p)
+    e = m.extents  # file (x, y, z), Y up -> Blender (x, -z, y)
+    e_bl = np.array([e[0], e[2], e[1]])
+    return p, e_bl / e_bl.max()
+
+
+def _check_alignment(session, path: Path, views: int, expected_extents=None):
+    t0 = time.perf_counter()
+    lo = session.load_object(path)
+    t_load = time.perf_counter() - t0
+    tris = lo.triangles
+    assert tris.ndim == 3 and tris.shape[1:] == (3, 3) and tris.dtype == np.float64
+    P = tris.reshape(-1, 3)
+    ext = P.max(0) - P.min(0)
+    assert abs(ext.max() - 1.0) < 1e-5, ext
+    assert abs(P[:, 2].min()) < 1e-5
+    assert np.allclose((P.min(0) + P.max(0))[:2] / 2, 0.0, atol=1e-5)
+    if expected_extents is not None:
+        np.testing.assert_allclose(ext, expected_extents, atol=1e-5)
+    center, radius = _sphere(tris)
+    tracer = Tracer(tris)
+    # 16 spp: with 4 the alpha of edge pixels is too coarse (it over-covers thin parts: the
+    # sword's IoU is 0.978 at 4 spp, 0.989 at 16, 0.995 at 64; every mismatch is on the 1-px rim).
+    settings = dataclasses.replace(SPEC.render, samples=16)
+    rows = []
+    for view in range(views):
+        sv = sample_view(SPEC.camera, SIZE, SIZE, 7, path.name, view, center, radius)
+        lights, world = sample_lights(SPEC.lights, 7, path.name, view, center, radius)
+        t0 = time.perf_counter()
+        out = session.render_view(sv.camera, lights, world, settings, want_depth=True)
+        t_render = time.perf_counter() - t0
+        assert out.rgba.shape == (SIZE, SIZE, 4) and out.rgba.dtype == np.uint8
+        assert out.depth.shape == (SIZE, SIZE) and out.depth.dtype == np.float32
+        tr = tracer.trace(sv.camera)
+        alpha = out.rgba[..., 3] > 127
+        iou = (alpha & tr.mask).sum() / (alpha | tr.mask).sum()
+        interior = binary_erosion(tr.mask, iterations=2)
+        rim = binary_dilation(tr.mask) & ~binary_erosion(tr.mask)
+        off_rim = int(((alpha ^ tr.mask) & ~rim).sum())
+        d = out.depth[interior].astype(np.float64)
+        ref = tr.depth_front[interior]
+        with np.errstate(invalid="ignore"):
+            agree = np.abs(d - ref) <= 0.005 * ref
+        agree_frac = float(agree.mean())
+        pts = np.concatenate([tr.point_front[tr.mask], tr.point_back[tr.mask]])
+        zmin = float(pts[:, 2].min())
+        rows.append((view, iou, agree_frac, zmin, t_render))
+        print(f"{path.name} view {view}: IoU {iou:.4f}  depth within 0.5% on {agree_frac:.4%} of "
+              f"{interior.sum()} interior px  lowest z {zmin:+.2e}  off-rim mismatches {off_rim}  render {t_render:.2f} s "
+              f"(load {t_load:.2f} s, {len(tris)} tris, {lo.n_meshes} meshes)")
+        assert iou >= 0.98, f"{path.name} view {view}: IoU {iou:.4f}"
+        assert off_rim == 0, f"{path.name} view {view}: {off_rim} mismatched pixels off the 1-px rim"
+        assert agree_frac >= 0.99, f"{path.name} view {view}: depth agreement {agree_frac:.4f}"
+        assert (pts[:, 2] >= -1e-4).all()
+        # The lowest visible point touches the ground only if the camera sees the bottom rim.
+        assert zmin >= -1e-4
+    # The lowest traced point over the views is on the ground up to pixel sampling: cameras look
+    # from above, so pixel-centre rays rarely pass exactly through the lowest vertex (hand_lowres:
+    # 1.03e-3 at 256²). The vertices themselves reach z = 0 exactly (asserted above, 1e-5).
+    lowest = min(r[3] for r in rows)
+    print(f"{path.name}: lowest traced point over {views} view(s) z = {lowest:.2e}")
+    assert lowest < 2e-3
+    return lo, rows
+
+
+@pytest.mark.parametrize("name", ["box.obj", "cylinder.obj", "icosphere.obj",
+                                  "box.glb", "cylinder.glb", "icosphere.glb"])
+def test_alignment_procedural(session, tmp_path, name):
+    path, expected = _procedural(tmp_path, name)
+    lo, rows = _check_alignment(session, path, views=1, expected_extents=expected)
+    assert lo.n_meshes == 1 and lo.warnings == []
+
+
+@pytest.mark.parametrize("name", ASSET_FILES)
+def test_alignment_assets(session, name):
+    path = ASSETS / name
+    if not path.exists():
+        pytest.skip(f"shared asset {path} absent (expected ../shared/assets next to the repo)")
+    lo, rows = _check_alignment(session, path, views=2)
+    if name == "alien.glb":
+        assert lo.n_meshes == 6
+    if name == "Fox.glb":  # the hidden bone-shape Icosphere is not part of the object
+        assert lo.n_meshes == 1 and "Icosphere" not in bpy.data.objects
+    assert lo.warnings == []
+
+
+def test_lowest_point_on_ground_seen_from_below_rim(session, tmp_path):
+    """A camera level with the ground sees the box's bottom edge: traced points reach z = 0."""
+    path, _ = _procedural(tmp_path, "box.obj")
+    lo = session.load_object(path)
+    cam = Camera.look_at(SIZE, SIZE, 50.0, position=(0.3, -2.5, 0.05), target=(0.0, 0.0, 0.1))
+    tr = Tracer(lo.triangles).trace(cam)
+    z = tr.point_front[tr.mask][:, 2]
+    assert z.min() >= -1e-4 and z.min() < 1e-3
+
+
+# --- bad input ------------------------------------------------------------------------------
+def _reason(session, path) -> str:
+    with pytest.raises(AssetError) as ei:
+        session.load_object(path)
+    assert ei.value.path == str(path)
+    assert "\n" not in str(ei.value)
+    return str(ei.value)
+
+
+def test_empty_obj(session, tmp_path):
+    p = tmp_path / "empty.obj"
+    p.write_text("")
+    assert "imports no mesh" in _reason(session, p)
+
+
+def test_faceless_obj(session, tmp_path):
+    p = tmp_path / "points.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    assert "zero triangles" in _reason(session, p)
+
+
+def test_nan_vertex_obj(session, tmp_path):
+    p = tmp_path / "nan.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n")
+    assert "NaN/inf vertex coordinates" in _reason(session, p)
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 -inf 0\nf 1 2 3\n")
+    assert "NaN/inf" in _reason(session, p)
+
+
+def test_binary_garbage_obj(session, tmp_path):
+    p = tmp_path / "garbage.obj"
+    p.write_bytes(bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8)))
+    assert "not a text OBJ file" in _reason(session, p)
+
+
+def test_glb_that_is_text(session, tmp_path):
+    p = tmp_path / "fake.glb"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    assert _reason(session, p) == "not a valid glTF file (bad magic)"
+
+
+def test_truncated_glb(session, tmp_path):
+    src = ASSETS / "BoxTextured.glb"
+    if src.exists():
+        data = src.read_bytes()
+    else:
+        tmp = tmp_path / "box.glb"
+        trimesh.creation.box().export(tmp)
+        data = tmp.read_bytes()
+    p = tmp_path / "trunc.glb"
+    p.write_bytes(data[: len(data) // 2])
+    assert "truncated GLB" in _reason(session, p)
+
+
+def test_mtllib_outside_folder_not_followed(session, tmp_path):
+    """``mtllib ../outside.mtl`` (with a red texture next to it) is dropped with a warning."""
+    from PIL import Image
+    outside = tmp_path / "outside"
+    asset = tmp_path / "asset"
+    outside.mkdir()
+    asset.mkdir()
+    Image.new("RGB", (8, 8), (255, 0, 0)).save(outside / "red.png")
+    (tmp_path / "outside.mtl").write_text("newmtl m\nKd 0.8 0.8 0.8\nmap_Kd outside/red.png\n")
+    (asset / "inside.mtl").write_text(f"newmtl m2\nKd 0.8 0.8 0.8\nmap_Kd {outside / 'red.png'}\n")
+    box = trimesh.creation.box()
+    obj = box.export(file_type="obj", include_normals=False, include_texture=False)
+    p = asset / "box.obj"
+    p.write_text("mtllib ../outside.mtl\nmtllib inside.mtl\nusemtl m\n" + obj)
+    lo = session.load_object(p)
+    assert any("outside asset folder not followed: mtllib ../outside.mtl" in w for w in lo.warnings)
+    assert any("not followed: map_Kd" in w and "red.png" in w for w in lo.warnings), lo.warnings
+    assert not any("red" in im.name or "red" in im.filepath for im in bpy.data.images)
+    assert len(lo.triangles) == 12
+
+
+def test_missing_texture_warns_and_loads(session, tmp_path):
+    (tmp_path / "m.mtl").write_text("newmtl m\nKd 0.2 0.7 0.2\nmap_Kd nothere.png\n")
+    obj = trimesh.creation.box().export(file_type="obj", include_normals=False, include_texture=False)
+    p = tmp_path / "box.obj"
+    p.write_text("mtllib m.mtl\nusemtl m\n" + obj)
+    lo = session.load_object(p)
+    assert any("missing texture nothere.png: flat material used" in w for w in lo.warnings), lo.warnings
+    assert len(lo.triangles) == 12
+    # Still renders, and the flat material has no image node left (no magenta).
+    tris = lo.triangles
+    c, r = _sphere(tris)
+    sv = sample_view(SPEC.camera, 64, 64, 0, "m", 0, c, r)
+    out = session.render_view(sv.camera, [], 1.0, SPEC.render)
+    assert (out.rgba[..., 3] > 127).sum() > 100
+    for mat in bpy.data.materials:
+        if mat.node_tree:
+            assert not any(n.bl_idname == "ShaderNodeTexImage" for n in mat.node_tree.nodes)
+
+
+def test_missing_gltf_texture_warns(session, tmp_path):
+    """A .gltf whose image uri escapes the folder loads with a warning and a flat material."""
+    import json
+    box = trimesh.creation.box()
+    p = tmp_path / "a" / "box.gltf"
+    p.parent.mkdir()
+    files = box.export(file_type="gltf")
+    gj = json.loads(files["model.gltf"])
+    for name, data in files.items():
+        if name != "model.gltf":
+            (p.parent / name).write_bytes(data)
+    gj["images"] = [{"uri": "../../x.png"}]
+    gj["textures"] = [{"source": 0}]
+    gj["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
+    for m in gj["meshes"]:
+        for prim in m["primitives"]:
+            prim["material"] = 0
+    p.write_text(json.dumps(gj))
+    lo = session.load_object(p)
+    assert any("not followed: image ../../x.png" in w for w in lo.warnings), lo.warnings
+    assert len(lo.triangles) == 12
+
+
+def test_principal_point_must_be_centre(session, tmp_path):
+    path, _ = _procedural(tmp_path, "box.obj")
+    session.load_object(path)
+    cam = Camera.look_at(64, 64, 40.0, (0, -3, 1), (0, 0, 0.3), principal_point=(30.0, 31.5))
+    with pytest.raises(ValueError, match="principal point"):
+        session.render_view(cam, [], 1.0, SPEC.render)
+
+
+# --- determinism, reset, logging ----------------------------------------------------------------
+def test_deterministic(session, tmp_path):
+    path, _ = _procedural(tmp_path, "icosphere.obj")
+    lo = session.load_object(path)
+    c, r = _sphere(lo.triangles)
+    sv = sample_view(SPEC.camera, 64, 64, 1, "d", 0, c, r)
+    lights, world = sample_lights(SPEC.lights, 1, "d", 0, c, r)
+    a = session.render_view(sv.camera, lights, world, SPEC.render, want_depth=True)
+    b = session.render_view(sv.camera, lights, world, SPEC.render, want_depth=True)
+    session.load_object(path)  # fresh scene, no persistent data
+    c2 = session.render_view(sv.camera, lights, world, SPEC.render, want_depth=True)
+    assert np.array_equal(a.rgba, b.rgba)
+    assert np.array_equal(a.rgba, c2.rgba)
+    np.testing.assert_array_equal(a.depth, c2.depth)
+
+
+def test_scene_reset_does_not_accumulate(session, tmp_path):
+    names = ["spot.obj", "Fox.glb", "spot.obj", "BoxTextured.glb", "spot.obj"]
+    paths = [ASSETS / n for n in names]
+    if not all(p.exists() for p in paths):
+        paths = [_procedural(tmp_path, n)[0] for n in
+                 ["box.obj", "icosphere.glb", "box.obj", "cylinder.glb", "box.obj"]]
+    counts = []
+    for p in paths:
+        lo = session.load_object(p)
+        c, r = _sphere(lo.triangles)
+        sv = sample_view(SPEC.camera, 64, 64, 0, p.name, 0, c, r)
+        session.render_view(sv.camera, *sample_lights(SPEC.lights, 0, p.name, 0, c, r), SPEC.render)
+        counts.append((len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.materials),
+                       len(bpy.data.images), len(bpy.data.lights), len(bpy.data.cameras)))
+    print("bpy.data (objects, meshes, materials, images, lights, cameras) per load:", counts)
+    assert counts[0] == counts[2] == counts[4]
+    assert max(c[1] for c in counts) <= 2 and max(c[3] for c in counts) <= 3
+
+
+def test_log_captures_blender_output(tmp_path):
+    log = tmp_path / "b.log"
+    path, _ = _procedural(tmp_path, "box.obj")
+    s = BlenderSession(device="auto", log_path=str(log))
+    try:
+        s.load_object(path)
+        assert s.objects_loaded == 1
+        assert s.device in ("cpu", "gpu")
+    finally:
+        s.close()
+    assert "box.obj" in log.read_text()
+
+
+def test_import_does_not_load_bpy():
+    code = "import sys, orgdata.blender; assert 'bpy' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
