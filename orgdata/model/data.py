@@ -32,10 +32,18 @@ _COLUMNS = ["object_id", "view", "width", "height", "K", "R", "camera_position",
 
 
 def shard_paths(root) -> list[Path]:
-    """``root/shards/*.parquet`` (or ``root/*.parquet``, or ``root`` itself if it is a file), sorted."""
+    """The shards listed in ``root/manifest.json`` if it lists any, else ``root/shards/*.parquet``
+    (or ``root/*.parquet``, or ``root`` itself if it is a file), sorted."""
+    import json
+
     root = Path(root)
     if root.is_file():
         return [root]
+    mp = root / "manifest.json"
+    if mp.exists():
+        shards = json.loads(mp.read_text()).get("shards") or []
+        if shards:
+            return [root / s["file"] for s in shards]
     d = root / "shards" if (root / "shards").is_dir() else root
     paths = sorted(d.glob("*.parquet"))
     if not paths:
