@@ -259,3 +259,32 @@ def test_bad_triangles_raise():
         Tracer(bad)
     with pytest.raises(ValueError, match=r"\(n, 3, 3\)"):
         Tracer(np.zeros((4, 3)))
+
+
+def test_foot_behind_camera_is_counted_and_nan():
+    # Close to a tall box, looking steeply up: feet of visible points fall behind the camera.
+    cam = Camera.from_angles(SIZE, SIZE, 60.0, 75.0, 0.0, 0.0, position=(0.0, -1.0, 0.3))
+    res = BOX_TRACER.trace(cam)
+    assert res.mask.sum() > 100
+    assert 0 < res.invalid_feet <= res.mask.sum()
+    bad = res.mask & np.isnan(res.ph_front_px)
+    assert bad.sum() > 0
+    _, z = cam.project(res.point_front[bad] * [1, 1, 0])
+    assert (z <= 0).all()
+    assert np.isfinite(res.depth_front[res.mask]).all()
+
+
+def test_view_labels_channels():
+    from orgdata.dataset.format import LABEL_CHANNELS
+    from orgdata.geometry.fields import perspective_fields
+    from orgdata.geometry.labels import view_labels
+    cam = _cameras(*BOX_SPHERE)[0]
+    res = BOX_TRACER.trace(cam)
+    lab = view_labels(res, cam)
+    assert set(lab) == set(LABEL_CHANNELS)
+    pf = perspective_fields(cam)
+    np.testing.assert_array_equal(lab["latitude"], pf.latitude)
+    np.testing.assert_array_equal(lab["up_x"], pf.up_x)
+    np.testing.assert_array_equal(lab["mask"], res.mask.astype(float))
+    np.testing.assert_array_equal(lab["ph_back"], res.ph_back_px)
+    assert all(v.shape == (SIZE, SIZE) for v in lab.values())
