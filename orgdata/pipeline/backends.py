@@ -1,0 +1,182 @@
+"""Dask and Ray as joblib backends: the same tasks, the same on-disk commits, other machines.
+
+Nothing here schedules anything itself: joblib's ``parallel_config`` hands the tasks to Dask's
+distributed scheduler (``backend="dask"``) or to Ray's joblib integration (``backend="ray"``).
+Every task (:func:`orgdata.pipeline.worker.render_object`) stages its object on the shared
+dataset directory before it returns, so a lost result costs nothing but a redo, and the
+driver's shard commits need no answer from the worker beyond "done".
+
+- **Dask**: ``address`` is a scheduler (``tcp://host:8786`` or a scheduler file); without it a
+  ``LocalCluster`` of ``workers`` processes is started once per driver process and reused.
+  bpy is not thread-safe, so every Dask worker must run one thread (``--nthreads 1``); the
+  local cluster is built that way. A killed worker's tasks are rescheduled by Dask itself;
+  a task that keeps killing workers ends as ``KilledWorker``, which is reported as a broken
+  pool so the driver's crash attribution (isolation, then quarantine) takes over.
+- **Ray**: ``ray.init(address=...)`` (or a local instance of ``workers`` CPUs). Ray's joblib
+  backend only returns a list at the end, so results are passed to ``on_result`` afterwards;
+  progress and commits already live on disk.
+"""
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import os
+from pathlib import Path
+
+from ..dataset.store import DatasetStore
+from .worker import ObjectResult, ObjectTask, render_object
+
+__all__ = ["execute_joblib", "BackendUnavailable", "run_task", "shutdown"]
+
+log = logging.getLogger(__name__)
+
+#: The local Dask cluster of this driver process: (workers, LocalCluster, Client).
+_LOCAL_DASK: dict = {}
+
+
+class BackendUnavailable(ValueError):
+    """The requested engine is not installed or its cluster cannot be reached."""
+
+
+def run_task(task: ObjectTask) -> ObjectResult:
+    """:func:`render_object` behind one guard for engines that retry on their own.
+
+    Dask reschedules the task of a dead worker. If that worker died because the object's own
+    watchdog fired (``timed_out`` in its run marker), running it again would only time out
+    again: the failure is staged at once instead."""
+    store = DatasetStore(task.root)
+    marker = store.run_marker_path(task.object_id)
+    if marker.exists():
+        try:
+            info = json.loads(marker.read_text())
+        except (OSError, ValueError):
+            info = {}
+        if info.get("timed_out"):
+            reason = f"timed out after {info.get('timeout_s')} s"
+            lp = store.log_path(task.object_id)
+            store.stage_failure(task.object_id, task.source, reason,
+                                str(lp.relative_to(store.root)) if lp.exists() else None)
+            marker.unlink(missing_ok=True)
+            return ObjectResult(task.object_id, "failed", reason=reason, pid=os.getpid())
+    return render_object(task)
+
+
+def shutdown() -> None:
+    """Close the local Dask cluster started by this process (also run at exit)."""
+    entry = _LOCAL_DASK.pop("cluster", None)
+    if entry is not None:
+        _, cluster, client = entry
+        for c in (client, cluster):
+            try:
+                c.close()
+            except Exception:  # pragma: no cover - best effort at exit
+                pass
+
+
+atexit.register(shutdown)
+
+
+def _dask_client(workers: int, address: str | None):
+    """(client, owned): a client of the scheduler at ``address``, or of this process's local
+    cluster (``owned`` = False: it is kept for the next call)."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as e:  # pragma: no cover - the cluster extra is installed in CI
+        raise BackendUnavailable("--backend dask needs the cluster extra: "
+                                 "pip install 'orgdata[cluster]'") from e
+    if address:
+        try:
+            if Path(address).is_file():  # a scheduler file (dask scheduler --scheduler-file)
+                return Client(scheduler_file=address, timeout="30s", set_as_default=False), True
+            return Client(address, timeout="30s", set_as_default=False), True
+        except OSError as e:
+            raise BackendUnavailable(f"cannot reach the Dask scheduler at {address}: {e}") from None
+    entry = _LOCAL_DASK.get("cluster")
+    if entry is not None and entry[0] >= workers and entry[2].status == "running":
+        return entry[2], False
+    shutdown()
+    # processes=True, one thread each: bpy may only ever run on one thread per process.
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                           dashboard_address=None, host="127.0.0.1")
+    client = Client(cluster, set_as_default=False)
+    _LOCAL_DASK["cluster"] = (workers, cluster, client)
+    return client, False
+
+
+def _check_one_thread(client) -> None:
+    threads = {addr: w.get("nthreads", 1) for addr, w in client.scheduler_info().get("workers", {}).items()}
+    many = {a: n for a, n in threads.items() if n != 1}
+    if many:
+        log.warning("Dask workers with more than one thread (%s): bpy is not thread-safe, "
+                    "start workers with `dask worker --nthreads 1 --nworkers K`", many)
+
+
+def _execute_dask(tasks, workers, on_result, address) -> bool:
+    from joblib import Parallel, delayed, parallel_config
+
+    client, owned = _dask_client(workers, address)
+    broken = False
+    try:
+        _check_one_thread(client)
+        # batch_size=1: one object per Dask task, so a dead worker costs one object and
+        # objects spread evenly; generator_unordered gives live progress and commits.
+        with parallel_config(backend="dask", client=client, wait_for_workers_timeout=60):
+            gen = Parallel(n_jobs=-1, batch_size=1, return_as="generator_unordered")(
+                delayed(run_task)(t) for t in tasks)
+            for r in gen:
+                on_result(r)
+    except Exception as e:  # KilledWorker, lost scheduler connection, ...: nothing is lost on disk
+        log.warning("Dask run interrupted (%s: %s); unfinished objects are retried",
+                    type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+        broken = True
+    finally:
+        if owned:
+            client.close()
+    return broken
+
+
+def _execute_ray(tasks, workers, on_result, address) -> bool:
+    try:
+        import ray
+        from ray.util.joblib import register_ray
+    except ImportError as e:  # pragma: no cover
+        raise BackendUnavailable("--backend ray needs the cluster extra: "
+                                 "pip install 'orgdata[cluster]'") from e
+    from joblib import Parallel, delayed, parallel_config
+
+    if not ray.is_initialized():
+        try:
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        except (ConnectionError, RuntimeError) as e:
+            raise BackendUnavailable(f"cannot start or reach Ray at {address or 'local'}: {e}") from None
+    register_ray()
+    n_jobs = workers if not address else -1
+    try:
+        # One actor per job, one task at a time each (actors are single-threaded).
+        with parallel_config(backend="ray", n_jobs=n_jobs):
+            results = Parallel(batch_size=1, return_as="list")(delayed(run_task)(t) for t in tasks)
+    except Exception as e:  # RayActorError (worker died), ...
+        log.warning("Ray run interrupted (%s: %s); unfinished objects are retried",
+                    type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+        return True
+    for r in results:
+        on_result(r)
+    return False
+
+
+def execute_joblib(tasks: list[ObjectTask], workers: int, on_result, backend: str,
+                   address: str | None) -> bool:
+    """Run ``tasks`` on ``backend`` (``"dask"`` or ``"ray"``), calling ``on_result`` for each
+    :class:`ObjectResult`. Returns True if workers died and some tasks may be unfinished
+    (the driver then looks at the run markers on disk)."""
+    if not tasks:
+        return False
+    if backend == "dask":
+        return _execute_dask(tasks, workers, on_result, address)
+    if backend == "ray":
+        return _execute_ray(tasks, workers, on_result, address)
+    raise ValueError(f"unknown joblib backend {backend!r} (dask or ray)")
