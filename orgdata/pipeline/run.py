@@ -98,7 +98,9 @@ def _execute_loky(tasks, workers, on_result) -> bool:
     from joblib.externals.loky import get_reusable_executor
     from joblib.externals.loky.process_executor import TerminatedWorkerError
 
-    ex = get_reusable_executor(max_workers=workers, timeout=120)
+    # Forward ORGDATA_* settings (a changed env makes loky start fresh workers).
+    env = {k: v for k, v in os.environ.items() if k.startswith("ORGDATA_")}
+    ex = get_reusable_executor(max_workers=workers, timeout=120, env=env or None)
     futs = [ex.submit(render_object, t) for t in tasks]
     broken = False
     for fut in as_completed(futs):

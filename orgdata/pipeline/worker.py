@@ -81,6 +81,20 @@ def _request_recycle() -> None:
         pass
 
 
+def _inject_fault(object_id: str) -> None:
+    """Fault injection for tests and drills: ``ORGDATA_FAULT_INJECT="crash:ID,hang:ID"`` makes
+    the worker segfault (SIGSEGV) or hang on that object, as a broken importer would."""
+    spec = os.environ.get("ORGDATA_FAULT_INJECT", "")
+    for item in filter(None, spec.split(",")):
+        kind, _, oid = item.partition(":")
+        if oid == object_id:
+            if kind == "crash":
+                os.kill(os.getpid(), signal.SIGSEGV)
+            elif kind == "hang":
+                while True:
+                    time.sleep(0.1)
+
+
 def render_object(task: ObjectTask) -> ObjectResult:
     """Render, trace and stage every view of one object. Never raises for bad input: the
     failure is staged with a one-line reason (and Blender's log kept)."""
@@ -120,7 +134,11 @@ def render_object(task: ObjectTask) -> ObjectResult:
         signal.setitimer(signal.ITIMER_REAL, spec.job.timeout_s + 5.0)
     log_path = store.log_path(task.object_id)
     try:
+        from .precheck import precheck_asset
+
+        precheck_asset(task.source)
         renderer = _renderer(task.renderer, task.device)
+        _inject_fault(task.object_id)
         tl = time.perf_counter()
         mesh = renderer.load(task.source, log_path=str(log_path))
         res.load_s = time.perf_counter() - tl

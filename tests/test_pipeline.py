@@ -1,0 +1,174 @@
+"""The render pipeline end to end with the Blender-free renderer: plan, resume, refusal,
+determinism, bad input, worker crashes, timeouts and kill -9 of the whole run."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from orgdata.dataset.reader import Dataset
+from orgdata.dataset.store import DatasetStore, PlanMismatch, sha256_file
+from orgdata.geometry.shapes import write_procedural_assets
+from orgdata.pipeline.assets import discover_assets
+from orgdata.pipeline.run import make_plan, render_dataset
+from orgdata.spec import load_spec
+
+SPEC = load_spec("test")
+
+
+def _spec(**job):
+    return dataclasses.replace(SPEC, job=dataclasses.replace(SPEC.job, **job))
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    d = tmp_path_factory.mktemp("assets")
+    write_procedural_assets(d / "shapes", 4, seed=3)
+    return d
+
+
+def _rows(root):
+    ds = Dataset(root)
+    return {(r["object_id"], r["view"]): r for r in ds.records()}
+
+
+def test_render_writes_complete_dataset(assets, tmp_path):
+    out = tmp_path / "ds"
+    s = render_dataset([assets], out, SPEC, seed=0, workers=2, renderer="embree", progress=False)
+    assert (s.planned, s.done, s.failed, s.views) == (4, 4, 0, 8)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["complete"] is True and len(m["objects_done"]) == 4 and m["failures"] == []
+    assert sum(sh["rows"] for sh in m["shards"]) == 8
+    for sh in m["shards"]:
+        p = out / sh["file"]
+        assert sha256_file(p) == sh["sha256"] and p.stat().st_size == sh["bytes"]
+        pf = pq.ParquetFile(p)
+        assert pf.metadata.num_rows == sh["rows"]
+        assert max(pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)) <= 64
+    assert list((out / "staging").iterdir()) == []
+    rows = _rows(out)
+    assert sorted(rows) == [(f"shapes/shape_{i:04d}.obj", v) for i in range(4) for v in range(2)]
+    r = rows[("shapes/shape_0001.obj", 1)]
+    assert r["width"] == 64 and len(r["K"]) == 9 and len(r["object_to_world"]) == 16
+
+
+def test_rerun_resumes_and_refuses_other_settings(assets, tmp_path):
+    out = tmp_path / "ds"
+    render_dataset([assets], out, SPEC, seed=0, workers=1, renderer="embree", progress=False)
+    before = {p.name: sha256_file(p) for p in (out / "shards").iterdir()}
+    s = render_dataset([assets], out, SPEC, seed=0, workers=1, renderer="embree", progress=False)
+    assert (s.skipped, s.done, s.views) == (4, 0, 0)
+    assert {p.name: sha256_file(p) for p in (out / "shards").iterdir()} == before
+    with pytest.raises(PlanMismatch, match="seed 0 differs"):
+        render_dataset([assets], out, SPEC, seed=1, renderer="embree", progress=False)
+    with pytest.raises(PlanMismatch, match="spec"):
+        render_dataset([assets], out, SPEC.with_overrides(views=3), seed=0, renderer="embree",
+                       progress=False)
+
+
+def test_same_seed_same_labels_bit_for_bit(assets, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    render_dataset([assets], a, SPEC, seed=5, workers=2, renderer="embree", progress=False)
+    render_dataset([assets], b, SPEC, seed=5, workers=1, renderer="embree", progress=False)
+    ra, rb = _rows(a), _rows(b)
+    assert ra.keys() == rb.keys()
+    for k in ra:
+        for col in ("labels_exr", "K", "R", "camera_position", "vfov_deg", "pitch_deg", "roll_deg",
+                    "yaw_deg", "object_to_world", "rgb_png"):
+            assert ra[k][col] == rb[k][col], (k, col)
+    c = tmp_path / "c"
+    render_dataset([assets], c, SPEC, seed=6, workers=1, renderer="embree", progress=False)
+    rc = _rows(c)
+    assert all(ra[k]["R"] != rc[k]["R"] for k in ra)
+
+
+def test_bad_inputs_are_recorded_and_do_not_stop_the_run(assets, tmp_path):
+    src = tmp_path / "in"
+    write_procedural_assets(src, 2, seed=1)
+    (src / "empty.obj").write_text("")
+    (src / "nan.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
+    (src / "faceless.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    (src / "notglb.glb").write_text("this is not a binary glTF file")
+    out = tmp_path / "ds"
+    s = render_dataset([src], out, SPEC, seed=0, workers=2, renderer="embree", progress=False)
+    assert (s.done, s.failed) == (2, 4)
+    m = json.loads((out / "manifest.json").read_text())
+    reasons = {f["object_id"]: f["reason"] for f in m["failures"]}
+    assert set(reasons) == {"empty.obj", "nan.obj", "faceless.obj", "notglb.glb"}
+    assert "NaN" in reasons["nan.obj"] or "no mesh" in reasons["nan.obj"]
+    assert all(len(r.splitlines()) == 1 and r for r in reasons.values())
+    for f in m["failures"]:
+        assert (out / f["log"]).exists()
+    assert m["complete"] and sorted(m["objects_done"]) == ["shape_0000.obj", "shape_0001.obj"]
+
+
+def test_worker_crash_costs_only_its_object_and_timeouts_fail(assets, tmp_path, monkeypatch):
+    monkeypatch.setenv("ORGDATA_FAULT_INJECT", "crash:shapes/shape_0001.obj,hang:shapes/shape_0002.obj")
+    out = tmp_path / "ds"
+    s = render_dataset([assets], out, _spec(timeout_s=3.0), seed=0, workers=2, renderer="embree",
+                       progress=False)
+    m = json.loads((out / "manifest.json").read_text())
+    reasons = {f["object_id"]: f["reason"] for f in m["failures"]}
+    assert sorted(m["objects_done"]) == ["shapes/shape_0000.obj", "shapes/shape_0003.obj"]
+    assert "died 2 times" in reasons["shapes/shape_0001.obj"]
+    assert "timed out after 3.0 s" in reasons["shapes/shape_0002.obj"]
+    assert s.views == 4 and m["complete"]
+
+
+def test_kill_9_at_any_moment_then_rerun_gives_the_same_rows(tmp_path):
+    src = tmp_path / "in"
+    write_procedural_assets(src, 6, seed=2)
+    spec_file = tmp_path / "spec.toml"
+    # small shards so that several commits happen during the run
+    spec_file.write_text((Path(__file__).parents[1] / "render_specs" / "test.toml").read_text()
+                         .replace("shard_max_bytes = 536870912", "shard_max_bytes = 60000"))
+    ref = tmp_path / "ref"
+    cmd = [sys.executable, "-m", "orgdata.cli", "render", str(src), "--spec", str(spec_file),
+           "--renderer", "embree", "--workers", "2", "--quiet", "--out"]
+    subprocess.run(cmd + [str(ref)], check=True, capture_output=True)
+    ref_rows = _rows(ref)
+    assert len(ref_rows) == 12
+    for delay in (0.8, 1.6, 2.4, 3.2):
+        out = tmp_path / f"k{delay}"
+        p = subprocess.Popen(cmd + [str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)
+        time.sleep(delay)
+        os.killpg(p.pid, signal.SIGKILL)  # the driver and its workers
+        p.wait()
+        # whatever is under shards/ is complete and listed, or complete and about to be listed
+        for f in (out / "shards").glob("*"):
+            assert f.suffix == ".parquet" and pq.ParquetFile(f).metadata.num_rows > 0
+        subprocess.run(cmd + [str(out)], check=True, capture_output=True)
+        rows = _rows(out)
+        assert rows.keys() == ref_rows.keys()
+        for k in rows:
+            assert rows[k]["labels_exr"] == ref_rows[k]["labels_exr"]
+            assert rows[k]["R"] == ref_rows[k]["R"]
+        m = json.loads((out / "manifest.json").read_text())
+        assert m["complete"] and sum(s["rows"] for s in m["shards"]) == 12
+
+
+def test_discovery_ids_and_plan(tmp_path):
+    (tmp_path / "a" / "sub").mkdir(parents=True)
+    (tmp_path / "b").mkdir()
+    for p in ("a/x.obj", "a/sub/y.GLB", "a/.hidden/z.obj", "a/readme.txt", "b/x.obj"):
+        (tmp_path / p).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / p).write_text("")
+    one = discover_assets([tmp_path / "a"])
+    assert [a.object_id for a in one] == ["sub/y.GLB", "x.obj"]
+    two = discover_assets([tmp_path / "a", tmp_path / "b"])
+    assert [a.object_id for a in two] == ["a/sub/y.GLB", "a/x.obj", "b/x.obj"]
+    plan = make_plan(two, _spec(shard_max_bytes=64 * 64 * 3 * 2 * 2), seed=0)
+    assert plan["objects_per_shard"] == 2 and plan["num_shards"] == 2
+    assert [o[2] for o in plan["objects"]] == [0, 0, 1]
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        discover_assets([tmp_path / "nope"])
