@@ -1,0 +1,135 @@
+"""Exact augmentations (geometry.md §7) checked against labels re-traced under the transformed camera."""
+import numpy as np
+import pytest
+
+from orgdata.geometry.camera import Camera
+from orgdata.geometry.fields import perspective_fields
+from orgdata.geometry.tracer import Tracer
+from orgdata.model._testdata import procedural_mesh
+from orgdata.model.augment import AugmentConfig, View, augment, color_jitter, crop, flip, resize
+from orgdata.model.targets import decode_outputs, encode_targets
+
+N = 96
+
+
+def _view(tracer, cam):
+    tr = tracer.trace(cam)
+    pf = perspective_fields(cam)
+    rgba = np.zeros((cam.height, cam.width, 4), np.uint8)
+    rgba[..., 3] = tr.mask * 255
+    rgba[..., 0] = np.arange(cam.width)[None] % 256  # a ramp, to see flips
+    return View(rgba, tr.ph_front_px, tr.ph_back_px, tr.mask, cam, pf.latitude, pf.up_x, pf.up_y)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    mesh = procedural_mesh("augment-obj-3")
+    cam = Camera.look_at(N, N, 50.0, (0.9, -1.1, 0.8), (0.02, 0.0, 0.22), roll_deg=7.0)
+    tracer = Tracer(mesh.triangles)
+    return mesh, tracer, cam, _view(tracer, cam)
+
+
+def _agree(a: View, b: View, mask_tol=0.0):
+    """Mask agreement share and max |ph| difference on the common object pixels."""
+    disagree = np.mean(a.mask != b.mask)
+    assert disagree <= mask_tol, disagree
+    both = a.mask & b.mask
+    assert both.sum() > 200
+    for k in ("ph_front_px", "ph_back_px"):
+        d = np.abs(getattr(a, k)[both] - getattr(b, k)[both])
+        assert d.max() < 1e-6 * N, (k, d.max())
+    assert np.isnan(a.ph_front_px[~a.mask]).all()
+
+
+def test_flip_matches_mirrored_scene(scene):
+    mesh, tracer, cam, v = scene
+    f = flip(v)
+    # Camera.flipped() sees the world mirrored in x: trace the mirrored mesh.
+    tris = mesh.triangles.copy()
+    tris[..., 0] *= -1
+    ref = _view(Tracer(tris), cam.flipped())
+    _agree(f, ref, mask_tol=2e-3)
+    assert np.array_equal(f.rgba[:, :, 0], v.rgba[:, ::-1, 0])
+    # Map rule (mirror, negate up_x) == closed form of the flipped camera.
+    lat, ux, uy = f.fields(recompute=False)
+    pf = perspective_fields(cam.flipped())
+    np.testing.assert_allclose(lat, pf.latitude, atol=1e-12)
+    np.testing.assert_allclose(ux, pf.up_x, atol=1e-12)
+    np.testing.assert_allclose(uy, pf.up_y, atol=1e-12)
+    assert abs(cam.flipped().roll_deg + cam.roll_deg) < 1e-9
+
+
+def test_crop_carries_principal_point(scene):
+    _, tracer, cam, v = scene
+    c = crop(v, 11, 7, 60, 70)
+    assert c.mask.shape == (70, 60)
+    np.testing.assert_allclose(c.camera.principal_point, cam.principal_point - [11, 7])
+    _agree(c, _view(tracer, c.camera), mask_tol=0.0)
+    lat, ux, uy = c.fields(recompute=True)
+    np.testing.assert_allclose(lat, v.latitude[7:77, 11:71], atol=1e-12)
+    np.testing.assert_allclose(ux, v.up_x[7:77, 11:71], atol=1e-12)
+    with pytest.raises(ValueError, match="outside"):
+        crop(v, 50, 0, 60, 10)
+
+
+def test_resize_by_one_third_is_exact(scene):
+    # s = 1/3: output centre u' maps to u = 3u' + 1, an input pixel centre.
+    _, tracer, cam, v = scene
+    r = resize(v, 1 / 3)
+    assert r.mask.shape == (32, 32) and r.camera.width == 32
+    ref = _view(tracer, r.camera)
+    _agree(r, ref, mask_tol=0.0)
+    np.testing.assert_allclose(r.ph_front_px[r.mask], v.ph_front_px[1::3, 1::3][r.mask] / 3, rtol=1e-6)
+    lat, ux, uy = r.fields()
+    np.testing.assert_allclose(lat, v.latitude[1::3, 1::3], atol=1e-12)
+    np.testing.assert_allclose(uy, v.up_y[1::3, 1::3], atol=1e-12)
+
+
+def test_resize_general_scale_close(scene):
+    _, tracer, cam, v = scene
+    r = resize(v, 64 / 96)
+    ref = _view(tracer, r.camera)
+    assert np.mean(r.mask != ref.mask) < 0.03
+    inner = r.mask & ref.mask
+    rel = np.abs(r.ph_front_px - ref.ph_front_px)[inner] / 64
+    assert np.median(rel) < 5e-3 and np.percentile(rel, 90) < 2e-2
+
+
+def test_random_pipeline_against_retrace(scene):
+    _, tracer, cam, v = scene
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        a, rgb = augment(v, 48, rng, AugmentConfig(flip_p=0.0, crop_scale=(0.6, 0.9)))
+        assert a.mask.shape == (48, 48) and rgb.shape == (48, 48, 3)
+        ref = _view(tracer, a.camera)
+        assert np.mean(a.mask != ref.mask) < 0.04
+        inner = a.mask & ref.mask
+        rel = np.abs(a.ph_front_px - ref.ph_front_px)[inner] / 48
+        assert np.median(rel) < 1e-2
+        lat, ux, uy = a.fields()
+        np.testing.assert_allclose(lat, ref.latitude, atol=1e-12)
+
+
+def test_color_jitter_changes_only_colour():
+    rng = np.random.default_rng(0)
+    rgb = rng.uniform(0.2, 0.8, (16, 16, 3)).astype(np.float32)
+    out = color_jitter(rgb, rng, 0.3, 0.3, 0.3)
+    assert out.shape == rgb.shape and out.min() >= 0 and out.max() <= 1
+    assert np.abs(out - rgb).mean() > 1e-3
+    np.testing.assert_allclose(color_jitter(rgb, rng, 0, 0, 0), rgb, atol=1e-6)
+
+
+def test_target_encodings_numbers():
+    lat = np.array([[0.0, np.pi / 2, -np.pi / 4]])
+    ux = np.array([[0.0, 1.0, np.nan]])
+    uy = np.array([[-1.0, 0.0, np.nan]])
+    ph = np.array([[32.0, np.nan, 8.0]])
+    mask = np.array([[1.0, 0.0, 1.0]])
+    t, valid = encode_targets(ph, ph, lat, ux, uy, mask, height=64)
+    np.testing.assert_allclose(t[:, 0, 0], [0.5, 0.5, 0.5, -1.0, 0.0], atol=1e-7)  # upright: θ=-π/2
+    np.testing.assert_allclose(t[2, 0], [0.5, 1.0, 0.25])
+    assert valid[:, 0, 1].tolist() == [False, False, True, True, True]
+    assert valid[:, 0, 2].tolist() == [True, True, True, False, False]
+    dec = decode_outputs(t * 2, height=64)  # (sin, cos) renormalised
+    np.testing.assert_allclose(dec["up_y"][0, 0], -1.0)
+    np.testing.assert_allclose(dec["ph_front"][0, 0], 64.0)
