@@ -1,0 +1,83 @@
+"""`orgdata plan` and `orgdata merge`: the two ends of a render cut into independent slices."""
+from __future__ import annotations
+
+import shlex
+import sys
+
+import click
+
+
+@click.command(name="plan")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset directory.")
+@click.option("--spec", "spec_path", default="preview", show_default=True,
+              help="Render spec: a TOML path or a built-in name (paper, preview, test).")
+@click.option("--views", type=int, default=None, help="Views per object (overrides the spec).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Global seed of the sampler.")
+@click.option("--limit", type=int, default=None, help="Plan only the first N objects (sorted by id).")
+@click.option("--renderer", type=click.Choice(["blender", "embree"]), default="blender", show_default=True)
+@click.option("--num-slices", type=int, default=None,
+              help="Print the command of each of this many slices (default: one per shard, at most 8 shown).")
+def plan(inputs, out, spec_path, views, seed, limit, renderer, num_slices):
+    """Write DATASET_DIR/plan.json: every object under INPUTS → its shard, deterministically.
+
+    Every machine that runs `orgdata render` with the same INPUTS, spec, seed and limit computes
+    the same plan; slices (--shard-index I --num-shards N) then render disjoint sets of shards
+    into the same directory, and `orgdata merge` checks the result."""
+    from ..dataset.store import DatasetStore, PlanMismatch
+    from ..pipeline.assets import discover_assets
+    from ..pipeline.run import make_plan
+    from ..spec import SpecError, load_spec
+
+    try:
+        spec = load_spec(spec_path).with_overrides(views=views)
+        assets = discover_assets(list(inputs))
+    except (SpecError, FileNotFoundError, ValueError) as e:
+        raise click.ClickException(str(e)) from None
+    if limit is not None:
+        assets = assets[:limit]
+    if not assets:
+        raise click.ClickException(f"no .obj/.glb/.gltf/.ply/.stl files under {', '.join(inputs)}")
+    store = DatasetStore(out)
+    try:
+        p = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
+    except PlanMismatch as e:
+        raise click.ClickException(str(e)) from None
+    store.ensure_manifest(p)
+    n = p["num_shards"]
+    click.echo(f"plan written to {store.plan_path}")
+    click.echo(f"  objects {len(p['objects'])}, views/object {p['views']}, "
+               f"rows {len(p['objects']) * p['views']}")
+    click.echo(f"  shards {n} ({p['objects_per_shard']} objects each, the last may hold fewer)")
+    k = num_slices or n
+    base = ["orgdata", "render", *inputs, "--out", out, "--spec", spec_path, "--seed", str(seed),
+            "--renderer", renderer]
+    if views is not None:
+        base += ["--views", str(views)]
+    if limit is not None:
+        base += ["--limit", str(limit)]
+    click.echo(f"render it as {k} independent slices (any order, any machines, same paths), e.g.:")
+    for i in range(min(k, 8)):
+        click.echo("  " + shlex.join(base + ["--shard-index", str(i), "--num-shards", str(k)]))
+    if k > 8:
+        click.echo(f"  ... up to --shard-index {k - 1}")
+    click.echo(f"then: orgdata merge {shlex.quote(out)}")
+
+
+@click.command(name="merge")
+@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--verify-sha256", is_flag=True, help="Also re-hash every shard file (reads all bytes).")
+def merge(dataset_dir, verify_sha256):
+    """Combine rendered slices in DATASET_DIR into one dataset and mark it complete.
+
+    Commits shards whose objects are all staged, checks every planned shard (file, size, rows,
+    no duplicate rows), and lists what is still missing. Exit status 1 if incomplete."""
+    from ..dataset.merge import merge_dataset
+
+    try:
+        rep = merge_dataset(dataset_dir, verify_sha256=verify_sha256)
+    except FileNotFoundError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"merge of {dataset_dir}:")
+    click.echo(rep.text())
+    sys.exit(0 if rep.complete else 1)
