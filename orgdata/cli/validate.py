@@ -1,0 +1,32 @@
+"""`orgdata validate`: manifest, schema, values and physics of a dataset (exit 1 on any problem)."""
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+
+@click.command(name="validate")
+@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--deep", is_flag=True, help="Also re-import each source asset and re-trace its views.")
+@click.option("--jobs", "-j", type=int, default=1, show_default=True,
+              help="Parallel worker processes (units: shard row groups; -1 = all cores).")
+@click.option("--max-details", type=int, default=200, show_default=True,
+              help="Problem lines to print (0 = all).")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON instead.")
+def validate(dataset_dir, deep, jobs, max_details, as_json):
+    """Check DATASET_DIR against docs/format.md. Exit 0 only if every check holds."""
+    from ..tools.validate import validate_dataset
+
+    rep = validate_dataset(dataset_dir, deep=deep, jobs=jobs)
+    if as_json:
+        click.echo(json.dumps(rep.to_dict(), indent=1))
+    else:
+        click.echo(rep.summary_table())
+        for n in rep.notes:
+            click.echo(f"  note: {n}")
+        if rep.problems:
+            click.echo("details:")
+            click.echo(rep.details(None if max_details == 0 else max_details))
+    sys.exit(0 if rep.ok else 1)

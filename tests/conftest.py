@@ -1,0 +1,38 @@
+"""Shared fixtures (keep them small and generic)."""
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def embree_dataset(tmp_path_factory):
+    """A finished 64² dataset (4 procedural objects × 2 views, embree renderer, spec ``test``).
+
+    Session-scoped and shared: copy it (``shutil.copytree``) before changing anything."""
+    import trimesh
+
+    from orgdata.pipeline.run import render_dataset
+    from orgdata.spec import load_spec
+
+    base = tmp_path_factory.mktemp("embree_dataset")
+    assets = base / "assets"
+    assets.mkdir()
+    trimesh.creation.box(extents=(1.0, 0.6, 0.4)).export(assets / "box.obj")
+    trimesh.creation.cylinder(radius=0.3, height=1.0, sections=32).export(assets / "cylinder.obj")
+    trimesh.creation.box(extents=(0.3, 0.3, 1.0)).export(assets / "tower.obj")
+    trimesh.creation.icosphere(subdivisions=2, radius=0.5).export(assets / "sphere.obj")
+    out = base / "ds"
+    summary = render_dataset([assets], out, load_spec("test"), seed=0, workers=1,
+                             renderer="embree", progress=False)
+    assert summary.failed == 0 and summary.views == 8
+    return out
+
+
+@pytest.fixture
+def embree_dataset_copy(embree_dataset, tmp_path):
+    """A private copy of :func:`embree_dataset` to corrupt."""
+    dst = tmp_path / "ds"
+    shutil.copytree(embree_dataset, dst)
+    return dst

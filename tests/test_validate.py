@@ -1,0 +1,181 @@
+"""orgdata validate: a clean dataset passes; each kind of corruption is caught and named."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from orgdata.cli import main
+from orgdata.dataset.format import decode_labels, encode_labels
+from orgdata.dataset.store import sha256_file
+from orgdata.tools.validate import validate_dataset
+
+SHARD = "shards/shard-00000.parquet"
+
+
+def run_validate(ds, *args):
+    res = CliRunner().invoke(main, ["validate", str(ds), *args])
+    return res.exit_code, res.output
+
+
+def rewrite_shard(ds, fn, row_group_size=16, update_manifest=True):
+    """Rewrite the shard as ``fn(table)``; optionally re-sign it in the manifest so that only
+    the content checks can notice."""
+    path = ds / SHARD
+    table = fn(pq.read_table(path))
+    pq.write_table(table, path, row_group_size=row_group_size, compression="zstd")
+    if update_manifest:
+        m = json.loads((ds / "manifest.json").read_text())
+        s = m["shards"][0]
+        s.update(rows=table.num_rows, bytes=path.stat().st_size, sha256=sha256_file(path))
+        (ds / "manifest.json").write_text(json.dumps(m))
+    return table
+
+
+def set_column(table, name, values):
+    i = table.schema.get_field_index(name)
+    return table.set_column(i, table.schema.field(i), pa.array(values, type=table.schema.field(i).type))
+
+
+def test_clean_dataset_passes(embree_dataset):
+    code, out = run_validate(embree_dataset, "--deep")
+    assert code == 0, out
+    assert "OK - 0 problem(s); 8 views, 4 objects done" in out
+    assert "8 views re-traced" in out
+    rep = validate_dataset(embree_dataset, jobs=2)
+    assert rep.ok and rep.rows == 8 and rep.objects == 4
+
+
+def test_corrupt_byte(embree_dataset_copy):
+    ds = embree_dataset_copy
+    path = ds / SHARD
+    data = bytearray(path.read_bytes())
+    i = len(data) // 2  # inside the payload pages
+    data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+    code, out = run_validate(ds)
+    assert code == 1
+    assert f"[manifest] {SHARD}: sha256" in out and "bytes changed since it was written" in out
+
+
+def test_deleted_row_group(embree_dataset_copy):
+    ds = embree_dataset_copy
+    # the shard with groups of 2 rows, properly signed: then drop its second group unsigned
+    rewrite_shard(ds, lambda t: t, row_group_size=2)
+    assert validate_dataset(ds).ok
+    pf = pq.ParquetFile(ds / SHARD)
+    assert pf.num_row_groups == 4
+    kept = pa.concat_tables([pf.read_row_group(g) for g in (0, 2, 3)])
+    lost = pf.read_row_group(1).to_pylist()
+    pq.write_table(kept, ds / SHARD, row_group_size=2)
+    code, out = run_validate(ds)
+    assert code == 1
+    assert f"{SHARD}: holds 6 rows, manifest says 8" in out
+    assert [(r["object_id"], r["view"]) for r in lost] == [("cylinder.obj", 0), ("cylinder.obj", 1)]
+    assert "(cylinder.obj): done object lacks view(s) [0, 1]" in out
+
+
+def test_truncated_shard(embree_dataset_copy):
+    ds = embree_dataset_copy
+    path = ds / SHARD
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) * 2 // 3])
+    code, out = run_validate(ds)
+    assert code == 1
+    assert f"{SHARD}: file is {len(data) * 2 // 3} bytes, manifest says {len(data)}" in out
+    assert f"{SHARD}: not a readable Parquet file" in out
+    # every done object then lacks all its views
+    assert out.count("done object lacks view(s) [0, 1]") == 4
+
+
+def test_swapped_pitch_roll_columns(embree_dataset_copy):
+    ds = embree_dataset_copy
+    t = rewrite_shard(ds, lambda t: set_column(set_column(t, "pitch_deg", t["roll_deg"].to_pylist()),
+                                               "roll_deg", t["pitch_deg"].to_pylist()))
+    rep = validate_dataset(ds)
+    bad = [p for p in rep.problems if p.check == "camera"]
+    assert {(p.object_id, p.view) for p in bad} == set(zip(t["object_id"].to_pylist(), t["view"].to_pylist()))
+    assert all("R differs from rotation_from_angles" in p.message for p in bad)
+    assert not [p for p in rep.problems if p.check == "manifest"]  # re-signed: content checks only
+    code, out = run_validate(ds)
+    assert code == 1 and f"[camera] {SHARD} row 0 (box.obj:0): R differs" in out
+
+
+def test_swapped_ph_front_back_channels(embree_dataset_copy):
+    ds = embree_dataset_copy
+
+    def swap(t):
+        payload = []
+        for b in t["labels_exr"].to_pylist():
+            L = decode_labels(b)
+            L["ph_front"], L["ph_back"] = L["ph_back"], L["ph_front"]
+            payload.append(encode_labels(L))
+        return set_column(t, "labels_exr", payload)
+
+    rewrite_shard(ds, swap)
+    rep = validate_dataset(ds)
+    msgs = [p.message for p in rep.problems]
+    assert rep.problems and {p.check for p in rep.problems} == {"physics"}
+    assert sum("ph_front:" in m and "recomputed from depth_front" in m for m in msgs) == 8
+    assert sum("ph_back:" in m and "recomputed from depth_back" in m for m in msgs) == 8
+    code, out = run_validate(ds)
+    assert code == 1 and "[physics]" in out
+
+
+def test_bad_values_and_bookkeeping(embree_dataset_copy):
+    ds = embree_dataset_copy
+
+    def damage(t):
+        L = decode_labels(t["labels_exr"][0].as_py())
+        m = L["mask"] > 0.5
+        L["ph_front"] = np.where(m, L["ph_front"], 1.0).astype(np.float32)  # values off the mask
+        L["up_x"] = (L["up_x"] * 1.1).astype(np.float16)                     # not unit any more
+        payload = t["labels_exr"].to_pylist()
+        payload[0] = encode_labels(L)
+        t = set_column(t, "labels_exr", payload)
+        pos = t["camera_position"].to_pylist()
+        pos[1] = [pos[1][0], pos[1][1], -0.5]                               # under the ground
+        t = set_column(t, "camera_position", pos)
+        return pa.concat_tables([t, t.slice(2, 1)])                          # a duplicate row
+
+    rewrite_shard(ds, damage)
+    (ds / "shards" / ".shard-00001.parquet.123.part").write_bytes(b"x")
+    m = json.loads((ds / "manifest.json").read_text())
+    m["objects_done"].remove("tower.obj")
+    m["shards"][0]["objects"].remove("tower.obj")
+    (ds / "manifest.json").write_text(json.dumps(m))
+    code, out = run_validate(ds, "--jobs", "2")
+    assert code == 1
+    for text in ["row 0 (box.obj:0): ph_front: ", "pixels off the mask have a value (must be NaN)",
+                 "row 0 (box.obj:0): up: ", "|up_x² + up_y² - 1| > 0.003",
+                 "row 0 (box.obj:0): up differs from up_at(K, R)",
+                 "row 1 (box.obj:1): camera position z = -0.5 is not above the ground",
+                 "row 8 (cylinder.obj:0): duplicate row cylinder.obj:0 (also in shards/shard-00000.parquet row 2)",
+                 "shards/.shard-00001.parquet.123.part: temporary file under shards/",
+                 "(tower.obj): planned object is neither done nor a recorded failure"]:
+        assert text in out, text
+
+
+def test_deep_catches_a_changed_source(embree_dataset_copy, tmp_path):
+    import trimesh
+
+    ds = embree_dataset_copy
+    other = tmp_path / "fatter_box.obj"
+    trimesh.creation.box(extents=(1.0, 0.9, 0.7)).export(other)
+    rewrite_shard(ds, lambda t: set_column(t, "source", [str(other) if o == "box.obj" else s for o, s in
+                                                         zip(t["object_id"].to_pylist(), t["source"].to_pylist())]))
+    plan = json.loads((ds / "plan.json").read_text())
+    for o in plan["objects"]:
+        if o[0] == "box.obj":
+            o[1] = str(other)
+    (ds / "plan.json").write_text(json.dumps(plan))
+    assert validate_dataset(ds).ok  # the stored rows are self-consistent ...
+    rep = validate_dataset(ds, deep=True)  # ... but no longer what the source gives
+    bad = {(p.object_id, p.view) for p in rep.problems}
+    assert bad == {("box.obj", 0), ("box.obj", 1)}
+    assert all(p.check == "deep" for p in rep.problems)
+    assert any("mask differs from the re-traced hit mask" in p.message for p in rep.problems)
