@@ -140,3 +140,23 @@ def test_foot_walk_lands_on_projected_foot(vfov, pitch, roll, yaw, dist):
         fv = v[m] - ph[m] * pf.up_y[m]
         err = np.hypot(fu - foot[m][:, 0], fv - foot[m][:, 1])
         assert err.max() <= 1e-6
+
+
+def test_vanishing_point_inside_with_roll_below_doc_threshold():
+    # geometry.md §3 says the vanishing point is inside the image when |θ| > 90° − vfov/2 (60° here).
+    # That holds along the image's vertical axis (roll 0); with roll 45° it enters through a corner
+    # already at |θ| ≈ 50.8° (tan θ > √2 f / H for a square image). The implementation flags by
+    # cos λ < eps everywhere, so it is right regardless.
+    cam = Camera.from_angles(257, 257, 60.0, -55.0, 45.0, 0.0)
+    vvp_h = vertical_vanishing_point(cam)
+    vvp = vvp_h[:2] / vvp_h[2]
+    assert 0 <= vvp[0] <= 256 and 0 <= vvp[1] <= 256
+    assert 55.0 < 90.0 - 60.0 / 2
+    pf = perspective_fields(cam)
+    assert pf.singular.any()
+    assert np.isfinite(pf.up_x[~pf.singular]).all()
+    # Without roll the same pitch keeps it outside, as the doc's threshold says.
+    cam0 = Camera.from_angles(257, 257, 60.0, -55.0, 0.0, 0.0)
+    v0 = vertical_vanishing_point(cam0)
+    assert not (0 <= v0[1] / v0[2] <= 256)
+    assert not perspective_fields(cam0).singular.any()
