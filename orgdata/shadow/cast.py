@@ -1,0 +1,292 @@
+"""Shadows and reflections of a mesh on the ground plane, traced in 3D with Embree.
+
+For every image pixel the camera ray meets the ground plane ``z = ground_z`` at ``G`` (pixels at
+or above the horizon have no ground). From ``G``:
+
+- **hard shadow**: one ray toward the light (a direction for a sun, the segment to the position
+  for a point light); shadow = it hits the mesh;
+- **soft shadow**: the light is a disc of angular diameter ``softness_deg`` seen from the object
+  (a sun of that angle, or a spherical light of radius ``distance · tan(softness/2)``); stratified
+  jittered samples over the disc, shadow = fraction occluded;
+- **reflection**: the camera ray reflected at the ground (mirror), or at normals tilted by a
+  Gaussian of ``glossiness_deg`` (glossy, averaged over samples); where the reflected ray hits
+  the mesh the object's colour is looked up by projecting the hit into the image.
+
+This is exact 3D ray casting for any camera pitch and roll; the 2D "xyh" shortcut of
+pixel-height shadow papers (shadows drawn in image space) is only exact for pitch 0 and is not
+used.
+
+Light directions use the ground frame (Z up): azimuth 0 points along +Y and grows toward +X
+(like the camera yaw), elevation is the angle above the ground. The direction returned by
+:func:`light_direction` points from the scene **toward** the light.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.camera import Camera
+from ..geometry.tracer import Tracer
+
+__all__ = ["Light", "light_direction", "ground_points", "hard_shadow", "soft_shadow",
+           "reflection", "disc_samples"]
+
+
+def light_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """Unit vector toward the light: ``(cos e sin a, cos e cos a, sin e)`` (azimuth 0 = +Y,
+    positive toward +X; elevation above the ground plane)."""
+    a, e = np.radians(float(azimuth_deg)), np.radians(float(elevation_deg))
+    return np.array([np.cos(e) * np.sin(a), np.cos(e) * np.cos(a), np.sin(e)])
+
+
+@dataclass(frozen=True)
+class Light:
+    """A sun (``distance=None``) or a point light at ``distance`` from ``target`` along the
+    direction ``(azimuth_deg, elevation_deg)``; ``softness_deg``: angular diameter of the light
+    seen from the target (0 = hard)."""
+
+    azimuth_deg: float
+    elevation_deg: float
+    softness_deg: float = 0.0
+    distance: float | None = None
+
+    def __post_init__(self):
+        if not -90.0 <= float(self.elevation_deg) <= 90.0:
+            raise ValueError(f"light elevation must be in [-90, 90] degrees, got {self.elevation_deg}")
+        if not 0.0 <= float(self.softness_deg) < 180.0:
+            raise ValueError(f"light softness must be in [0, 180) degrees, got {self.softness_deg}")
+        if self.distance is not None and not float(self.distance) > 0:
+            raise ValueError(f"point light distance must be > 0, got {self.distance}")
+
+    @property
+    def direction(self) -> np.ndarray:
+        return light_direction(self.azimuth_deg, self.elevation_deg)
+
+    def position(self, target) -> np.ndarray | None:
+        """Point-light position for an object at ``target`` (None for a sun)."""
+        if self.distance is None:
+            return None
+        return np.asarray(target, dtype=np.float64) + float(self.distance) * self.direction
+
+
+def ground_points(camera: Camera, ground_z: float = 0.0):
+    """Where each pixel's camera ray meets ``z = ground_z``: ``(G (H, W, 3), ray (H, W, 3),
+    ok (H, W))``; ``ok`` is False at or above the horizon (and where the camera is not above
+    the plane). ``ray`` is the world direction ``Rᵀ K⁻¹ (u, v, 1)``."""
+    r = camera.rays(world=True)
+    h = camera.position[2] - ground_z
+    rz = r[..., 2]
+    ok = (rz < -1e-9 * np.linalg.norm(r, axis=-1)) & (h > 0)
+    t = np.where(ok, -h / np.where(ok, rz, -1.0), 0.0)
+    G = camera.position + t[..., None] * r
+    G[..., 2] = ground_z
+    return G, r, ok
+
+
+def _box_candidates(origins, dirs, bounds, t_max=None):
+    """Rays ``origin + t·dir`` (t in [0, t_max]) that meet the axis-aligned box: cheap filter."""
+    lo, hi = bounds
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dirs
+        t0 = (lo - origins) * inv
+        t1 = (hi - origins) * inv
+    tmin = np.nanmax(np.minimum(t0, t1), axis=-1)
+    tmax = np.nanmin(np.maximum(t0, t1), axis=-1)
+    tmin = np.maximum(tmin, 0.0)
+    if t_max is not None:
+        tmax = np.minimum(tmax, t_max)
+    return tmax >= tmin
+
+
+def _pad_bounds(tracer: Tracer, rel: float = 1e-3) -> np.ndarray:
+    lo, hi = tracer.bounds
+    pad = rel * float(np.linalg.norm(hi - lo)) + 1e-9
+    return np.stack([lo - pad, hi + pad])
+
+
+def _occluded(tracer: Tracer, origins, dirs, t_max=None) -> np.ndarray:
+    """Bool per ray: the mesh is hit within ``(0, t_max]`` (``t_max`` None = anywhere ahead)."""
+    out = np.zeros(len(origins), dtype=bool)
+    cand = _box_candidates(origins, dirs, _pad_bounds(tracer),
+                           None if t_max is None else t_max)
+    if cand.any():
+        t, prim = tracer.first_hits(origins[cand], dirs[cand])
+        hit = prim >= 0
+        if t_max is not None:
+            tm = t_max[cand] if np.ndim(t_max) else t_max
+            hit &= t <= tm
+        out[cand] = hit
+    return out
+
+
+def _select(camera, ground_z, skip):
+    G, r, ok = ground_points(camera, ground_z)
+    if skip is not None:
+        ok = ok & ~np.asarray(skip, dtype=bool)
+    return G, r, ok
+
+
+def _target(tracer: Tracer, ground_z: float) -> np.ndarray:
+    lo, hi = tracer.bounds
+    return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, ground_z])
+
+
+def hard_shadow(tracer: Tracer, camera: Camera, light: Light, ground_z: float = 0.0,
+                skip=None) -> np.ndarray:
+    """``(H, W)`` float32, 1 where the ground point of the pixel is in the mesh's shadow.
+
+    ``skip``: ``(H, W)`` bool pixels not to trace (e.g. the object itself: its ground is hidden)."""
+    G, _, ok = _select(camera, ground_z, skip)
+    idx = np.flatnonzero(ok)
+    o = G.reshape(-1, 3)[idx]
+    P = light.position(_target(tracer, ground_z))
+    if P is None:
+        d = np.broadcast_to(light.direction, o.shape)
+        occ = _occluded(tracer, o, d)
+    else:
+        d = P - o
+        occ = _occluded(tracer, o, d, np.ones(len(o)))
+    out = np.zeros(camera.height * camera.width, dtype=np.float32)
+    out[idx] = occ
+    return out.reshape(camera.height, camera.width)
+
+
+def disc_samples(n: int, rng: np.random.Generator, count: int) -> np.ndarray:
+    """``(count, n, 2)`` jittered stratified points on the unit disc (a ``k×k`` grid,
+    ``k = ceil(√n)``, of strata mapped by Shirley's concentric map; each row its own jitter)."""
+    k = int(np.ceil(np.sqrt(n)))
+    g = (np.arange(k * k) % k, np.arange(k * k) // k)
+    su = (g[0][None] + rng.random((count, k * k))) / k
+    sv = (g[1][None] + rng.random((count, k * k))) / k
+    a, b = 2 * su - 1, 2 * sv - 1
+    use_a = np.abs(a) > np.abs(b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(use_a, a, b)
+        phi = np.where(use_a, (np.pi / 4) * (b / a), np.pi / 2 - (np.pi / 4) * (a / b))
+    phi = np.where((a == 0) & (b == 0), 0.0, phi)
+    pts = np.stack([r * np.cos(phi), r * np.sin(phi)], axis=-1)
+    if k * k != n:  # keep n strata spread evenly
+        sel = np.round(np.linspace(0, k * k - 1, n)).astype(np.int64)
+        pts = pts[:, sel]
+    return pts
+
+
+def _basis(w: np.ndarray):
+    """Two unit vectors orthogonal to unit ``w`` (3,)."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(w[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(w, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(w, e1)
+
+
+def soft_shadow(tracer: Tracer, camera: Camera, light: Light, samples: int = 32,
+                ground_z: float = 0.0, skip=None, seed: int = 0) -> np.ndarray:
+    """``(H, W)`` float32 fraction of the light disc hidden by the mesh (0…1).
+
+    ``light.softness_deg`` is the disc's angular diameter seen from the object; 0 gives
+    :func:`hard_shadow`. ``samples`` stratified jittered rays per pixel (a different jitter per
+    pixel, seeded by ``seed``: deterministic)."""
+    if light.softness_deg <= 0 or samples <= 1:
+        return hard_shadow(tracer, camera, light, ground_z, skip)
+    G, _, ok = _select(camera, ground_z, skip)
+    idx = np.flatnonzero(ok)
+    o = G.reshape(-1, 3)[idx]
+    n = len(o)
+    w = light.direction
+    e1, e2 = _basis(w)
+    rng = np.random.default_rng(seed)
+    disc = disc_samples(samples, rng, n)  # (n, s, 2)
+    tan_half = np.tan(np.radians(light.softness_deg) / 2)
+    P = light.position(_target(tracer, ground_z))
+    if P is None:
+        # Directions inside the sun's cone (tangent-plane disc, then normalised).
+        d = w + tan_half * (disc[..., :1] * e1 + disc[..., 1:] * e2)
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        occ = _occluded(tracer, np.repeat(o, samples, axis=0), d.reshape(-1, 3))
+    else:
+        radius = float(light.distance) * tan_half
+        pts = P + radius * (disc[..., :1] * e1 + disc[..., 1:] * e2)  # (n, s, 3)
+        d = (pts - o[:, None]).reshape(-1, 3)
+        occ = _occluded(tracer, np.repeat(o, samples, axis=0), d, np.ones(len(d)))
+    frac = occ.reshape(n, samples).mean(axis=1)
+    out = np.zeros(camera.height * camera.width, dtype=np.float32)
+    out[idx] = frac
+    return out.reshape(camera.height, camera.width)
+
+
+def _sample_colour(camera: Camera, rgba: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of the object's straight-alpha RGBA at the projections of ``X`` (n, 3):
+    premultiplied interpolation, returned as straight RGB (n, 3) in [0, 1] and alpha (n,)."""
+    H, W = rgba.shape[:2]
+    uv, z = camera.project(X)
+    uv = np.where(np.isfinite(uv), uv, 0.0)
+    u = np.clip(uv[:, 0], 0, W - 1)
+    v = np.clip(uv[:, 1], 0, H - 1)
+    u0 = np.minimum(np.floor(u).astype(np.int64), W - 2 if W > 1 else 0)
+    v0 = np.minimum(np.floor(v).astype(np.int64), H - 2 if H > 1 else 0)
+    fu, fv = u - u0, v - v0
+    img = rgba.astype(np.float64) / 255.0
+    pre = np.concatenate([img[..., :3] * img[..., 3:], img[..., 3:]], axis=-1)
+    u1, v1 = np.minimum(u0 + 1, W - 1), np.minimum(v0 + 1, H - 1)
+    c = (pre[v0, u0] * ((1 - fu) * (1 - fv))[:, None] + pre[v0, u1] * (fu * (1 - fv))[:, None]
+         + pre[v1, u0] * ((1 - fu) * fv)[:, None] + pre[v1, u1] * (fu * fv)[:, None])
+    a = c[:, 3]
+    rgb = np.where(a[:, None] > 1e-6, c[:, :3] / np.maximum(a, 1e-6)[:, None], 0.0)
+    return rgb, np.where(z > 0, np.clip(a, 0.0, 1.0), 0.0)
+
+
+def reflection(tracer: Tracer, camera: Camera, rgba, ground_z: float = 0.0, skip=None,
+               glossiness_deg: float = 0.0, samples: int = 16, seed: int = 0):
+    """Mirror (``glossiness_deg = 0``) or glossy reflection of the mesh in the ground.
+
+    Returns ``(rgb (H, W, 3) float32 straight colour, coverage (H, W) float32)``: coverage is
+    the fraction of reflected rays that hit the mesh (0/1 for a mirror). ``rgba``: the image
+    ``(H, W, 4)`` uint8 the colours are looked up in (hits project into it). Glossy: each of
+    ``samples`` rays reflects at a normal tilted by a 2D Gaussian of ``glossiness_deg``
+    (standard deviation per axis, in slope), rays that end up below the ground count as misses."""
+    rgba = np.asarray(rgba)
+    if rgba.shape[:2] != (camera.height, camera.width) or rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise ValueError(f"reflection: rgba has shape {rgba.shape}, expected "
+                         f"({camera.height}, {camera.width}, 4)")
+    G, r, ok = _select(camera, ground_z, skip)
+    idx = np.flatnonzero(ok)
+    o = G.reshape(-1, 3)[idx]
+    d = r.reshape(-1, 3)[idx]
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    n_px = len(o)
+    s = 1 if glossiness_deg <= 0 else max(1, int(samples))
+    if s == 1:
+        nrm = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n_px, 1, 3))
+    else:
+        rng = np.random.default_rng(seed)
+        slope = np.tan(np.radians(glossiness_deg)) * rng.standard_normal((n_px, s, 2))
+        nrm = np.concatenate([-slope, np.ones((n_px, s, 1))], axis=-1)
+        nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    dd = d[:, None, :]
+    refl = dd - 2 * np.sum(dd * nrm, axis=-1, keepdims=True) * nrm  # (n, s, 3)
+    refl = refl.reshape(-1, 3)
+    org = np.repeat(o, s, axis=0)
+    up = refl[:, 2] > 1e-9
+    col = np.zeros((len(refl), 3))
+    cov = np.zeros(len(refl))
+    cand = np.flatnonzero(up)
+    cand = cand[_box_candidates(org[cand], refl[cand], _pad_bounds(tracer))]
+    if len(cand):
+        t, prim = tracer.first_hits(org[cand], refl[cand])
+        hit = prim >= 0
+        hi = cand[hit]
+        X = org[hi] + t[hit, None] * refl[hi]
+        rgb, a = _sample_colour(camera, rgba, X)
+        col[hi] = rgb * a[:, None]
+        cov[hi] = a
+    cov = cov.reshape(n_px, s)
+    csum = col.reshape(n_px, s, 3).sum(axis=1)
+    c = cov.sum(axis=1)
+    rgb_px = np.where(c[:, None] > 0, csum / np.maximum(c, 1e-12)[:, None], 0.0)
+    H, W = camera.height, camera.width
+    out_rgb = np.zeros((H * W, 3), dtype=np.float32)
+    out_cov = np.zeros(H * W, dtype=np.float32)
+    out_rgb[idx] = rgb_px
+    out_cov[idx] = cov.mean(axis=1)
+    return out_rgb.reshape(H, W, 3), out_cov.reshape(H, W)
