@@ -12,6 +12,7 @@ label assembly at all. Prints a markdown table.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -61,14 +62,19 @@ def camera_for(mesh: trimesh.Trimesh, size: int) -> Camera:
     return Camera.look_at(size, size, vfov, center - dist * fwd, center, 5.0)
 
 
-def median_time(fn, repeats: int) -> tuple[float, object]:
-    out = fn()  # warm-up (lazy BVH builds, allocations)
-    ts = []
+def interleaved(fns: dict, repeats: int) -> dict:
+    """Median wall and CPU seconds per callable, run round-robin (after one warm-up each) so that
+    load from other processes hits every contender alike. Returns {name: (wall, cpu, last_output)}."""
+    out = {k: f() for k, f in fns.items()}
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts), out
+        for k, f in fns.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            out[k] = f()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (statistics.median(wall[k]), statistics.median(cpu[k]), out[k]) for k in fns}
 
 
 def bench(name, mesh, size, repeats):
@@ -77,10 +83,8 @@ def bench(name, mesh, size, repeats):
     t_build = time.perf_counter() - t0
     cam = camera_for(mesh, size)
 
-    t_labels, labels = median_time(lambda: view_labels(tracer.trace(cam), cam), repeats)
-    t_trace, res = median_time(lambda: tracer.trace(cam), repeats)
-
-    u0, v0, u1, v1 = res.bbox
+    # The rays trimesh gets: the pixel centres Tracer.trace traces (the object's projected bbox).
+    u0, v0, u1, v1 = tracer.projected_bbox(cam)
     vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)
     dirs = cam.rays(uu.ravel(), vv.ravel())
     origins = np.broadcast_to(cam.position, dirs.shape).copy()
@@ -88,35 +92,46 @@ def bench(name, mesh, size, repeats):
     rmi = RayMeshIntersector(mesh)
     rmi.intersects_first(origins[:1], dirs[:1])  # trimesh builds its Embree scene lazily
     t_tm_build = time.perf_counter() - t0
-    t_tm, (locs, ray_idx, _) = median_time(
-        lambda: rmi.intersects_location(origins, dirs, multiple_hits=True), max(1, repeats // 2 + 1))
+
+    res = tracer.trace(cam)
+    hit = res.mask[v0:v1, u0:u1].ravel()
+    # Floor of the two-query design (reference only): two raw single-hit Embree calls returning
+    # primitive ids only: forward rays from the camera, reversed rays (hit pixels) from beyond the
+    # bounding sphere.
+    o32 = (origins - tracer.origin).astype(np.float32)
+    d32 = dirs.astype(np.float32)
+    dh = dirs[hit]
+    t_out = 2.0 * (np.linalg.norm(cam.position - tracer.origin) + tracer.radius) / np.linalg.norm(dh, axis=1)
+    ob32 = (cam.position + t_out[:, None] * dh - tracer.origin).astype(np.float32)
+    db32 = (-dh).astype(np.float32)
+
+    r = interleaved({
+        "labels": lambda: view_labels(tracer.trace(cam), cam),
+        "trimesh": lambda: rmi.intersects_location(origins, dirs, multiple_hits=True),
+        "trace": lambda: tracer.trace(cam),
+        "fields": lambda: perspective_fields(cam),
+        "raw": lambda: (tracer._scene.run(o32, d32), tracer._scene.run(ob32, db32)),
+    }, repeats)
+    locs, ray_idx, _ = r["trimesh"][2]
+    labels = r["labels"][2]
+
     hit_tm = np.zeros(len(dirs), bool)
     hit_tm[ray_idx] = True
-    agree = float((hit_tm == res.mask[v0:v1, u0:u1].ravel()).mean())
+    agree = float((hit_tm == hit).mean())
     # Cross-check the last exit: trimesh's farthest hit per ray vs our depth_back (camera z-depth).
     far = np.full(len(dirs), -np.inf)
     np.maximum.at(far, ray_idx, (locs - cam.position) @ cam.R[2])
     ours = res.depth_back[v0:v1, u0:u1].ravel()
     both = hit_tm & np.isfinite(ours)
     back_err = float(np.median(np.abs(far[both] - ours[both]) / ours[both])) if both.any() else np.nan
-
-    # Reference points (not part of the comparison): the fields alone, and the floor of the
-    # two-query design = two raw single-hit Embree calls (prim ids only) on the same rays.
-    t_fields, _ = median_time(lambda: perspective_fields(cam), repeats)
-    # Forward rays from the camera; reversed rays (hit pixels only) from beyond the bounding sphere.
-    o32 = (origins - tracer.origin).astype(np.float32)
-    d32 = dirs.astype(np.float32)
-    dh = dirs[hit_tm]
-    t_out = 2.0 * (np.linalg.norm(cam.position - tracer.origin) + tracer.radius) / np.linalg.norm(dh, axis=1)
-    ob32 = (cam.position + t_out[:, None] * dh - tracer.origin).astype(np.float32)
-    db32 = (-dh).astype(np.float32)
-    t_raw, _ = median_time(lambda: (tracer._scene.run(o32, d32), tracer._scene.run(ob32, db32)),
-                           repeats)
-    return dict(mesh=name, tris=len(mesh.faces), rays=len(dirs), hits=int(res.mask.sum()),
-                multi=len(locs), build=t_build, tm_build=t_tm_build, labels=t_labels, trace=t_trace,
-                trimesh=t_tm, ratio=t_tm / t_labels, agree=agree, back_err=back_err,
-                fields=t_fields, raw=t_raw,
-                channels=len(labels))
+    row = dict(mesh=name, tris=len(mesh.faces), rays=len(dirs), hits=int(res.mask.sum()),
+               multi=len(locs), build=t_build, tm_build=t_tm_build, agree=agree, back_err=back_err,
+               channels=len(labels))
+    for k, (w, c, _) in r.items():
+        row[k], row[k + "_cpu"] = w, c
+    row["ratio"] = row["trimesh"] / row["labels"]
+    row["ratio_cpu"] = row["trimesh_cpu"] / row["labels_cpu"]
+    return row
 
 
 def main(argv=None):
@@ -125,22 +140,26 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
     rows = [bench(n, m, args.size, args.repeats) for n, m in meshes()]
-    print(f"## Tracer: full labels vs trimesh multi-hit ({args.size}², median of {args.repeats}; "
-          f"{platform.processor() or platform.machine()}, trimesh {trimesh.__version__})\n")
-    print("| mesh | triangles | rays (bbox pixels) | hit pixels | orgdata full labels (s) | "
-          "orgdata trace only (s) | trimesh multi-hit (s) | speed-up | Tracer() build (s) | "
-          "trimesh intersector build (s) | mask agreement | median rel. diff depth_back vs trimesh last hit |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"## Tracer: full labels vs trimesh multi-hit ({args.size}², median of {args.repeats} "
+          f"interleaved runs; {platform.machine()}, {os.cpu_count()} cores, trimesh {trimesh.__version__})\n")
+    print("Times in seconds, wall (CPU) per view.\n")
+    print("| mesh | triangles | rays (bbox pixels) | hit pixels | orgdata full labels | orgdata trace only | "
+          "trimesh multi-hit | speed-up wall (CPU) | Tracer() build | trimesh scene build |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['mesh']} | {r['tris']:,} | {r['rays']:,} | {r['hits']:,} | {r['labels']:.4f} | "
-              f"{r['trace']:.4f} | {r['trimesh']:.4f} | **{r['ratio']:.1f}×** | {r['build']:.4f} | "
-              f"{r['tm_build']:.4f} | {r['agree']:.4f} | {r['back_err']:.1e} |")
-    print("\nReference points, same rays: perspective fields alone (whole image) and two raw "
-          "single-hit Embree calls (primitive ids only, no labels): the floor of a two-query tracer.\n")
-    print("| mesh | fields only (s) | 2 raw single-hit Embree calls (s) | trimesh / raw floor |")
-    print("|---|---|---|---|")
+        print(f"| {r['mesh']} | {r['tris']:,} | {r['rays']:,} | {r['hits']:,} | "
+              f"{r['labels']:.4f} ({r['labels_cpu']:.4f}) | {r['trace']:.4f} ({r['trace_cpu']:.4f}) | "
+              f"{r['trimesh']:.4f} ({r['trimesh_cpu']:.4f}) | **{r['ratio']:.2f}×** ({r['ratio_cpu']:.2f}×) | "
+              f"{r['build']:.4f} | {r['tm_build']:.4f} |")
+    print("\nReference points on the same rays: the perspective fields alone (whole image), and two raw "
+          "single-hit Embree calls (primitive ids only, no labels) = the floor of any two-query tracer; "
+          "cross-checks against trimesh.\n")
+    print("| mesh | fields only | 2 raw Embree calls | trimesh / raw floor (CPU) | mask agreement | "
+          "median rel. diff depth_back vs trimesh farthest hit |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['mesh']} | {r['fields']:.4f} | {r['raw']:.4f} | {r['trimesh'] / r['raw']:.1f}× |")
+        print(f"| {r['mesh']} | {r['fields']:.4f} ({r['fields_cpu']:.4f}) | {r['raw']:.4f} ({r['raw_cpu']:.4f}) | "
+              f"{r['trimesh_cpu'] / r['raw_cpu']:.2f}× | {r['agree']:.4f} | {r['back_err']:.1e} |")
     print("\nfull labels = Tracer.trace + view_labels (ph_front, ph_back, depth_front, depth_back, mask, "
           "latitude, up_x, up_y over the whole image); trimesh = intersects_location(multiple_hits=True) "
           "alone on the same rays; speed-up = trimesh / full labels.")
