@@ -47,8 +47,8 @@ class LightSpec:
     count: tuple[int, int] = (1, 3)
     types: tuple[str, ...] = ("AREA", "POINT", "SUN")
     #: Watts for POINT/AREA lights at distance 1 of a unit object; scaled by distance².
-    energy_w: Range = (100.0, 600.0)
-    sun_strength: Range = (1.0, 4.0)
+    energy_w: Range = (20.0, 80.0)
+    sun_strength: Range = (0.5, 2.0)
     #: Light distance in units of the object's bounding radius.
     distance: Range = (3.0, 6.0)
     elevation_deg: Range = (15.0, 80.0)
