@@ -325,3 +325,18 @@ def test_log_captures_blender_output(tmp_path):
 def test_import_does_not_load_bpy():
     code = "import sys, orgdata.blender; assert 'bpy' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_lights_updated_in_place(session, tmp_path):
+    """Lights are reused between views (persistent data) and match the requested list."""
+    from orgdata.geometry.sampler import LightSample
+    path, _ = _procedural(tmp_path, "box.obj")
+    lo = session.load_object(path)
+    c, r = _sphere(lo.triangles)
+    cam = sample_view(SPEC.camera, 64, 64, 0, "l", 0, c, r).camera
+    mk = lambda t: LightSample(t, (2.0, -2.0, 3.0), (-0.485, 0.485, -0.728), 300.0, 0.5)  # noqa: E731
+    for types in (["AREA", "POINT"], ["SUN"], ["POINT", "AREA", "SPOT"], []):
+        session.render_view(cam, [mk(t) for t in types], 0.5, SPEC.render)
+        lights = sorted((o for o in bpy.context.scene.objects if o.type == "LIGHT"), key=lambda o: o.name)
+        assert [o.data.type for o in lights] == types
+        assert len(bpy.data.lights) == len(types)

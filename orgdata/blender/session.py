@@ -115,6 +115,8 @@ class BlenderSession:
         self._loaded: LoadedObject | None = None
         self._job_tmp: Path | None = None
         self._views_of_object = 0
+        #: Keep Cycles' synced scene between views of one object (benchmarks switch it off).
+        self.use_persistent_data = True
         with _capture_fds(log_path):
             import bpy  # noqa: F401  (heavy: 0.5–2 s)
             self._reset_scene()
@@ -311,7 +313,8 @@ class BlenderSession:
         r.resolution_percentage = 100
         r.pixel_aspect_x = r.pixel_aspect_y = 1.0
         r.film_transparent = True
-        r.use_persistent_data = True  # views 2..N of one object reuse the synced scene
+        # Views 2..N of one object reuse the synced scene (field notes: 15–20% faster).
+        r.use_persistent_data = self.use_persistent_data
         vs = scene.view_settings
         vs.view_transform = settings.view_transform
         vs.look = "None"
@@ -362,20 +365,30 @@ class BlenderSession:
     def _setup_lights(self, scene, lights, world_strength: float) -> None:
         import bpy
         from mathutils import Vector
-        for ob in [o for o in scene.objects if o.type == "LIGHT"]:
+        # Update light objects in place (deleting and re-adding objects makes persistent data
+        # resync the scene); drop any left over from a view with more lights.
+        existing = sorted((o for o in scene.objects if o.type == "LIGHT"), key=lambda o: o.name)
+        for ob in existing[len(lights):]:
             data = ob.data
             bpy.data.objects.remove(ob, do_unlink=True)
             if data.users == 0:
                 bpy.data.lights.remove(data)
         for i, ls in enumerate(lights):
-            data = bpy.data.lights.new(f"orgdata_light_{i}", ls.type)
+            if i < len(existing):
+                ob = existing[i]
+                data = ob.data
+                if data.type != ls.type:
+                    data.type = ls.type
+                    data = ob.data
+            else:
+                data = bpy.data.lights.new(f"orgdata_light_{i:02d}", ls.type)
+                ob = bpy.data.objects.new(f"orgdata_light_{i:02d}", data)
+                scene.collection.objects.link(ob)
             data.energy = float(ls.energy)
             if ls.type == "AREA":
                 data.size = float(ls.size)
             elif ls.type in ("POINT", "SPOT"):
                 data.shadow_soft_size = float(ls.size)
-            ob = bpy.data.objects.new(f"orgdata_light_{i}", data)
-            scene.collection.objects.link(ob)
             ob.location = tuple(map(float, ls.position))
             # Blender lights shine along their local -Z.
             ob.rotation_mode = "QUATERNION"
