@@ -172,3 +172,16 @@ def test_discovery_ids_and_plan(tmp_path):
     assert [o[2] for o in plan["objects"]] == [0, 0, 1]
     with pytest.raises(FileNotFoundError, match="does not exist"):
         discover_assets([tmp_path / "nope"])
+
+
+def test_workers_are_recycled_after_max_objects(assets, tmp_path):
+    out = tmp_path / "ds"
+    # loky retires a process at the earliest after its second task (see worker._request_recycle)
+    s = render_dataset([assets], out, _spec(worker_max_objects=2), seed=0, workers=1,
+                       renderer="embree", progress=False)
+    pids = [r.pid for r in sorted(s.results, key=lambda r: r.object_id)]
+    assert s.done == 4 and pids[0] == pids[1] != pids[2] == pids[3]
+    out2 = tmp_path / "ds2"
+    s2 = render_dataset([assets], out2, _spec(worker_max_objects=50), seed=0, workers=1,
+                        renderer="embree", progress=False)
+    assert len({r.pid for r in s2.results}) == 1  # one warm worker for all

@@ -81,7 +81,7 @@ def _as_rot(R) -> np.ndarray:
     return R
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare with np.allclose, not ==
 class Camera:
     """An image-sized pinhole camera: ``K`` (3x3), world→camera ``R`` (3x3) and centre ``position``.
 

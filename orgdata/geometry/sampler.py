@@ -34,7 +34,7 @@ def rng_for(seed: int, object_id: str, view: int, stream: int) -> np.random.Gene
                                                           int(view), int(stream)]))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SampledView:
     camera: Camera
     vfov_deg: float
@@ -81,7 +81,7 @@ def sample_view(camera_spec, width: int, height: int, seed: int, object_id: str,
             continue  # camera below (or on) the ground
         if foot_clearance(cam, center, radius) <= 0.02 * radius:
             continue  # some foot point would be behind the camera
-        return SampledView(cam, float(vfov), float(elev), float(roll), float(yaw % 360.0),
+        return SampledView(cam, float(vfov), float(elev), float(roll), float(yaw),
                            float(fill), float(dist), attempt)
     raise SamplingError(f"{object_id} view {view}: no valid camera in {cs.max_attempts} draws "
                         f"(vfov {cs.vfov_deg}, elevation {cs.elevation_deg}); widen the spec ranges")

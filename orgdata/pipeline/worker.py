@@ -70,12 +70,14 @@ def _rss_mb() -> float:
 
 def _request_recycle() -> None:
     """Ask loky to replace this worker after the current task: its worker loop retires a
-    process whose memory grew past ``_MAX_MEMORY_LEAK_SIZE``; a negative bound makes that
-    check fire at once. No effect under Dask/Ray workers."""
+    process whose memory grew past ``_MAX_MEMORY_LEAK_SIZE``; a hugely negative bound makes
+    that check fire at once. loky takes its reference measurement after a process's first
+    task and never retires it then, so a process serves at least 2 objects. No effect under
+    Dask/Ray workers."""
     try:
         from joblib.externals.loky import process_executor as pe
 
-        pe._MAX_MEMORY_LEAK_SIZE = -1
+        pe._MAX_MEMORY_LEAK_SIZE = -(1 << 62)
         pe._MEMORY_LEAK_CHECK_DELAY = -1.0
     except Exception:  # pragma: no cover
         pass
