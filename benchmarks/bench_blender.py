@@ -88,6 +88,36 @@ def main(views: int = 4) -> None:
         off = statistics.median(results[(size, spp, False, False, "later")])
         print(f"\npersistent data, later views {size}² {spp} spp: on/off = {on / off:.2f}", end="")
     print()
+    heavy_mesh_persistent(session_cls=BlenderSession, spec=spec, tmp=tmp)
+
+
+def heavy_mesh_persistent(session_cls, spec, tmp: Path, rounds: int = 2, views: int = 5) -> None:
+    """Persistent data matters when the scene sync (BVH build) dominates: a 327,680-triangle
+    icosphere at 128², 4 spp, later views, on/off interleaved."""
+    import trimesh
+    from orgdata.geometry.sampler import sample_lights, sample_view
+    p = tmp / "ico7.obj"
+    trimesh.creation.icosphere(subdivisions=7).export(p)
+    s = session_cls(device="cpu", log_path=str(tmp / "blender.log"))
+    res: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(rounds):
+        for pd in (True, False):
+            s.use_persistent_data = pd
+            lo = s.load_object(p)
+            P = lo.triangles.reshape(-1, 3)
+            c = (P.min(0) + P.max(0)) / 2
+            r = float(np.linalg.norm(P - c, axis=1).max())
+            for v in range(views):
+                sv = sample_view(spec.camera, 128, 128, 0, "ico7", v, c, r)
+                lights, world = sample_lights(spec.lights, 0, "ico7", v, c, r)
+                t0 = time.perf_counter()
+                s.render_view(sv.camera, lights, world, spec.render)
+                if v:
+                    res[pd].append(time.perf_counter() - t0)
+    s.close()
+    on, off = statistics.median(res[True]), statistics.median(res[False])
+    print(f"\n| 327,680-tri icosphere, 128² 4 spp, later views | persistent on {on:.3f} s | "
+          f"off {off:.3f} s | on/off {on / off:.2f} |")
 
 
 if __name__ == "__main__":
