@@ -1,0 +1,86 @@
+"""Benchmark ``orgdata validate`` on a 1,000-view 256² dataset (embree renderer, no Blender).
+
+    .venv/bin/python benchmarks/bench_validate.py [--objects 50] [--views 20] [--data DIR]
+
+Renders the dataset once into --data (kept for reruns), then times, side by side in this
+process: decoding every row (PNG + EXR, the floor of any content check), ``validate`` with
+1 and 2 jobs, and ``validate --deep`` with 2 jobs. Prints a markdown table.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def make_assets(d: Path, n: int) -> None:
+    import trimesh
+
+    d.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        kind = i % 3
+        if kind == 0:
+            m = trimesh.creation.box(extents=rng.uniform(0.2, 1.0, 3))
+        elif kind == 1:
+            m = trimesh.creation.cylinder(radius=rng.uniform(0.1, 0.5), height=rng.uniform(0.3, 1.2), sections=48)
+        else:
+            m = trimesh.creation.icosphere(subdivisions=3, radius=rng.uniform(0.2, 0.6))
+        m.export(d / f"obj{i:03d}.obj")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--objects", type=int, default=50)
+    ap.add_argument("--views", type=int, default=20)
+    ap.add_argument("--data", default="/tmp/orgdata-bench-validate")
+    ap.add_argument("--no-deep", action="store_true")
+    a = ap.parse_args()
+
+    from orgdata.dataset.reader import Dataset
+    from orgdata.pipeline.run import render_dataset
+    from orgdata.spec import load_spec
+    from orgdata.tools.validate import validate_dataset
+
+    root = Path(a.data)
+    out = root / f"ds-{a.objects}x{a.views}"
+    if not (out / "manifest.json").exists() or not Dataset(out).manifest.get("complete"):
+        make_assets(root / "assets", a.objects)
+        t = time.perf_counter()
+        s = render_dataset([root / "assets"], out, load_spec("preview").with_overrides(views=a.views),
+                           seed=0, workers=2, renderer="embree", progress=False)
+        print(f"rendered {s.views} views in {time.perf_counter() - t:.1f} s")
+    ds = Dataset(out)
+    n = len(ds)
+    size = sum(p.stat().st_size for p in ds.shard_paths)
+
+    rows = []
+    t = time.perf_counter()
+    for _ in ds.rows(decode=True):
+        pass
+    base = time.perf_counter() - t
+    rows.append(("decode every row (baseline, 1 process)", base))
+    for jobs in (1, 2):
+        t = time.perf_counter()
+        rep = validate_dataset(out, jobs=jobs)
+        rows.append((f"validate --jobs {jobs}", time.perf_counter() - t))
+        assert rep.ok, rep.details()
+    if not a.no_deep:
+        t = time.perf_counter()
+        rep = validate_dataset(out, deep=True, jobs=2)
+        rows.append(("validate --deep --jobs 2", time.perf_counter() - t))
+        assert rep.ok and rep.deep_rows == n, rep.details()
+
+    W = ds.get(*ds.keys()[0], decode=False).width
+    print(f"\n{n} views at {W}², {len(ds.shard_paths)} shard(s), {size / 2**20:.1f} MiB "
+          f"({size / n / 1024:.0f} KiB per view)\n")
+    print("| run | wall s | views / s | × baseline |")
+    print("|---|---:|---:|---:|")
+    for name, s in rows:
+        print(f"| {name} | {s:.2f} | {n / s:.0f} | {s / base:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

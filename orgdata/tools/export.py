@@ -1,0 +1,77 @@
+"""``orgdata export``: one view as plain files any viewer opens.
+
+``rgb.png`` (the stored RGBA PNG bytes as they are), ``labels.exr`` (the stored multi-channel
+EXR as it is: ``exrheader labels.exr`` lists its channels), one colour-mapped PNG per label
+channel for eyeballing (``<channel>.png``; not data: read values from the EXR) and
+``camera.json`` (K, R, position, angles, object_to_world, and the row's ids).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["export_view", "channel_image"]
+
+#: channel → (colour map, fixed range or None for the data range)
+_VIS = {
+    "ph_front": ("viridis", None), "ph_back": ("viridis", None),
+    "depth_front": ("magma_r", None), "depth_back": ("magma_r", None),
+    "latitude": ("coolwarm", (-np.pi / 2, np.pi / 2)),
+    "up_x": ("RdBu_r", (-1.0, 1.0)), "up_y": ("RdBu_r", (-1.0, 1.0)),
+    "mask": ("gray", (0.0, 1.0)),
+}
+
+
+def channel_image(a: np.ndarray, name: str) -> np.ndarray:
+    """RGBA uint8 visualisation of one channel; NaN pixels are transparent."""
+    from matplotlib import colormaps
+
+    a = np.asarray(a, dtype=np.float64)
+    cmap, rng = _VIS.get(name, ("viridis", None))
+    finite = np.isfinite(a)
+    if rng is None:
+        rng = (float(a[finite].min()), float(a[finite].max())) if finite.any() else (0.0, 1.0)
+    lo, hi = rng
+    x = np.clip((np.where(finite, a, lo) - lo) / (hi - lo if hi > lo else 1.0), 0, 1)
+    rgba = (colormaps[cmap](x) * 255).round().astype(np.uint8)
+    rgba[~finite, 3] = 0
+    return rgba
+
+
+def export_view(record: dict, out_dir: str | Path) -> list[Path]:
+    """Write one row (a ``to_pylist()`` record) into ``out_dir``; returns the paths written."""
+    from PIL import Image
+
+    from ..dataset.format import camera_of, decode_labels
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    p = out / "rgb.png"
+    p.write_bytes(record["rgb_png"])
+    paths.append(p)
+    p = out / "labels.exr"
+    p.write_bytes(record["labels_exr"])
+    paths.append(p)
+    for name, a in decode_labels(record["labels_exr"]).items():
+        p = out / f"{name}.png"
+        Image.fromarray(channel_image(a, name), mode="RGBA").save(p)
+        paths.append(p)
+    cam = camera_of(record)
+    info = {
+        "object_id": record["object_id"], "view": record["view"], "source": record["source"],
+        "seed": record["seed"], "width": record["width"], "height": record["height"],
+        "vfov_deg": record["vfov_deg"], "pitch_deg": record["pitch_deg"],
+        "roll_deg": record["roll_deg"], "yaw_deg": record["yaw_deg"],
+        "K": cam.K.tolist(), "R": cam.R.tolist(), "camera_position": cam.position.tolist(),
+        "object_to_world": np.asarray(record["object_to_world"]).reshape(4, 4).tolist(),
+        "conventions": "K row-major pixels (u right, v down, pixel centres at integers); "
+                       "R world->camera OpenCV (x right, y down, z forward), X_cam = R (X - C); "
+                       "world Z up, ground z = 0; see docs/format.md",
+    }
+    p = out / "camera.json"
+    p.write_text(json.dumps(info, indent=1) + "\n")
+    paths.append(p)
+    return paths

@@ -1,0 +1,147 @@
+"""``orgdata stats``: counts and distributions of a dataset, from its small columns only.
+
+Payload columns (``rgb_png``, ``labels_exr``) are never decoded: the per-row ``mask_fraction``
+and ``ph_max_px`` columns carry coverage and pixel-height range. Bytes per view come from the
+files and from Parquet's per-column chunk sizes.
+"""
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+__all__ = ["dataset_stats", "stats_table", "write_histograms", "DISTRIBUTIONS"]
+
+#: column → (label, unit) of each distribution reported.
+DISTRIBUTIONS = {
+    "vfov_deg": ("vertical field of view", "°"),
+    "pitch_deg": ("pitch", "°"),
+    "roll_deg": ("roll", "°"),
+    "mask_fraction": ("coverage (mask fraction)", ""),
+    "ph_max_px": ("largest pixel height", "px"),
+}
+
+
+def _summary(a: np.ndarray) -> dict:
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return {"n": 0}
+    q = np.percentile(a, [0, 5, 50, 95, 100])
+    return {"n": int(len(a)), "mean": float(a.mean()), "std": float(a.std()), "min": float(q[0]),
+            "p5": float(q[1]), "median": float(q[2]), "p95": float(q[3]), "max": float(q[4])}
+
+
+def _failure_kind(reason: str) -> str:
+    """Group failure reasons: the text before the first ':' (details such as paths differ)."""
+    head = reason.split(":", 1)[0].strip()
+    return head if len(head) >= 4 else reason.strip()
+
+
+def dataset_stats(root: str | Path) -> dict:
+    """Counts, distributions and sizes of dataset ``root`` as a JSON-ready dict."""
+    from ..dataset.reader import Dataset
+
+    ds = Dataset(root)
+    cols = ["object_id", "view", "width", "height", *DISTRIBUTIONS]
+    values: dict[str, list] = {c: [] for c in cols}
+    col_bytes: Counter = Counter()
+    file_bytes = 0
+    for p in ds.shard_paths:
+        pf = pq.ParquetFile(p)
+        file_bytes += p.stat().st_size
+        md = pf.metadata
+        for g in range(md.num_row_groups):
+            rg = md.row_group(g)
+            for c in range(rg.num_columns):
+                cc = rg.column(c)
+                col_bytes[cc.path_in_schema.split(".")[0]] += cc.total_compressed_size
+        have = [c for c in cols if c in pf.schema_arrow.names]
+        t = pf.read(columns=have)
+        for c in have:
+            values[c] += t.column(c).to_pylist()
+    n = len(values["object_id"])
+    m = ds.manifest
+    failures = m.get("failures", [])
+    out = {
+        "dataset": str(ds.root),
+        "objects_planned": m.get("objects_planned"),
+        "objects_done": len(m.get("objects_done", [])) if m else len(set(values["object_id"])),
+        "objects_with_rows": len(set(values["object_id"])),
+        "views": n,
+        "views_per_object": m.get("views"),
+        "image_sizes": dict(Counter(f"{w}x{h}" for w, h in zip(values["width"], values["height"]))),
+        "failures": len(failures),
+        "failures_by_reason": dict(Counter(_failure_kind(f.get("reason", "")) for f in failures).most_common()),
+        "distributions": {c: _summary(np.asarray(values[c], dtype=np.float64))
+                          for c in DISTRIBUTIONS if values[c]},
+        "bytes": {"total": file_bytes, "per_view": file_bytes / n if n else None,
+                  "per_view_by_column": {k: v / n for k, v in col_bytes.most_common()} if n else {}},
+        "renderer": m.get("renderer"), "spec": (m.get("spec") or {}).get("name"),
+        "complete": m.get("complete"),
+    }
+    out["_values"] = {c: values[c] for c in DISTRIBUTIONS}
+    return out
+
+
+def stats_table(s: dict) -> str:
+    lines = [f"orgdata stats {s['dataset']}  (spec {s.get('spec')}, renderer {s.get('renderer')}, "
+             f"{'complete' if s.get('complete') else 'incomplete'})",
+             f"  objects planned      {s.get('objects_planned')}",
+             f"  objects done         {s['objects_done']}",
+             f"  views                {s['views']}  ({s.get('views_per_object')} per object; sizes "
+             f"{', '.join(f'{k} ×{v}' for k, v in s['image_sizes'].items()) or '-'})",
+             f"  failures             {s['failures']}"]
+    for reason, k in s["failures_by_reason"].items():
+        lines.append(f"    {k:>5} × {reason}")
+    b = s["bytes"]
+    if b["per_view"]:
+        lines.append(f"  bytes per view       {b['per_view'] / 1024:.1f} KiB  (total {b['total'] / 2**20:.1f} MiB)")
+        for c, v in list(b["per_view_by_column"].items())[:4]:
+            lines.append(f"    {c:<18} {v / 1024:8.1f} KiB")
+    lines.append("")
+    lines.append(f"  {'distribution':<28} {'mean':>8} {'std':>7} {'min':>8} {'p5':>8} {'median':>8} "
+                 f"{'p95':>8} {'max':>8}")
+    for c, d in s["distributions"].items():
+        name, unit = DISTRIBUTIONS[c]
+        label = f"{name} ({unit})" if unit else name
+        if d.get("n"):
+            lines.append(f"  {label:<28} {d['mean']:8.3f} {d['std']:7.3f} {d['min']:8.3f} {d['p5']:8.3f} "
+                         f"{d['median']:8.3f} {d['p95']:8.3f} {d['max']:8.3f}")
+    return "\n".join(lines)
+
+
+def write_histograms(s: dict, out_dir: str | Path, bins: int = 30) -> list[Path]:
+    """One histogram PNG per distribution plus ``stats.json``; returns the written paths."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for c, vals in s["_values"].items():
+        a = np.asarray(vals, dtype=np.float64)
+        a = a[np.isfinite(a)]
+        if not len(a):
+            continue
+        name, unit = DISTRIBUTIONS[c]
+        fig, ax = plt.subplots(figsize=(4.2, 2.8))
+        ax.hist(a, bins=bins, color="#4c72b0", edgecolor="white", linewidth=0.5)
+        ax.axvline(np.median(a), color="#c44e52", linewidth=1.2, label=f"median {np.median(a):.3g}")
+        ax.set_xlabel(f"{name} ({unit})" if unit else name)
+        ax.set_ylabel("views")
+        ax.set_title(f"{c}  (n = {len(a)})", fontsize=9)
+        ax.legend(fontsize=7, frameon=False)
+        fig.tight_layout()
+        p = out_dir / f"hist_{c}.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(p)
+    p = out_dir / "stats.json"
+    p.write_text(json.dumps({k: v for k, v in s.items() if k != "_values"}, indent=1) + "\n")
+    paths.append(p)
+    return paths
