@@ -340,3 +340,24 @@ def test_lights_updated_in_place(session, tmp_path):
         lights = sorted((o for o in bpy.context.scene.objects if o.type == "LIGHT"), key=lambda o: o.name)
         assert [o.data.type for o in lights] == types
         assert len(bpy.data.lights) == len(types)
+
+
+@pytest.mark.parametrize("wh", [(224, 128), (128, 200)])
+def test_alignment_non_square(session, tmp_path, wh):
+    """sensor_fit='VERTICAL' + angle_y = vfov holds for landscape and portrait images."""
+    W, H = wh
+    path, _ = _procedural(tmp_path, "cylinder.obj")
+    lo = session.load_object(path)
+    c, r = _sphere(lo.triangles)
+    sv = sample_view(SPEC.camera, W, H, 3, "ns", 0, c, r)
+    lights, world = sample_lights(SPEC.lights, 3, "ns", 0, c, r)
+    out = session.render_view(sv.camera, lights, world, dataclasses.replace(SPEC.render, samples=16),
+                              want_depth=True)
+    assert out.rgba.shape == (H, W, 4) and out.depth.shape == (H, W)
+    tr = Tracer(lo.triangles).trace(sv.camera)
+    alpha = out.rgba[..., 3] > 127
+    iou = (alpha & tr.mask).sum() / (alpha | tr.mask).sum()
+    inner = binary_erosion(tr.mask, iterations=2)
+    rel = np.abs(out.depth[inner] - tr.depth_front[inner]) / tr.depth_front[inner]
+    print(f"{W}x{H}: IoU {iou:.4f}, depth median rel diff {np.median(rel):.1e}")
+    assert iou >= 0.98 and (rel <= 0.005).mean() >= 0.99
