@@ -361,3 +361,29 @@ def test_alignment_non_square(session, tmp_path, wh):
     rel = np.abs(out.depth[inner] - tr.depth_front[inner]) / tr.depth_front[inner]
     print(f"{W}x{H}: IoU {iou:.4f}, depth median rel diff {np.median(rel):.1e}")
     assert iou >= 0.98 and (rel <= 0.005).mean() >= 0.99
+
+
+def test_nan_vertex_glb(session, tmp_path):
+    """NaN in a GLB's POSITION buffer is found by decoding the accessor (min/max removed)."""
+    import json
+    import struct
+    p = tmp_path / "box.glb"
+    trimesh.creation.box().export(p)
+    data = bytearray(p.read_bytes())
+    jlen = struct.unpack_from("<I", data, 12)[0]
+    gj = json.loads(bytes(data[20:20 + jlen]))
+    acc_i = gj["meshes"][0]["primitives"][0]["attributes"]["POSITION"]
+    acc = gj["accessors"][acc_i]
+    acc.pop("min", None)
+    acc.pop("max", None)
+    bv = gj["bufferViews"][acc["bufferView"]]
+    js = json.dumps(gj).encode()
+    js += b" " * (-len(js) % 4)
+    binchunk = bytearray(data[20 + jlen + 8:])
+    struct.pack_into("<f", binchunk, bv.get("byteOffset", 0) + acc.get("byteOffset", 0) + 4, float("nan"))
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(binchunk), 0x004E4942) + binchunk
+    q = tmp_path / "nan.glb"
+    q.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+    assert _reason(session, q) == "NaN/inf vertex coordinates"
+    # The same file without the NaN loads.
+    assert len(session.load_object(p).triangles) == 12
