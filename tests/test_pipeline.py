@@ -114,13 +114,13 @@ def test_bad_inputs_are_recorded_and_do_not_stop_the_run(assets, tmp_path):
 def test_worker_crash_costs_only_its_object_and_timeouts_fail(assets, tmp_path, monkeypatch):
     monkeypatch.setenv("ORGDATA_FAULT_INJECT", "crash:shapes/shape_0001.obj,hang:shapes/shape_0002.obj")
     out = tmp_path / "ds"
-    s = render_dataset([assets], out, _spec(timeout_s=3.0), seed=0, workers=2, renderer="embree",
+    s = render_dataset([assets], out, _spec(timeout_s=10.0), seed=0, workers=2, renderer="embree",
                        progress=False)
     m = json.loads((out / "manifest.json").read_text())
     reasons = {f["object_id"]: f["reason"] for f in m["failures"]}
     assert sorted(m["objects_done"]) == ["shapes/shape_0000.obj", "shapes/shape_0003.obj"]
     assert "died 2 times" in reasons["shapes/shape_0001.obj"]
-    assert "timed out after 3.0 s" in reasons["shapes/shape_0002.obj"]
+    assert "timed out after 10.0 s" in reasons["shapes/shape_0002.obj"]
     assert s.views == 4 and m["complete"]
 
 

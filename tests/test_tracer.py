@@ -197,7 +197,9 @@ def test_only_bbox_pixels_traced():
     cam = Camera.look_at(256, 256, 50.0, [4.0, -6.0, 3.0], [0, 0, 0.5])
     res = BOX_TRACER.trace(cam)
     u0, v0, u1, v1 = res.bbox
-    assert res.rays_traced == (u1 - u0) * (v1 - v0)
+    # only pixels inside the bbox that some projected triangle's box covers are traced
+    cov = BOX_TRACER.coverage(cam)
+    assert res.rays_traced == int(cov[v0:v1, u0:u1].sum()) <= (u1 - u0) * (v1 - v0)
     assert res.rays_traced < 0.25 * 256 * 256
     ref = analytic_labels(cam, ray_box)["mask"]
     inside = np.zeros_like(ref)

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import os
+
 import numpy as np
 
 from .camera import Camera
@@ -47,18 +49,24 @@ class TraceResult:
     prim_front: np.ndarray | None = None
 
 
-def pixel_heights(camera: Camera, uv: np.ndarray, points: np.ndarray):
+def pixel_heights(camera: Camera, uv: np.ndarray, points: np.ndarray, points_cam=None):
     """Pixel heights of world ``points`` (..., 3) seen at image positions ``uv`` (..., 2).
 
     Returns ``(ph_px, foot_uv, foot_ok)``: ``‖uv - π(x, y, 0)‖``, the projected feet, and whether
-    each foot lies in front of the camera (where not, ``ph_px`` is NaN)."""
-    feet = np.array(points, dtype=np.float64, copy=True)
-    feet[..., 2] = 0.0
-    foot_uv, z = camera.project(feet)
-    ok = z > 0
-    ph = np.linalg.norm(np.asarray(uv, dtype=np.float64) - foot_uv, axis=-1)
-    ph = np.where(ok, ph, np.nan)
-    return ph, foot_uv, ok
+    each foot lies in front of the camera (where not, ``ph_px`` and ``foot_uv`` are NaN).
+    The foot is projected from the camera frame, ``X_cam(F) = X_cam(P) - P_z · a`` with
+    ``a = R (0, 0, 1)``; pass ``points_cam`` when the caller already has ``X_cam(P)``."""
+    P = np.asarray(points, dtype=np.float64)
+    Xc = camera.world_to_camera(P) if points_cam is None else np.asarray(points_cam, dtype=np.float64)
+    Xf = Xc - P[..., 2:3] * camera.up
+    zf = Xf[..., 2]
+    ok = zf > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        foot = Xf[..., :2] / zf[..., None] * np.diag(camera.K)[:2] + camera.K[:2, 2]
+    foot = np.where(ok[..., None], foot, np.nan)
+    d = np.asarray(uv, dtype=np.float64) - foot
+    ph = np.where(ok, np.hypot(d[..., 0], d[..., 1]), np.nan)
+    return ph, foot, ok
 
 
 class Tracer:
@@ -69,7 +77,7 @@ class Tracer:
     >>> labels = tracer.trace(camera)       # doctest: +SKIP
     """
 
-    def __init__(self, triangles: np.ndarray):
+    def __init__(self, triangles: np.ndarray, threads: int | None = None):
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -81,6 +89,8 @@ class Tracer:
         if not np.isfinite(tris).all():
             raise ValueError("triangles contain NaN or inf coordinates")
         self.triangles = tris
+        #: Embree queries of ≥ 64k rays are split over this many threads (default: cores, ≤ 4).
+        self.threads = int(threads) if threads else min(4, os.cpu_count() or 1)
         lo = tris.reshape(-1, 3).min(axis=0)
         hi = tris.reshape(-1, 3).max(axis=0)
         self.bounds = np.stack([lo, hi])
@@ -91,33 +101,83 @@ class Tracer:
         e1 = tris[:, 1] - tris[:, 0]
         e2 = tris[:, 2] - tris[:, 0]
         self._normal = np.cross(e1, e2)
+        self._verts, inv = np.unique(tris.reshape(-1, 3), axis=0, return_inverse=True)
+        self._faces = inv.reshape(-1, 3)
         self._scene = rtcore_scene.EmbreeScene()
         local = (tris - self.origin).reshape(-1, 3).astype(np.float32)
         faces = np.arange(len(local), dtype=np.int32).reshape(-1, 3)
         TriangleMesh(scene=self._scene, vertices=local, indices=faces)
 
     # low level ------------------------------------------------------------------------------
+    def _run(self, origins32: np.ndarray, directions32: np.ndarray, output=None):
+        """Embree query, split over threads for large batches (embreex releases the GIL)."""
+        n = len(origins32)
+        threads = min(self.threads, max(1, n // 32768))
+        if threads <= 1:
+            return self._scene.run(origins32, directions32, output=output)
+        from concurrent.futures import ThreadPoolExecutor
+
+        cuts = np.linspace(0, n, threads + 1).astype(int)
+        with ThreadPoolExecutor(threads) as ex:
+            parts = list(ex.map(lambda i: self._scene.run(origins32[cuts[i]:cuts[i + 1]],
+                                                          directions32[cuts[i]:cuts[i + 1]],
+                                                          output=output), range(threads)))
+        if output is None:
+            return np.concatenate(parts)
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
     def first_hits(self, origins: np.ndarray, directions: np.ndarray):
         """Nearest hit per ray. Returns ``(t, prim)``: distance along ``directions`` (in their
-        units, float64, NaN on a miss) and the triangle index (-1 on a miss)."""
+        units, float64, NaN on a miss) and the triangle index (-1 on a miss).
+
+        Embree reports only the triangle; the distance is recomputed in float64 from that
+        triangle's plane (Embree's own float32 distance is used for degenerate triangles)."""
         origins = np.asarray(origins, dtype=np.float64)
         directions = np.asarray(directions, dtype=np.float64)
-        res = self._scene.run((origins - self.origin).astype(np.float32),
-                              directions.astype(np.float32), output=1)
-        prim = np.asarray(res["primID"], dtype=np.int64)
-        hit = prim >= 0
+        o32 = (origins - self.origin).astype(np.float32)
+        d32 = directions.astype(np.float32)
+        prim = np.asarray(self._run(o32, d32), dtype=np.int64)
+        hit = np.flatnonzero(prim >= 0)
         t = np.full(len(origins), np.nan)
-        if hit.any():
-            n = self._normal[prim[hit]]
-            denom = np.einsum("ij,ij->i", n, directions[hit])
-            num = np.einsum("ij,ij->i", n, self._v0[prim[hit]] - origins[hit])
-            tf = np.asarray(res["tfar"], dtype=np.float64)[hit]
+        if len(hit):
+            ph = prim[hit]
+            n = self._normal[ph]
+            dh = directions[hit]
+            denom = np.einsum("ij,ij->i", n, dh)
+            num = np.einsum("ij,ij->i", n, self._v0[ph] - origins[hit])
             with np.errstate(divide="ignore", invalid="ignore"):
                 exact = num / denom
-            # Degenerate or grazing triangles: keep Embree's own distance.
-            good = np.isfinite(exact) & (np.abs(exact - tf) <= 1e-3 * (np.abs(tf) + 1e-9) + 1e-6)
-            t[hit] = np.where(good, exact, tf)
+            t[hit] = exact
+            bad = hit[~(np.isfinite(exact) & (exact >= 0))]
+            if len(bad):  # degenerate / grazing: keep Embree's float32 distance
+                res = self._scene.run(o32[bad], d32[bad], output=1)
+                t[bad] = np.where(np.asarray(res["primID"]) >= 0, res["tfar"], np.nan)
         return t, prim
+
+    def coverage(self, camera: Camera, pad: int = 1) -> np.ndarray | None:
+        """Conservative ``(H, W)`` mask of pixels whose centre can hit the object: the union of
+        the projected triangles' pixel boxes (each grown by ``pad``), built with a 2D difference
+        array in O(triangles + pixels). None if some vertex is not in front of the camera."""
+        H, W = camera.height, camera.width
+        uv, z = camera.project(self._verts)  # unique vertices: far fewer than 3 per triangle
+        if not (z > 0).all():
+            return None
+        uf = np.floor(uv[:, 0]).astype(np.int32)[self._faces]
+        vf = np.floor(uv[:, 1]).astype(np.int32)[self._faces]
+        u0 = np.clip(uf.min(1) - pad, 0, W)
+        u1 = np.clip(uf.max(1) + pad + 2, 0, W)
+        v0 = np.clip(vf.min(1) - pad, 0, H)
+        v1 = np.clip(vf.max(1) + pad + 2, 0, H)
+        keep = (u1 > u0) & (v1 > v0)
+        u0, u1, v0, v1 = u0[keep], u1[keep], v0[keep], v1[keep]
+        diff = np.zeros((H + 1) * (W + 1), dtype=np.int64)
+        Wp = W + 1
+        np.add.at(diff, v0 * Wp + u0, 1)
+        np.add.at(diff, v0 * Wp + u1, -1)
+        np.add.at(diff, v1 * Wp + u0, -1)
+        np.add.at(diff, v1 * Wp + u1, 1)
+        cov = diff.reshape(H + 1, Wp).cumsum(0).cumsum(1)[:H, :W]
+        return cov > 0
 
     def projected_bbox(self, camera: Camera, pad: int = 1) -> tuple[int, int, int, int]:
         """Pixel box ``(u0, v0, u1, v1)`` (end exclusive) covering the object's bounding box;
@@ -137,16 +197,21 @@ class Tracer:
 
     # labels ---------------------------------------------------------------------------------
     def trace(self, camera: Camera) -> TraceResult:
-        """Trace every pixel centre inside the object's projected bounding box."""
+        """Trace the pixel centres that can see the object: those inside the projected bounding
+        box and covered by some projected triangle's pixel box (:meth:`coverage`)."""
         H, W = camera.height, camera.width
         u0, v0, u1, v1 = self.projected_bbox(camera)
-        vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)
-        u = uu.ravel()
-        v = vv.ravel()
-        d = camera.rays(u, v, world=True)  # z-depth 1 per unit of t
+        cov = self.coverage(camera)
+        box = np.zeros((H, W), dtype=bool)
+        box[v0:v1, u0:u1] = True
+        cand = box if cov is None else (box & cov)
+        vi, ui = np.nonzero(cand)
+        u = ui.astype(np.float64)
+        v = vi.astype(np.float64)
+        rc = camera.rays(u, v, world=False)  # camera frame, z = 1
+        d = rc @ camera.R  # world directions; P = C + depth · d
         C = camera.position
-        org = np.broadcast_to(C, d.shape)
-        t_f, prim_f = self.first_hits(org, d)
+        t_f, prim_f = self.first_hits(np.broadcast_to(C, d.shape), d)
         hit = prim_f >= 0
 
         # Reversed rays from beyond the bounding sphere: first hit = last exit.
@@ -157,40 +222,35 @@ class Tracer:
         c = oc @ oc - self.radius ** 2
         disc = np.maximum(b * b - a2 * c, 0.0)
         t_out = (-b + np.sqrt(disc)) / a2 + 0.05 * self.radius / np.sqrt(a2)
-        back_org = C + t_out[:, None] * dh
-        t_b_rev, prim_b = self.first_hits(back_org, -dh)
-        t_b = t_out - t_b_rev
-
-        n = len(u)
-        depth_f = np.full(n, np.nan)
-        depth_b = np.full(n, np.nan)
-        depth_f[hit] = t_f[hit]
+        t_b_rev, prim_b = self.first_hits(C + t_out[:, None] * dh, -dh)
         # A reversed ray always hits when the forward ray did; guard against grazing misses.
-        depth_b[hit] = np.where(prim_b >= 0, t_b, t_f[hit])
-        P_f = C + depth_f[:, None] * d
-        P_b = C + depth_b[:, None] * d
-        uv = np.stack([u, v], axis=-1)
-        ph_f, foot_f, ok_f = pixel_heights(camera, uv, P_f)
-        ph_b, foot_b, ok_b = pixel_heights(camera, uv, P_b)
-        invalid = int(np.count_nonzero(hit & ~(ok_f & ok_b)))
+        depth_f = t_f[hit]
+        depth_b = np.where(prim_b >= 0, t_out - t_b_rev, depth_f)
+
+        uvh = np.stack([u[hit], v[hit]], axis=-1)
+        out = {}
+        for name, depth in (("front", depth_f), ("back", depth_b)):
+            P = C + depth[:, None] * dh
+            ph, foot, ok = pixel_heights(camera, uvh, P, points_cam=depth[:, None] * rc[hit])
+            out[name] = (P, depth, ph, foot, ok)
+        invalid = int(np.count_nonzero(~(out["front"][4] & out["back"][4])))
+
+        hv, hu = vi[hit], ui[hit]
 
         def full(x, ch=None):
-            shape = (H, W) if ch is None else (H, W, ch)
-            out = np.full(shape, np.nan)
-            out[v0:v1, u0:u1] = x.reshape((v1 - v0, u1 - u0) + (() if ch is None else (ch,)))
-            return out
+            arr = np.full((H, W) if ch is None else (H, W, ch), np.nan)
+            arr[hv, hu] = x
+            return arr
 
         prim = np.full((H, W), -1, dtype=np.int64)
-        prim[v0:v1, u0:u1] = prim_f.reshape(v1 - v0, u1 - u0)
+        prim[hv, hu] = prim_f[hit]
         mask = np.zeros((H, W), dtype=bool)
-        mask[v0:v1, u0:u1] = hit.reshape(v1 - v0, u1 - u0)
+        mask[hv, hu] = True
+        (Pf, df, phf, ff, _), (Pb, db, phb, fb, _) = out["front"], out["back"]
         return TraceResult(
-            mask=mask,
-            point_front=full(P_f, 3), point_back=full(P_b, 3),
-            depth_front=full(depth_f), depth_back=full(depth_b),
-            ph_front_px=full(np.where(hit, ph_f, np.nan)),
-            ph_back_px=full(np.where(hit, ph_b, np.nan)),
-            foot_front_uv=full(np.where(hit[:, None], foot_f, np.nan), 2),
-            foot_back_uv=full(np.where(hit[:, None], foot_b, np.nan), 2),
-            bbox=(u0, v0, u1, v1), rays_traced=n, invalid_feet=invalid, prim_front=prim,
+            mask=mask, point_front=full(Pf, 3), point_back=full(Pb, 3),
+            depth_front=full(df), depth_back=full(db),
+            ph_front_px=full(phf), ph_back_px=full(phb),
+            foot_front_uv=full(ff, 2), foot_back_uv=full(fb, 2),
+            bbox=(u0, v0, u1, v1), rays_traced=len(u), invalid_feet=invalid, prim_front=prim,
         )
