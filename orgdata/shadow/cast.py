@@ -29,8 +29,51 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..geometry.tracer import Tracer
 
-__all__ = ["Light", "light_direction", "ground_points", "hard_shadow", "soft_shadow",
+__all__ = ["OccluderScene", "Light", "light_direction", "ground_points", "hard_shadow", "soft_shadow",
            "reflection", "disc_samples"]
+
+
+class OccluderScene:
+    """Embree scene over an indexed mesh (``vertices (m, 3)``, ``faces (n, 3)``) for shadow and
+    reflection rays: the slab shares every vertex among ~4 triangles, so this builds several
+    times faster than :class:`~orgdata.geometry.tracer.Tracer`'s triangle soup. Hit distances
+    are Embree's float32 (relative to the box centre), ample for masks and colour look-ups;
+    labels need :class:`Tracer`'s float64 re-intersection instead. Same ``bounds`` /
+    ``first_hits`` interface, plus :meth:`occluded`."""
+
+    def __init__(self, vertices, faces):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        v = np.asarray(vertices, dtype=np.float64)
+        f = np.asarray(faces)
+        if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+            raise ValueError(f"OccluderScene: need vertices (m, 3) and faces (n>0, 3), got "
+                             f"{v.shape} and {f.shape}")
+        if not np.isfinite(v).all():
+            raise ValueError("OccluderScene: vertices contain NaN or inf")
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        self.bounds = np.stack([lo, hi])
+        self.origin = (lo + hi) / 2.0
+        self._scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene=self._scene, vertices=(v - self.origin).astype(np.float32),
+                     indices=np.ascontiguousarray(f, dtype=np.int32))
+
+    def first_hits(self, origins, directions):
+        """``(t, prim)``: distance along ``directions`` (NaN on a miss) and triangle (-1)."""
+        o = (np.asarray(origins, dtype=np.float64) - self.origin).astype(np.float32)
+        res = self._scene.run(o, np.asarray(directions, dtype=np.float32), output=1)
+        prim = np.asarray(res["primID"], dtype=np.int64)
+        t = np.where(prim >= 0, np.asarray(res["tfar"], dtype=np.float64), np.nan)
+        return t, prim
+
+    def occluded(self, origins, directions, t_max=None) -> np.ndarray:
+        """Bool per ray: any hit within ``(0, t_max]`` (None = unbounded)."""
+        o = (np.asarray(origins, dtype=np.float64) - self.origin).astype(np.float32)
+        d = np.asarray(directions, dtype=np.float32)
+        dists = None if t_max is None else np.broadcast_to(
+            np.asarray(t_max, dtype=np.float32), (len(o),)).copy()
+        return np.asarray(self._scene.run(o, d, dists=dists, query="OCCLUDED")) >= 0
 
 
 def light_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
@@ -110,7 +153,10 @@ def _occluded(tracer: Tracer, origins, dirs, t_max=None) -> np.ndarray:
     out = np.zeros(len(origins), dtype=bool)
     cand = _box_candidates(origins, dirs, _pad_bounds(tracer),
                            None if t_max is None else t_max)
-    if cand.any():
+    if cand.any() and hasattr(tracer, "occluded"):
+        tm = None if t_max is None else (t_max[cand] if np.ndim(t_max) else t_max)
+        out[cand] = tracer.occluded(origins[cand], dirs[cand], tm)
+    elif cand.any():
         t, prim = tracer.first_hits(origins[cand], dirs[cand])
         hit = prim >= 0
         if t_max is not None:
@@ -120,11 +166,69 @@ def _occluded(tracer: Tracer, origins, dirs, t_max=None) -> np.ndarray:
     return out
 
 
-def _select(camera, ground_z, skip):
-    G, r, ok = ground_points(camera, ground_z)
+def _select(camera, ground_z, skip, window=None):
+    """Ground points of the pixels inside ``window`` (``(y0, y1, x0, x1)``, None = all) that are
+    not skipped; returns (G, r, ok, flat indices into the full image of the window's pixels)."""
+    H, W = camera.height, camera.width
+    y0, y1, x0, x1 = (0, H, 0, W) if window is None else window
+    cam = camera if window is None else camera.cropped(x0, y0, x1 - x0, y1 - y0)
+    G, r, ok = ground_points(cam, ground_z)
     if skip is not None:
-        ok = ok & ~np.asarray(skip, dtype=bool)
-    return G, r, ok
+        ok = ok & ~np.asarray(skip, dtype=bool)[y0:y1, x0:x1]
+    flat = (np.arange(y0, y1)[:, None] * W + np.arange(x0, x1)[None, :])
+    return G, r, ok, flat
+
+
+def _corners(bounds) -> np.ndarray:
+    lo, hi = bounds
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def _window_of(camera: Camera, pts: np.ndarray | None, pad: int = 2):
+    """Pixel box ``(y0, y1, x0, x1)`` around the projections of ground points ``pts``: the image of
+    their convex hull (projection keeps convexity for points in front of the camera); None (the
+    whole image) when some point is behind the camera or unbounded."""
+    if pts is None or not np.isfinite(pts).all():
+        return None
+    uv, z = camera.project(pts)
+    if not (z > 0).all():
+        return None
+    H, W = camera.height, camera.width
+    x0 = int(np.clip(np.floor(uv[:, 0].min()) - pad, 0, W))
+    x1 = int(np.clip(np.ceil(uv[:, 0].max()) + pad + 1, 0, W))
+    y0 = int(np.clip(np.floor(uv[:, 1].min()) - pad, 0, H))
+    y1 = int(np.clip(np.ceil(uv[:, 1].max()) + pad + 1, 0, H))
+    return (y0, max(y1, y0), x0, max(x1, x0))
+
+
+def _shadow_footprint(bounds, ground_z: float, directions=None, position=None) -> np.ndarray | None:
+    """Ground points whose convex hull contains the shadow of the box ``bounds``: the corners
+    moved along the light rays onto ``z = ground_z`` (and the box's bottom corners). ``directions``
+    (k, 3) toward a sun, or a point light ``position``. None when the shadow is unbounded."""
+    c = _corners(bounds)
+    base = c.copy()
+    base[:, 2] = ground_z
+    out = [base]
+    h = c[:, 2] - ground_z
+    if position is None:
+        for L in np.atleast_2d(directions):
+            if L[2] <= 1e-6:
+                return None
+            out.append(c - (h / L[2])[:, None] * L)
+    else:
+        P = np.asarray(position, dtype=np.float64)
+        if not (P[2] - ground_z > h.max() * (1 + 1e-6) + 1e-9):
+            return None  # a corner at or above the light: its shadow reaches the horizon
+        t = (P[2] - ground_z) / (P[2] - c[:, 2])
+        out.append(P + t[:, None] * (c - P))
+    return np.concatenate(out)
+
+
+def _paste(camera, flat, ok, values, dtype=np.float32, ch=None):
+    n = camera.height * camera.width
+    out = np.zeros((n,) if ch is None else (n, ch), dtype=dtype)
+    out[flat[ok]] = values
+    return out.reshape((camera.height, camera.width) + (() if ch is None else (ch,)))
 
 
 def _target(tracer: Tracer, ground_z: float) -> np.ndarray:
@@ -132,24 +236,26 @@ def _target(tracer: Tracer, ground_z: float) -> np.ndarray:
     return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, ground_z])
 
 
-def hard_shadow(tracer: Tracer, camera: Camera, light: Light, ground_z: float = 0.0,
+def hard_shadow(tracer, camera: Camera, light: Light, ground_z: float = 0.0,
                 skip=None) -> np.ndarray:
     """``(H, W)`` float32, 1 where the ground point of the pixel is in the mesh's shadow.
 
+    ``tracer``: a :class:`~orgdata.geometry.tracer.Tracer` or :class:`OccluderScene`
+    (``Slab.scene()``); anything with ``bounds`` and ``first_hits``.
+
     ``skip``: ``(H, W)`` bool pixels not to trace (e.g. the object itself: its ground is hidden)."""
-    G, _, ok = _select(camera, ground_z, skip)
-    idx = np.flatnonzero(ok)
-    o = G.reshape(-1, 3)[idx]
     P = light.position(_target(tracer, ground_z))
+    b = _pad_bounds(tracer)
+    win = _window_of(camera, _shadow_footprint(b, ground_z, light.direction, P))
+    G, _, ok, flat = _select(camera, ground_z, skip, win)
+    o = G[ok]
     if P is None:
         d = np.broadcast_to(light.direction, o.shape)
         occ = _occluded(tracer, o, d)
     else:
         d = P - o
         occ = _occluded(tracer, o, d, np.ones(len(o)))
-    out = np.zeros(camera.height * camera.width, dtype=np.float32)
-    out[idx] = occ
-    return out.reshape(camera.height, camera.width)
+    return _paste(camera, flat, ok, occ)
 
 
 def disc_samples(n: int, rng: np.random.Generator, count: int) -> np.ndarray:
@@ -189,30 +295,39 @@ def soft_shadow(tracer: Tracer, camera: Camera, light: Light, samples: int = 32,
     pixel, seeded by ``seed``: deterministic)."""
     if light.softness_deg <= 0 or samples <= 1:
         return hard_shadow(tracer, camera, light, ground_z, skip)
-    G, _, ok = _select(camera, ground_z, skip)
-    idx = np.flatnonzero(ok)
-    o = G.reshape(-1, 3)[idx]
-    n = len(o)
     w = light.direction
     e1, e2 = _basis(w)
-    rng = np.random.default_rng(seed)
-    disc = disc_samples(samples, rng, n)  # (n, s, 2)
     tan_half = np.tan(np.radians(light.softness_deg) / 2)
     P = light.position(_target(tracer, ground_z))
+    b = _pad_bounds(tracer)
+    ring = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    rim = np.cos(ring)[:, None] * e1 + np.sin(ring)[:, None] * e2
+    if P is None:
+        dirs = w + tan_half * 1.05 * rim  # the footprint of every direction in the cone
+        foot = _shadow_footprint(b, ground_z, dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+    else:
+        radius = float(light.distance) * tan_half
+        foot = None
+        parts = [_shadow_footprint(b, ground_z, position=q) for q in P + 1.05 * radius * rim]
+        if all(f is not None for f in parts):
+            foot = np.concatenate(parts)
+    win = _window_of(camera, foot)
+    G, _, ok, flat = _select(camera, ground_z, skip, win)
+    o = G[ok]
+    n = len(o)
+    rng = np.random.default_rng(seed)
+    disc = disc_samples(samples, rng, n)  # (n, s, 2)
     if P is None:
         # Directions inside the sun's cone (tangent-plane disc, then normalised).
         d = w + tan_half * (disc[..., :1] * e1 + disc[..., 1:] * e2)
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         occ = _occluded(tracer, np.repeat(o, samples, axis=0), d.reshape(-1, 3))
     else:
-        radius = float(light.distance) * tan_half
         pts = P + radius * (disc[..., :1] * e1 + disc[..., 1:] * e2)  # (n, s, 3)
         d = (pts - o[:, None]).reshape(-1, 3)
         occ = _occluded(tracer, np.repeat(o, samples, axis=0), d, np.ones(len(d)))
-    frac = occ.reshape(n, samples).mean(axis=1)
-    out = np.zeros(camera.height * camera.width, dtype=np.float32)
-    out[idx] = frac
-    return out.reshape(camera.height, camera.width)
+    frac = occ.reshape(n, samples).mean(axis=1) if n else np.zeros(0)
+    return _paste(camera, flat, ok, frac)
 
 
 def _sample_colour(camera: Camera, rgba: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -249,10 +364,14 @@ def reflection(tracer: Tracer, camera: Camera, rgba, ground_z: float = 0.0, skip
     if rgba.shape[:2] != (camera.height, camera.width) or rgba.ndim != 3 or rgba.shape[2] != 4:
         raise ValueError(f"reflection: rgba has shape {rgba.shape}, expected "
                          f"({camera.height}, {camera.width}, 4)")
-    G, r, ok = _select(camera, ground_z, skip)
-    idx = np.flatnonzero(ok)
-    o = G.reshape(-1, 3)[idx]
-    d = r.reshape(-1, 3)[idx]
+    # Mirror rays that can reach the box are camera rays toward the mirrored box (a glossy lobe
+    # widens that: no window then).
+    mirrored = _corners(_pad_bounds(tracer))
+    mirrored[:, 2] = 2 * ground_z - mirrored[:, 2]
+    win = _window_of(camera, mirrored) if glossiness_deg <= 0 else None
+    G, r, ok, flat = _select(camera, ground_z, skip, win)
+    o = G[ok]
+    d = r[ok]
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     n_px = len(o)
     s = 1 if glossiness_deg <= 0 else max(1, int(samples))
@@ -284,9 +403,5 @@ def reflection(tracer: Tracer, camera: Camera, rgba, ground_z: float = 0.0, skip
     csum = col.reshape(n_px, s, 3).sum(axis=1)
     c = cov.sum(axis=1)
     rgb_px = np.where(c[:, None] > 0, csum / np.maximum(c, 1e-12)[:, None], 0.0)
-    H, W = camera.height, camera.width
-    out_rgb = np.zeros((H * W, 3), dtype=np.float32)
-    out_cov = np.zeros(H * W, dtype=np.float32)
-    out_rgb[idx] = rgb_px
-    out_cov[idx] = cov.mean(axis=1)
-    return out_rgb.reshape(H, W, 3), out_cov.reshape(H, W)
+    return (_paste(camera, flat, ok, rgb_px, ch=3),
+            _paste(camera, flat, ok, cov.mean(axis=1) if n_px else np.zeros(0)))

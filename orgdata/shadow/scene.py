@@ -203,12 +203,11 @@ def cast(inp: ShadowInput, light: Light, *, reflection_strength: float = 0.0,
     """Build the slab of ``inp``, cast its shadow for ``light`` (soft if ``light.softness_deg``
     > 0) and, with ``reflection_strength`` > 0, its reflection; composite over ``background``
     (see :func:`parse_background`)."""
-    from ..geometry.tracer import Tracer
 
     sec = {}
     t0 = time.perf_counter()
     slab = build_slab(inp.camera, inp.ph_front, inp.ph_back, inp.mask, up=inp.up)
-    tracer = Tracer(slab.triangles)
+    tracer = slab.scene()
     sec["slab"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if light.softness_deg > 0:

@@ -34,12 +34,14 @@ __all__ = ["Slab", "build_slab", "grid_triangles", "depth_sheet", "boundary_edge
 class Slab:
     """A closed mesh of an object seen in one image, in its ground frame (``z = 0`` ground).
 
-    ``triangles`` ``(n, 3, 3)``; ``front`` / ``back`` ``(H, W, 3)`` points (0 where not
-    ``valid``); ``valid`` ``(H, W)`` pixels that carry a vertex; ``camera``: the camera whose
-    position is the frame's camera centre; ``ground_z``: height of the ground plane (0 for a
-    slab, the lowest point for :func:`depth_sheet`)."""
+    ``vertices`` ``(m, 3)`` and ``faces`` ``(n, 3)`` int32 (``triangles`` gives the soup
+    ``(n, 3, 3)``); ``front`` / ``back`` ``(H, W, 3)`` points (0 where not ``valid``);
+    ``valid`` ``(H, W)`` pixels that carry a vertex; ``camera``: the camera whose position is
+    the frame's camera centre; ``ground_z``: height of the ground plane (0 for a slab, the
+    lowest point for :func:`depth_sheet`)."""
 
-    triangles: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
     front: np.ndarray
     back: np.ndarray
     valid: np.ndarray
@@ -47,10 +49,20 @@ class Slab:
     ground_z: float = 0.0
 
     @property
+    def triangles(self) -> np.ndarray:
+        return self.vertices[self.faces]
+
+    @property
     def bounds(self) -> np.ndarray:
         """``(2, 3)`` min / max corner of the mesh."""
-        p = self.triangles.reshape(-1, 3)
+        p = self.vertices
         return np.stack([p.min(axis=0), p.max(axis=0)])
+
+    def scene(self):
+        """An :class:`~orgdata.shadow.cast.OccluderScene` (Embree) over the mesh."""
+        from .cast import OccluderScene
+
+        return OccluderScene(self.vertices, self.faces)
 
     @property
     def base_center(self) -> np.ndarray:
@@ -119,8 +131,21 @@ def _extend(camera: Camera, P: np.ndarray, depth: np.ndarray, off: np.ndarray) -
     return P + depth[..., None] * (dc @ camera.R)
 
 
+def _sub_camera(camera: Camera, x0: int, y0: int, w: int, h: int, stride: int) -> Camera:
+    """The camera whose pixel (i, j) is pixel ``(y0 + stride·i, x0 + stride·j)`` of ``camera``:
+    ``u' = (u - x0) / stride`` (pixel centres map to pixel centres), so ``f' = f / stride`` and
+    ``c' = (c - (x0, y0)) / stride``; the crop of geometry.md §7 when ``stride == 1``."""
+    if stride == 1:
+        return camera.cropped(x0, y0, w, h)
+    K = camera.K.copy()
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    K[:2] /= stride
+    return Camera(-(-w // stride), -(-h // stride), K, camera.R, camera.position)
+
+
 def build_slab(camera: Camera, ph_front, ph_back=None, mask=None, *, up=None,
-               extend_px: float = 0.5, min_pixels: int = 3) -> Slab:
+               extend_px: float = 0.5, stride: int = 1, min_pixels: int = 3) -> Slab:
     """Reproject front (and back) pixel heights in the frame of ``camera`` and close the mesh.
 
     ``camera.position`` fixes the frame (``reproject(..., use_position=True)``): a dataset row's
@@ -130,7 +155,9 @@ def build_slab(camera: Camera, ph_front, ph_back=None, mask=None, *, up=None,
     closed to zero thickness). ``mask``: pixels to use (default finite ``ph_front``). ``up``:
     optional ``(up_x, up_y)`` fields used for the foot pixels instead of the camera's own.
     ``extend_px``: boundary vertices are pushed outward by this many pixels at their depth
-    (:func:`silhouette_offsets`; 0 = vertices exactly at the pixel centres).
+    (:func:`silhouette_offsets`; 0 = vertices exactly at the pixel centres). ``stride``: use
+    every ``stride``-th pixel in each direction (≈ stride² fewer triangles; the outline is then
+    accurate to about ``stride / 2`` pixels and parts thinner than ``stride`` may vanish).
     """
     shape = (camera.height, camera.width)
     ph_f = _require_2d("ph_front", ph_front, shape)
@@ -139,48 +166,76 @@ def build_slab(camera: Camera, ph_front, ph_back=None, mask=None, *, up=None,
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != shape:
         raise ValueError(f"build_slab: mask has shape {mask.shape}, the camera is {shape}")
-    rf = reproject(camera, ph_f, mask, use_position=True, up=up)
+    ph_b = None if ph_back is None else _require_2d("ph_back", ph_back, shape)
+    if up is not None:
+        up = tuple(_require_2d(n, a, shape) for n, a in zip(("up_x", "up_y"), up))
+    # Work on the mask's bounding box only: the cropped camera (geometry.md §7) sees the same
+    # rays, so the points are identical and the cost follows the object, not the image.
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        raise ValueError("build_slab: the mask is empty (no object pixel)")
+    y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    stride = int(stride)
+    if stride < 1:
+        raise ValueError(f"build_slab: stride must be ≥ 1, got {stride}")
+    win = (slice(y0, y1, stride), slice(x0, x1, stride))
+    crop = _sub_camera(camera, int(x0), int(y0), int(x1 - x0), int(y1 - y0), stride)
+    up_c = None if up is None else (up[0][win], up[1][win])
+    ph_f = ph_f / stride  # pixel heights in the sub-grid's pixels
+    ph_b = None if ph_b is None else ph_b / stride
+    rf = reproject(crop, ph_f[win], mask[win], use_position=True, up=up_c)
     valid = rf.valid
     front = rf.points
-    if ph_back is None:
+    if ph_b is None:
         back = front
+        depth_b = rf.depth
     else:
-        ph_b = _require_2d("ph_back", ph_back, shape)
-        rb = reproject(camera, ph_b, mask, use_position=True, up=up)
+        rb = reproject(crop, ph_b[win], mask[win], use_position=True, up=up_c)
         both = rb.valid & valid
         back = np.where(both[..., None], rb.points, front)
         depth_b = np.where(both, rb.depth, rf.depth)
     if extend_px:
         off = silhouette_offsets(valid, extend_px)
-        front_x = _extend(camera, front, rf.depth, off)
-        back = _extend(camera, back, rf.depth if ph_back is None else depth_b, off)
+        front_x = _extend(crop, front, rf.depth, off)
+        back = _extend(crop, back, depth_b, off)
         front = front_x
     if int(valid.sum()) < min_pixels:
         raise ValueError(f"build_slab: only {int(valid.sum())} pixels could be reprojected "
                          f"(need ≥ {min_pixels}): no object, or pixel heights above the horizon")
-    return Slab(_close(front, back, valid), front, back, valid, camera, 0.0)
+    verts, faces = _close(front, back, valid)
+
+    def full(a, fill=0.0):
+        out = np.full(shape + a.shape[2:], fill, dtype=a.dtype)
+        out[win] = a
+        return out
+
+    return Slab(verts, faces, full(front), full(back), full(valid, False), camera, 0.0)
 
 
-def _close(front: np.ndarray, back: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Front grid + reversed back grid + walls along the front grid's boundary."""
+def _close(front: np.ndarray, back: np.ndarray, valid: np.ndarray):
+    """Front grid + reversed back grid + walls along the front grid's boundary, indexed:
+    ``(vertices (2m, 3), faces (n, 3) int32)`` with front vertices first, then back."""
     H, W = valid.shape
-    tri = grid_triangles(valid)
-    F = front.reshape(-1, 3)
-    B = back.reshape(-1, 3)
-    parts = [F[tri], B[tri[:, ::-1]]]
+    flat = np.flatnonzero(valid.ravel())
+    m = len(flat)
+    vid = np.full(H * W, -1, dtype=np.int64)
+    vid[flat] = np.arange(m)
+    verts = np.concatenate([front.reshape(-1, 3)[flat], back.reshape(-1, 3)[flat]])
+    tri = vid[grid_triangles(valid)]
     if len(tri):
         e = boundary_edges(tri)
         a, b = e[:, 0], e[:, 1]
-        parts.append(np.stack([F[a], B[b], F[b]], axis=1))
-        parts.append(np.stack([F[a], B[a], B[b]], axis=1))
+        faces = np.concatenate([tri, tri[:, ::-1] + m,
+                                np.stack([a, b + m, b], axis=1), np.stack([a, a + m, b + m], axis=1)])
     else:
         # Isolated pixels only: a sliver per pixel keeps something to hit.
-        i = np.flatnonzero(valid.ravel())
-        parts = [np.stack([F[i], B[i], F[i] + [1e-6, 0, 0]], axis=1)]
-    tris = np.concatenate(parts)
+        i = np.arange(m)
+        verts = np.concatenate([verts, front.reshape(-1, 3)[flat] + [1e-6, 0, 0]])
+        faces = np.stack([i, i + m, i + 2 * m], axis=1)
     # Drop degenerate triangles (zero-thickness rims give front == back walls).
-    n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    return tris[np.einsum("ij,ij->i", n, n) > 0]
+    t = verts[faces]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    return verts, faces[np.einsum("ij,ij->i", n, n) > 0].astype(np.int32)
 
 
 def depth_sheet(camera: Camera, depth, mask=None, extend_px: float = 0.5) -> Slab:
@@ -199,6 +254,8 @@ def depth_sheet(camera: Camera, depth, mask=None, extend_px: float = 0.5) -> Sla
     ground_z = float(P[valid][:, 2].min())  # of the measured points, before the extension
     if extend_px:
         P = _extend(camera, P, np.where(valid, d, 0.0), silhouette_offsets(valid, extend_px))
-    tri = grid_triangles(valid)
-    tris = P.reshape(-1, 3)[tri]
-    return Slab(tris, P, P, valid, camera, ground_z)
+    flat = np.flatnonzero(valid.ravel())
+    vid = np.full(valid.size, -1, dtype=np.int64)
+    vid[flat] = np.arange(len(flat))
+    faces = vid[grid_triangles(valid)].astype(np.int32)
+    return Slab(P.reshape(-1, 3)[flat], faces, P, P, valid, camera, ground_z)

@@ -1,0 +1,81 @@
+"""Ground-truth shadows from Cycles: the loaded object over a shadow-catcher ground plane.
+
+Used by ``benchmarks/bench_shadow.py`` to check :mod:`orgdata.shadow` against a real renderer.
+Works inside a :class:`~orgdata.blender.session.BlenderSession` after ``load_object``: a large
+plane at ``z = 0`` marked ``is_shadow_catcher`` is added, the world is black and a sun shines from
+the given direction. With a transparent film, Cycles writes the catcher's shadow density into
+the alpha channel (object pixels are opaque), so
+
+    shadow mask = alpha > threshold, minus the object's own pixels.
+
+``load_object`` resets the scene, so the catcher lives until the next object is loaded.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+__all__ = ["CATCHER_NAME", "add_shadow_catcher", "render_shadow_catcher", "render_lit",
+           "shadow_mask_from_alpha"]
+
+CATCHER_NAME = "orgdata_shadow_catcher"
+
+
+def add_shadow_catcher(half_size: float = 200.0):
+    """Add (once per loaded object) the ``z = 0`` shadow-catcher square of side ``2·half_size``."""
+    import bpy
+
+    ob = bpy.data.objects.get(CATCHER_NAME)
+    if ob is not None:
+        return ob
+    s = float(half_size)
+    me = bpy.data.meshes.new(CATCHER_NAME)
+    me.from_pydata([(-s, -s, 0.0), (s, -s, 0.0), (s, s, 0.0), (-s, s, 0.0)], [], [(0, 1, 2, 3)])
+    ob = bpy.data.objects.new(CATCHER_NAME, me)
+    bpy.context.scene.collection.objects.link(ob)
+    ob.is_shadow_catcher = True
+    return ob
+
+
+def _sun(direction_to_light, strength: float):
+    from ..geometry.sampler import LightSample
+
+    L = np.asarray(direction_to_light, dtype=np.float64)
+    L = L / np.linalg.norm(L)
+    return LightSample("SUN", tuple((5.0 * L).tolist()), tuple((-L).tolist()), float(strength), 0.0)
+
+
+def render_shadow_catcher(session, camera, direction_to_light, settings, samples: int = 16,
+                          sun_strength: float = 3.0) -> np.ndarray:
+    """RGBA (H, W, 4) uint8 of the loaded object and its caught shadow under a sun toward
+    ``direction_to_light`` (unit, ground frame), black world. Blender's default sun angle
+    (0.526°) is kept: a near-hard shadow. ``settings``: an ``orgdata.spec.RenderSettings``."""
+    ob = add_shadow_catcher()
+    ob.hide_render = False
+    st = dataclasses.replace(settings, engine="CYCLES", samples=int(samples), denoise=False)
+    return session.render_view(camera, [_sun(direction_to_light, sun_strength)], 0.0, st).rgba
+
+
+def render_lit(session, camera, direction_to_light, settings, samples: int = 8,
+               sun_strength: float = 2.5, world_strength: float = 0.6) -> np.ndarray:
+    """A plain lit RGBA of the object (catcher hidden) for figures."""
+    import bpy
+
+    ob = bpy.data.objects.get(CATCHER_NAME)
+    if ob is not None:
+        ob.hide_render = True
+    st = dataclasses.replace(settings, engine="CYCLES", samples=int(samples), denoise=False)
+    try:
+        return session.render_view(camera, [_sun(direction_to_light, sun_strength)],
+                                   world_strength, st).rgba
+    finally:
+        if ob is not None:
+            ob.hide_render = False
+
+
+def shadow_mask_from_alpha(rgba: np.ndarray, object_mask: np.ndarray,
+                           threshold: float = 0.5) -> np.ndarray:
+    """Catcher shadow: alpha > ``threshold`` outside ``object_mask``."""
+    a = np.asarray(rgba)[..., 3].astype(np.float64) / 255.0
+    return (a > threshold) & ~np.asarray(object_mask, dtype=bool)
