@@ -1,0 +1,60 @@
+"""Render a dataset as a Slurm job array through submitit, then merge.
+
+    python docs/recipes/submitit_render.py /data/objaverse /scratch/ds --slices 64 --partition gpu
+
+Each array task runs ``orgdata render ... --shard-index i --num-shards N`` in-process; a
+failed or preempted task is simply resubmitted (it resumes). ``--local`` runs the slices as
+local processes instead of Slurm jobs (handy to try the recipe on one machine).
+"""
+from __future__ import annotations
+
+import argparse
+
+import submitit
+
+
+def render_slice(inputs: list[str], out: str, spec: str, seed: int, workers: int, renderer: str,
+                 index: int, num: int) -> dict:
+    from orgdata.pipeline.run import render_dataset
+    from orgdata.spec import load_spec
+
+    s = render_dataset(inputs, out, load_spec(spec), seed=seed, workers=workers, renderer=renderer,
+                       shard_index=index, num_shards=num, progress=False)
+    return {"slice": index, "done": s.done, "failed": s.failed, "views": s.views, "wall_s": s.wall_s}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("inputs", nargs="+")
+    ap.add_argument("out")
+    ap.add_argument("--spec", default="preview")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--slices", type=int, default=8)
+    ap.add_argument("--workers", type=int, default=4, help="Blender processes per array task")
+    ap.add_argument("--renderer", default="blender", choices=["blender", "embree"])
+    ap.add_argument("--partition", default=None)
+    ap.add_argument("--local", action="store_true", help="run slices as local processes")
+    a = ap.parse_args()
+
+    ex = submitit.AutoExecutor(folder="submitit-logs", cluster="local" if a.local else None)
+    params = dict(timeout_min=12 * 60, cpus_per_task=a.workers, mem_gb=4 * a.workers,
+                  slurm_array_parallelism=a.slices)
+    if a.partition and not a.local:
+        params["slurm_partition"] = a.partition
+    ex.update_parameters(**params)
+    with ex.batch():
+        jobs = [ex.submit(render_slice, a.inputs, a.out, a.spec, a.seed, a.workers, a.renderer, i, a.slices)
+                for i in range(a.slices)]
+    print(f"submitted {len(jobs)} slices: {jobs[0].job_id.split('_')[0]}")
+    for j in jobs:
+        print(j.result())
+
+    from orgdata.dataset.merge import merge_dataset
+
+    rep = merge_dataset(a.out)
+    print(rep.text())
+    raise SystemExit(0 if rep.complete else 1)
+
+
+if __name__ == "__main__":
+    main()
