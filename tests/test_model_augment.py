@@ -100,7 +100,7 @@ def test_random_pipeline_against_retrace(scene):
     rng = np.random.default_rng(5)
     for _ in range(4):
         a, rgb = augment(v, 48, rng, AugmentConfig(flip_p=0.0, crop_scale=(0.6, 0.9)))
-        assert a.mask.shape == (48, 48) and rgb.shape == (48, 48, 3)
+        assert a.mask.shape == (48, 48) and rgb.shape == (4, 48, 48)
         ref = _view(tracer, a.camera)
         assert np.mean(a.mask != ref.mask) < 0.04
         inner = a.mask & ref.mask
@@ -112,7 +112,7 @@ def test_random_pipeline_against_retrace(scene):
 
 def test_color_jitter_changes_only_colour():
     rng = np.random.default_rng(0)
-    rgb = rng.uniform(0.2, 0.8, (16, 16, 3)).astype(np.float32)
+    rgb = rng.uniform(0.2, 0.8, (3, 16, 16)).astype(np.float32)
     out = color_jitter(rgb, rng, 0.3, 0.3, 0.3)
     assert out.shape == rgb.shape and out.min() >= 0 and out.max() <= 1
     assert np.abs(out - rgb).mean() > 1e-3

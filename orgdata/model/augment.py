@@ -9,15 +9,15 @@ object's silhouette) and multiplied by the resize scale.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..geometry.camera import Camera
-from ..geometry.fields import perspective_fields
+from ..geometry.fields import SINGULAR_COS_EPS, latitude_at, up_at
 
 __all__ = ["View", "AugmentConfig", "flip", "crop", "resize", "color_jitter", "augment",
-           "center_square"]
+           "center_square", "to_planes"]
 
 
 @dataclass(frozen=True)
@@ -36,15 +36,23 @@ class View:
     up_y: np.ndarray | None = None
 
     def fields(self, recompute: bool = True):
-        """(latitude, up_x, up_y) of this view; closed form from the camera when ``recompute``."""
+        """(latitude, up_x, up_y) of this view; closed form from the camera when ``recompute``
+        (same as :func:`~orgdata.geometry.fields.perspective_fields`, evaluated on a broadcast
+        row/column grid to skip building the full pixel grid)."""
         if recompute or self.latitude is None:
-            pf = perspective_fields(self.camera)
-            return pf.latitude, pf.up_x, pf.up_y
+            cam = self.camera
+            u = np.arange(cam.width, dtype=np.float64)[None, :]
+            v = np.arange(cam.height, dtype=np.float64)[:, None]
+            lat = latitude_at(cam.K, cam.R, u, v)
+            ux, uy, _ = up_at(cam.K, cam.R, u, v)
+            singular = np.abs(lat) > np.arccos(SINGULAR_COS_EPS)  # cos λ < eps
+            return lat, np.where(singular, np.nan, ux), np.where(singular, np.nan, uy)
         return self.latitude, self.up_x, self.up_y
 
 
-def _map(v: View, fn, up_x_sign: float = 1.0, **cam) -> dict:
-    out = {k: fn(getattr(v, k)) for k in ("rgba", "ph_front_px", "ph_back_px", "mask")}
+def _map(v: View, fn, up_x_sign: float = 1.0, picture: bool = True) -> dict:
+    keys = ("rgba", "ph_front_px", "ph_back_px", "mask") if picture else ("ph_front_px", "ph_back_px", "mask")
+    out = {k: fn(getattr(v, k)) for k in keys}
     for k in ("latitude", "up_y"):
         a = getattr(v, k)
         out[k] = None if a is None else fn(a)
@@ -85,29 +93,39 @@ def resize(v: View, scale: float) -> View:
     ix = _nearest_index(cam.width, scale, W)
 
     def near(a):
-        return a[iy[:, None], ix[None, :]]
+        return a[iy][:, ix]  # two 1-D takes: much cheaper than one broadcast 2-D fancy index
 
-    rgba = np.asarray(Image.fromarray(np.ascontiguousarray(v.rgba)).resize(
+    small = _map(v, near, picture=False)  # the picture is resized by Pillow
+    small["rgba"] = np.asarray(Image.fromarray(np.ascontiguousarray(v.rgba)).resize(
         (cam.width, cam.height), Image.BILINEAR))
-    out = _map(v, near)
-    out["rgba"] = rgba
-    out["ph_front_px"] = out["ph_front_px"] * np.float32(scale)
-    out["ph_back_px"] = out["ph_back_px"] * np.float32(scale)
+    small["ph_front_px"] = small["ph_front_px"] * np.float32(scale)
+    small["ph_back_px"] = small["ph_back_px"] * np.float32(scale)
+    out = small
     return View(camera=cam, **out)
+
+
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 
 def color_jitter(rgb: np.ndarray, rng: np.random.Generator, brightness: float = 0.3,
                  contrast: float = 0.3, saturation: float = 0.3) -> np.ndarray:
-    """Random brightness / contrast / saturation on float RGB in [0, 1] ``(H, W, 3)``; labels untouched."""
-    x = rgb.astype(np.float32, copy=True)
-    x *= np.float32(rng.uniform(1 - brightness, 1 + brightness))
-    gray = x @ np.array([0.299, 0.587, 0.114], np.float32)
-    c = np.float32(rng.uniform(1 - contrast, 1 + contrast))
-    x = (x - gray.mean()) * c + gray.mean()
-    s = np.float32(rng.uniform(1 - saturation, 1 + saturation))
-    g = (x @ np.array([0.299, 0.587, 0.114], np.float32))[..., None]
-    x = (x - g) * s + g
-    return np.clip(x, 0.0, 1.0, out=x)
+    """Random brightness / contrast / saturation on planar float RGB in [0, 1] ``(3, H, W)``;
+    labels untouched.
+
+    All three are affine in the colour, so they are folded into one 3×3 matrix and an offset:
+    brightness ``x b``; contrast ``(x - m) c + m`` around the mean luma ``m`` of the brightened
+    image; saturation ``(x - y) s + y`` around each pixel's luma ``y``."""
+    b = rng.uniform(1 - brightness, 1 + brightness)
+    c = rng.uniform(1 - contrast, 1 + contrast)
+    s = rng.uniform(1 - saturation, 1 + saturation)
+    x = np.asarray(rgb, np.float32).reshape(3, -1)
+    m = float(_LUMA @ x.mean(axis=1)) * b
+    sat = s * np.eye(3) + (1 - s) * np.outer(np.ones(3), _LUMA)
+    M = (sat * (c * b)).astype(np.float32)
+    o = (sat @ np.full(3, (1 - c) * m)).astype(np.float32)
+    out = M @ x  # (3, 3) @ (3, N): one sgemm
+    out += o[:, None]
+    return np.clip(out, 0.0, 1.0, out=out).reshape(np.shape(rgb))
 
 
 @dataclass(frozen=True)
@@ -132,9 +150,9 @@ def center_square(v: View, size: int) -> View:
 
 
 def augment(v: View, size: int, rng: np.random.Generator, cfg: AugmentConfig = AugmentConfig()):
-    """Random flip → random square crop → resize to ``size``². Returns ``(view, rgb_float)``
-    where ``rgb_float`` (size, size, 3) is the colour-jittered picture in [0, 1] (not
-    premultiplied)."""
+    """Random flip → random square crop → resize to ``size``². Returns ``(view, planes)`` where
+    ``planes`` (4, size, size) float32 is the picture in [0, 1], RGB colour-jittered, alpha last
+    (not premultiplied)."""
     if rng.uniform() < cfg.flip_p:
         v = flip(v)
     H, W = v.mask.shape
@@ -146,7 +164,14 @@ def augment(v: View, size: int, rng: np.random.Generator, cfg: AugmentConfig = A
         v = crop(v, x0, y0, c, c)
     if c != size:
         v = resize(v, size / c)
-    rgb = v.rgba[..., :3].astype(np.float32) / 255.0
+    planes = to_planes(v.rgba)
     if cfg.brightness or cfg.contrast or cfg.saturation:
-        rgb = color_jitter(rgb, rng, cfg.brightness, cfg.contrast, cfg.saturation)
-    return v, rgb
+        planes[:3] = color_jitter(planes[:3], rng, cfg.brightness, cfg.contrast, cfg.saturation)
+    return v, planes
+
+
+def to_planes(rgba: np.ndarray) -> np.ndarray:
+    """(H, W, 4) uint8 → (4, H, W) float32 in [0, 1]."""
+    out = np.empty((4,) + rgba.shape[:2], np.float32)
+    np.multiply(np.moveaxis(rgba, -1, 0), np.float32(1 / 255), out=out)
+    return out

@@ -22,7 +22,7 @@ import torch
 
 from ..dataset import format as fmt
 from ..geometry.sampler import stable_id_int
-from .augment import AugmentConfig, View, augment, center_square
+from .augment import AugmentConfig, View, augment, center_square, to_planes
 from .targets import encode_targets
 
 __all__ = ["ShardDataset", "StepBatchSampler", "split_of", "shard_paths"]
@@ -152,8 +152,9 @@ class ShardDataset(torch.utils.data.Dataset):
         """The raw row (dict of the stored columns) of item ``i``."""
         return self._group(int(self.index.file[i]), int(self.index.group[i]))[int(self.index.row[i])]
 
-    def view(self, i: int) -> View:
-        """Decoded :class:`View` of item ``i`` (no augmentation)."""
+    def view(self, i: int, stored_fields: bool = True) -> View:
+        """Decoded :class:`View` of item ``i`` (no augmentation); ``stored_fields``: keep the
+        stored latitude/up maps."""
         rec = self.record(i)
         where = f"{self.paths[int(self.index.file[i])]} row group {int(self.index.group[i])}"
         try:
@@ -165,7 +166,9 @@ class ShardDataset(torch.utils.data.Dataset):
         if rgba.shape[:2] != (cam.height, cam.width):
             raise ValueError(f"{where}: image {rgba.shape[:2]} does not match camera {cam.height}x{cam.width}")
         f32 = lambda k: np.asarray(lab[k], np.float32)  # noqa: E731
-        return View(rgba, f32("ph_front"), f32("ph_back"), f32("mask") > 0.5, cam,
+        if not stored_fields:
+            return View(rgba, f32("ph_front"), f32("ph_back"), lab["mask"] > 0.5, cam)
+        return View(rgba, f32("ph_front"), f32("ph_back"), lab["mask"] > 0.5, cam,
                     f32("latitude"), f32("up_x"), f32("up_y"))
 
     def __getitem__(self, key):
@@ -174,21 +177,20 @@ class ShardDataset(torch.utils.data.Dataset):
         else:
             i = int(key)
             aug_seed = None
-        v = self.view(i)
+        v = self.view(i, stored_fields=not self.recompute_fields)
         if self.augment:
             if aug_seed is None:  # plain samplers: fresh randomness per worker and call
                 rng = np.random.default_rng()
             else:
                 rng = np.random.default_rng([self.seed, aug_seed])
-            v, rgb = augment(v, self.size, rng, self.aug)
+            v, planes = augment(v, self.size, rng, self.aug)
         else:
             v = center_square(v, self.size)
-            rgb = v.rgba[..., :3].astype(np.float32) / 255.0
-        alpha = v.rgba[..., 3:4].astype(np.float32) / 255.0
+            planes = to_planes(v.rgba)
         lat, ux, uy = v.fields(self.recompute_fields)
         t, valid = encode_targets(v.ph_front_px, v.ph_back_px, lat, ux, uy, v.mask, v.camera.height)
         return {
-            "image": torch.from_numpy(np.ascontiguousarray((rgb * alpha).transpose(2, 0, 1))),
+            "image": torch.from_numpy(planes[:3] * planes[3:4]),
             "target": torch.from_numpy(t),
             "valid": torch.from_numpy(valid),
             "mask": torch.from_numpy(np.ascontiguousarray(v.mask[None], dtype=np.float32)),

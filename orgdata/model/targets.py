@@ -32,17 +32,22 @@ def encode_targets(ph_front_px, ph_back_px, latitude, up_x, up_y, mask, height: 
     Inputs are ``(H, W)`` maps in storage units (pixels, radians, unit vector); NaN = no value.
     Pixel heights count only on ``mask``."""
     mask = np.asarray(mask) > 0.5
-    theta = np.arctan2(np.asarray(up_y, np.float64), np.asarray(up_x, np.float64))
-    t = np.stack([
-        np.asarray(ph_front_px, np.float64) / height,
-        np.asarray(ph_back_px, np.float64) / height,
-        np.asarray(latitude, np.float64) / np.pi + 0.5,
-        np.sin(theta),
-        np.cos(theta),
-    ]).astype(np.float32)
+    ux = np.asarray(up_x, np.float32)
+    uy = np.asarray(up_y, np.float32)
+    # (sin, cos) of θ_up = atan2(up_y, up_x) without the trigonometry: the normalised vector.
+    n = np.hypot(ux, uy)
+    t = np.empty((5,) + mask.shape, np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        np.multiply(ph_front_px, np.float32(1 / height), out=t[0], casting="unsafe")
+        np.multiply(ph_back_px, np.float32(1 / height), out=t[1], casting="unsafe")
+        np.multiply(latitude, 1 / np.pi, out=t[2], casting="unsafe")
+        t[2] += np.float32(0.5)
+        np.divide(uy, n, out=t[3])
+        np.divide(ux, n, out=t[4])
     valid = np.isfinite(t)
     valid[:2] &= mask[None]
-    return np.where(valid, t, 0.0).astype(np.float32), valid
+    t[~valid] = 0.0
+    return t, valid
 
 
 def decode_outputs(pred, height: int) -> dict[str, np.ndarray]:

@@ -261,9 +261,11 @@ def evaluate(net, loader, device, max_batches: int) -> dict[str, float]:
     return {f"val/{c}": m for c, m in zip(CHANNELS, mse)}
 
 
-def train(data, cfg: TrainConfig, out, stop_at: int | None = None, progress: bool = True) -> dict:
+def train(data, cfg: TrainConfig, out, stop_at: int | None = None, progress: bool = True,
+          time_limit_s: float | None = None) -> dict:
     """Train (or resume) into ``out``. ``stop_at`` ends this process early after that step's
-    checkpoint (simulates an interruption; the schedule still follows ``cfg.steps``).
+    checkpoint (simulates an interruption; the schedule still follows ``cfg.steps``);
+    ``time_limit_s`` does the same after the first step that ends past that many seconds.
     Returns the last logged scalars."""
     from tqdm import tqdm
 
@@ -312,6 +314,7 @@ def train(data, cfg: TrainConfig, out, stop_at: int | None = None, progress: boo
     acc = torch.zeros(len(CHANNELS), dtype=torch.float64)
     acc_n = 0
     step = start
+    t_start = time.perf_counter()
     try:
         for batch in loader:
             if step >= end:
@@ -327,6 +330,8 @@ def train(data, cfg: TrainConfig, out, stop_at: int | None = None, progress: boo
             loss.backward()
             opt.step()
             step += 1
+            if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
+                end = step
             acc += per_ch.detach().double().cpu()
             acc_n += 1
             bar.update(1)
