@@ -31,6 +31,30 @@ def make_assets(d: Path, n: int) -> None:
         m.export(d / f"obj{i:03d}.obj")
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process and all its live children (the loky workers)."""
+    import psutil
+
+    me = psutil.Process()
+    t = me.cpu_times()
+    total = t.user + t.system
+    for c in me.children(recursive=True):
+        try:
+            ct = c.cpu_times()
+            total += ct.user + ct.system
+        except psutil.Error:
+            pass
+    return total
+
+
+def timed(fn):
+    """(wall s, CPU s over this process and its workers, result); workers are reused across calls,
+    so their CPU is measured as a difference while they live."""
+    c0, t0 = cpu_seconds(), time.perf_counter()
+    r = fn()
+    return time.perf_counter() - t0, cpu_seconds() - c0, r
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--objects", type=int, default=50)
@@ -57,29 +81,34 @@ def main():
     size = sum(p.stat().st_size for p in ds.shard_paths)
 
     rows = []
-    t = time.perf_counter()
-    for _ in ds.rows(decode=True):
-        pass
-    base = time.perf_counter() - t
-    rows.append(("decode every row (baseline, 1 process)", base))
+
+    def decode_all():
+        for _ in ds.rows(decode=True):
+            pass
+
+    wall, cpu, _ = timed(decode_all)
+    base = wall
+    rows.append(("decode every row (baseline, 1 process)", wall, cpu))
     for jobs in (1, 2):
-        t = time.perf_counter()
-        rep = validate_dataset(out, jobs=jobs)
-        rows.append((f"validate --jobs {jobs}", time.perf_counter() - t))
+        wall, cpu, rep = timed(lambda: validate_dataset(out, jobs=jobs))
+        rows.append((f"validate --jobs {jobs}", wall, cpu))
         assert rep.ok, rep.details()
     if not a.no_deep:
-        t = time.perf_counter()
-        rep = validate_dataset(out, deep=True, jobs=2)
-        rows.append(("validate --deep --jobs 2", time.perf_counter() - t))
+        wall, cpu, rep = timed(lambda: validate_dataset(out, deep=True, jobs=2))
+        rows.append(("validate --deep --jobs 2", wall, cpu))
         assert rep.ok and rep.deep_rows == n, rep.details()
 
     W = ds.get(*ds.keys()[0], decode=False).width
     print(f"\n{n} views at {W}², {len(ds.shard_paths)} shard(s), {size / 2**20:.1f} MiB "
           f"({size / n / 1024:.0f} KiB per view)\n")
-    print("| run | wall s | views / s | × baseline |")
-    print("|---|---:|---:|---:|")
-    for name, s in rows:
-        print(f"| {name} | {s:.2f} | {n / s:.0f} | {s / base:.2f} |")
+    import os
+
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+          "(CPU s counts this process and its workers; CPU s / 2 = wall on 2 idle cores)\n")
+    print("| run | wall s | CPU s | views / wall s | wall × baseline |")
+    print("|---|---:|---:|---:|---:|")
+    for name, wall, cpu in rows:
+        print(f"| {name} | {wall:.2f} | {cpu:.2f} | {n / wall:.0f} | {wall / base:.2f} |")
 
 
 if __name__ == "__main__":

@@ -243,7 +243,7 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
         return out
 
     # --- values
-    L = {k: chans[k].astype(np.float64) for k in LABEL_CHANNELS}
+    L = {k: chans[k].astype(np.float32, copy=False) for k in LABEL_CHANNELS}  # half → float32
     mraw = L["mask"]
     if _count((mraw != 0) & (mraw != 1)):
         out.append(("values", f"mask has {_count((mraw != 0) & (mraw != 1))} pixels that are neither 0 nor 1"))
@@ -347,6 +347,7 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
 # --- deep re-trace -----------------------------------------------------------------------------
 
 _LOADED: dict = {}
+_SESSIONS: dict = {}
 
 
 def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
@@ -373,7 +374,9 @@ def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[s
                     _LOADED[key] = ("skip", f"deep check skipped for {rec['object_id']}: orgdata.blender "
                                             f"is not importable ({type(e).__name__}: {e})")
                     return [], _LOADED[key][1]
-                obj = BlenderSession(device="cpu").load_object(src)
+                if "blender" not in _SESSIONS:  # one Blender per worker process, reused
+                    _SESSIONS["blender"] = BlenderSession(device="cpu")
+                obj = _SESSIONS["blender"].load_object(src)
                 tris, M = np.asarray(obj.triangles), np.asarray(obj.object_to_world)
             else:
                 return [], f"deep check skipped: unknown renderer {renderer!r} in plan.json"
