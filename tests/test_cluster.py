@@ -4,6 +4,7 @@ on 127.0.0.1 only. The Blender-free ``embree`` renderer keeps it fast; its label
 same tracer as Blender runs, so "identical labels whichever backend" is tested for real."""
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -237,6 +238,44 @@ def test_dask_worker_killed_mid_run(work, reference, dask_cluster):
     _assert_same_dataset(reference, out)
     rep = merge_dataset(out, verify_sha256=True)
     assert rep.complete and rep.rows == N_OBJECTS * VIEWS
+
+
+def test_dask_timeout_is_recorded_once_not_retried(work, dask_cluster):
+    """An object whose watchdog fires ends its Dask worker; Dask reschedules the task, and the
+    retried task records the timeout from the run marker instead of timing out again."""
+    spec_path = work["dir"] / "timeout.toml"
+    spec_path.write_text(work["spec_path"].read_text().replace("timeout_s = 120", "timeout_s = 0.001"))
+    out = work["dir"] / "dask-timeout"
+    s = render_dataset([work["inputs"]], out, load_spec(spec_path), renderer="embree", limit=1,
+                       backend="dask", address=dask_cluster["address"], progress=False)
+    m = json.loads((out / "manifest.json").read_text())
+    assert s.failed == 1 and m["complete"] and m["empty_shards"] == [0]
+    assert [f["object_id"] for f in m["failures"]] == ["obj000.obj"]
+    assert m["failures"][0]["reason"].startswith("timed out after 0.001 s")
+
+
+@pytest.mark.blender
+@pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs bpy")
+def test_blender_through_local_dask_cluster_matches_loky(work):
+    """Real Cycles in a Dask worker process (a LocalCluster, one thread): same labels as loky."""
+    from orgdata.pipeline import backends
+
+    spec = load_spec("test")
+    outs = {}
+    try:
+        for b in ("loky", "dask"):
+            outs[b] = work["dir"] / f"blender-{b}"
+            s = render_dataset([work["inputs"]], outs[b], spec, workers=1, renderer="blender",
+                               limit=2, backend=b, progress=False)
+            assert (s.done, s.failed) == (2, 0)
+    finally:
+        backends.shutdown()
+    ra, rb = _rows(outs["loky"]), _rows(outs["dask"])
+    assert len(ra) == 2 * spec.job.views and sorted(ra) == sorted(rb)
+    for k in ra:
+        assert ra[k]["labels_exr"] == rb[k]["labels_exr"], k
+        for c in CAMERA_COLUMNS:
+            assert np.array_equal(np.asarray(ra[k][c]), np.asarray(rb[k][c])), (k, c)
 
 
 def test_ray_local_matches_loky(work, reference):
