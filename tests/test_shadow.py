@@ -194,7 +194,7 @@ def test_depth_sheet_baseline_misses_the_back(scene, box):
 
 
 # --------------------------------------------------------------------------------------------
-def _write_dataset(tmp_path, cam, tr, labels):
+def _write_dataset(tmp_path, cam, tr, labels, name="ds"):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -205,7 +205,7 @@ def _write_dataset(tmp_path, cam, tr, labels):
     row = ViewRow("box", 0, "box.obj", 0, cam.width, cam.height, cam.vfov_deg, cam.pitch_deg,
                   cam.roll_deg, cam.yaw_deg, cam.K, cam.R, cam.position, np.eye(4), rgba,
                   {k: np.asarray(v, np.float32) for k, v in labels.items()})
-    root = tmp_path / "ds"
+    root = tmp_path / name
     (root / "shards").mkdir(parents=True)
     pq.write_table(pa.Table.from_pylist([row_to_record(row)], schema=SCHEMA),
                    root / "shards" / "shard-00000.parquet")
@@ -239,6 +239,18 @@ def test_cli_dataset_row_and_image_fields(scene, tmp_path):
     # shadowed background is darker than the plain background colour
     plain = ~sh & ~tr.mask
     assert comp[sh].mean() < 0.6 * comp[plain].mean()
+
+    # --predictions: a shard set whose pixel heights are halved gives a shorter shadow
+    half = {k: (v * 0.5 if k.startswith("ph_") else v) for k, v in labels.items()}
+    pred, _ = _write_dataset(tmp_path, cam, tr, half, name="pred")
+    out3 = tmp_path / "pred.png"
+    r = runner.invoke(main, ["shadow", str(root), "--row", "box:0", "--predictions", str(pred),
+                             "--light-azimuth", "40", "--light-elevation", "40", "--out", str(out3)])
+    assert r.exit_code == 0, r.output
+    assert "(predicted)" in r.output
+    with Image.open(tmp_path / "pred.shadow.png") as im:
+        sh3 = np.asarray(im) > 127
+    assert 0.3 * sh.sum() < sh3.sum() < 0.9 * sh.sum()
 
     # IMAGE + FIELDS (the same view, camera recovered from the fields)
     img = tmp_path / "img.png"
