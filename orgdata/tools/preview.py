@@ -50,7 +50,7 @@ def checkerboard_composite(rgba: np.ndarray, square: int | None = None) -> np.nd
     H, W = rgba.shape[:2]
     square = square or max(4, min(H, W) // 16)
     yy, xx = np.mgrid[0:H, 0:W]
-    board = np.where(((yy // square) + (xx // square)) % 2 == 0, 0.92, 0.75)[..., None]
+    board = np.where(((yy // square) + (xx // square)) % 2 == 0, 0.97, 0.87)[..., None]
     a = rgba[..., 3:4].astype(np.float64) / 255.0
     return rgba[..., :3].astype(np.float64) / 255.0 * a + board * (1 - a)
 

@@ -375,7 +375,10 @@ def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[s
                                             f"is not importable ({type(e).__name__}: {e})")
                     return [], _LOADED[key][1]
                 if "blender" not in _SESSIONS:  # one Blender per worker process, reused
-                    _SESSIONS["blender"] = BlenderSession(device="cpu")
+                    import tempfile
+
+                    log = Path(tempfile.gettempdir()) / "orgdata-validate-deep-blender.log"
+                    _SESSIONS["blender"] = BlenderSession(device="cpu", log_path=str(log))
                 obj = _SESSIONS["blender"].load_object(src)
                 tris, M = np.asarray(obj.triangles), np.asarray(obj.object_to_world)
             else:
