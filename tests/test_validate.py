@@ -77,6 +77,7 @@ def test_deleted_row_group(embree_dataset_copy):
     assert f"{SHARD}: holds 6 rows, manifest says 8" in out
     assert [(r["object_id"], r["view"]) for r in lost] == [("cylinder.obj", 0), ("cylinder.obj", 1)]
     assert "(cylinder.obj): done object lacks view(s) [0, 1]" in out
+    assert f"{SHARD}: objects in the file differ from the manifest's list; listed but no rows: ['cylinder.obj']" in out
 
 
 def test_truncated_shard(embree_dataset_copy):

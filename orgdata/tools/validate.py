@@ -590,7 +590,9 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
                                          f"(bytes changed since it was written)", f))
     seen: dict[tuple[str, int], str] = {}
     views_of = defaultdict(set)
+    objects_in = defaultdict(set)
     for (_, _, f, _, _), res in zip(units, results[len(sha_units):]):
+        objects_in[f].update(oid for oid, _, _ in res["keys"])
         P.extend(res["problems"])
         rep.notes.extend(sorted(res["notes"] - set(rep.notes)))
         rep.deep_rows += res["deep_rows"]
@@ -601,6 +603,15 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
             else:
                 seen[k] = f"{f} row {r}"
             views_of[oid].add(view)
+
+    for s in listed:
+        f = s.get("file")
+        if f in meta and "objects" in s and set(s["objects"]) != objects_in[f]:
+            extra = sorted(objects_in[f] - set(s["objects"]))
+            lack = sorted(set(s["objects"]) - objects_in[f])
+            P.append(Problem("manifest", "objects in the file differ from the manifest's list"
+                             + (f"; not listed: {extra[:5]}" if extra else "")
+                             + (f"; listed but no rows: {lack[:5]}" if lack else ""), f))
 
     # objects: planned vs done vs failed vs rows present
     done = set(manifest.get("objects_done", []))
