@@ -157,9 +157,9 @@ def run_iou(args):
             rows.append(r)
             print(f"{name:>14s} v{view} az {az:5.1f} el {el:4.1f} truth {truth.sum():6d}px  "
                   + "  ".join(f"{k} {r[k]:.3f}" for k in ours), flush=True)
-            if view == 0 and name in args.figure:
+            if f"{name}:{view}" in args.figure:
                 rgb = render_lit(session, sv.camera, light_direction(az, el), settings)
-                figure.append((name, rgb, cat, mask, ours, truth))
+                figure.append((f"{name} (view {view})", rgb, cat, mask, ours, truth))
     session.close()
     return rows, figure
 
@@ -208,12 +208,12 @@ def draw_figure(figure, path: Path):
     for i, (name, rgb, cat, mask, ours, truth) in enumerate(figure):
         obj_only = rgb.copy()
         obj_only[~mask, 3] = 0
-        lit = rgb.copy()
-        cols = [("RGB (Cycles)", over_white(rgb)),
+        catcher = cat[..., 3].astype(float) / 255 * ~mask  # Cycles' caught shadow density
+        cols = [("RGB (Cycles)", over_white(obj_only)),
                 (f"ours  IoU {iou(ours['ours'], truth):.2f}",
                  over_white(obj_only, ours["ours"].astype(float), truth)),
-                ("Blender shadow catcher", over_white(cat)),
-                (f"baseline (depth only)  IoU {iou(ours['baseline'], truth):.2f}",
+                ("Blender truth (shadow catcher)", over_white(obj_only, catcher)),
+                (f"baseline: depth only  IoU {iou(ours['baseline'], truth):.2f}",
                  over_white(obj_only, ours["baseline"].astype(float), truth))]
         for j, (title, im) in enumerate(cols):
             ax = axes[i, j]
@@ -223,7 +223,6 @@ def draw_figure(figure, path: Path):
             ax.set_title(title, fontsize=8)
             if j == 0:
                 ax.set_ylabel(name, fontsize=9)
-        del lit
     fig.suptitle("Hard sun shadow on the ground (red outline: Cycles truth)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -300,10 +299,12 @@ def main():
     ap.add_argument("--timing", action="store_true", help="timing only (this process)")
     ap.add_argument("--no-timing", action="store_true")
     ap.add_argument("--size", type=int, default=256)
-    ap.add_argument("--views", type=int, default=2)
+    ap.add_argument("--views", type=int, default=3)
     ap.add_argument("--samples", type=int, default=16, help="Cycles samples of the catcher render")
     ap.add_argument("--limit", type=int, default=0)
-    ap.add_argument("--figure", nargs="*", default=["spot", "penguin", "Fox", "proc_box", "proc_table"])
+    ap.add_argument("--figure", nargs="*", default=["Fox:0", "penguin:0", "spot:1", "proc_box:1",
+                                                     "proc_table:1", "sword:0"],
+                    help="OBJECT:VIEW rows of the figure")
     ap.add_argument("--figure-path", default=str(ROOT / "docs" / "shadow_comparison.png"))
     args = ap.parse_args()
     if args.timing:

@@ -99,6 +99,18 @@ def test_shadow_touches_the_contact(scene):
     assert abs(sheet.ground_z) < 0.01
 
 
+def test_grid_boundary_edges_match_the_sorted_count():
+    from orgdata.shadow.slab import boundary_edges, grid_boundary_edges, grid_triangles
+
+    rng = np.random.default_rng(3)
+    valid = rng.random((40, 50)) > 0.3
+    valid[10:30, 10:40] = True
+    a = np.sort(boundary_edges(grid_triangles(valid)), axis=1)
+    b = np.sort(grid_boundary_edges(valid), axis=1)
+    assert len(a) == len(b) > 100
+    assert (a[np.lexsort(a.T[::-1])] == b[np.lexsort(b.T[::-1])]).all()
+
+
 def test_light_direction_convention():
     assert np.allclose(light_direction(0, 0), [0, 1, 0])
     assert np.allclose(light_direction(90, 0), [1, 0, 0])

@@ -58,7 +58,7 @@ def render_shadow_catcher(session, camera, direction_to_light, settings, samples
 
 
 def render_lit(session, camera, direction_to_light, settings, samples: int = 8,
-               sun_strength: float = 2.5, world_strength: float = 0.6) -> np.ndarray:
+               sun_strength: float = 1.5, world_strength: float = 0.35) -> np.ndarray:
     """A plain lit RGBA of the object (catcher hidden) for figures."""
     import bpy
 

@@ -26,7 +26,7 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..geometry.reproject import reproject
 
-__all__ = ["Slab", "build_slab", "grid_triangles", "depth_sheet", "boundary_edges",
+__all__ = ["Slab", "build_slab", "grid_triangles", "depth_sheet", "boundary_edges", "grid_boundary_edges",
            "silhouette_offsets"]
 
 
@@ -101,6 +101,43 @@ def boundary_edges(tris: np.ndarray) -> np.ndarray:
     flat = key[:, 0] * n + key[:, 1]
     _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
     return e[cnt[inv] == 1]
+
+
+def grid_boundary_edges(valid: np.ndarray) -> np.ndarray:
+    """Boundary edges ``(k, 2)`` (flat pixel indices) of :func:`grid_triangles` ``(valid)``,
+    counted on the grid instead of by sorting all edges (same set as :func:`boundary_edges`).
+
+    Cell (i, j) has corners a=(i,j), b=(i,j+1), c=(i+1,j), d=(i+1,j+1) and triangles
+    T1 = acb, T2 = bcd, T3 = acd (only without b), T4 = adb (only without c). A horizontal or
+    vertical edge is shared by the two cells beside it; the diagonal bc by T1 and T2; the
+    diagonal ad belongs to T3 or T4 alone (they exclude each other)."""
+    v = np.asarray(valid, dtype=bool)
+    H, W = v.shape
+    if H < 2 or W < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    va, vb, vc, vd = v[:-1, :-1], v[:-1, 1:], v[1:, :-1], v[1:, 1:]
+    t1 = va & vb & vc
+    t2 = vb & vc & vd
+    t3 = va & vc & vd & ~vb
+    t4 = va & vb & vd & ~vc
+    idx = np.arange(H * W, dtype=np.int64).reshape(H, W)
+    # horizontal edge (i, j)-(i, j+1): top of cell (i, j) [T1, T4], bottom of cell (i-1, j) [T2, T3]
+    hcnt = np.zeros((H, W - 1), dtype=np.int8)
+    hcnt[:-1] += t1 | t4
+    hcnt[1:] += t2 | t3
+    # vertical edge (i, j)-(i+1, j): left of cell (i, j) [T1, T3], right of cell (i, j-1) [T2, T4]
+    vcnt = np.zeros((H - 1, W), dtype=np.int8)
+    vcnt[:, :-1] += t1 | t3
+    vcnt[:, 1:] += t2 | t4
+    hb, vb_ = hcnt == 1, vcnt == 1
+    anti = t1 ^ t2            # diagonal b–c used once
+    main = t3 | t4            # diagonal a–d
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    return np.concatenate([
+        np.stack([idx[:, :-1][hb], idx[:, 1:][hb]], axis=1),
+        np.stack([idx[:-1, :][vb_], idx[1:, :][vb_]], axis=1),
+        np.stack([b[anti], c[anti]], axis=1),
+        np.stack([a[main], d[main]], axis=1)])
 
 
 def _require_2d(name, a, shape):
@@ -223,19 +260,20 @@ def _close(front: np.ndarray, back: np.ndarray, valid: np.ndarray):
     verts = np.concatenate([front.reshape(-1, 3)[flat], back.reshape(-1, 3)[flat]])
     tri = vid[grid_triangles(valid)]
     if len(tri):
-        e = boundary_edges(tri)
+        e = vid[grid_boundary_edges(valid)]
         a, b = e[:, 0], e[:, 1]
-        faces = np.concatenate([tri, tri[:, ::-1] + m,
-                                np.stack([a, b + m, b], axis=1), np.stack([a, a + m, b + m], axis=1)])
+        walls = np.concatenate([np.stack([a, b + m, b], axis=1), np.stack([a, a + m, b + m], axis=1)])
+        # Zero-thickness rims (front == back) make degenerate walls: drop them.
+        t = verts[walls]
+        n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        walls = walls[np.einsum("ij,ij->i", n, n) > 0]
+        faces = np.concatenate([tri, tri[:, ::-1] + m, walls])
     else:
         # Isolated pixels only: a sliver per pixel keeps something to hit.
         i = np.arange(m)
         verts = np.concatenate([verts, front.reshape(-1, 3)[flat] + [1e-6, 0, 0]])
         faces = np.stack([i, i + m, i + 2 * m], axis=1)
-    # Drop degenerate triangles (zero-thickness rims give front == back walls).
-    t = verts[faces]
-    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    return verts, faces[np.einsum("ij,ij->i", n, n) > 0].astype(np.int32)
+    return verts, faces.astype(np.int32)
 
 
 def depth_sheet(camera: Camera, depth, mask=None, extend_px: float = 0.5) -> Slab:
