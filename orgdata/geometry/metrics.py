@@ -1,0 +1,181 @@
+"""The paper's evaluation metrics (Table 4), each with its exact convention (geometry.md §8).
+
+Per-image functions take ``(H, W)`` maps (or ``(H, W, 3)`` points) and a bool ``mask`` of the
+pixels to score; pixels where either input is not finite are dropped from the mask. Each returns
+one float (NaN when no pixel is left). :func:`aggregate` turns per-image values into the
+reported mean and median over images; :func:`pitch_split` assigns each image to the small /
+medium / large pitch-diversity bucket.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "scale_shift", "abs_rel", "delta1", "lsiv_terms", "lsiv", "chamfer_distance",
+    "ph_l1_px", "latitude_l1_deg", "up_l1_deg", "aggregate", "pitch_split", "PITCH_SPLIT_DEG",
+]
+
+#: Bucket edges (degrees) on |pitch - mean pitch|: small < 10, medium 10-30, large > 30.
+PITCH_SPLIT_DEG = (10.0, 30.0)
+
+
+def _mask(mask, *arrays):
+    m = np.ones(np.shape(arrays[0])[:2], dtype=bool) if mask is None else np.asarray(mask, dtype=bool).copy()
+    for a in arrays:
+        a = np.asarray(a, dtype=np.float64)
+        m &= np.isfinite(a) if a.ndim == m.ndim else np.isfinite(a).all(axis=-1)
+    return m
+
+
+def scale_shift(pred, gt, mask=None) -> tuple[float, float]:
+    """Least-squares ``(s, t)`` minimising ``Σ (s·pred + t - gt)²`` over the mask pixels."""
+    m = _mask(mask, pred, gt)
+    p, g = np.asarray(pred, np.float64)[m], np.asarray(gt, np.float64)[m]
+    if p.size < 2:
+        return float("nan"), float("nan")
+    A = np.stack([p, np.ones_like(p)], axis=1)
+    (s, t), *_ = np.linalg.lstsq(A, g, rcond=None)
+    return float(s), float(t)
+
+
+def _aligned(pred, gt, mask, align):
+    m = _mask(mask, pred, gt) & (np.asarray(gt, np.float64) > 0)
+    p, g = np.asarray(pred, np.float64)[m], np.asarray(gt, np.float64)[m]
+    if align and p.size >= 2:
+        s, t = scale_shift(p, g)
+        p = s * p + t
+    return p, g
+
+
+def abs_rel(pred, gt, mask=None, align: bool = True) -> float:
+    """AbsRel = mean over mask pixels of ``|d - d*| / d*`` (``d*`` = ground-truth depth > 0),
+    after the least-squares scale-and-shift of ``pred`` onto ``gt`` on those same pixels
+    (``align=False`` skips the fit). One image; average per image with :func:`aggregate`."""
+    p, g = _aligned(pred, gt, mask, align)
+    return float(np.mean(np.abs(p - g) / g)) if g.size else float("nan")
+
+
+def delta1(pred, gt, mask=None, align: bool = True) -> float:
+    """δ1 = share of mask pixels with ``max(d/d*, d*/d) < 1.25`` after the same scale-and-shift
+    as :func:`abs_rel`; an aligned depth ≤ 0 counts as a miss."""
+    p, g = _aligned(pred, gt, mask, align)
+    if not g.size:
+        return float("nan")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.maximum(p / g, g / p)
+    return float(np.mean((p > 0) & (ratio < 1.25)))
+
+
+def lsiv_terms(pred_points, gt_points, mask=None, connectivity: int = 2) -> tuple[float, int]:
+    """OASIS LSIV of one image as ``(sum of squared errors, pixel count)``.
+
+    Points are camera-frame ``(H, W, 3)`` (x right, y down, z = depth). For each connected
+    region of valid ground truth (8-connected by default; ``connectivity=1`` for 4-connected)
+    the ground-truth points are divided by the standard deviation of their x; the prediction
+    gets one closed-form scale ``s`` and a shift ``t`` along depth (z) minimising
+    ``Σ ‖s·P + t·e_z - G‖²``; the residual ``Σ ‖·‖²`` is summed. The dataset value is
+    ``Σ sse / Σ count`` over images (:func:`lsiv` for one image). No square root, as in OASIS.
+    Regions with fewer than 2 pixels or zero x-spread are skipped."""
+    from scipy import ndimage
+
+    m = _mask(mask, pred_points, gt_points)
+    P = np.asarray(pred_points, np.float64)
+    G = np.asarray(gt_points, np.float64)
+    structure = ndimage.generate_binary_structure(2, connectivity)
+    labels, n = ndimage.label(m, structure=structure)
+    sse, count = 0.0, 0
+    for k in range(1, n + 1):
+        sel = labels == k
+        g, p = G[sel], P[sel]
+        sd = g[:, 0].std()
+        if len(g) < 2 or not sd > 0:
+            continue
+        g = g / sd
+        # normal equations of [s, t] with rows (p_x,0), (p_y,0), (p_z,1) → (g_x, g_y, g_z)
+        a11 = float((p * p).sum())
+        a12 = float(p[:, 2].sum())
+        a22 = float(len(p))
+        b1 = float((p * g).sum())
+        b2 = float(g[:, 2].sum())
+        det = a11 * a22 - a12 * a12
+        if not abs(det) > 0:
+            continue
+        s = (b1 * a22 - a12 * b2) / det
+        t = (a11 * b2 - a12 * b1) / det
+        r = s * p - g
+        r[:, 2] += t
+        sse += float((r * r).sum())
+        count += len(p)
+    return sse, count
+
+
+def lsiv(pred_points, gt_points, mask=None, connectivity: int = 2) -> float:
+    """:func:`lsiv_terms` of one image as ``sse / count`` (NaN when no region is scored)."""
+    sse, n = lsiv_terms(pred_points, gt_points, mask, connectivity)
+    return sse / n if n else float("nan")
+
+
+def chamfer_distance(a, b) -> float:
+    """Symmetric Chamfer distance between point sets ``(n, 3)`` and ``(m, 3)``, PyTorch3D's
+    convention: ``mean_a min_b ‖a - b‖² + mean_b min_a ‖b - a‖²`` (squared distances, sum of
+    the two directional means, no square root). Nearest neighbours by ``scipy.spatial.cKDTree``."""
+    from scipy.spatial import cKDTree
+
+    a = np.asarray(a, np.float64).reshape(-1, 3)
+    b = np.asarray(b, np.float64).reshape(-1, 3)
+    a = a[np.isfinite(a).all(axis=1)]
+    b = b[np.isfinite(b).all(axis=1)]
+    if not len(a) or not len(b):
+        return float("nan")
+    da, _ = cKDTree(b).query(a, workers=1)
+    db, _ = cKDTree(a).query(b, workers=1)
+    return float(np.mean(da ** 2) + np.mean(db ** 2))
+
+
+def ph_l1_px(pred, gt, mask=None) -> float:
+    """Mean ``|ph - ph*|`` in pixels over the mask pixels (pass front and back maps stacked
+    along a new last axis to score both: they are flattened together)."""
+    p, g = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
+    m = np.ones(p.shape, bool) if mask is None else np.broadcast_to(
+        np.asarray(mask, bool).reshape(np.shape(mask) + (1,) * (p.ndim - np.ndim(mask))), p.shape)
+    m = m & np.isfinite(p) & np.isfinite(g)
+    return float(np.mean(np.abs(p[m] - g[m]))) if m.any() else float("nan")
+
+
+def latitude_l1_deg(pred, gt, mask=None) -> float:
+    """Mean ``|λ - λ*|`` in degrees over the mask pixels (inputs in radians)."""
+    m = _mask(mask, pred, gt)
+    if not m.any():
+        return float("nan")
+    return float(np.degrees(np.mean(np.abs(np.asarray(pred, np.float64)[m] - np.asarray(gt, np.float64)[m]))))
+
+
+def up_l1_deg(pred_x, pred_y, gt_x, gt_y, mask=None) -> float:
+    """Mean angle between predicted and true up vectors in degrees (``atan2(|u×u*|, u·u*)``,
+    in [0, 180]; inputs need not be unit) over the mask pixels."""
+    m = _mask(mask, pred_x, pred_y, gt_x, gt_y)
+    if not m.any():
+        return float("nan")
+    px, py = np.asarray(pred_x, np.float64)[m], np.asarray(pred_y, np.float64)[m]
+    gx, gy = np.asarray(gt_x, np.float64)[m], np.asarray(gt_y, np.float64)[m]
+    return float(np.degrees(np.mean(np.arctan2(np.abs(px * gy - py * gx), px * gx + py * gy))))
+
+
+def aggregate(per_image) -> dict:
+    """Mean and median over images of per-image values (NaN images ignored; ``n`` counts the rest)."""
+    x = np.asarray(per_image, np.float64)
+    x = x[np.isfinite(x)]
+    if not x.size:
+        return {"mean": float("nan"), "median": float("nan"), "n": 0}
+    return {"mean": float(x.mean()), "median": float(np.median(x)), "n": int(x.size)}
+
+
+def pitch_split(pitch_deg, reference_deg: float | None = None) -> np.ndarray:
+    """Bucket per image: ``"small"`` if ``|pitch - ref| < 10°``, ``"medium"`` if 10-30°,
+    ``"large"`` if > 30° (a pitch exactly at 10° / 30° goes to medium), with ``ref`` the mean
+    ground-truth pitch of the evaluated images unless given."""
+    p = np.asarray(pitch_deg, np.float64)
+    ref = float(np.mean(p)) if reference_deg is None else float(reference_deg)
+    d = np.abs(p - ref)
+    lo, hi = PITCH_SPLIT_DEG
+    return np.where(d < lo, "small", np.where(d <= hi, "medium", "large"))
