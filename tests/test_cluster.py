@@ -189,6 +189,32 @@ def test_dask_cli_cluster_matches_loky(work, reference, dask_cluster):
     assert (s2.skipped, s2.done) == (N_OBJECTS, 0)
 
 
+def _kill_mid_run(run, store: DatasetStore, is_worker) -> tuple[int, str]:
+    """Run ``run`` in a thread; once a first object is staged, SIGKILL the worker process of an
+    object that is in progress (its pid is in the object's run marker)."""
+    th = threading.Thread(target=run)
+    th.start()
+    killed = None
+    t0 = time.monotonic()
+    while killed is None and th.is_alive() and time.monotonic() - t0 < 120:
+        if store.staging_dir.exists() and (list(store.staging_dir.glob("*.parquet"))
+                                           or list(store.shards_dir.glob("*.parquet"))):
+            for marker in store.staging_dir.glob("*.run.json"):
+                try:
+                    pid = int(json.loads(marker.read_text())["pid"])
+                except (OSError, ValueError, KeyError):
+                    continue
+                if pid != os.getpid() and is_worker(pid):
+                    os.kill(pid, signal.SIGKILL)
+                    killed = (pid, marker.name)
+                    break
+        time.sleep(0.01)
+    th.join(timeout=240)
+    assert not th.is_alive()
+    assert killed is not None, "the run ended before a worker could be killed"
+    return killed
+
+
 def test_dask_worker_killed_mid_run(work, reference, dask_cluster):
     """SIGKILL the worker that is rendering an object: Dask reschedules it, nothing is lost or
     duplicated, and the rows equal the undisturbed loky run."""
@@ -202,34 +228,11 @@ def test_dask_worker_killed_mid_run(work, reference, dask_cluster):
             [work["inputs"]], out, load_spec(work["spec_path"]), workers=2, renderer="embree",
             backend="dask", address=dask_cluster["address"], progress=False)
 
-    th = threading.Thread(target=run)
-    th.start()
-    killed = None
-    t0 = time.monotonic()
-    while killed is None and th.is_alive() and time.monotonic() - t0 < 120:
-        # after the first committed result, find an object in progress and kill its worker
-        if store.staging_dir.exists() and (list(store.staging_dir.glob("*.parquet"))
-                                           or list(store.shards_dir.glob("*.parquet"))):
-            for marker in store.staging_dir.glob("*.run.json"):
-                try:
-                    pid = int(json.loads(marker.read_text())["pid"])
-                except (OSError, ValueError, KeyError):
-                    continue
-                if pid in pids:
-                    os.kill(pid, signal.SIGKILL)
-                    killed = (pid, marker.name)
-                    break
-        time.sleep(0.01)
-    th.join(timeout=240)
-    assert not th.is_alive()
-    assert killed is not None, "the run ended before a worker could be killed"
+    killed = _kill_mid_run(run, store, lambda pid: pid in pids)
     s = result["summary"]
-    # Either the engine retried the object at once, or the driver's rerun round did.
-    if s.done + s.failed < N_OBJECTS:
-        s = render_dataset([work["inputs"]], out, load_spec(work["spec_path"]), workers=2,
-                           renderer="embree", backend="dask", address=dask_cluster["address"],
-                           progress=False)
-    assert s.failed == 0
+    # Dask rescheduled the killed worker's object itself: one run, every object reported once.
+    assert (s.done, s.failed, s.views) == (N_OBJECTS, 0, N_OBJECTS * VIEWS)
+    assert sorted(r.object_id for r in s.results) == sorted(o[0] for o in store.read_plan()["objects"])
     assert killed[0] not in _worker_pids(dask_cluster["address"])  # the nanny started a new one
     m = _manifest_ok(out)
     keys = Counter((o, v) for o, v in _rows(out))
@@ -278,18 +281,31 @@ def test_blender_through_local_dask_cluster_matches_loky(work):
             assert np.array_equal(np.asarray(ra[k][c]), np.asarray(rb[k][c])), (k, c)
 
 
-def test_ray_local_matches_loky(work, reference):
+def test_ray_local_matches_loky_and_survives_a_killed_actor(work, reference):
     ray = pytest.importorskip("ray")
     out = work["dir"] / "ray"
+    spec = load_spec(work["spec_path"])
     try:
-        s = render_dataset([work["inputs"]], out, load_spec(work["spec_path"]), workers=2,
-                           renderer="embree", backend="ray", progress=False)
+        s = render_dataset([work["inputs"]], out, spec, workers=2, renderer="embree",
+                           backend="ray", progress=False)
+        assert (s.done, s.failed, s.views) == (N_OBJECTS, 0, N_OBJECTS * VIEWS)
+        assert os.getpid() not in {r.pid for r in s.results}
+        _manifest_ok(out)
+        _assert_same_dataset(reference, out)
+        # Kill the actor rendering an object: the batch fails (ActorDiedError), the driver
+        # retries what is not staged, and the rows equal the undisturbed run.
+        out_k = work["dir"] / "ray-kill"
+        result = {}
+
+        def run():
+            result["summary"] = render_dataset([work["inputs"]], out_k, spec, workers=2,
+                                               renderer="embree", backend="ray", progress=False)
+        _kill_mid_run(run, DatasetStore(out_k), lambda pid: True)
     finally:
         ray.shutdown()
-    assert (s.done, s.failed, s.views) == (N_OBJECTS, 0, N_OBJECTS * VIEWS)
-    assert os.getpid() not in {r.pid for r in s.results}
-    _manifest_ok(out)
-    _assert_same_dataset(reference, out)
+    assert result["summary"].failed == 0
+    _manifest_ok(out_k)
+    _assert_same_dataset(reference, out_k)
 
 
 def _cli(*args) -> list[str]:

@@ -150,7 +150,9 @@ def _execute_ray(tasks, workers, on_result, address) -> bool:
             if address:
                 ray.init(address=address, log_to_driver=False)
             else:
-                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+                # a local instance listens on loopback only
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                         _node_ip_address="127.0.0.1")
         except (ConnectionError, RuntimeError) as e:
             raise BackendUnavailable(f"cannot start or reach Ray at {address or 'local'}: {e}") from None
     register_ray()
