@@ -413,3 +413,17 @@ def test_manifest_lock_under_concurrent_processes(tmp_path):
     assert m["empty_shards"] == list(range(n))
     assert [f["object_id"] for f in m["failures"]] == [a.object_id for a in assets]
     assert m["complete"] is True
+
+
+def test_slice_with_inputs_at_other_paths_is_refused_clearly(tmp_path):
+    """A node that mounts the inputs elsewhere must not mix source paths into one dataset."""
+    from orgdata.dataset.store import PlanMismatch
+    from orgdata.pipeline.assets import Asset
+
+    spec = load_spec("test")
+    store = DatasetStore(tmp_path / "ds")
+    store.write_or_check_plan(make_plan([Asset("a.obj", "/mnt/x/a.obj"), Asset("b.obj", "/mnt/x/b.obj")], spec, 0))
+    with pytest.raises(PlanMismatch, match=r"other paths \(/data/b.obj was planned as /mnt/x/b.obj; 1 differ\)"):
+        store.write_or_check_plan(make_plan([Asset("a.obj", "/mnt/x/a.obj"), Asset("b.obj", "/data/b.obj")], spec, 0))
+    with pytest.raises(PlanMismatch, match=r"object set changed \(1 new, 1 missing"):
+        store.write_or_check_plan(make_plan([Asset("a.obj", "/mnt/x/a.obj"), Asset("c.obj", "/mnt/x/c.obj")], spec, 0))

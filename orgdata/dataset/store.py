@@ -139,8 +139,14 @@ class DatasetStore:
             if not problems and old["objects"] != plan["objects"]:
                 a = {o[0] for o in old["objects"]}
                 b = {o[0] for o in plan["objects"]}
-                problems.append(f"the object set changed ({len(b - a)} new, {len(a - b)} missing, "
-                                f"{len(old['objects'])} planned before)")
+                moved = [(o, n) for o, n in zip(old["objects"], plan["objects"]) if o[1] != n[1]]
+                if a == b and moved:  # e.g. a cluster node that mounts the inputs elsewhere
+                    problems.append(f"the input files are at other paths ({moved[0][1][1]} was planned "
+                                    f"as {moved[0][0][1]}; {len(moved)} differ): every slice must see "
+                                    "the inputs under the same absolute paths")
+                else:
+                    problems.append(f"the object set changed ({len(b - a)} new, {len(a - b)} missing, "
+                                    f"{len(old['objects'])} planned before)")
             if problems:
                 raise PlanMismatch(f"{self.root} already holds a dataset made differently: "
                                    + "; ".join(problems) + ". Use another --out directory "
