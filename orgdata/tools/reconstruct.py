@@ -114,7 +114,7 @@ def _render(path: Path, pts, cols, ground, cam_pos, yaw_deg: float, max_points: 
     p, c = pts[::step], cols[::step] / 255.0
     fig = plt.figure(figsize=(6, 6), dpi=100)
     ax = fig.add_subplot(projection="3d")
-    ax.scatter(ground[:, 0], ground[:, 1], ground[:, 2], s=1, c="0.6", depthshade=False)
+    ax.scatter(ground[:, 0], ground[:, 1], ground[:, 2], s=1, c="0.6", alpha=0.35, depthshade=False)
     ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=2, c=c, depthshade=False)
     allp = np.vstack([p, ground])
     lo, hi = allp.min(0), allp.max(0)
