@@ -490,7 +490,7 @@ def _run_units(calls, jobs: int) -> list:
 
     from joblib.externals.loky import get_reusable_executor
 
-    n = os.cpu_count() or 1 if jobs < 0 else jobs
+    n = (os.cpu_count() or 1) if jobs < 0 else jobs
     ex = get_reusable_executor(max_workers=max(1, min(n, len(calls))), timeout=60)
     futs = [ex.submit(fn, *args) for fn, args in calls]
     return [f.result() for f in futs]
