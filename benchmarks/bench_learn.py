@@ -3,7 +3,8 @@ its held-out per-channel MSE (objects never seen in training) with predicting th
 
     .venv/bin/python benchmarks/bench_learn.py [--minutes 10] [--objects 120] [--views 2]
 
-Prints a markdown table. Camera ranges: the ``test`` render spec, images 128².
+Prints a markdown table. Camera ranges: the ``test`` render spec; views traced at 128²
+(``--render-size``), the network runs at ``--size`` (default 128).
 """
 from __future__ import annotations
 
@@ -51,7 +52,8 @@ def main():
     ap.add_argument("--objects", type=int, default=120)
     ap.add_argument("--heldout", type=int, default=24)
     ap.add_argument("--views", type=int, default=2)
-    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--render-size", type=int, default=128, help="traced image side")
+    ap.add_argument("--size", type=int, default=128, help="network input side (training and held-out)")
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--workers", type=int, default=1)
@@ -62,8 +64,8 @@ def main():
     train_ids = [f"train-{i:04d}" for i in range(a.objects)]
     held_ids = [f"heldout-{i:04d}" for i in range(a.heldout)]
     if not (work / "train" / "shards").exists():
-        write_shards(work / "train", train_ids, views=a.views, size=a.size)
-        write_shards(work / "heldout", held_ids, views=a.views, size=a.size)
+        write_shards(work / "train", train_ids, views=a.views, size=a.render_size)
+        write_shards(work / "heldout", held_ids, views=a.views, size=a.render_size)
     t_data = time.perf_counter() - t0
 
     tr_ds = ShardDataset(work / "train", "all", a.size)
@@ -75,6 +77,9 @@ def main():
     # Calibrate the step count to the time budget so the LR schedule's decays happen.
     probe = TrainConfig(model="tiny", steps=5, batch_size=a.batch_size, size=a.size, workers=0,
                         val_fraction=0.0, ckpt_every=10**9, log_every=5, val_every=10**9)
+    import shutil
+
+    shutil.rmtree(work / "probe", ignore_errors=True)
     last = train(work / "train", probe, work / "probe", progress=False)
     s_step = last["s_per_step"]
     steps = max(20, int(a.minutes * 60 / s_step))
@@ -93,7 +98,8 @@ def main():
     spp = [r["s_per_step"] for r in log if "s_per_step" in r]
 
     print(f"train views {len(tr_ds)} ({a.objects} objects), held-out views {len(ho_ds)} "
-          f"({a.heldout} other objects), {a.size}², data build {t_data:.0f} s")
+          f"({a.heldout} other objects), traced at {a.render_size}², network at {a.size}², "
+          f"data build {t_data:.0f} s")
     print(f"tiny: {done}/{steps} steps, batch {a.batch_size}, lr {a.lr}, {t_train / 60:.1f} min, "
           f"median {np.median(spp):.2f} s/step (torch threads {torch.get_num_threads()})\n")
     print("| channel | held-out MSE (model) | MSE of training mean | ratio | goal ≤ 0.5 |")

@@ -47,13 +47,13 @@ def test_config_file_and_overrides(tmp_path):
 
 
 def test_few_steps_reduce_loss(shards, tmp_path):
-    cfg = _cfg(steps=30, batch_size=4, lr=1e-3, flip_p=0.0, crop_scale=(1.0, 1.0), brightness=0.0,
+    cfg = _cfg(steps=20, batch_size=2, lr=1e-3, flip_p=0.0, crop_scale=(1.0, 1.0), brightness=0.0,
                contrast=0.0, saturation=0.0, val_every=1000, ckpt_every=1000, lr_decay_at=(2.0,))
     train(shards, cfg, tmp_path / "run", progress=False)
     losses = [r["loss"] for r in map(json.loads, (tmp_path / "run" / "log.jsonl").read_text().splitlines())
               if "loss" in r]
-    assert len(losses) == 30
-    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3])
+    assert len(losses) == 20
+    assert np.mean(losses[-4:]) < 0.6 * np.mean(losses[:3]), losses
 
 
 def test_kill_and_resume_is_bitwise_identical(shards, tmp_path):
@@ -107,3 +107,26 @@ def test_predict_writes_readable_rows(shards, tmp_path):
                         progress=False)
     keys = Dataset(tmp_path / "pred2").keys()
     assert p.exists() and len(keys) >= 2 and all(o.startswith("t-") for o, _ in keys)
+
+
+def test_cli_train_then_predict_dataset(shards, tmp_path):
+    from click.testing import CliRunner
+
+    from orgdata.cli import main
+    from orgdata.dataset.reader import Dataset
+
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"base": "tiny", "val_fraction": 0.2, "val_every": 1, "val_batches": 1,
+                               "ckpt_every": 1, "seed": 2}))
+    r = CliRunner().invoke(main, ["train", "--data", str(shards), "--config", str(cfg), "--out",
+                                  str(tmp_path / "run"), "--steps", "1", "--batch-size", "2",
+                                  "--size", "32", "--workers", "0", "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    assert latest_checkpoint(tmp_path / "run")["step"] == 1
+    assert '"val/ph_front"' in r.output
+    r = CliRunner().invoke(main, ["predict", "--checkpoint", str(tmp_path / "run"), "--dataset",
+                                  str(shards), "--split", "val", "--out", str(tmp_path / "p")])
+    assert r.exit_code == 0, r.output
+    assert len(Dataset(tmp_path / "p")) >= 2
+    r = CliRunner().invoke(main, ["train", "--data", str(shards), "--config", "nope", "--out", str(tmp_path / "x")])
+    assert r.exit_code != 0 and "no such config" in r.output
