@@ -103,7 +103,7 @@ with OpenEXR.File("{tmp_path}/v/labels.exr", separate_channels=True) as f:
 """)
     assert "PXR24" in r["compression"]
     assert r["channels"] == {"ph_front": "float32", "ph_back": "float32", "depth_front": "float32",
-                             "depth_back": "float32", "latitude": "float32", "up_x": "float16",
+                             "depth_back": "float32", "latitude": "float16", "up_x": "float16",
                              "up_y": "float16", "mask": "float16"}
     assert r["nan_off_mask"] and r["finite_on_mask"] and r["shape"] == [64, 64]
     rec = pq.read_table(embree_dataset / "shards").slice(0, 1).to_pylist()[0]

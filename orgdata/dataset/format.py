@@ -29,7 +29,7 @@ LABEL_CHANNELS: dict[str, str] = {
     "ph_back": "FLOAT",      # pixels
     "depth_front": "FLOAT",  # camera z-depth, world units
     "depth_back": "FLOAT",
-    "latitude": "FLOAT",     # radians
+    "latitude": "HALF",      # radians (closed form from K, R; half rounds by ≤ 4.9e-4 rad = 0.03°)
     "up_x": "HALF",          # unit vector, image axes (y down)
     "up_y": "HALF",
     "mask": "HALF",          # 1 object / 0 background

@@ -95,12 +95,13 @@ def _execute_loky(tasks, workers, on_result) -> bool:
     from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    from joblib.externals.loky import get_reusable_executor
+    from joblib.executor import get_memmapping_executor
     from joblib.externals.loky.process_executor import TerminatedWorkerError
 
-    # Forward ORGDATA_* settings (a changed env makes loky start fresh workers).
+    # Forward ORGDATA_* settings (a changed env makes loky start fresh workers). joblib's
+    # own factory, so that joblib.Parallel keeps working in this process afterwards.
     env = {k: v for k, v in os.environ.items() if k.startswith("ORGDATA_")}
-    ex = get_reusable_executor(max_workers=workers, timeout=120, env=env or None)
+    ex = get_memmapping_executor(workers, timeout=120, env=env or None)
     futs = [ex.submit(render_object, t) for t in tasks]
     broken = False
     for fut in as_completed(futs):

@@ -47,7 +47,7 @@ PXR24_REL = 2.0 ** -16
 class Tolerances:
     """Agreement bounds, set a few times above the storage precision measured on clean data."""
 
-    latitude_rad: float = 1e-4      # PXR24 of |λ| ≤ π/2 rounds by ≤ 2.4e-5
+    latitude_rad: float = 1e-3      # stored as HALF: |λ| ≤ π/2 rounds by ≤ 4.9e-4
     up: float = 2e-3                # float16 components round by ≤ 2.4e-4 (|u| ≤ 1)
     up_norm_sq: float = 3e-3        # |up_x² + up_y² - 1|, two float16 roundings
     ph_abs_px: float = 1e-3         # plus ph_rel_size · max(W, H): depth rounding moves the foot
@@ -482,16 +482,16 @@ def _schema_problems(pf: pq.ParquetFile, shard: str) -> list[Problem]:
 def _run_units(calls, jobs: int) -> list:
     """Run ``[(fn, args), ...]`` in order of submission, in-process for ``jobs == 1``.
 
-    Uses joblib's loky executor directly (as the render driver does): ``joblib.Parallel``'s
-    loky backend breaks on an executor that the driver created in the same process."""
+    Uses joblib's reusable loky executor (the render driver's pool too), so a validate after a
+    render in one process reuses the warm workers."""
     if jobs == 1 or len(calls) <= 1:
         return [fn(*args) for fn, args in calls]
     import os
 
-    from joblib.externals.loky import get_reusable_executor
+    from joblib.executor import get_memmapping_executor
 
     n = (os.cpu_count() or 1) if jobs < 0 else jobs
-    ex = get_reusable_executor(max_workers=max(1, min(n, len(calls))), timeout=60)
+    ex = get_memmapping_executor(max(1, min(n, len(calls))), timeout=60)
     futs = [ex.submit(fn, *args) for fn, args in calls]
     return [f.result() for f in futs]
 
