@@ -113,6 +113,25 @@ def one_view(tris, cam, az, el, yaw_deg):
     return labels, mask, out, sec
 
 
+def pick_light(tris, cam, rng, min_fraction=0.005, tries=12):
+    """A random sun (azimuth uniform, elevation 25–60°) whose true shadow is visible: at least
+    ``min_fraction`` of the image, judged on the true mesh (never on our reconstruction)."""
+    from orgdata.geometry.tracer import Tracer
+    from orgdata.shadow import Light, hard_shadow
+
+    tracer = Tracer(tris)
+    mask = tracer.trace(cam).mask
+    best = None
+    for _ in range(tries):
+        az, el = float(rng.uniform(0, 360)), float(rng.uniform(25, 60))
+        n = int((hard_shadow(tracer, cam, Light(az, el), skip=mask) > 0.5).sum())
+        if n >= min_fraction * mask.size:
+            return az, el
+        if best is None or n > best[0]:
+            best = (n, az, el)
+    return best[1], best[2]
+
+
 def run_iou(args):
     from orgdata.blender import BlenderSession
     from orgdata.blender.shadow_catcher import (render_lit, render_shadow_catcher,
@@ -140,10 +159,7 @@ def run_iou(args):
         radius = float(np.linalg.norm(tris.reshape(-1, 3) - center, axis=1).max())
         for view in range(args.views):
             sv = sample_view(cspec, S, S, 7, name, view, center, radius)
-            rng = np.random.default_rng([7, view, len(name)])
-            # light from behind-ish or the side of the camera, so the shadow is visible
-            az = float(sv.yaw_deg + rng.uniform(-150, 150) + 180) % 360
-            el = float(rng.uniform(25, 60))
+            az, el = pick_light(tris, sv.camera, np.random.default_rng([7, view, len(name)]))
             labels, mask, ours, sec = one_view(tris, sv.camera, az, el, sv.yaw_deg)
             t0 = time.perf_counter()
             cat = render_shadow_catcher(session, sv.camera, light_direction(az, el), settings,
@@ -223,8 +239,9 @@ def draw_figure(figure, path: Path):
             ax.set_title(title, fontsize=8)
             if j == 0:
                 ax.set_ylabel(name, fontsize=9)
-    fig.suptitle("Hard sun shadow on the ground (red outline: Cycles truth)", fontsize=10)
-    fig.tight_layout()
+    fig.suptitle("Hard sun shadow on the ground from ground-truth pixel height. Grey: the method's "
+                 "shadow; red outline: Cycles shadow-catcher truth", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.985))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
