@@ -17,7 +17,7 @@ given (or centred) principal point. Yaw is unobservable: the recovered rotation 
   fields are *linear* in world-up-in-camera ``a = R (0,0,1)``: ``(K⁻¹p / |K⁻¹p|) · a = sin λ``
   and ``U × (f a_x - a_z du, f a_y - a_z dv) = 0``. A 1D search over f of that 3×3 least
   squares (then ``θ = asin a_z``, ``φ = atan2(-a_x, -a_y)``) lands next to the optimum; Nelder–
-  Mead on ``E`` finishes the job. It runs on ~2k block means of the valid pixels rather than on
+  Mead on ``E`` finishes the job. It runs on ~1k block means of the valid pixels rather than on
   a random subset: every pixel contributes (noise averages down by the block side) and the
   samples keep the field's full spatial extent, which is what constrains the focal length.
 """
@@ -235,7 +235,7 @@ def _fit_fast(s: _Samples, width, height, pp):
     x0 = _closed_form(s, width, height, pp)
     simplex = x0 + np.array([[0, 0, 0], [0.3, 0, 0], [0, 0.3, 0], [0, 0, 0.3]])
     r = minimize(lambda x: _objective(s, width, height, x, pp), x0, method="Nelder-Mead",
-                 options={"initial_simplex": simplex, "xatol": 2e-4, "fatol": 1e-9,
+                 options={"initial_simplex": simplex, "xatol": 5e-4, "fatol": 1e-9,
                           "maxiter": 600})
     return r.x
 
@@ -290,14 +290,14 @@ def recover_camera(latitude, up_x, up_y, mask=None, principal_point=None, method
     always ignored. ``principal_point``: ``(cx, cy)``, default the image centre ``((W-1)/2,
     (H-1)/2)`` (carry it along after a crop). ``method``: ``"fast"`` or ``"grid"`` (module
     docstring). ``max_pixels``: pixels used by the fit (fast default 4096; grid default all for
-    its fine levels; for fast it is the number of block means). ``ranges_deg``: grid ranges ``((vfov), (pitch), (roll))``.
+    its fine levels; for fast it is the number of block means, default 1024). ``ranges_deg``: grid ranges ``((vfov), (pitch), (roll))``.
     """
     t0 = time.perf_counter()
     lat, ux, uy, idx, valid = _prepare(latitude, up_x, up_y, mask, with_valid=True)
     H, W = lat.shape
     pp = ((W - 1) / 2.0, (H - 1) / 2.0) if principal_point is None else tuple(map(float, principal_point))
     if method == "fast":
-        s = _block_samples(lat, ux, uy, valid, 2048 if max_pixels is None else max_pixels)
+        s = _block_samples(lat, ux, uy, valid, 1024 if max_pixels is None else max_pixels)
         x = _fit_fast(s, W, H, pp)
     elif method == "grid":
         ranges = ranges_deg or (VFOV_RANGE_DEG, PITCH_RANGE_DEG, ROLL_RANGE_DEG)
