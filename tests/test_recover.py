@@ -110,3 +110,15 @@ def test_bad_inputs():
         recover_camera(np.full((8, 8), np.nan), z, z)
     with pytest.raises(ValueError, match="method"):
         recover_camera(z, z, -np.ones((8, 8)), method="magic")
+
+
+def test_fields_after_stored_format_round_trip():
+    from orgdata.dataset.format import LABEL_CHANNELS, decode_labels, encode_labels
+
+    for cam, _ in _cameras(4, 7, 256):
+        pf = perspective_fields(cam)
+        labels = {k: np.zeros((256, 256)) for k in LABEL_CHANNELS}
+        labels.update(latitude=pf.latitude, up_x=pf.up_x, up_y=pf.up_y)
+        back = decode_labels(encode_labels(labels))
+        fit = recover_camera(back["latitude"], back["up_x"], back["up_y"])
+        assert _err(fit, cam).max() <= 0.05
