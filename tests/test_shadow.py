@@ -298,6 +298,21 @@ def test_cli_dataset_row_and_image_fields(scene, tmp_path):
     assert r.exit_code != 0 and "bad.exr" in r.output and "missing channels" in r.output
 
 
+def test_row_without_camera_recovers_it(scene, tmp_path):
+    """A prediction row written without a camera (NaN K/R): recovered from its fields."""
+    cam, tr, labels, slab = scene
+    _, row = _write_dataset(tmp_path, cam, tr, labels)
+    row.K = np.full((3, 3), np.nan)
+    row.R = np.full((3, 3), np.nan)
+    inp = input_from_row(row)
+    assert "recovered" in inp.camera_note
+    assert abs(inp.camera.vfov_deg - cam.vfov_deg) < 0.1
+    assert inp.camera.position.tolist() == [0.0, 0.0, 1.0]
+    a = hard_shadow(slab.scene(), cam, Light(40, 40), skip=tr.mask) > 0.5
+    b = cast(inp, Light(40 - cam.yaw_deg, 40)).shadow > 0.5
+    assert iou(a, b) > 0.95
+
+
 def test_cast_row_composite(scene, tmp_path):
     cam, tr, labels, _ = scene
     _, row = _write_dataset(tmp_path, cam, tr, labels)

@@ -79,8 +79,9 @@ def _mask_from(labels: dict, rgba: np.ndarray | None, ph: np.ndarray) -> np.ndar
 
 def input_from_row(row, predicted_labels: dict | None = None, recover: bool = False) -> ShadowInput:
     """A dataset ``ViewRow``: ground-truth labels (or ``predicted_labels``, a channel dict of the
-    same view) with the row's true camera; ``recover=True`` recovers the camera from the
-    (predicted) fields instead (scale-free, yaw 0)."""
+    same view) with the row's camera; ``recover=True`` (or a row whose K/R are NaN) recovers the
+    camera from the (predicted) fields instead (scale-free, yaw 0). A row of a prediction shard
+    set (``orgdata predict``) carries the camera recovered from its predicted fields."""
     from ..dataset.format import camera_of
 
     labels = row.labels if predicted_labels is None else predicted_labels
@@ -91,7 +92,13 @@ def input_from_row(row, predicted_labels: dict | None = None, recover: bool = Fa
     ph_b = np.asarray(labels["ph_back"], dtype=np.float64)
     mask = _mask_from(labels, row.rgba, ph_f) & np.isfinite(ph_f)
     src = f"{row.object_id}:{row.view}" + (" (predicted)" if predicted_labels is not None else "")
-    if recover:
+    no_camera = not (np.isfinite(np.asarray(row.K, dtype=np.float64)).all()
+                     and np.isfinite(np.asarray(row.R, dtype=np.float64)).all()
+                     and np.isfinite(np.asarray(row.camera_position, dtype=np.float64)).all())
+    if recover or no_camera:  # e.g. a prediction row written without a recovered camera
+        if not all(c in labels for c in ("latitude", "up_x", "up_y")):
+            raise ValueError(f"row {row.object_id}:{row.view}: no camera in the row and no "
+                             "latitude/up fields to recover one from")
         cam, note = _recover(labels, mask)
         up = (np.asarray(labels["up_x"], np.float64), np.asarray(labels["up_y"], np.float64))
         return ShadowInput(row.rgba, cam, ph_f, ph_b, mask, up, None, src, note)
