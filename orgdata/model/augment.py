@@ -46,7 +46,9 @@ class View:
             lat = latitude_at(cam.K, cam.R, u, v)
             ux, uy, _ = up_at(cam.K, cam.R, u, v)
             singular = np.abs(lat) > np.arccos(SINGULAR_COS_EPS)  # cos λ < eps
-            return lat, np.where(singular, np.nan, ux), np.where(singular, np.nan, uy)
+            if singular.any():  # rare: only when the vertical vanishing point is in view
+                ux, uy = np.where(singular, np.nan, ux), np.where(singular, np.nan, uy)
+            return lat, ux, uy
         return self.latitude, self.up_x, self.up_y
 
 

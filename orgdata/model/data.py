@@ -188,7 +188,8 @@ class ShardDataset(torch.utils.data.Dataset):
             v = center_square(v, self.size)
             planes = to_planes(v.rgba)
         lat, ux, uy = v.fields(self.recompute_fields)
-        t, valid = encode_targets(v.ph_front_px, v.ph_back_px, lat, ux, uy, v.mask, v.camera.height)
+        t, valid = encode_targets(v.ph_front_px, v.ph_back_px, lat, ux, uy, v.mask, v.camera.height,
+                                  unit_up=self.recompute_fields)
         return {
             "image": torch.from_numpy(planes[:3] * planes[3:4]),
             "target": torch.from_numpy(t),

@@ -26,27 +26,30 @@ __all__ = ["CHANNELS", "encode_targets", "decode_outputs"]
 CHANNELS = ("ph_front", "ph_back", "latitude", "up_sin", "up_cos")
 
 
-def encode_targets(ph_front_px, ph_back_px, latitude, up_x, up_y, mask, height: int):
+def encode_targets(ph_front_px, ph_back_px, latitude, up_x, up_y, mask, height: int,
+                   unit_up: bool = False):
     """Targets ``(5, H, W)`` float32 (0 where undefined) and validity ``(5, H, W)`` bool.
 
     Inputs are ``(H, W)`` maps in storage units (pixels, radians, unit vector); NaN = no value.
-    Pixel heights count only on ``mask``."""
+    Pixel heights count only on ``mask``. ``unit_up``: the up maps are exactly unit already
+    (closed form), skip renormalising (stored float16 maps are renormalised)."""
     mask = np.asarray(mask) > 0.5
-    ux = np.asarray(up_x, np.float32)
-    uy = np.asarray(up_y, np.float32)
-    # (sin, cos) of θ_up = atan2(up_y, up_x) without the trigonometry: the normalised vector.
-    n = np.hypot(ux, uy)
     t = np.empty((5,) + mask.shape, np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
         np.multiply(ph_front_px, np.float32(1 / height), out=t[0], casting="unsafe")
         np.multiply(ph_back_px, np.float32(1 / height), out=t[1], casting="unsafe")
         np.multiply(latitude, 1 / np.pi, out=t[2], casting="unsafe")
         t[2] += np.float32(0.5)
-        np.divide(uy, n, out=t[3])
-        np.divide(ux, n, out=t[4])
+        # (sin, cos) of θ_up = atan2(up_y, up_x) without the trigonometry: the unit vector.
+        t[3] = up_y
+        t[4] = up_x
+        if not unit_up:
+            n = np.hypot(t[3], t[4])
+            t[3] /= n
+            t[4] /= n
     valid = np.isfinite(t)
     valid[:2] &= mask[None]
-    t[~valid] = 0.0
+    np.copyto(t, 0.0, where=~valid)
     return t, valid
 
 
