@@ -149,7 +149,7 @@ def run_iou(args):
     settings = load_spec("test").render
     S = args.size
     session = BlenderSession(device="cpu", log_path=str(tmp / "blender.log"))
-    rows, figure = [], []
+    rows, figure, soft_rows = [], [], []
     for p in paths:
         name = p.stem
         obj = session.load_object(p)
@@ -173,11 +173,54 @@ def run_iou(args):
             rows.append(r)
             print(f"{name:>14s} v{view} az {az:5.1f} el {el:4.1f} truth {truth.sum():6d}px  "
                   + "  ".join(f"{k} {r[k]:.3f}" for k in ours), flush=True)
+            if view == 0 and args.soft_angle > 0:
+                soft_rows.append(soft_view(session, settings, tris, sv.camera, az, el, mask,
+                                           labels, name, args))
             if f"{name}:{view}" in args.figure:
                 rgb = render_lit(session, sv.camera, light_direction(az, el), settings)
                 figure.append((f"{name} (view {view})", rgb, cat, mask, ours, truth))
     session.close()
-    return rows, figure
+    return rows, figure, soft_rows
+
+
+def soft_view(session, settings, tris, cam, az, el, mask, labels, name, args):
+    """Soft sun of ``args.soft_angle`` degrees: Cycles catcher density vs our sampled shadow."""
+    from orgdata.blender.shadow_catcher import render_shadow_catcher
+    from orgdata.geometry.tracer import Tracer
+    from orgdata.shadow import Light, build_slab, light_direction, soft_shadow
+
+    cat = render_shadow_catcher(session, cam, light_direction(az, el), settings,
+                                samples=args.samples * 2, sun_angle_deg=args.soft_angle)
+    truth = cat[..., 3].astype(float) / 255 * ~mask
+    light = Light(az, el, args.soft_angle)
+    slab = build_slab(cam, labels["ph_front"], labels["ph_back"], mask)
+    ours = soft_shadow(slab.scene(), cam, light, samples=64, skip=mask)
+    mesh = soft_shadow(Tracer(tris), cam, light, samples=64, skip=mask)
+    region = (truth > 0.02) | (ours > 0.02) | (mesh > 0.02)
+    r = {"object": name, "region_px": int(region.sum()),
+         "penumbra_truth": int(((truth > 0.1) & (truth < 0.9)).sum())}
+    for k, m in (("ours", ours), ("mesh", mesh)):
+        r[f"mad_{k}"] = float(np.abs(m - truth)[region].mean())
+        r[f"iou_{k}"] = iou(m > 0.5, truth > 0.5)
+        r[f"pen_{k}"] = int(((m > 0.1) & (m < 0.9)).sum())
+    print(f"{name:>14s} soft {args.soft_angle:.0f}°  mean|Δ| ours {r['mad_ours']:.3f} mesh "
+          f"{r['mad_mesh']:.3f}  IoU@0.5 ours {r['iou_ours']:.3f}", flush=True)
+    return r
+
+
+def soft_table(rows, angle) -> str:
+    lines = [f"| object (view 0, sun {angle:.0f}°) | shadow px | penumbra px (Cycles / ours / mesh) | "
+             "mean abs density error, ours | … true mesh | IoU at 0.5, ours | … true mesh |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['object']} | {r['region_px']} | {r['penumbra_truth']} / {r['pen_ours']} / "
+                     f"{r['pen_mesh']} | {r['mad_ours']:.3f} | {r['mad_mesh']:.3f} | "
+                     f"{r['iou_ours']:.3f} | {r['iou_mesh']:.3f} |")
+    lines.append(f"| **mean** | | | **{np.mean([r['mad_ours'] for r in rows]):.3f}** | "
+                 f"**{np.mean([r['mad_mesh'] for r in rows]):.3f}** | "
+                 f"**{np.mean([r['iou_ours'] for r in rows]):.3f}** | "
+                 f"**{np.mean([r['iou_mesh'] for r in rows]):.3f}** |")
+    return "\n".join(lines)
 
 
 def table(rows) -> str:
@@ -319,6 +362,8 @@ def main():
     ap.add_argument("--views", type=int, default=3)
     ap.add_argument("--samples", type=int, default=16, help="Cycles samples of the catcher render")
     ap.add_argument("--limit", type=int, default=0)
+    ap.add_argument("--soft-angle", type=float, default=10.0,
+                    help="sun angle (°) of the soft-shadow comparison on view 0 (0 = skip)")
     ap.add_argument("--figure", nargs="*", default=["Fox:0", "penguin:0", "spot:1", "proc_box:1",
                                                      "proc_table:1", "sword:0"],
                     help="OBJECT:VIEW rows of the figure")
@@ -327,9 +372,12 @@ def main():
     if args.timing:
         print(run_timing())
         return
-    rows, figure = run_iou(args)
+    rows, figure, soft_rows = run_iou(args)
     print()
     print(table(rows))
+    if soft_rows:
+        print()
+        print(soft_table(soft_rows, args.soft_angle))
     if figure:
         draw_figure(figure, Path(args.figure_path))
         print(f"\nfigure: {args.figure_path}")

@@ -47,14 +47,30 @@ def _sun(direction_to_light, strength: float):
 
 
 def render_shadow_catcher(session, camera, direction_to_light, settings, samples: int = 16,
-                          sun_strength: float = 3.0) -> np.ndarray:
+                          sun_strength: float = 3.0, sun_angle_deg: float | None = None) -> np.ndarray:
     """RGBA (H, W, 4) uint8 of the loaded object and its caught shadow under a sun toward
-    ``direction_to_light`` (unit, ground frame), black world. Blender's default sun angle
-    (0.526°) is kept: a near-hard shadow. ``settings``: an ``orgdata.spec.RenderSettings``."""
+    ``direction_to_light`` (unit, ground frame), black world. ``sun_angle_deg``: the sun's
+    angular diameter (soft shadow); None keeps Blender's default 0.526° (near-hard).
+    ``settings``: an ``orgdata.spec.RenderSettings``."""
+    import bpy
+
     ob = add_shadow_catcher()
     ob.hide_render = False
     st = dataclasses.replace(settings, engine="CYCLES", samples=int(samples), denoise=False)
-    return session.render_view(camera, [_sun(direction_to_light, sun_strength)], 0.0, st).rgba
+
+    def set_angle(scene, *_):
+        # The session creates its lights inside render_view: set the angle just before rendering.
+        for o in scene.objects:
+            if o.type == "LIGHT" and o.data.type == "SUN":
+                o.data.angle = float(np.radians(sun_angle_deg))
+
+    if sun_angle_deg is not None:
+        bpy.app.handlers.render_pre.append(set_angle)
+    try:
+        return session.render_view(camera, [_sun(direction_to_light, sun_strength)], 0.0, st).rgba
+    finally:
+        if set_angle in bpy.app.handlers.render_pre:
+            bpy.app.handlers.render_pre.remove(set_angle)
 
 
 def render_lit(session, camera, direction_to_light, settings, samples: int = 8,
