@@ -39,7 +39,8 @@ def test_index_len_and_getitem(shards):
     # ph / H on the object only; latitude λ/π + ½ and (sin, cos) of atan2(up_y, up_x) everywhere
     assert np.array_equal(valid[0], m) and valid[2].all()
     np.testing.assert_allclose(t[0][m], v.ph_front_px[m] / 64, rtol=1e-6)
-    np.testing.assert_allclose(t[2], v.latitude / np.pi + 0.5, atol=1e-5)
+    # stored latitude is float16 (~1e-4 rad); the targets use the exact closed form
+    np.testing.assert_allclose(t[2], v.latitude / np.pi + 0.5, atol=1e-4)
     np.testing.assert_allclose(t[3], v.up_y, atol=2e-3)
     np.testing.assert_allclose(t[4], v.up_x, atol=2e-3)
     assert rec["object_id"] == OBJECTS[17 // 3]
