@@ -10,7 +10,7 @@ from orgdata.geometry.labels import view_labels
 from orgdata.geometry.tracer import Tracer
 from orgdata.shadow import (Light, build_slab, cast, depth_sheet, hard_shadow, input_from_fields,
                             input_from_row, light_direction, reflection, soft_shadow)
-from orgdata.shadow.cast import ground_points
+from orgdata.shadow.casting import ground_points
 
 BOX = (0.6, 0.4, 0.8)
 

@@ -12,6 +12,7 @@ the alpha channel (object pixels are opaque), so
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -20,6 +21,8 @@ __all__ = ["CATCHER_NAME", "add_shadow_catcher", "render_shadow_catcher", "rende
            "shadow_mask_from_alpha"]
 
 CATCHER_NAME = "orgdata_shadow_catcher"
+#: Blender's default sun angle (0.526°), used for the near-hard truth.
+DEFAULT_SUN_ANGLE_RAD = 0.009180432185530663
 
 
 def add_shadow_catcher(half_size: float = 200.0):
@@ -46,6 +49,25 @@ def _sun(direction_to_light, strength: float):
     return LightSample("SUN", tuple((5.0 * L).tolist()), tuple((-L).tolist()), float(strength), 0.0)
 
 
+@contextlib.contextmanager
+def _sun_angle(angle_rad: float):
+    """Set every sun's angle just before each render inside the block: the session creates (or
+    reuses) its lights inside render_view, and a soft render must not leak into the next one."""
+    import bpy
+
+    def set_angle(scene, *_):
+        for o in scene.objects:
+            if o.type == "LIGHT" and o.data.type == "SUN":
+                o.data.angle = angle_rad
+
+    bpy.app.handlers.render_pre.append(set_angle)
+    try:
+        yield
+    finally:
+        if set_angle in bpy.app.handlers.render_pre:
+            bpy.app.handlers.render_pre.remove(set_angle)
+
+
 def render_shadow_catcher(session, camera, direction_to_light, settings, samples: int = 16,
                           sun_strength: float = 3.0, sun_angle_deg: float | None = None) -> np.ndarray:
     """RGBA (H, W, 4) uint8 of the loaded object and its caught shadow under a sun toward
@@ -58,19 +80,9 @@ def render_shadow_catcher(session, camera, direction_to_light, settings, samples
     ob.hide_render = False
     st = dataclasses.replace(settings, engine="CYCLES", samples=int(samples), denoise=False)
 
-    def set_angle(scene, *_):
-        # The session creates its lights inside render_view: set the angle just before rendering.
-        for o in scene.objects:
-            if o.type == "LIGHT" and o.data.type == "SUN":
-                o.data.angle = float(np.radians(sun_angle_deg))
-
-    if sun_angle_deg is not None:
-        bpy.app.handlers.render_pre.append(set_angle)
-    try:
+    angle = DEFAULT_SUN_ANGLE_RAD if sun_angle_deg is None else float(np.radians(sun_angle_deg))
+    with _sun_angle(angle):
         return session.render_view(camera, [_sun(direction_to_light, sun_strength)], 0.0, st).rgba
-    finally:
-        if set_angle in bpy.app.handlers.render_pre:
-            bpy.app.handlers.render_pre.remove(set_angle)
 
 
 def render_lit(session, camera, direction_to_light, settings, samples: int = 8,
@@ -83,8 +95,9 @@ def render_lit(session, camera, direction_to_light, settings, samples: int = 8,
         ob.hide_render = True
     st = dataclasses.replace(settings, engine="CYCLES", samples=int(samples), denoise=False)
     try:
-        return session.render_view(camera, [_sun(direction_to_light, sun_strength)],
-                                   world_strength, st).rgba
+        with _sun_angle(DEFAULT_SUN_ANGLE_RAD):
+            return session.render_view(camera, [_sun(direction_to_light, sun_strength)],
+                                       world_strength, st).rgba
     finally:
         if ob is not None:
             ob.hide_render = False

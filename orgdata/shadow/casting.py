@@ -76,6 +76,10 @@ class OccluderScene:
         return np.asarray(self._scene.run(o, d, dists=dists, query="OCCLUDED")) >= 0
 
 
+#: Glossy normal slopes are clipped at this many standard deviations (bounds the lobe).
+GLOSS_CLIP = 3.5
+
+
 def light_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
     """Unit vector toward the light: ``(cos e sin a, cos e cos a, sin e)`` (azimuth 0 = +Y,
     positive toward +X; elevation above the ground plane)."""
@@ -359,7 +363,8 @@ def reflection(tracer: Tracer, camera: Camera, rgba, ground_z: float = 0.0, skip
     the fraction of reflected rays that hit the mesh (0/1 for a mirror). ``rgba``: the image
     ``(H, W, 4)`` uint8 the colours are looked up in (hits project into it). Glossy: each of
     ``samples`` rays reflects at a normal tilted by a 2D Gaussian of ``glossiness_deg``
-    (standard deviation per axis, in slope), rays that end up below the ground count as misses."""
+    (standard deviation per axis, in slope; clipped at :data:`GLOSS_CLIP` σ), rays that end up
+    below the ground count as misses."""
     rgba = np.asarray(rgba)
     if rgba.shape[:2] != (camera.height, camera.width) or rgba.ndim != 3 or rgba.shape[2] != 4:
         raise ValueError(f"reflection: rgba has shape {rgba.shape}, expected "
@@ -373,13 +378,30 @@ def reflection(tracer: Tracer, camera: Camera, rgba, ground_z: float = 0.0, skip
     o = G[ok]
     d = r[ok]
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    n_px = len(o)
     s = 1 if glossiness_deg <= 0 else max(1, int(samples))
+    sigma = np.tan(np.radians(glossiness_deg)) if s > 1 else 0.0
+    if s > 1:
+        # Only pixels whose reflected lobe can reach the box's bounding sphere get samples: a
+        # normal tilted by α turns the mirror ray by at most 2α; slopes are clipped at 3.5 σ.
+        lo, hi = _pad_bounds(tracer)
+        c, rho = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
+        v = c - o
+        dist = np.linalg.norm(v, axis=1)
+        m = d * np.array([1.0, 1.0, -1.0])
+        ang = np.arccos(np.clip(np.einsum("ij,ij->i", m, v) / np.maximum(dist, 1e-12), -1, 1))
+        reach = 2 * np.arctan(GLOSS_CLIP * sigma) + np.arcsin(np.clip(rho / np.maximum(dist, 1e-12), 0, 1))
+        keep = (ang <= reach) | (dist <= rho)
+        ok = ok.copy()
+        ok[ok] = keep
+        o, d = o[keep], d[keep]
+    n_px = len(o)
     if s == 1:
         nrm = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (n_px, 1, 3))
     else:
         rng = np.random.default_rng(seed)
-        slope = np.tan(np.radians(glossiness_deg)) * rng.standard_normal((n_px, s, 2))
+        slope = sigma * rng.standard_normal((n_px, s, 2))
+        norm = np.linalg.norm(slope, axis=-1, keepdims=True)
+        slope *= np.minimum(1.0, GLOSS_CLIP * sigma / np.maximum(norm, 1e-300))
         nrm = np.concatenate([-slope, np.ones((n_px, s, 1))], axis=-1)
         nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
     dd = d[:, None, :]

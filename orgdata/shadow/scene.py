@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry.camera import Camera
-from .cast import Light, hard_shadow, reflection, soft_shadow
+from .casting import Light, hard_shadow, reflection, soft_shadow
 from .slab import Slab, build_slab
 
 __all__ = ["ShadowInput", "ShadowResult", "input_from_row", "input_from_fields", "read_fields",

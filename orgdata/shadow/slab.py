@@ -59,8 +59,8 @@ class Slab:
         return np.stack([p.min(axis=0), p.max(axis=0)])
 
     def scene(self):
-        """An :class:`~orgdata.shadow.cast.OccluderScene` (Embree) over the mesh."""
-        from .cast import OccluderScene
+        """An :class:`~orgdata.shadow.casting.OccluderScene` (Embree) over the mesh."""
+        from .casting import OccluderScene
 
         return OccluderScene(self.vertices, self.faces)
 
