@@ -190,6 +190,8 @@ def evaluate_datasets(pred_dir, gt_dir, limit: int | None = None) -> dict:
 def _fmt(x: float) -> str:
     if not np.isfinite(x):
         return "–"
+    if x != 0 and abs(x) < 1e-3:
+        return f"{x:.1e}"
     return f"{x:.4f}" if abs(x) < 10 else f"{x:.2f}"
 
 
