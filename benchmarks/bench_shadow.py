@@ -21,7 +21,6 @@ Writes docs/shadow_comparison.png (rows: RGB | ours | Blender truth | baseline).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import subprocess
 import sys
