@@ -170,8 +170,10 @@ def run_iou(args):
             for k, m in ours.items():
                 r[k] = iou(m, truth)
             rows.append(r)
+            r.update(mirror_view(session, settings, tris, sv.camera, mask, labels))
             print(f"{name:>14s} v{view} az {az:5.1f} el {el:4.1f} truth {truth.sum():6d}px  "
-                  + "  ".join(f"{k} {r[k]:.3f}" for k in ours), flush=True)
+                  + "  ".join(f"{k} {r[k]:.3f}" for k in ours)
+                  + f"  | mirror {r['refl_ours']:.3f} (mesh {r['refl_mesh']:.3f})", flush=True)
             if view == 0 and args.soft_angle > 0:
                 soft_rows.append(soft_view(session, settings, tris, sv.camera, az, el, mask,
                                            labels, name, args))
@@ -180,6 +182,27 @@ def run_iou(args):
                 figure.append((f"{name} (view {view})", rgb, cat, mask, ours, truth))
     session.close()
     return rows, figure, soft_rows
+
+
+def mirror_view(session, settings, tris, cam, mask, labels) -> dict:
+    """Mirror reflection: Cycles (white-emitting object over a perfect mirror ground) vs the
+    coverage of our reflection, IoU at 0.5; the 1-pixel ring around the object is left out of
+    both (Cycles' antialiased object edge is bright there)."""
+    from scipy.ndimage import binary_dilation
+
+    from orgdata.blender.shadow_catcher import reflection_mask_from_rgb, render_mirror_truth
+    from orgdata.geometry.tracer import Tracer
+    from orgdata.shadow import build_slab, reflection
+
+    keep = ~binary_dilation(mask)
+    truth = reflection_mask_from_rgb(render_mirror_truth(session, cam, settings), mask) & keep
+    rgba = np.zeros(mask.shape + (4,), np.uint8)
+    rgba[mask] = 255
+    slab = build_slab(cam, labels["ph_front"], labels["ph_back"], mask)
+    _, c_ours = reflection(slab.scene(), cam, rgba, skip=mask)
+    _, c_mesh = reflection(Tracer(tris), cam, rgba, skip=mask)
+    return {"refl_px": int(truth.sum()), "refl_ours": iou((c_ours > 0.5) & keep, truth),
+            "refl_mesh": iou((c_mesh > 0.5) & keep, truth)}
 
 
 def soft_view(session, settings, tris, cam, az, el, mask, labels, name, args):
@@ -239,6 +262,16 @@ def table(rows) -> str:
         f"**{np.mean([per[o][k] for o in objs]):.3f}**" for k in keys) + " |")
     lines.append("| objects ≥ 0.85 | " + " | ".join(
         f"{sum(per[o][k] >= 0.85 for o in objs)}/{len(objs)}" for k in keys) + " |")
+    if "refl_ours" in rows[0]:
+        lines += ["", "| object (mean over views) | mirror reflection px | IoU ours | IoU true mesh (caster check) |",
+                  "|---|---|---|---|"]
+        for o in objs:
+            rs = [r for r in rows if r["object"] == o]
+            lines.append(f"| {o} | {np.mean([r['refl_px'] for r in rs]):.0f} | "
+                         f"{np.mean([r['refl_ours'] for r in rs]):.3f} | "
+                         f"{np.mean([r['refl_mesh'] for r in rs]):.3f} |")
+        lines.append(f"| **mean over objects** | | **{np.mean([np.mean([r['refl_ours'] for r in rows if r['object'] == o]) for o in objs]):.3f}** | "
+                     f"**{np.mean([np.mean([r['refl_mesh'] for r in rows if r['object'] == o]) for o in objs]):.3f}** |")
     return "\n".join(lines)
 
 

@@ -17,7 +17,8 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["CATCHER_NAME", "add_shadow_catcher", "render_shadow_catcher", "render_lit",
+__all__ = ["CATCHER_NAME", "MIRROR_NAME", "add_shadow_catcher", "render_shadow_catcher", "render_lit",
+           "render_mirror_truth", "reflection_mask_from_rgb",
            "shadow_mask_from_alpha"]
 
 CATCHER_NAME = "orgdata_shadow_catcher"
@@ -108,3 +109,76 @@ def shadow_mask_from_alpha(rgba: np.ndarray, object_mask: np.ndarray,
     """Catcher shadow: alpha > ``threshold`` outside ``object_mask``."""
     a = np.asarray(rgba)[..., 3].astype(np.float64) / 255.0
     return (a > threshold) & ~np.asarray(object_mask, dtype=bool)
+
+
+MIRROR_NAME = "orgdata_mirror_ground"
+
+
+def render_mirror_truth(session, camera, settings, samples: int = 8,
+                        half_size: float = 200.0) -> np.ndarray:
+    """RGBA (H, W, 4) uint8 of the loaded object made a white emitter over a perfect mirror
+    ground (metallic, roughness 0) in a black world: ground pixels are bright exactly where the
+    mirrored camera ray meets the object. The object's materials are restored afterwards."""
+    import bpy
+
+    catcher = bpy.data.objects.get(CATCHER_NAME)
+    if catcher is not None:
+        catcher.hide_render = True
+    ground = bpy.data.objects.get(MIRROR_NAME)
+    if ground is None:
+        s = float(half_size)
+        me = bpy.data.meshes.new(MIRROR_NAME)
+        me.from_pydata([(-s, -s, 0.0), (s, -s, 0.0), (s, s, 0.0), (-s, s, 0.0)], [], [(0, 1, 2, 3)])
+        ground = bpy.data.objects.new(MIRROR_NAME, me)
+        bpy.context.scene.collection.objects.link(ground)
+        mat = bpy.data.materials.new(MIRROR_NAME)
+        mat.use_nodes = True
+        bsdf = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+        bsdf.inputs["Base Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+        bsdf.inputs["Metallic"].default_value = 1.0
+        bsdf.inputs["Roughness"].default_value = 0.0
+        me.materials.append(mat)
+    ground.hide_render = False
+    emit = bpy.data.materials.get("orgdata_white_emitter")
+    if emit is None:
+        emit = bpy.data.materials.new("orgdata_white_emitter")
+        emit.use_nodes = True
+        nt = emit.node_tree
+        for n in list(nt.nodes):
+            nt.nodes.remove(n)
+        out = nt.nodes.new("ShaderNodeOutputMaterial")
+        em = nt.nodes.new("ShaderNodeEmission")
+        em.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+        em.inputs["Strength"].default_value = 1.0
+        nt.links.new(em.outputs[0], out.inputs["Surface"])
+    saved = []
+    for ob in bpy.context.scene.objects:
+        if ob.type != "MESH" or ob.name in (CATCHER_NAME, MIRROR_NAME):
+            continue
+        slots = [(s.link, s.material) for s in ob.material_slots]
+        saved.append((ob, slots))
+        if not ob.material_slots:
+            ob.data.materials.append(emit)
+        for s in ob.material_slots:
+            s.material = emit
+    st = dataclasses.replace(settings, engine="CYCLES", samples=int(samples), denoise=False)
+    try:
+        return session.render_view(camera, [], 0.0, st).rgba
+    finally:
+        for ob, slots in saved:
+            if not slots:
+                ob.data.materials.pop()
+            for s, (_, m) in zip(ob.material_slots, slots):
+                s.material = m
+        ground.hide_render = True
+        if catcher is not None:
+            catcher.hide_render = False
+
+
+def reflection_mask_from_rgb(rgba: np.ndarray, object_mask: np.ndarray,
+                             threshold: float = 0.5) -> np.ndarray:
+    """Mirror truth: ground pixels (opaque: the sky above the horizon is transparent) brighter
+    than ``threshold``, outside ``object_mask``."""
+    rgba = np.asarray(rgba)
+    luma = rgba[..., :3].astype(np.float64).mean(axis=-1) / 255.0
+    return (luma > threshold) & (rgba[..., 3] > 127) & ~np.asarray(object_mask, dtype=bool)
