@@ -106,7 +106,16 @@ def main():
     print("|---|---|---|---|---|")
     for c, m, b in zip(CHANNELS, model, base):
         print(f"| {c} | {m:.5f} | {b:.5f} | {m / b:.3f} | {'yes' if m / b <= 0.5 else 'no'} |")
-    print(f"\nwork dir: {work}")
+    # The paper's Table-4 metrics on the held-out views (predict → orgdata eval).
+    try:
+        from orgdata.model.predict import predict_dataset
+        from orgdata.tools.evaluate import evaluate_datasets, format_table
+    except ImportError:
+        pass
+    else:
+        predict_dataset(net, a.size, work / "heldout", run / "pred-heldout", progress=False)
+        print("\n" + format_table(evaluate_datasets(run / "pred-heldout", work / "heldout")))
+    print(f"\nwork dir: {work}, run {run}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,7 @@
 """Exact augmentations (geometry.md §7) checked against labels re-traced under the transformed camera."""
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -133,3 +136,10 @@ def test_target_encodings_numbers():
     dec = decode_outputs(t * 2, height=64)  # (sin, cos) renormalised
     np.testing.assert_allclose(dec["up_y"][0, 0], -1.0)
     np.testing.assert_allclose(dec["ph_front"][0, 0], 64.0)
+
+
+def test_orgdata_imports_without_torch():
+    code = ("import sys, orgdata, orgdata.cli, orgdata.cli.train, orgdata.cli.predict, "
+            "orgdata.model.targets, orgdata.model.augment; "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)

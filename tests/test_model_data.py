@@ -1,7 +1,4 @@
 """ShardDataset: index from footers, lazy files, encodings, split by object, samplers."""
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
@@ -93,9 +90,3 @@ def test_bad_shard_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="no shards"):
         ShardDataset(tmp_path / "nothing")
 
-
-def test_orgdata_imports_without_torch():
-    code = ("import sys, orgdata, orgdata.cli, orgdata.cli.train, orgdata.cli.predict, "
-            "orgdata.model.targets, orgdata.model.augment; "
-            "assert 'torch' not in sys.modules, 'torch imported'")
-    subprocess.run([sys.executable, "-c", code], check=True)
