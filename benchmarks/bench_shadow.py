@@ -322,7 +322,7 @@ def draw_figure(figure, path: Path):
 
 
 # timing ---------------------------------------------------------------------------------------
-def run_timing(size=512, reps=7) -> str:
+def run_timing(size=512, reps=11) -> str:
     import trimesh
 
     from orgdata.geometry.camera import Camera

@@ -360,7 +360,8 @@ def reflection(tracer: Tracer, camera: Camera, rgba, ground_z: float = 0.0, skip
     """Mirror (``glossiness_deg = 0``) or glossy reflection of the mesh in the ground.
 
     Returns ``(rgb (H, W, 3) float32 straight colour, coverage (H, W) float32)``: coverage is
-    the fraction of reflected rays that hit the mesh (0/1 for a mirror). ``rgba``: the image
+    the fraction of reflected rays that hit the mesh (0/1 for a mirror); the colour is the mean
+    over the hits. ``rgba``: the image
     ``(H, W, 4)`` uint8 the colours are looked up in (hits project into it). Glossy: each of
     ``samples`` rays reflects at a normal tilted by a 2D Gaussian of ``glossiness_deg``
     (standard deviation per axis, in slope; clipped at :data:`GLOSS_CLIP` σ), rays that end up
@@ -419,8 +420,16 @@ def reflection(tracer: Tracer, camera: Camera, rgba, ground_z: float = 0.0, skip
         hi = cand[hit]
         X = org[hi] + t[hit, None] * refl[hi]
         rgb, a = _sample_colour(camera, rgba, X)
-        col[hi] = rgb * a[:, None]
-        cov[hi] = a
+        # Coverage is the hit itself. A hit seen only in the mirror (the underside) projects
+        # next to the silhouette, where the alpha-weighted look-up still gives the edge colour;
+        # one that lands on no object pixel at all takes the object's mean colour.
+        if (a <= 1e-3).any():
+            obj = rgba[..., 3] > 127
+            mean = (rgba[obj, :3].astype(np.float64).mean(axis=0) / 255.0 if obj.any()
+                    else np.zeros(3))
+            rgb[a <= 1e-3] = mean
+        col[hi] = rgb
+        cov[hi] = 1.0
     cov = cov.reshape(n_px, s)
     csum = col.reshape(n_px, s, 3).sum(axis=1)
     c = cov.sum(axis=1)
