@@ -31,6 +31,7 @@ pytestmark = pytest.mark.cluster
 BIN = Path(sys.executable).parent
 N_OBJECTS = 12
 VIEWS = 3
+POISON_ID = "poison-crash.obj"
 CAMERA_COLUMNS = ["vfov_deg", "pitch_deg", "roll_deg", "yaw_deg", "K", "R", "camera_position",
                   "object_to_world", "width", "height", "seed"]
 
@@ -137,15 +138,19 @@ def dask_cluster(work):
     logs = work["dir"] / "dask-logs"
     logs.mkdir()
     common = ["--no-dashboard"]
+    # One retry after a worker death (default 3) keeps the poison-object test short; the
+    # workers segfault on POISON_ID through the pipeline's fault injection.
+    env = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1",
+           "ORGDATA_FAULT_INJECT": f"crash:{POISON_ID}"}
     procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", "0",
-                               "--scheduler-file", str(sched_file), *common],
+                               "--scheduler-file", str(sched_file), *common], env=env,
                               stdout=open(logs / "scheduler.log", "w"), stderr=subprocess.STDOUT)]
     try:
         _wait_file(sched_file, 60, procs)
         for i in range(2):
             procs.append(subprocess.Popen(
                 [str(BIN / "dask"), "worker", "--scheduler-file", str(sched_file), "--host", "127.0.0.1",
-                 "--nthreads", "1", "--nworkers", "1", "--name", f"w{i}", *common],
+                 "--nthreads", "1", "--nworkers", "1", "--name", f"w{i}", *common], env=env,
                 stdout=open(logs / f"worker{i}.log", "w"), stderr=subprocess.STDOUT))
         address = json.loads(sched_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
@@ -234,6 +239,9 @@ def test_dask_worker_killed_mid_run(work, reference, dask_cluster):
     assert (s.done, s.failed, s.views) == (N_OBJECTS, 0, N_OBJECTS * VIEWS)
     assert sorted(r.object_id for r in s.results) == sorted(o[0] for o in store.read_plan()["objects"])
     assert killed[0] not in _worker_pids(dask_cluster["address"])  # the nanny started a new one
+    # A result the dead worker held but had not sent yet is recomputed by Dask: its object is
+    # staged again after its shard was committed; merge removes such leftovers.
+    merge_dataset(out)
     m = _manifest_ok(out)
     keys = Counter((o, v) for o, v in _rows(out))
     assert len(keys) == N_OBJECTS * VIEWS and max(keys.values()) == 1
@@ -241,6 +249,25 @@ def test_dask_worker_killed_mid_run(work, reference, dask_cluster):
     _assert_same_dataset(reference, out)
     rep = merge_dataset(out, verify_sha256=True)
     assert rep.complete and rep.rows == N_OBJECTS * VIEWS
+
+
+def test_dask_object_that_keeps_killing_workers_is_quarantined(work, dask_cluster):
+    """An object that segfaults every worker it runs on: Dask gives up on it (KilledWorker),
+    the driver isolates it, counts its crashes and quarantines it; the other objects are done."""
+    inputs = work["dir"] / "poison-in"
+    _write_meshes(inputs, 2)
+    trimesh.creation.box().export(inputs / POISON_ID)
+    out = work["dir"] / "dask-poison"
+    s = render_dataset([inputs], out, load_spec(work["spec_path"]), workers=2, renderer="embree",
+                       backend="dask", address=dask_cluster["address"], progress=False)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["complete"] and sorted(m["objects_done"]) == ["obj000.obj", "obj001.obj"]
+    assert [f["object_id"] for f in m["failures"]] == [POISON_ID]
+    assert "worker process died 2 times" in m["failures"][0]["reason"]
+    assert [f["object_id"] for f in s.failures] == [POISON_ID]
+    assert sum(sh["rows"] for sh in m["shards"]) == 2 * VIEWS
+    with __import__("distributed").Client(dask_cluster["address"], timeout="30s") as c:
+        c.wait_for_workers(2, timeout=60)  # the nannies brought every worker back
 
 
 def test_dask_timeout_is_recorded_once_not_retried(work, dask_cluster):

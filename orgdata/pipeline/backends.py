@@ -1,13 +1,15 @@
 """Dask and Ray as joblib backends: the same tasks, the same on-disk commits, other machines.
 
-Nothing here schedules anything itself: joblib's ``parallel_config`` hands the tasks to Dask's
-distributed scheduler (``backend="dask"``) or to Ray's joblib integration (``backend="ray"``).
+Nothing here schedules anything itself: the tasks go to Dask's distributed scheduler (its
+futures) or, through joblib's ``parallel_config``, to Ray's joblib integration (``backend="ray"``).
 Every task (:func:`orgdata.pipeline.worker.render_object`) stages its object on the shared
 dataset directory before it returns, so a lost result costs nothing but a redo, and the
 driver's shard commits need no answer from the worker beyond "done".
 
 - **Dask**: ``address`` is a scheduler (``tcp://host:8786`` or a scheduler file); without it a
   ``LocalCluster`` of ``workers`` processes is started once per driver process and reused.
+  Tasks go through the client's futures (``as_completed``), not joblib's Dask backend, which
+  hangs on ``KilledWorker`` (see :func:`_execute_dask`).
   bpy is not thread-safe, so every Dask worker must run one thread (``--nthreads 1``); the
   local cluster is built that way. A killed worker's tasks are rescheduled by Dask itself;
   a task that keeps killing workers ends as ``KilledWorker``, which is reported as a broken
@@ -113,22 +115,50 @@ def _check_one_thread(client) -> None:
 
 
 def _execute_dask(tasks, workers, on_result, address) -> bool:
-    from joblib import Parallel, delayed, parallel_config
+    """One Dask future per object through the client's own ``as_completed``.
+
+    Not joblib's Dask backend: with distributed 2026.11 / joblib 1.6 a ``KilledWorker`` (a task
+    that killed ``allowed-failures + 1`` workers) leaves ``Parallel`` waiting forever, in every
+    ``return_as`` mode. Futures fail one by one instead, so the other objects go on."""
+    import uuid
+
+    from distributed import as_completed
+
+    from ..dataset.store import object_key
 
     client, owned = _dask_client(workers, address)
     broken = False
+    call = uuid.uuid4().hex[:8]  # unique keys: a retry round never aliases an older future
     try:
         _check_one_thread(client)
-        # batch_size=1: one object per Dask task, so a dead worker costs one object and
-        # objects spread evenly; generator_unordered gives live progress and commits.
-        with parallel_config(backend="dask", client=client, wait_for_workers_timeout=60):
-            gen = Parallel(n_jobs=-1, batch_size=1, return_as="generator_unordered")(
-                delayed(run_task)(t) for t in tasks)
-            for r in gen:
+        threads = max(1, sum(client.nthreads().values()))
+        window = max(4, 2 * threads)  # bounded in flight: millions of objects, few futures
+        todo = iter(tasks)
+
+        def submit(t):
+            return client.submit(run_task, t, pure=False, key=f"orgdata-{object_key(t.object_id)}-{call}")
+
+        def submit_next(ac) -> None:
+            t = next(todo, None)
+            if t is not None:
+                ac.add(submit(t))
+
+        ac = as_completed([submit(t) for _, t in zip(range(window), todo)], loop=client.loop)
+        for fut in ac:
+            try:
+                r = fut.result()
+            except Exception as e:  # KilledWorker, a lost scheduler, ...: nothing is lost on disk
+                log.warning("Dask task %s failed (%s: %s); unfinished objects are retried",
+                            fut.key, type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+                broken = True
+            else:
                 on_result(r)
-    except Exception as e:  # KilledWorker, lost scheduler connection, ...: nothing is lost on disk
-        log.warning("Dask run interrupted (%s: %s); unfinished objects are retried",
-                    type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+            # Forget the result at once: a key still wanted when its worker dies is recomputed,
+            # which would render a committed object again.
+            fut.release()
+            submit_next(ac)
+    except OSError as e:  # the scheduler went away mid-run
+        log.warning("Dask run interrupted (%s: %s); unfinished objects are retried", type(e).__name__, e)
         broken = True
     finally:
         if owned:
