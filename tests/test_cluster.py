@@ -27,6 +27,7 @@ from orgdata.pipeline.run import make_plan, render_dataset, slice_shards
 from orgdata.spec import load_spec
 
 pytestmark = pytest.mark.cluster
+pytest.importorskip("distributed", reason="needs the cluster extra")
 
 BIN = Path(sys.executable).parent
 N_OBJECTS = 12
