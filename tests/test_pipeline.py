@@ -122,6 +122,7 @@ def test_worker_crash_costs_only_its_object_and_timeouts_fail(assets, tmp_path, 
     assert "died 2 times" in reasons["shapes/shape_0001.obj"]
     assert "timed out after 10.0 s" in reasons["shapes/shape_0002.obj"]
     assert s.views == 4 and m["complete"]
+    assert (s.done, s.failed) == (2, 2)  # quarantined and timed-out objects are counted
 
 
 def test_kill_9_at_any_moment_then_rerun_gives_the_same_rows(tmp_path):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -147,6 +148,7 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
     committed = store.committed_shards()
     todo = [e for e in entries if e.shard not in committed and not store.is_staged(e.object_id)]
     summary.skipped = len(entries) - len(todo)
+    todo_ids = {e.object_id for e in todo}
 
     bar = None
     if progress:
@@ -194,7 +196,6 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
                    and e.shard not in store.committed_shards()]
     for e in pending:  # still unfinished after all rounds: record, never loop forever
         store.stage_failure(e.object_id, e.source, "worker kept dying; gave up", None)
-        summary.failed += 1
     for s in sorted(my_shards):
         store.finalize_shard(plan, s, spec.job.row_group_rows)
     if bar is not None:
@@ -202,6 +203,10 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
     manifest = store.read_manifest()
     mine = {e.object_id for e in entries}
     summary.failures = [f for f in manifest.get("failures", []) if f["object_id"] in mine]
+    # Count from the committed state: quarantined objects and objects whose results came back
+    # only on disk (a broken Ray/Dask batch) are included.
+    summary.failed = sum(f["object_id"] in todo_ids for f in summary.failures)
+    summary.done = len(todo_ids & set(manifest.get("objects_done", [])))
     summary.wall_s = time.perf_counter() - t_start
     return summary
 
@@ -224,7 +229,9 @@ def _attribute_crashes(store: DatasetStore, group, isolated: bool, isolate: set[
             info = json.loads(marker.read_text())
         except Exception:
             info = {}
-        if info.get("pid") and _pid_alive(int(info["pid"])):
+        # A pid means something only on the machine that wrote the marker.
+        same_host = info.get("host", socket.gethostname()) == socket.gethostname()
+        if info.get("pid") and same_host and _pid_alive(int(info["pid"])):
             continue
         timed_out = info.get("timed_out") or (
             time.time() - float(info.get("started", time.time())) >= float(info.get("timeout_s", 1e18)))

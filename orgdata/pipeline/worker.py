@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import threading
 import time
 import traceback
@@ -117,7 +118,8 @@ def render_object(task: ObjectTask) -> ObjectResult:
             prev = json.loads(marker.read_text())
         except Exception:
             prev = {}
-    info = {"object_id": task.object_id, "pid": os.getpid(), "started": time.time(),
+    info = {"object_id": task.object_id, "pid": os.getpid(), "host": socket.gethostname(),
+            "started": time.time(),
             "crashes": int(prev.get("crashes", 0)), "timeout_s": spec.job.timeout_s}
     atomic_write_json(marker, info, store.tmp_dir)
 
