@@ -31,9 +31,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-ASSETS = ROOT.parent / "shared" / "assets"
-if not ASSETS.exists():
-    ASSETS = Path("/work/shared/assets")
+ASSETS = ROOT.parent / "shared" / "assets"  # the shared asset folder beside the checkout
 
 
 def iou(a, b) -> float:
