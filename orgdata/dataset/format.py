@@ -141,8 +141,9 @@ def decode_png(data: bytes) -> np.ndarray:
         return np.asarray(im.convert("RGBA"))
 
 
-def row_to_record(row: ViewRow) -> dict:
-    """A ``ViewRow`` as a dict matching :data:`SCHEMA` (payloads encoded)."""
+def row_to_record(row: ViewRow, labels_exr: bytes | None = None) -> dict:
+    """A ``ViewRow`` as a dict matching :data:`SCHEMA` (payloads encoded; pass ``labels_exr``
+    when the labels are already encoded)."""
     m = row.labels["mask"] > 0.5
     ph = row.labels["ph_front"]
     ph_max = float(np.nanmax(np.where(m, np.fmax(ph, row.labels["ph_back"]), np.nan))) if m.any() else 0.0
@@ -156,7 +157,7 @@ def row_to_record(row: ViewRow) -> dict:
         "camera_position": np.asarray(row.camera_position, dtype=np.float64).ravel().tolist(),
         "object_to_world": np.asarray(row.object_to_world, dtype=np.float64).ravel().tolist(),
         "rgb_png": encode_png(row.rgba),
-        "labels_exr": encode_labels(row.labels),
+        "labels_exr": encode_labels(row.labels) if labels_exr is None else labels_exr,
         "elevation_deg": float(row.elevation_deg), "fill": float(row.fill),
         "attempts": int(row.attempts), "mask_fraction": float(m.mean()),
         "ph_max_px": ph_max, "lights_json": json.dumps(row.lights),

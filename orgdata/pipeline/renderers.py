@@ -25,6 +25,7 @@ class LoadedMesh:
 
 class EmbreeRenderer:
     name = "embree"
+    needs_trace = True  # shades the traced first hits
 
     def __init__(self, device: str = "cpu"):
         self.objects_loaded = 0
@@ -81,6 +82,7 @@ class EmbreeRenderer:
 
 class BlenderRenderer:
     name = "blender"
+    needs_trace = False
 
     def __init__(self, device: str = "cpu"):
         from ..blender import BlenderSession

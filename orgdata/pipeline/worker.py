@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..dataset.format import ViewRow, row_to_record
+from ..dataset.format import ViewRow, encode_labels, row_to_record
 from ..dataset.store import DatasetStore, atomic_write_json
 from ..spec import spec_from_dict
 
@@ -149,29 +149,42 @@ def render_object(task: ObjectTask) -> ObjectResult:
         tracer = Tracer(mesh.triangles)
         center, radius = tracer.origin, tracer.radius
         W, H = spec.image.width, spec.image.height
-        records = []
-        for v in range(spec.job.views):
-            sv = sample_view(spec.camera, W, H, task.seed, task.object_id, v, center, radius)
-            lights, world = sample_lights(spec.lights, task.seed, task.object_id, v, center, radius)
-            cam = sv.camera
+        # Tracing and encoding run on a side thread while Cycles renders (Cycles releases the
+        # GIL during its render call), so they cost almost no wall time.
+        from concurrent.futures import ThreadPoolExecutor
+
+        def label_job(cam, v):
             ts = time.perf_counter()
             trace = tracer.trace(cam)
             if trace.invalid_feet:
                 raise RuntimeError(f"view {v}: {trace.invalid_feet} foot points behind the camera")
             labels = view_labels(trace, cam)
-            res.label_s += time.perf_counter() - ts
-            tr = time.perf_counter()
-            rgba = renderer.render(cam, lights, world, spec.render, trace=trace)
-            res.render_s += time.perf_counter() - tr
-            row = ViewRow(
-                object_id=task.object_id, view=v, source=task.source, seed=task.seed,
-                width=W, height=H, vfov_deg=sv.vfov_deg, pitch_deg=cam.pitch_deg,
-                roll_deg=cam.roll_deg, yaw_deg=cam.yaw_deg, K=cam.K, R=cam.R,
-                camera_position=cam.position, object_to_world=mesh.object_to_world,
-                rgba=rgba, labels=labels, elevation_deg=sv.elevation_deg, fill=sv.fill,
-                attempts=sv.attempts, lights=[l.__dict__ for l in lights] + [{"world": world}],
-                spec_hash=spec.hash)
-            records.append(row_to_record(row))
+            return trace, labels, encode_labels(labels), time.perf_counter() - ts
+
+        pending = []
+        with ThreadPoolExecutor(1) as side:
+            for v in range(spec.job.views):
+                sv = sample_view(spec.camera, W, H, task.seed, task.object_id, v, center, radius)
+                lights, world = sample_lights(spec.lights, task.seed, task.object_id, v, center, radius)
+                cam = sv.camera
+                fut = side.submit(label_job, cam, v)
+                # the Blender-free renderer shades the traced hits, so it must wait for them
+                trace = fut.result()[0] if getattr(renderer, "needs_trace", False) else None
+                tr = time.perf_counter()
+                rgba = renderer.render(cam, lights, world, spec.render, trace=trace)
+                res.render_s += time.perf_counter() - tr
+                trace, labels, exr, dt = fut.result()
+                res.label_s += dt
+                row = ViewRow(
+                    object_id=task.object_id, view=v, source=task.source, seed=task.seed,
+                    width=W, height=H, vfov_deg=sv.vfov_deg, pitch_deg=cam.pitch_deg,
+                    roll_deg=cam.roll_deg, yaw_deg=cam.yaw_deg, K=cam.K, R=cam.R,
+                    camera_position=cam.position, object_to_world=mesh.object_to_world,
+                    rgba=rgba, labels=labels, elevation_deg=sv.elevation_deg, fill=sv.fill,
+                    attempts=sv.attempts, lights=[l.__dict__ for l in lights] + [{"world": world}],
+                    spec_hash=spec.hash)
+                pending.append(side.submit(row_to_record, row, exr))  # PNG during the next render
+            records = [f.result() for f in pending]
         store.stage_rows(task.object_id, records)
         res.status, res.views = "done", len(records)
         log_path.unlink(missing_ok=True)  # logs are kept for failures only
