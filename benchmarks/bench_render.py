@@ -93,7 +93,7 @@ def bytes_per_view(root) -> tuple[float, float, float]:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, default=6)
-    ap.add_argument("--objects", type=int, default=6)
+    ap.add_argument("--objects", type=int, default=12)
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-render-"))
     src = _inputs(tmp, args.objects)
