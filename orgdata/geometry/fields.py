@@ -35,31 +35,35 @@ def _unpack_K(K):
     return K[0, 0], K[1, 1], K[0, 2], K[1, 2]
 
 
-def latitude_at(K, R, u, v) -> np.ndarray:
-    """Latitude (radians) of the rays through pixel coordinates ``(u, v)`` (any broadcastable shape)."""
+def latitude_at(K, R, u, v, dtype=np.float64) -> np.ndarray:
+    """Latitude (radians) of the rays through pixel coordinates ``(u, v)`` (any broadcastable
+    shape; a row ``(1, W)`` and a column ``(H, 1)`` give the ``(H, W)`` field cheaply).
+    ``dtype=np.float32`` halves the cost where ~1e-7 rad is enough (training targets)."""
     fx, fy, cx, cy = _unpack_K(K)
     a = world_up_in_camera(R)
-    x = (np.asarray(u, dtype=np.float64) - cx) / fx
-    y = (np.asarray(v, dtype=np.float64) - cy) / fy
-    dot = a[0] * x + a[1] * y + a[2]
-    return np.arcsin(np.clip(dot / np.sqrt(x * x + y * y + 1.0), -1.0, 1.0))
+    x = (np.asarray(u, dtype=dtype) - dtype(cx)) / dtype(fx)
+    y = (np.asarray(v, dtype=dtype) - dtype(cy)) / dtype(fy)
+    dot = (dtype(a[0]) * x + dtype(a[2])) + dtype(a[1]) * y
+    r = np.sqrt((x * x + dtype(1.0)) + y * y)
+    return np.arcsin(np.clip(dot / r, -1.0, 1.0))
 
 
-def up_at(K, R, u, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def up_at(K, R, u, v, dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit up vectors at ``(u, v)``: returns ``(up_x, up_y, norm_g)`` with ``g = f (a_x, a_y) - a_z (p - c)``.
 
     ``norm_g`` is ``|g|`` in pixels (0 at the vertical vanishing point): callers mask on it or on latitude.
-    Where ``|g| == 0`` the returned components are NaN."""
+    Where ``|g| == 0`` the returned components are NaN (0/0). ``g_x`` depends on ``u`` only and
+    ``g_y`` on ``v`` only, so a row and a column broadcast to the full field cheaply."""
     fx, fy, cx, cy = _unpack_K(K)
     a = world_up_in_camera(R)
-    du = np.asarray(u, dtype=np.float64) - cx
-    dv = np.asarray(v, dtype=np.float64) - cy
-    gx = fx * a[0] - a[2] * du
-    gy = fy * a[1] - a[2] * dv
+    du = np.asarray(u, dtype=dtype) - dtype(cx)
+    dv = np.asarray(v, dtype=dtype) - dtype(cy)
+    gx = dtype(fx * a[0]) - dtype(a[2]) * du
+    gy = dtype(fy * a[1]) - dtype(a[2]) * dv
     n = np.hypot(gx, gy)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ux = np.where(n > 0, gx / n, np.nan)
-        uy = np.where(n > 0, gy / n, np.nan)
+        ux = gx / n
+        uy = gy / n
     return ux, uy, n
 
 

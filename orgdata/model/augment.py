@@ -35,16 +35,17 @@ class View:
     up_x: np.ndarray | None = None
     up_y: np.ndarray | None = None
 
-    def fields(self, recompute: bool = True):
+    def fields(self, recompute: bool = True, dtype=np.float64):
         """(latitude, up_x, up_y) of this view; closed form from the camera when ``recompute``
         (same as :func:`~orgdata.geometry.fields.perspective_fields`, evaluated on a broadcast
-        row/column grid to skip building the full pixel grid)."""
+        row/column grid to skip building the full pixel grid). The loader asks for float32
+        (~1e-7 rad, at about half the cost); the default float64 is exact to ~1e-15."""
         if recompute or self.latitude is None:
             cam = self.camera
-            u = np.arange(cam.width, dtype=np.float64)[None, :]
-            v = np.arange(cam.height, dtype=np.float64)[:, None]
-            lat = latitude_at(cam.K, cam.R, u, v)
-            ux, uy, _ = up_at(cam.K, cam.R, u, v)
+            u = np.arange(cam.width, dtype=dtype)[None, :]
+            v = np.arange(cam.height, dtype=dtype)[:, None]
+            lat = latitude_at(cam.K, cam.R, u, v, dtype=dtype)
+            ux, uy, _ = up_at(cam.K, cam.R, u, v, dtype=dtype)
             singular = np.abs(lat) > np.arccos(SINGULAR_COS_EPS)  # cos λ < eps
             if singular.any():  # rare: only when the vertical vanishing point is in view
                 ux, uy = np.where(singular, np.nan, ux), np.where(singular, np.nan, uy)

@@ -187,7 +187,7 @@ class ShardDataset(torch.utils.data.Dataset):
         else:
             v = center_square(v, self.size)
             planes = to_planes(v.rgba)
-        lat, ux, uy = v.fields(self.recompute_fields)
+        lat, ux, uy = v.fields(self.recompute_fields, dtype=np.float32)
         t, valid = encode_targets(v.ph_front_px, v.ph_back_px, lat, ux, uy, v.mask, v.camera.height,
                                   unit_up=self.recompute_fields)
         return {
