@@ -198,6 +198,7 @@ def test_only_bbox_pixels_traced():
     res = BOX_TRACER.trace(cam)
     u0, v0, u1, v1 = res.bbox
     # only pixels inside the bbox that some projected triangle's box covers are traced
+    # (12 triangles: far fewer than bbox pixels, so the coverage pass runs)
     cov = BOX_TRACER.coverage(cam)
     assert res.rays_traced == int(cov[v0:v1, u0:u1].sum()) <= (u1 - u0) * (v1 - v0)
     assert res.rays_traced < 0.25 * 256 * 256

@@ -90,12 +90,15 @@ class PerspectiveFields:
 
 def perspective_fields(camera: Camera, eps: float = SINGULAR_COS_EPS) -> PerspectiveFields:
     """Latitude and up fields at every pixel centre of ``camera``."""
-    u, v = camera.pixel_grid()
+    # A row and a column broadcast to the (H, W) fields: no full pixel grid is built.
+    u = np.arange(camera.width, dtype=np.float64)[None, :]
+    v = np.arange(camera.height, dtype=np.float64)[:, None]
     lat = latitude_at(camera.K, camera.R, u, v)
     ux, uy, _ = up_at(camera.K, camera.R, u, v)
-    singular = np.cos(lat) < eps
-    ux = np.where(singular, np.nan, ux)
-    uy = np.where(singular, np.nan, uy)
+    singular = np.abs(lat) > np.arccos(eps)  # cos λ < eps, without a cosine per pixel
+    if singular.any():
+        ux = np.where(singular, np.nan, ux)
+        uy = np.where(singular, np.nan, uy)
     return PerspectiveFields(lat, ux, uy, singular)
 
 

@@ -10,8 +10,6 @@ triangle Embree reported, so labels carry ~1e-12 relative error instead of ~1e-7
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import os
 
 import numpy as np
@@ -21,7 +19,6 @@ from .camera import Camera
 __all__ = ["Tracer", "TraceResult", "pixel_heights"]
 
 
-@dataclass
 class TraceResult:
     """Labels of one view, each ``(H, W)`` unless noted; NaN where there is no value.
 
@@ -29,24 +26,52 @@ class TraceResult:
     entry and last exit in world coordinates. ``depth_front`` / ``depth_back``: camera z-depth.
     ``ph_front_px`` / ``ph_back_px``: image distance between the pixel centre and the projection
     of the point's foot ``(x, y, 0)``. ``foot_front_uv`` / ``foot_back_uv`` ``(H, W, 2)``: those
-    projected feet. ``bbox``: traced pixel box ``(u0, v0, u1, v1)`` (end exclusive).
-    ``invalid_feet``: number of hit pixels whose foot is not in front of the camera (their pixel
-    height is NaN; a valid label set has 0). ``prim_front``: index of the first-hit triangle
-    (-1 on background)."""
+    projected feet. ``prim_front``: index of the first-hit triangle (-1 on background).
+    ``bbox``: traced pixel box ``(u0, v0, u1, v1)`` (end exclusive). ``rays_traced``: forward
+    rays shot. ``invalid_feet``: number of hit pixels whose foot is not in front of the camera
+    (their pixel height is NaN; a valid label set has 0).
 
-    mask: np.ndarray
-    point_front: np.ndarray
-    point_back: np.ndarray
-    depth_front: np.ndarray
-    depth_back: np.ndarray
-    ph_front_px: np.ndarray
-    ph_back_px: np.ndarray
-    foot_front_uv: np.ndarray
-    foot_back_uv: np.ndarray
-    bbox: tuple[int, int, int, int]
-    rays_traced: int
-    invalid_feet: int
-    prim_front: np.ndarray | None = None
+    Values are kept per hit pixel (``rows``, ``cols``, ``values``) and spread into full images
+    only when an attribute is first read: a 512² view holds ~30 MB of full float64 maps, and
+    most callers need a few of them."""
+
+    _FILL = {"prim_front": -1}
+
+    def __init__(self, height: int, width: int, rows: np.ndarray, cols: np.ndarray,
+                 values: dict[str, np.ndarray], bbox, rays_traced: int, invalid_feet: int):
+        self.height, self.width = int(height), int(width)
+        self.rows, self.cols, self.values = rows, cols, values
+        self.bbox, self.rays_traced, self.invalid_feet = bbox, int(rays_traced), int(invalid_feet)
+        self._full: dict[str, np.ndarray] = {}
+
+    def _spread(self, name: str) -> np.ndarray:
+        arr = self._full.get(name)
+        if arr is None:
+            x = self.values[name]
+            fill = self._FILL.get(name, np.nan)
+            arr = np.full((self.height, self.width) + x.shape[1:], fill, dtype=x.dtype)
+            arr[self.rows, self.cols] = x
+            self._full[name] = arr
+        return arr
+
+    @property
+    def mask(self) -> np.ndarray:
+        m = self._full.get("mask")
+        if m is None:
+            m = np.zeros((self.height, self.width), dtype=bool)
+            m[self.rows, self.cols] = True
+            self._full["mask"] = m
+        return m
+
+    point_front = property(lambda self: self._spread("point_front"))
+    point_back = property(lambda self: self._spread("point_back"))
+    depth_front = property(lambda self: self._spread("depth_front"))
+    depth_back = property(lambda self: self._spread("depth_back"))
+    ph_front_px = property(lambda self: self._spread("ph_front_px"))
+    ph_back_px = property(lambda self: self._spread("ph_back_px"))
+    foot_front_uv = property(lambda self: self._spread("foot_front_uv"))
+    foot_back_uv = property(lambda self: self._spread("foot_back_uv"))
+    prim_front = property(lambda self: self._spread("prim_front"))
 
 
 def pixel_heights(camera: Camera, uv: np.ndarray, points: np.ndarray, points_cam=None):
@@ -170,14 +195,12 @@ class Tracer:
         v1 = np.clip(vf.max(1) + pad + 2, 0, H)
         keep = (u1 > u0) & (v1 > v0)
         u0, u1, v0, v1 = u0[keep], u1[keep], v0[keep], v1[keep]
-        diff = np.zeros((H + 1) * (W + 1), dtype=np.int64)
         Wp = W + 1
-        np.add.at(diff, v0 * Wp + u0, 1)
-        np.add.at(diff, v0 * Wp + u1, -1)
-        np.add.at(diff, v1 * Wp + u0, -1)
-        np.add.at(diff, v1 * Wp + u1, 1)
+        idx = np.concatenate([v0 * Wp + u0, v0 * Wp + u1, v1 * Wp + u0, v1 * Wp + u1])
+        sign = np.repeat(np.array([1.0, -1.0, -1.0, 1.0]), len(u0))
+        diff = np.bincount(idx, weights=sign, minlength=(H + 1) * Wp)  # far faster than np.add.at
         cov = diff.reshape(H + 1, Wp).cumsum(0).cumsum(1)[:H, :W]
-        return cov > 0
+        return cov > 0.5
 
     def projected_bbox(self, camera: Camera, pad: int = 1) -> tuple[int, int, int, int]:
         """Pixel box ``(u0, v0, u1, v1)`` (end exclusive) covering the object's bounding box;
@@ -198,14 +221,20 @@ class Tracer:
     # labels ---------------------------------------------------------------------------------
     def trace(self, camera: Camera) -> TraceResult:
         """Trace the pixel centres that can see the object: those inside the projected bounding
-        box and covered by some projected triangle's pixel box (:meth:`coverage`)."""
+        box and, for meshes with few triangles per box pixel, covered by some projected
+        triangle's pixel box (:meth:`coverage`)."""
         H, W = camera.height, camera.width
         u0, v0, u1, v1 = self.projected_bbox(camera)
-        cov = self.coverage(camera)
-        box = np.zeros((H, W), dtype=bool)
-        box[v0:v1, u0:u1] = True
-        cand = box if cov is None else (box & cov)
-        vi, ui = np.nonzero(cand)
+        # Coverage costs ~0.2 µs per triangle, a miss ray ~0.05 µs: only worth it when the
+        # mesh is coarse compared with the box (e.g. a box or a low-poly asset).
+        cov = None
+        if 8 * len(self.triangles) < (u1 - u0) * (v1 - v0):
+            cov = self.coverage(camera)
+        if cov is None:
+            vi, ui = (g.ravel() for g in np.mgrid[v0:v1, u0:u1])
+        else:
+            vi, ui = np.nonzero(cov[v0:v1, u0:u1])
+            vi, ui = vi + v0, ui + u0
         u = ui.astype(np.float64)
         v = vi.astype(np.float64)
         rc = camera.rays(u, v, world=False)  # camera frame, z = 1
@@ -235,22 +264,8 @@ class Tracer:
             out[name] = (P, depth, ph, foot, ok)
         invalid = int(np.count_nonzero(~(out["front"][4] & out["back"][4])))
 
-        hv, hu = vi[hit], ui[hit]
-
-        def full(x, ch=None):
-            arr = np.full((H, W) if ch is None else (H, W, ch), np.nan)
-            arr[hv, hu] = x
-            return arr
-
-        prim = np.full((H, W), -1, dtype=np.int64)
-        prim[hv, hu] = prim_f[hit]
-        mask = np.zeros((H, W), dtype=bool)
-        mask[hv, hu] = True
         (Pf, df, phf, ff, _), (Pb, db, phb, fb, _) = out["front"], out["back"]
-        return TraceResult(
-            mask=mask, point_front=full(Pf, 3), point_back=full(Pb, 3),
-            depth_front=full(df), depth_back=full(db),
-            ph_front_px=full(phf), ph_back_px=full(phb),
-            foot_front_uv=full(ff, 2), foot_back_uv=full(fb, 2),
-            bbox=(u0, v0, u1, v1), rays_traced=len(u), invalid_feet=invalid, prim_front=prim,
-        )
+        values = {"point_front": Pf, "point_back": Pb, "depth_front": df, "depth_back": db,
+                  "ph_front_px": phf, "ph_back_px": phb, "foot_front_uv": ff,
+                  "foot_back_uv": fb, "prim_front": prim_f[hit]}
+        return TraceResult(H, W, vi[hit], ui[hit], values, (u0, v0, u1, v1), len(u), invalid)
