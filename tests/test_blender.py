@@ -387,3 +387,20 @@ def test_nan_vertex_glb(session, tmp_path):
     assert _reason(session, q) == "NaN/inf vertex coordinates"
     # The same file without the NaN loads.
     assert len(session.load_object(p).triangles) == 12
+
+
+def test_workers_spawned_after_bpy_import_still_import_bpy(tmp_path):
+    """bpy puts its scripts/modules on sys.path; loky children inherit it and would then find
+    the pure-Python ``bpy`` package first ("No module named '_bpy'")."""
+    import sys
+
+    import bpy  # noqa: F401  (as any earlier test or user code in this process)
+    from orgdata.geometry.shapes import write_procedural_assets
+    from orgdata.pipeline.run import render_dataset
+    from orgdata.spec import load_spec
+
+    assert any("/bpy/" in p and "/scripts/" in p for p in sys.path)
+    write_procedural_assets(tmp_path / "in", 1, seed=0)
+    s = render_dataset([tmp_path / "in"], tmp_path / "out", load_spec("test"), workers=1,
+                       renderer="blender", progress=False)
+    assert (s.done, s.failed, s.views) == (1, 0, 2), s.failures

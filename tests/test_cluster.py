@@ -298,7 +298,7 @@ def test_blender_through_local_dask_cluster_matches_loky(work):
             outs[b] = work["dir"] / f"blender-{b}"
             s = render_dataset([work["inputs"]], outs[b], spec, workers=1, renderer="blender",
                                limit=2, backend=b, progress=False)
-            assert (s.done, s.failed) == (2, 0)
+            assert (s.done, s.failed) == (2, 0), (b, s.failures)
     finally:
         backends.shutdown()
     ra, rb = _rows(outs["loky"]), _rows(outs["dask"])

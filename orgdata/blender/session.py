@@ -99,6 +99,22 @@ def _capture_fds(log_path: str | None):
             os.close(f)
 
 
+def _import_bpy():
+    """Import the bpy wheel. A process that already imported bpy has Blender's
+    ``bpy/<ver>/scripts/modules`` on ``sys.path``, and worker processes spawned from it (loky,
+    multiprocessing) inherit that ``sys.path``: there ``import bpy`` would find the pure-Python
+    ``scripts/modules/bpy`` package first and fail with "No module named '_bpy'". Drop those
+    entries before the first import in a process."""
+    import sys
+
+    if "bpy" not in sys.modules:
+        sys.path[:] = [p for p in sys.path if "/scripts/" not in p.replace(os.sep, "/")
+                       or "/bpy/" not in p.replace(os.sep, "/")]
+    import bpy
+
+    return bpy
+
+
 class BlenderSession:
     """A Blender scene reused for many objects and views in one process.
 
@@ -118,7 +134,7 @@ class BlenderSession:
         #: Keep Cycles' synced scene between views of one object (benchmarks switch it off).
         self.use_persistent_data = True
         with _capture_fds(log_path):
-            import bpy  # noqa: F401  (heavy: 0.5–2 s)
+            _import_bpy()  # heavy: 0.5–2 s
             self._reset_scene()
         self.gpu_backend = None  # "OPTIX" | "CUDA" when a GPU is used
         if device != "cpu":
