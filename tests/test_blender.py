@@ -389,7 +389,7 @@ def test_nan_vertex_glb(session, tmp_path):
     assert len(session.load_object(p).triangles) == 12
 
 
-def test_workers_spawned_after_bpy_import_still_import_bpy(tmp_path):
+def test_workers_spawned_after_bpy_import_still_import_bpy(tmp_path, monkeypatch):
     """bpy puts its scripts/modules on sys.path; loky children inherit it and would then find
     the pure-Python ``bpy`` package first ("No module named '_bpy'")."""
     import sys
@@ -400,6 +400,8 @@ def test_workers_spawned_after_bpy_import_still_import_bpy(tmp_path):
     from orgdata.spec import load_spec
 
     assert any("/bpy/" in p and "/scripts/" in p for p in sys.path)
+    # a changed ORGDATA_* environment makes the driver start a fresh loky pool, spawned now
+    monkeypatch.setenv("ORGDATA_TEST_FRESH_POOL", str(id(tmp_path)))
     write_procedural_assets(tmp_path / "in", 1, seed=0)
     s = render_dataset([tmp_path / "in"], tmp_path / "out", load_spec("test"), workers=1,
                        renderer="blender", progress=False)
