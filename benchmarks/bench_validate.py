@@ -32,12 +32,13 @@ def make_assets(d: Path, n: int) -> None:
 
 
 def cpu_seconds() -> float:
-    """CPU time of this process and all its live children (the loky workers)."""
+    """CPU time of this process, its live children (the loky workers) and its children that
+    have exited and been reaped (workers the pool replaced), so the difference never goes negative."""
     import psutil
 
     me = psutil.Process()
     t = me.cpu_times()
-    total = t.user + t.system
+    total = t.user + t.system + t.children_user + t.children_system
     for c in me.children(recursive=True):
         try:
             ct = c.cpu_times()

@@ -21,7 +21,7 @@ time was distorted.
 | `orgdata render` vs one Blender process per object (preview, 256²) | ≥ 1.5× | 1.87× (1 worker), 1.58× (2 workers) | [render](#render) |
 | wall time outside Blender's render call | ≤ 10 % | 7 % warm steady state; 15–16 % over a 12-object run including each worker's `import bpy` | [render](#render) |
 | bytes per 256² view (RGB + all labels) | ≤ 200 KB | 119 KB (512² paper spec: 275 KB) | [render](#render) |
-| validate 1,000 views at 256² on 2 cores | well under 1 min | 24–28 CPU-s (≈ 12–14 s wall on 2 idle cores) | [validate](#validate) |
+| validate 1,000 views at 256² on 2 cores | well under 1 min | 10.8 s (`--jobs 2`), 24.6 s with `--deep` | [validate](#validate) |
 | camera recovery, fast vs grid, 512² | ≤ 0.1 s, ≥ 50× | 0.03–0.06 s, 408–683× at equal accuracy | [recover](#recover) |
 | loader decode + augment at 512², one core | ≥ 50 views/s | 120 decode-only, 54 validation item, 41 training item — **training path not met** | [model](#model) |
 | tiny net learns: held-out MSE ≤ 0.5× training-mean MSE | every channel | 4 of 5 channels (up_sin 1.47×) — **not fully met** | [model](#model) |
