@@ -3,7 +3,7 @@ its held-out per-channel MSE (objects never seen in training) with predicting th
 
     .venv/bin/python benchmarks/bench_learn.py [--minutes 10] [--objects 120] [--views 2]
 
-Prints a markdown table. Camera ranges: the ``test`` render spec; views traced at 128²
+Prints a markdown table. Camera ranges: the ``--spec`` render spec (default ``test``); views traced at 128²
 (``--render-size``), the network runs at ``--size`` (default 128).
 """
 from __future__ import annotations
@@ -58,14 +58,16 @@ def main():
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--work", default=None, help="work directory (default: a temp dir)")
+    ap.add_argument("--spec", default="test",
+                    help="render spec whose camera ranges the views use (test: roll ±10°; paper: ±20°)")
     a = ap.parse_args()
     work = Path(a.work or tempfile.mkdtemp(prefix="bench_learn_"))
     t0 = time.perf_counter()
     train_ids = [f"train-{i:04d}" for i in range(a.objects)]
     held_ids = [f"heldout-{i:04d}" for i in range(a.heldout)]
     if not (work / "train" / "shards").exists():
-        write_shards(work / "train", train_ids, views=a.views, size=a.render_size)
-        write_shards(work / "heldout", held_ids, views=a.views, size=a.render_size)
+        write_shards(work / "train", train_ids, views=a.views, spec=a.spec, size=a.render_size)
+        write_shards(work / "heldout", held_ids, views=a.views, spec=a.spec, size=a.render_size)
     t_data = time.perf_counter() - t0
 
     tr_ds = ShardDataset(work / "train", "all", a.size)

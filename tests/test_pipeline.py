@@ -186,3 +186,16 @@ def test_workers_are_recycled_after_max_objects(assets, tmp_path):
     s2 = render_dataset([assets], out2, _spec(worker_max_objects=50), seed=0, workers=1,
                         renderer="embree", progress=False)
     assert len({r.pid for r in s2.results}) == 1  # one warm worker for all
+
+
+def test_cli_render_refuses_inputs_without_meshes(tmp_path):
+    from click.testing import CliRunner
+
+    from orgdata.cli import main
+
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "notes.txt").write_text("no meshes here")
+    r = CliRunner().invoke(main, ["render", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
+                                  "--renderer", "embree"])
+    assert r.exit_code == 1 and "no .obj/.glb/.gltf/.ply/.stl files under" in r.output
+    assert not (tmp_path / "o").exists()

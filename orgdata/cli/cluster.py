@@ -6,16 +6,11 @@ import sys
 
 import click
 
+from ._common import plan_options
+
 
 @click.command(name="plan")
-@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset directory.")
-@click.option("--spec", "spec_path", default="preview", show_default=True,
-              help="Render spec: a TOML path or a built-in name (paper, preview, test).")
-@click.option("--views", type=int, default=None, help="Views per object (overrides the spec).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Global seed of the sampler.")
-@click.option("--limit", type=int, default=None, help="Plan only the first N objects (sorted by id).")
-@click.option("--renderer", type=click.Choice(["blender", "embree"]), default="blender", show_default=True)
+@plan_options
 @click.option("--num-slices", type=int, default=None,
               help="Print the command of each of this many slices (default: one per shard, at most 8 shown).")
 def plan(inputs, out, spec_path, views, seed, limit, renderer, num_slices):

@@ -5,20 +5,14 @@ import sys
 
 import click
 
+from ._common import plan_options
+
 
 @click.command(name="render")
-@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset directory.")
-@click.option("--spec", "spec_path", default="preview", show_default=True,
-              help="Render spec: a TOML path or a built-in name (paper, preview, test).")
-@click.option("--views", type=int, default=None, help="Views per object (overrides the spec).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Global seed of the camera/light sampler.")
+@plan_options
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (one Blender each).")
-@click.option("--limit", type=int, default=None, help="Render only the first N objects (sorted by id).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default=None,
               help="Cycles device (default: the spec's).")
-@click.option("--renderer", type=click.Choice(["blender", "embree"]), default="blender", show_default=True,
-              help="blender = Cycles RGB; embree = no Blender, shaded RGB (labels identical in kind).")
 @click.option("--backend", type=click.Choice(["loky", "dask", "ray"]), default="loky", show_default=True,
               help="Where workers run: local processes, a Dask cluster or a Ray cluster.")
 @click.option("--address", default=None, help="Dask scheduler / Ray cluster address.")
@@ -42,11 +36,16 @@ def render(inputs, out, spec_path, views, seed, workers, limit, device, renderer
         raise click.ClickException(str(e)) from None
     if workers < 1:
         raise click.UsageError("--workers must be ≥ 1")
+    from ..pipeline.assets import discover_assets
+
     try:
+        assets = discover_assets(list(inputs))
+        if not assets:
+            raise click.ClickException(f"no .obj/.glb/.gltf/.ply/.stl files under {', '.join(inputs)}")
         summary = render_dataset(list(inputs), out, spec, seed=seed, workers=workers, limit=limit,
                                  device=spec.render.device, renderer=renderer, backend=backend,
                                  address=address, shard_index=shard_index, num_shards=num_shards,
-                                 progress=not quiet)
+                                 progress=not quiet, assets=assets)
     except (PlanMismatch, FileNotFoundError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"render summary for {out}:")
