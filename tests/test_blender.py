@@ -406,3 +406,24 @@ def test_workers_spawned_after_bpy_import_still_import_bpy(tmp_path, monkeypatch
     s = render_dataset([tmp_path / "in"], tmp_path / "out", load_spec("test"), workers=1,
                        renderer="blender", progress=False)
     assert (s.done, s.failed, s.views) == (1, 0, 2), s.failures
+
+
+def test_ply_and_stl_import_like_obj_in_both_renderers(tmp_path):
+    """Every format gets the same Y-up → Z-up conversion and ground normalisation, in Blender
+    and in the Blender-free renderer."""
+    import trimesh
+
+    from orgdata.pipeline.renderers import BlenderRenderer, EmbreeRenderer
+
+    m = trimesh.creation.box(extents=(0.4, 1.0, 0.7))  # Y-up file: 1.0 tall
+    bounds = {}
+    for ext in ("obj", "ply", "stl"):
+        p = tmp_path / f"box.{ext}"
+        m.export(p)
+        for r in (BlenderRenderer("cpu"), EmbreeRenderer()):
+            t = r.load(str(p)).triangles.reshape(-1, 3)
+            bounds[(ext, r.name)] = np.round(np.stack([t.min(0), t.max(0)]), 6)
+    ref = bounds[("obj", "blender")]
+    np.testing.assert_allclose(ref, [[-0.2, -0.35, 0], [0.2, 0.35, 1.0]], atol=1e-6)
+    for k, b in bounds.items():
+        np.testing.assert_allclose(b, ref, atol=1e-6, err_msg=str(k))

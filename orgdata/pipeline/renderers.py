@@ -48,7 +48,7 @@ class EmbreeRenderer:
             raise ValueError("mesh has no faces")
         if not np.isfinite(tris).all():
             raise ValueError("NaN/inf vertex coordinates")
-        up = YUP_TO_ZUP if path.lower().endswith((".obj", ".glb", ".gltf")) else np.eye(4)
+        up = YUP_TO_ZUP  # the same Y-up → Z-up convention as the Blender importers, every format
         tris = apply_transform(tris, up)
         T = ground_normalisation(tris)
         self._tris = apply_transform(tris, T)
