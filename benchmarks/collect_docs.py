@@ -24,7 +24,7 @@ time was distorted.
 | validate 1,000 views at 256² on 2 cores | well under 1 min | 10.8 s (`--jobs 2`), 24.6 s with `--deep` | [validate](#validate) |
 | camera recovery, fast vs grid, 512² | ≤ 0.1 s, ≥ 50× | 0.03–0.06 s, 408–683× at equal accuracy | [recover](#recover) |
 | loader decode + augment at 512², one core | ≥ 50 views/s | 120 decode-only, 54 validation item, 41 training item — **training path not met** | [model](#model) |
-| tiny net learns: held-out MSE ≤ 0.5× training-mean MSE | every channel | 4 of 5 channels (up_sin 1.47×) — **not fully met** | [model](#model) |
+| tiny net learns: held-out MSE ≤ 0.5× training-mean MSE | every channel | 4 of 5 channels (up_sin 0.67× with the paper spec cameras, 1.47× with the test spec) — **not fully met**; beats the constant camera on every metric | [model](#model) |
 | shadow IoU vs Cycles from GT labels | ≥ 0.85 | 0.953 mean (every object ≥ 0.87; baseline 0.774) | [shadow](#shadow) |
 | 512² hard shadow, one core | ≤ 0.2 s | 0.17 s CPU | [shadow](#shadow) |
 | loky vs Dask vs Ray images/min | — | Dask ≈ loky, Ray ~0.5–0.75× (actor pool per call); shards byte-identical | [cluster](#cluster) |
