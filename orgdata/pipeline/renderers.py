@@ -32,14 +32,22 @@ class EmbreeRenderer:
         self._tris = None
 
     def load(self, path: str, log_path: str | None = None) -> LoadedMesh:
+        import tempfile
+        from pathlib import Path
+
         import trimesh
 
+        from ..blender._inputs import prepare_input  # file checks only, no bpy
         from ..geometry.normalize import YUP_TO_ZUP, apply_transform, ground_normalisation
 
-        try:
-            scene = trimesh.load(path, force="scene")
-        except Exception as e:  # trimesh raises many types for bad files
-            raise ValueError(f"failed to import: {type(e).__name__}: {e}") from None
+        # The same checks and reference sanitising as the Blender session: import the
+        # sanitised copy, so references outside the asset's folder are not followed here either.
+        with tempfile.TemporaryDirectory(prefix="orgdata_embree_") as tmp:
+            prep = prepare_input(path, Path(tmp))
+            try:
+                scene = trimesh.load(str(prep.import_path), force="scene")
+            except Exception as e:  # trimesh raises many types for bad files
+                raise ValueError(f"failed to import: {type(e).__name__}: {e}") from None
         geoms = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh)] if scene.geometry else []
         if not geoms:
             raise ValueError("imports no mesh")
@@ -53,7 +61,7 @@ class EmbreeRenderer:
         T = ground_normalisation(tris)
         self._tris = apply_transform(tris, T)
         self.objects_loaded += 1
-        return LoadedMesh(self._tris, T @ up, [])
+        return LoadedMesh(self._tris, T @ up, list(prep.warnings))
 
     def render(self, camera, lights, world_strength, settings, trace=None) -> np.ndarray:
         """Lambert-shaded RGBA of the traced first hits (``trace`` is the view's TraceResult)."""

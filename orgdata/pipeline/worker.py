@@ -138,9 +138,6 @@ def render_object(task: ObjectTask) -> ObjectResult:
         signal.setitimer(signal.ITIMER_REAL, spec.job.timeout_s + 5.0)
     log_path = store.log_path(task.object_id)
     try:
-        from .precheck import precheck_asset
-
-        precheck_asset(task.source)
         renderer = _renderer(task.renderer, task.device)
         _inject_fault(task.object_id)
         tl = time.perf_counter()
