@@ -104,7 +104,8 @@ def test_bad_inputs_are_recorded_and_do_not_stop_the_run(assets, tmp_path):
     m = json.loads((out / "manifest.json").read_text())
     reasons = {f["object_id"]: f["reason"] for f in m["failures"]}
     assert set(reasons) == {"empty.obj", "nan.obj", "faceless.obj", "notglb.glb"}
-    assert "NaN" in reasons["nan.obj"] or "no mesh" in reasons["nan.obj"]
+    assert reasons["nan.obj"] == "NaN/inf vertex coordinates (line 2)"
+    assert reasons["notglb.glb"] == "not a valid glTF file (bad magic)"
     assert all(len(r.splitlines()) == 1 and r for r in reasons.values())
     for f in m["failures"]:
         assert (out / f["log"]).exists()

@@ -187,8 +187,8 @@ def render_object(task: ObjectTask) -> ObjectResult:
         log_path.unlink(missing_ok=True)  # logs are kept for failures only
     except Exception as e:  # bad input or a bug: this object fails, the run goes on
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        if not isinstance(e, (ValueError, RuntimeError)) or type(e).__name__ not in (
-                "AssetError", "ValueError", "RuntimeError", "SamplingError"):
+        # Our own errors carry a readable reason; anything else is named by its type.
+        if type(e).__name__ not in ("AssetError", "ValueError", "RuntimeError", "SamplingError"):
             reason = f"{type(e).__name__}: {reason}"
         with open(log_path, "a") as f:
             f.write("\n--- orgdata traceback ---\n" + traceback.format_exc())
