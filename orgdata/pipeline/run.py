@@ -192,8 +192,9 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
                 broken = _execute_joblib(tasks, n, on_result, backend, address)
             if broken:
                 _attribute_crashes(store, group, n == 1, isolate)
+        committed = store.committed_shards()  # one manifest read per round, not per object
         pending = [e for e in pending if not store.is_staged(e.object_id)
-                   and e.shard not in store.committed_shards()]
+                   and e.shard not in committed]
     for e in pending:  # still unfinished after all rounds: record, never loop forever
         store.stage_failure(e.object_id, e.source, "worker kept dying; gave up", None)
     for s in sorted(my_shards):
