@@ -88,13 +88,15 @@ class PerspectiveFields:
         return np.arctan2(self.up_y, self.up_x)
 
 
-def perspective_fields(camera: Camera, eps: float = SINGULAR_COS_EPS) -> PerspectiveFields:
-    """Latitude and up fields at every pixel centre of ``camera``."""
+def perspective_fields(camera: Camera, eps: float = SINGULAR_COS_EPS,
+                       dtype=np.float64) -> PerspectiveFields:
+    """Latitude and up fields at every pixel centre of ``camera``; ``dtype=np.float32`` is about
+    twice as fast at ~1e-7 rad (training targets), float64 is exact to ~1e-15."""
     # A row and a column broadcast to the (H, W) fields: no full pixel grid is built.
-    u = np.arange(camera.width, dtype=np.float64)[None, :]
-    v = np.arange(camera.height, dtype=np.float64)[:, None]
-    lat = latitude_at(camera.K, camera.R, u, v)
-    ux, uy, _ = up_at(camera.K, camera.R, u, v)
+    u = np.arange(camera.width, dtype=dtype)[None, :]
+    v = np.arange(camera.height, dtype=dtype)[:, None]
+    lat = latitude_at(camera.K, camera.R, u, v, dtype=dtype)
+    ux, uy, _ = up_at(camera.K, camera.R, u, v, dtype=dtype)
     singular = np.abs(lat) > np.arccos(eps)  # cos λ < eps, without a cosine per pixel
     if singular.any():
         ux = np.where(singular, np.nan, ux)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.camera import Camera
-from ..geometry.fields import SINGULAR_COS_EPS, latitude_at, up_at
+from ..geometry.fields import perspective_fields
 
 __all__ = ["View", "AugmentConfig", "flip", "crop", "resize", "color_jitter", "augment",
            "center_square", "to_planes"]
@@ -37,19 +37,11 @@ class View:
 
     def fields(self, recompute: bool = True, dtype=np.float64):
         """(latitude, up_x, up_y) of this view; closed form from the camera when ``recompute``
-        (same as :func:`~orgdata.geometry.fields.perspective_fields`, evaluated on a broadcast
-        row/column grid to skip building the full pixel grid). The loader asks for float32
+        (:func:`~orgdata.geometry.fields.perspective_fields`). The loader asks for float32
         (~1e-7 rad, at about half the cost); the default float64 is exact to ~1e-15."""
         if recompute or self.latitude is None:
-            cam = self.camera
-            u = np.arange(cam.width, dtype=dtype)[None, :]
-            v = np.arange(cam.height, dtype=dtype)[:, None]
-            lat = latitude_at(cam.K, cam.R, u, v, dtype=dtype)
-            ux, uy, _ = up_at(cam.K, cam.R, u, v, dtype=dtype)
-            singular = np.abs(lat) > np.arccos(SINGULAR_COS_EPS)  # cos λ < eps
-            if singular.any():  # rare: only when the vertical vanishing point is in view
-                ux, uy = np.where(singular, np.nan, ux), np.where(singular, np.nan, uy)
-            return lat, ux, uy
+            pf = perspective_fields(self.camera, dtype=dtype)
+            return pf.latitude, pf.up_x, pf.up_y
         return self.latitude, self.up_x, self.up_y
 
 
