@@ -200,3 +200,19 @@ def test_cli_render_refuses_inputs_without_meshes(tmp_path):
                                   "--renderer", "embree"])
     assert r.exit_code == 1 and "no .obj/.glb/.gltf/.ply/.stl files under" in r.output
     assert not (tmp_path / "o").exists()
+
+
+def test_import_warnings_reach_the_manifest(tmp_path):
+    """A reference outside the asset's folder is not followed, and the warning is kept."""
+    src = tmp_path / "in" / "asset"
+    write_procedural_assets(src, 1, seed=4)
+    obj = src / "shape_0000.obj"
+    obj.write_text("mtllib ../outside.mtl\n" + obj.read_text())
+    (tmp_path / "in" / "outside.mtl").write_text("newmtl m\nKd 1 0 0\n")
+    out = tmp_path / "ds"
+    s = render_dataset([src], out, SPEC, seed=0, renderer="embree", progress=False)
+    m = json.loads((out / "manifest.json").read_text())
+    assert s.done == 1 and m["warnings"] == [
+        {"object_id": "shape_0000.obj",
+         "warning": "reference outside asset folder not followed: mtllib ../outside.mtl"}]
+    assert list((out / "staging").iterdir()) == []

@@ -7,6 +7,7 @@ Layout of ``DATASET_DIR``::
     shards/shard-00000.parquet  complete shards only (written under .tmp/, then renamed)
     staging/<key>.parquet     one finished object's rows, waiting for its shard to complete
     staging/<key>.fail.json   one failed object's reason
+    staging/<key>.warn.json   one rendered object's import warnings (to the manifest with its shard)
     staging/<key>.run.json    object in progress (pid, attempt); crash bookkeeping
     logs/<key>.log            Blender's log of a failed object
     .tmp/  .lock
@@ -170,6 +171,7 @@ class DatasetStore:
                 "views": plan["views"], "renderer": plan.get("renderer", "blender"),
                 "objects_planned": len(plan["objects"]), "num_shards": plan["num_shards"],
                 "shards": [], "empty_shards": [], "objects_done": [], "failures": [],
+                "warnings": [],
                 "complete": False, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
     # --- staging ------------------------------------------------------------------------------
@@ -192,6 +194,15 @@ class DatasetStore:
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, self.staged_rows_path(object_id))
+
+    def staged_warn_path(self, object_id: str) -> Path:
+        return self.staging_dir / f"{object_key(object_id)}.warn.json"
+
+    def stage_warnings(self, object_id: str, warnings: list[str]) -> None:
+        """Import warnings of a rendered object (missing texture, reference not followed); they
+        reach the manifest with the object's shard. Stage them before the rows."""
+        if warnings:
+            atomic_write_json(self.staged_warn_path(object_id), list(warnings), self.tmp_dir)
 
     def stage_failure(self, object_id: str, source: str, reason: str, log: str | None) -> None:
         atomic_write_json(self.staged_fail_path(object_id),
@@ -220,13 +231,17 @@ class DatasetStore:
             manifest = self.read_manifest() or self._new_manifest(plan)
             if index in self.committed_shards(manifest):
                 return True
-            tables, done, failures = [], [], []
+            tables, done, failures, warnings = [], [], [], []
             for e in members:
                 p = self.staged_rows_path(e.object_id)
                 if p.exists():
                     t = pq.read_table(p, schema=SCHEMA)
                     tables.append(t.sort_by("view"))
                     done.append(e.object_id)
+                    w = self.staged_warn_path(e.object_id)
+                    if w.exists():
+                        warnings += [{"object_id": e.object_id, "warning": x}
+                                     for x in json.loads(w.read_text())]
                 else:
                     failures.append(json.loads(self.staged_fail_path(e.object_id).read_text()))
             if tables:
@@ -253,12 +268,15 @@ class DatasetStore:
             known = {f["object_id"] for f in manifest["failures"]}
             manifest["failures"] += [f for f in failures if f["object_id"] not in known]
             manifest["failures"].sort(key=lambda f: f["object_id"])
+            if warnings:
+                manifest["warnings"] = sorted(manifest.get("warnings", []) + warnings,
+                                              key=lambda w: w["object_id"])
             manifest["complete"] = len(self.committed_shards(manifest)) == plan["num_shards"]
             manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
             atomic_write_json(self.manifest_path, manifest, self.tmp_dir)
             for e in members:
                 for p in (self.staged_rows_path(e.object_id), self.staged_fail_path(e.object_id),
-                          self.run_marker_path(e.object_id)):
+                          self.staged_warn_path(e.object_id), self.run_marker_path(e.object_id)):
                     p.unlink(missing_ok=True)
             return True
 

@@ -182,6 +182,7 @@ def render_object(task: ObjectTask) -> ObjectResult:
                     spec_hash=spec.hash)
                 pending.append(side.submit(row_to_record, row, exr))  # PNG during the next render
             records = [f.result() for f in pending]
+        store.stage_warnings(task.object_id, mesh.warnings)
         store.stage_rows(task.object_id, records)
         res.status, res.views = "done", len(records)
         log_path.unlink(missing_ok=True)  # logs are kept for failures only
