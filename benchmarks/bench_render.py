@@ -12,7 +12,6 @@ Also bytes per stored view at 256² (preview) and 512² (paper spec, 1 view of 2
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shutil
 import subprocess

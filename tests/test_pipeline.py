@@ -11,12 +11,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
 from orgdata.dataset.reader import Dataset
-from orgdata.dataset.store import DatasetStore, PlanMismatch, sha256_file
+from orgdata.dataset.store import PlanMismatch, sha256_file
 from orgdata.geometry.shapes import write_procedural_assets
 from orgdata.pipeline.assets import discover_assets
 from orgdata.pipeline.run import make_plan, render_dataset

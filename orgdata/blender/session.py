@@ -185,7 +185,6 @@ class BlenderSession:
         """Reset the scene, import ``path``, check it and normalise it onto the ground.
 
         Raises :class:`AssetError` (one-line reason) for bad input."""
-        import bpy
         path = Path(path)
         # The import copy stays until the next load: Blender reads image files lazily.
         if self._job_tmp is not None:
@@ -322,7 +321,6 @@ class BlenderSession:
 
     # ---------------------------------------------------------------------------------------
     def _setup_render(self, scene, camera, settings, want_depth: bool) -> None:
-        import bpy
         r = scene.render
         r.engine = settings.engine
         r.resolution_x, r.resolution_y = camera.width, camera.height

@@ -45,7 +45,7 @@ def shadow(source, fields, row_ref, predictions, recover_camera, light_azimuth, 
     import numpy as np
     from PIL import Image
 
-    from ..shadow import Light, cast, input_from_fields, input_from_row, read_fields
+    from ..shadow import Light, cast, input_from_fields, read_fields
 
     src = Path(source)
     try:

@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np

@@ -10,7 +10,6 @@ import os
 import socket
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from ..dataset.store import DatasetStore
 from ..spec import RenderSpec

@@ -11,8 +11,6 @@ import time
 import traceback
 from dataclasses import dataclass
 
-import numpy as np
-
 from ..dataset.format import ViewRow, encode_labels, row_to_record
 from ..dataset.store import DatasetStore, atomic_write_json
 from ..spec import spec_from_dict

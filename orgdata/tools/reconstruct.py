@@ -15,7 +15,6 @@ is scale-free (camera height 1, camera at ``(0, 0, 1)``). Outputs (in ``out_dir`
 """
 from __future__ import annotations
 
-import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
