@@ -232,11 +232,13 @@ def test_discovery_ids_and_plan(tmp_path):
         discover_assets([tmp_path / "nope"])
 
 
-def test_workers_are_recycled_after_max_objects(assets, tmp_path):
+def test_workers_are_recycled_after_max_objects(assets, tmp_path, recwarn):
     out = tmp_path / "ds"
     # loky retires a process at the earliest after its second task (see worker._request_recycle)
     s = render_dataset([assets], out, _spec(worker_max_objects=2), seed=0, workers=1,
                        renderer="embree", progress=False)
+    # intended recycling is not reported as loky's "too short timeout or memory leak"
+    assert not [w for w in recwarn if "memory leak" in str(w.message)]
     pids = [r.pid for r in sorted(s.results, key=lambda r: r.object_id)]
     assert s.done == 4 and pids[0] == pids[1] != pids[2] == pids[3]
     out2 = tmp_path / "ds2"

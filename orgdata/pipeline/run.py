@@ -10,6 +10,7 @@ import json
 import os
 import socket
 import time
+import warnings
 from concurrent.futures import CancelledError
 from dataclasses import dataclass, field
 from typing import Callable
@@ -133,6 +134,11 @@ def _loky_executor(workers: int):
     # Dask, whose nanny sets the same; docs/benchmarks.md#cluster).
     for k in _THREAD_CAPS:
         env[k] = os.environ.get(k, "1")
+    # loky says "A worker stopped ... memory leak" whenever a process retires with tasks queued:
+    # that is our own recycling (worker_max_objects / worker_max_rss_mb) or its idle timeout,
+    # never a lost task (a real death raises TerminatedWorkerError), so it would only alarm users.
+    warnings.filterwarnings("ignore", message="A worker stopped while some jobs were given",
+                            category=UserWarning)
     return get_memmapping_executor(workers, timeout=120, env=env)
 
 
