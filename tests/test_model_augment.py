@@ -9,7 +9,8 @@ from orgdata.geometry.camera import Camera
 from orgdata.geometry.fields import perspective_fields
 from orgdata.geometry.tracer import Tracer
 from orgdata.model._testdata import procedural_mesh
-from orgdata.model.augment import AugmentConfig, View, augment, color_jitter, crop, flip, resize
+from orgdata.model.augment import (AugmentConfig, View, augment, color_jitter, crop, flip, inscribed_square,
+                                   resize, rotate)
 from orgdata.model.targets import decode_outputs, encode_targets
 
 N = 96
@@ -128,6 +129,75 @@ def test_random_pipeline_against_retrace(scene):
         np.testing.assert_allclose(lat[tr.mask], lat_true, atol=1e-9)
         np.testing.assert_allclose(ux[tr.mask], du / n, atol=1e-9)
         np.testing.assert_allclose(uy[tr.mask], dv / n, atol=1e-9)
+
+
+def test_rotated_camera_is_a_roll_about_the_principal_point():
+    # centred principal point: turning the picture by a is the camera rolled by a
+    c = Camera.from_angles(64, 48, 55.0, -25.0, 6.0, 30.0)
+    r = c.rotated(13.0)
+    ref = Camera.from_angles(64, 48, 55.0, -25.0, 19.0, 30.0)
+    np.testing.assert_allclose(r.R, ref.R, atol=1e-12)
+    np.testing.assert_allclose(r.K, ref.K, atol=1e-12)
+    # any principal point and centre: every world point's image turns about the centre
+    c = Camera.look_at(64, 48, 50.0, (1.0, -2.0, 1.2), (0.1, 0.0, 0.3), roll_deg=4.0).cropped(5, 3, 50, 40)
+    o = np.array([20.0, 17.0])
+    r = c.rotated(-31.0, centre=o)
+    X = np.random.default_rng(1).uniform(-0.4, 0.4, (50, 3)) + [0.1, 0.0, 0.3]
+    a = np.radians(-31.0)
+    Q = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    (u, z), (u2, z2) = c.project(X), r.project(X)
+    assert np.isfinite(u).all()
+    np.testing.assert_allclose(u2, (u - o) @ Q.T + o, atol=1e-9)
+    np.testing.assert_allclose(z2, z, atol=1e-12)
+    assert r.vfov_deg == pytest.approx(c.vfov_deg)
+
+
+@pytest.mark.parametrize("k", [1, -1, 2])
+def test_rotate_by_quarter_turns_matches_retrace(scene, k):
+    # a quarter turn maps pixel centres onto pixel centres: nearest sampling is exact
+    _, tracer, cam, v = scene
+    opaque = View(np.concatenate([v.rgba[..., :3], np.full_like(v.rgba[..., :1], 255)], -1), v.ph_front_px,
+                  v.ph_back_px, v.mask, cam, v.latitude, v.up_x, v.up_y)
+    r = rotate(opaque, 90.0 * k)
+    assert np.array_equal(r.rgba, np.rot90(opaque.rgba, k))
+    assert np.array_equal(r.mask, np.rot90(v.mask, k))
+    ref = _view(tracer, r.camera)
+    _agree(r, ref, mask_tol=2e-3)
+    # stored fields turned with the picture == closed form of the rotated camera
+    lat, ux, uy = r.fields(recompute=False)
+    pf = perspective_fields(r.camera)
+    np.testing.assert_allclose(lat, pf.latitude, atol=1e-12)
+    np.testing.assert_allclose(ux, pf.up_x, atol=1e-12)
+    np.testing.assert_allclose(uy, pf.up_y, atol=1e-12)
+    assert r.camera.roll_deg == pytest.approx(((cam.roll_deg + 90.0 * k + 180) % 360) - 180)
+
+
+def test_rotate_general_angle_against_retrace(scene):
+    _, tracer, cam, v = scene
+    r = rotate(v, 17.0)
+    ref = _view(tracer, r.camera)
+    assert np.mean(r.mask != ref.mask) < 0.03
+    inner = r.mask & ref.mask
+    rel = np.abs(r.ph_front_px - ref.ph_front_px)[inner] / N
+    assert np.median(rel) < 5e-3 and np.percentile(rel, 90) < 2e-2
+    # pixels from outside the source are empty
+    assert r.rgba[0, 0, 3] == 0 and not r.mask[0, 0] and np.isnan(r.ph_front_px[0, 0])
+
+
+def test_rotated_augment_crops_inside_the_picture(scene):
+    _, tracer, cam, v = scene
+    full = View(np.full_like(v.rgba, 255), v.ph_front_px, v.ph_back_px, v.mask, cam)
+    rng = np.random.default_rng(3)
+    rolls = []
+    for _ in range(12):
+        a, planes = augment(full, 40, rng, AugmentConfig(crop_scale=(1.0, 1.0), rotate_deg=30.0))
+        assert (planes[3] > 0.99).all()  # no empty wedge from outside the source
+        ref = _view(tracer, a.camera)
+        assert np.mean(a.mask != ref.mask) < 0.05
+        rolls.append(a.camera.roll_deg)
+    assert np.ptp(rolls) > 20.0  # the rotation is drawn, not fixed
+    assert inscribed_square(100, 60, 0.0) == 60
+    assert inscribed_square(64, 64, 45.0) == int(64 / np.sqrt(2))
 
 
 def test_color_jitter_changes_only_colour():

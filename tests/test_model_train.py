@@ -11,6 +11,7 @@ pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("one_torch_thread")]
 from orgdata.dataset.splits import split_of  # noqa: E402
 from orgdata.model._testdata import write_shards  # noqa: E402
 from orgdata.model.train import (  # noqa: E402
+    config_from_dict,
     TrainConfig, latest_checkpoint, load_checkpoint, load_config, masked_mse, train)
 
 # split_of: t-2 is the only val object, no test object; t-0 t-1 t-3 t-4 t-5 train
@@ -134,6 +135,21 @@ def test_resume_refuses_changed_schedule_unless_forced(shards, tmp_path):
     resume = [x for x in _log(run) if x.get("event") == "resume"]
     assert resume == [{"step": 2, "event": "resume", "processes": 1,
                        "forced_changes": ["steps: 4 (run) → 5 (now)"]}]
+
+
+def test_run_recorded_before_rotation_existed_is_not_resumed_with_it(shards, tmp_path):
+    # a config.json without rotate_deg was trained without rotation, whatever today's default
+    run = tmp_path / "run"
+    train(shards, _cfg(steps=4, ckpt_every=2, rotate_deg=0.0), run, stop_at=2, progress=False)
+    rec = json.loads((run / "config.json").read_text())
+    del rec["train"]["rotate_deg"]
+    (run / "config.json").write_text(json.dumps(rec))
+    with pytest.raises(ValueError, match=r"rotate_deg: 0.0 \(run\) → 15.0 \(now\)"):
+        train(shards, _cfg(steps=4, ckpt_every=2, rotate_deg=15.0), run, progress=False)
+    train(shards, _cfg(steps=4, ckpt_every=2, rotate_deg=0.0), run, progress=False)  # same as made
+    assert latest_checkpoint(run)["step"] == 4
+    with pytest.raises(ValueError, match="rotate_deg"):
+        config_from_dict({"rotate_deg": 60})
 
 
 def test_index_from_qc_decides_train_and_val(shards, tmp_path):

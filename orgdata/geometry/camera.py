@@ -221,6 +221,24 @@ class Camera:
         return Camera(int(round(self.width * scale)), int(round(self.height * scale)), K,
                       self.R, self.position)
 
+    def rotated(self, angle_deg: float, centre=None) -> "Camera":
+        """The camera of the picture turned ``angle_deg`` counter-clockwise on screen about the
+        pixel ``centre`` (default the image centre ``((W-1)/2, (H-1)/2)``), same size.
+
+        A pixel moves as ``u' = Q (u - o) + o`` with ``Q = [[cos a, sin a], [-sin a, cos a]]``
+        (image y points down). That is the camera turned about its optical axis,
+        ``R' = diag(Q, 1) R`` (roll grows by ``angle_deg``), with the principal point carried
+        along: ``c' = Q (c - o) + o``; focal length and position are unchanged."""
+        a = np.radians(float(angle_deg))
+        Q = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+        o = (np.array([(self.width - 1) / 2.0, (self.height - 1) / 2.0]) if centre is None
+             else np.asarray(centre, dtype=np.float64))
+        K = self.K.copy()
+        K[:2, 2] = Q @ (K[:2, 2] - o) + o
+        Rz = np.eye(3)
+        Rz[:2, :2] = Q
+        return Camera(self.width, self.height, K, Rz @ self.R, self.position)
+
     def flipped(self) -> "Camera":
         """Horizontal mirror of the image: the mirrored world (x → -x in camera frame) seen by a
         camera with negated roll and yaw; the principal point mirrors to ``W - 1 - cx``."""

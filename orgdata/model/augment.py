@@ -16,8 +16,8 @@ import numpy as np
 from ..geometry.camera import Camera
 from ..geometry.fields import perspective_fields
 
-__all__ = ["View", "AugmentConfig", "flip", "crop", "resize", "color_jitter", "augment",
-           "center_square", "to_planes"]
+__all__ = ["View", "AugmentConfig", "flip", "rotate", "inscribed_square", "crop", "resize",
+           "color_jitter", "augment", "center_square", "to_planes"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,60 @@ def _map(v: View, fn, up_x_sign: float = 1.0, picture: bool = True) -> dict:
 def flip(v: View) -> View:
     """Horizontal mirror: every map mirrored, ``up_x`` negated (roll negates in the camera)."""
     return View(camera=v.camera.flipped(), **_map(v, lambda a: a[:, ::-1], up_x_sign=-1.0))
+
+
+def rotate(v: View, angle_deg: float) -> View:
+    """Turn the picture ``angle_deg`` counter-clockwise on screen about the image centre, same
+    size: the camera rolls by ``angle_deg`` about its optical axis (:meth:`Camera.rotated`), so
+    every label stays exact. The picture is resampled bilinearly (Pillow); ph, mask, depth and
+    stored fields take the nearest source pixel (ph is an image distance: a rotation keeps it);
+    stored up vectors turn with the picture. Pixels from outside the source are empty (alpha 0,
+    ph NaN, mask False): :func:`augment` crops inside :func:`inscribed_square`."""
+    from PIL import Image
+
+    H, W = v.mask.shape
+    cam = v.camera.rotated(angle_deg)
+    a = np.radians(float(angle_deg))
+    ca, sa = np.cos(a), np.sin(a)
+    o = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
+    # source of each output pixel: u = Qᵀ (u' - o) + o
+    du = np.arange(W, dtype=np.float64) - o[0]
+    dv = np.arange(H, dtype=np.float64)[:, None] - o[1]
+    su = np.rint(ca * du - sa * dv + o[0]).astype(np.int64)
+    sv = np.rint(sa * du + ca * dv + o[1]).astype(np.int64)
+    inside = (su >= 0) & (su < W) & (sv >= 0) & (sv < H)
+    su, sv = np.clip(su, 0, W - 1), np.clip(sv, 0, H - 1)
+
+    def near(arr, empty):
+        out = arr[sv, su]
+        if out.dtype == bool:
+            return out & inside
+        return np.where(inside, out, np.asarray(empty, out.dtype))
+
+    out = {k: None if getattr(v, k) is None else near(getattr(v, k), np.nan)
+           for k in ("ph_front_px", "ph_back_px", "latitude", "depth")}
+    out["mask"] = near(v.mask, False)
+    if v.up_x is not None and v.up_y is not None:
+        ux, uy = near(v.up_x, np.nan), near(v.up_y, np.nan)
+        out["up_x"], out["up_y"] = ca * ux + sa * uy, -sa * ux + ca * uy
+    else:
+        out["up_x"] = out["up_y"] = None
+    # Pillow's affine maps output to input in its own coordinates (pixel centres at +½), in
+    # which the centre of the image is (W/2, H/2).
+    cx, cy = W / 2.0, H / 2.0
+    # (rounded: cos 90° = 6e-17 would put edge samples a hair outside the picture)
+    data = tuple(round(float(x), 12) for x in
+                 (ca, -sa, cx - ca * cx + sa * cy, sa, ca, cy - sa * cx - ca * cy))
+    out["rgba"] = np.asarray(Image.fromarray(np.ascontiguousarray(v.rgba)).transform(
+        (W, H), Image.AFFINE, data, resample=Image.BILINEAR))
+    return View(camera=cam, **out)
+
+
+def inscribed_square(width: int, height: int, angle_deg: float) -> int:
+    """Side (pixels) of the largest centred axis-aligned square inside a ``width`` × ``height``
+    picture turned by ``angle_deg`` about its centre: ``min(W, H) / (|cos a| + |sin a|)``."""
+    a = np.radians(float(angle_deg))
+    return max(1, int(np.floor(min(width, height) / (abs(np.cos(a)) + abs(np.sin(a))) + 1e-9)))
 
 
 def crop(v: View, x0: int, y0: int, width: int, height: int) -> View:
@@ -128,13 +182,16 @@ def color_jitter(rgb: np.ndarray, rng: np.random.Generator, brightness: float = 
 @dataclass(frozen=True)
 class AugmentConfig:
     """``flip_p``: mirror probability; ``crop_scale``: side of the random square crop as a
-    fraction of the shorter image side; jitter strengths (0 disables)."""
+    fraction of the shorter image side (at most the inscribed square when rotated); ``rotate_deg``:
+    in-plane rotation drawn uniformly in ``±rotate_deg`` (0 disables); jitter strengths (0
+    disables)."""
 
     flip_p: float = 0.5
     crop_scale: tuple[float, float] = (0.7, 1.0)
     brightness: float = 0.3
     contrast: float = 0.3
     saturation: float = 0.3
+    rotate_deg: float = 0.0
 
 
 def center_square(v: View, size: int) -> View:
@@ -147,16 +204,29 @@ def center_square(v: View, size: int) -> View:
 
 
 def augment(v: View, size: int, rng: np.random.Generator, cfg: AugmentConfig = AugmentConfig()):
-    """Random flip → random square crop → resize to ``size``². Returns ``(view, planes)`` where
-    ``planes`` (4, size, size) float32 is the picture in [0, 1], RGB colour-jittered, alpha last
-    (not premultiplied)."""
+    """Random flip → random rotation (``cfg.rotate_deg``) → random square crop → resize to
+    ``size``². Returns ``(view, planes)`` where ``planes`` (4, size, size) float32 is the picture
+    in [0, 1], RGB colour-jittered, alpha last (not premultiplied).
+
+    A rotated view is cropped inside its :func:`inscribed_square`, so no pixel from outside the
+    source (an empty wedge whose edges would give the rotation away) reaches the network."""
     if rng.uniform() < cfg.flip_p:
         v = flip(v)
     H, W = v.mask.shape
-    short = min(H, W)
-    c = int(np.clip(round(short * rng.uniform(*cfg.crop_scale)), 1, short))
-    x0 = int(rng.integers(0, W - c + 1))
-    y0 = int(rng.integers(0, H - c + 1))
+    angle = float(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg)) if cfg.rotate_deg > 0 else 0.0
+    if angle:
+        v = rotate(v, angle)
+        side = inscribed_square(W, H, angle)
+        lo_x, lo_y = (W - side) // 2, (H - side) // 2
+        region = (lo_x, lo_y, side, side)
+    else:
+        region = (0, 0, W, H)
+    rx, ry, rw, rh = region
+    # the crop side is drawn against the whole picture (the same zoom as without rotation) and
+    # clipped to the inscribed square
+    c = int(np.clip(round(min(H, W) * rng.uniform(*cfg.crop_scale)), 1, min(rw, rh)))
+    x0 = rx + int(rng.integers(0, rw - c + 1))
+    y0 = ry + int(rng.integers(0, rh - c + 1))
     if (c, c) != (H, W):
         v = crop(v, x0, y0, c, c)
     if c != size:

@@ -78,6 +78,8 @@ class TrainConfig:
     brightness: float = 0.3
     contrast: float = 0.3
     saturation: float = 0.3
+    #: in-plane rotation ±rotate_deg (a camera roll; augment.rotate): more rolls per object
+    rotate_deg: float = 15.0
     device: str = "auto"
     #: Training backgrounds (orgdata.model.backgrounds): kinds drawn per sample (black, solid,
     #: gradient, image; [] = none), the probability of one, the image folder, the contact-shadow
@@ -94,7 +96,7 @@ class TrainConfig:
     @property
     def augment(self) -> AugmentConfig:
         return AugmentConfig(self.flip_p, tuple(self.crop_scale), self.brightness, self.contrast,
-                             self.saturation)
+                             self.saturation, self.rotate_deg)
 
     @property
     def background_config(self):
@@ -131,6 +133,8 @@ FREE_KEYS = frozenset({"workers", "device", "val_every", "val_batches", "ckpt_ev
 HARD_KEYS = ("model", "objective", "seed")
 #: keys of earlier versions, dropped when a run's config.json is read back
 _LEGACY_KEYS = frozenset({"val_fraction"})
+#: keys added later: a run recorded without one was made with this value (not today's default)
+_ABSENT_MEANS = {"rotate_deg": 0.0}
 
 
 def config_from_dict(d: dict, where: str = "<dict>", base: TrainConfig | None = None) -> TrainConfig:
@@ -168,6 +172,8 @@ def config_from_dict(d: dict, where: str = "<dict>", base: TrainConfig | None = 
     cfg = dataclasses.replace(base, **vals)
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.size < 32 or cfg.lr <= 0:
         raise ValueError(f"{where}: need steps ≥ 1, batch_size ≥ 1, size ≥ 32, lr > 0")
+    if not 0.0 <= cfg.rotate_deg <= 45.0:
+        raise ValueError(f"{where}: 'rotate_deg' must be within [0, 45] degrees, got {cfg.rotate_deg}")
     try:
         cfg.background_config  # kinds and ranges are checked now (the folder when training starts)
     except ValueError as e:
@@ -250,6 +256,8 @@ def save_checkpoint(run_dir: Path, step: int, net, opt, keep: int, objective: st
 def _read_run_config(path: Path) -> dict:
     d = json.loads(path.read_text())
     d["train"] = {k: v for k, v in d["train"].items() if k not in _LEGACY_KEYS}
+    for k, v in _ABSENT_MEANS.items():
+        d["train"].setdefault(k, v)
     return d
 
 
