@@ -43,6 +43,12 @@ calibrated to the clock), so the result does not depend on the machine's load; C
 (all threads, loader workers included) are reported with the wall time.
 """
 
+ROTATE_NOTE = """
+Variant: the training augmentations add an in-plane rotation drawn in ±`--rotate-deg`
+(`TrainConfig.rotate_deg`, `orgdata.model.augment.rotate`: an exact camera roll); everything else
+as above, so the two result files compare the rotation alone.
+"""
+
 
 def targets_of(ds):
     items = [ds[i] for i in range(len(ds))]
@@ -97,10 +103,17 @@ def main():
                     help="torch threads (1: on a shared machine more threads spin-wait for each other)")
     ap.add_argument("--spec", default="paper", help="render spec whose camera ranges the views use")
     ap.add_argument("--work", default=None, help="work directory (default: a temp dir)")
+    ap.add_argument("--rotate-deg", type=float, default=None,
+                    help="train with in-plane rotation ±DEG (TrainConfig.rotate_deg); writes the "
+                         "variant's own result file, learn_rotate.json")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    rep = Report("learn", "The network learns: held-out errors vs the training mean (CPU, tiny)",
-                 description=DESCRIPTION)
+    if a.rotate_deg is None:
+        rep = Report("learn", "The network learns: held-out errors vs the training mean (CPU, tiny)",
+                     description=DESCRIPTION)
+    else:
+        rep = Report("learn_rotate", f"The same with in-plane rotation ±{a.rotate_deg:g}° in training",
+                     description=DESCRIPTION + ROTATE_NOTE)
     work = Path(a.work or tempfile.mkdtemp(prefix="bench_learn_"))
     data = work / f"data-{a.spec}-{a.objects}x{a.views}-{a.render_size}"
     t0 = time.perf_counter()
@@ -112,7 +125,8 @@ def main():
 
     cfg = TrainConfig(model="tiny", steps=a.steps, batch_size=a.batch_size, size=a.size, lr=a.lr,
                       workers=a.workers, val_every=max(1, a.steps // 4), val_batches=8,
-                      ckpt_every=max(1, a.steps // 10), log_every=50, seed=0, device="cpu")
+                      ckpt_every=max(1, a.steps // 10), log_every=50, seed=0, device="cpu",
+                      **({} if a.rotate_deg is None else {"rotate_deg": a.rotate_deg}))
     run = work / f"run-{int(time.time())}"
     cpu0, t1 = cpu_seconds(), time.perf_counter()
     train(data, cfg, run, progress=sys.stderr.isatty())

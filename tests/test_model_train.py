@@ -146,8 +146,10 @@ def test_run_recorded_before_rotation_existed_is_not_resumed_with_it(shards, tmp
     (run / "config.json").write_text(json.dumps(rec))
     with pytest.raises(ValueError, match=r"rotate_deg: 0.0 \(run\) → 15.0 \(now\)"):
         train(shards, _cfg(steps=4, ckpt_every=2, rotate_deg=15.0), run, progress=False)
-    train(shards, _cfg(steps=4, ckpt_every=2, rotate_deg=0.0), run, progress=False)  # same as made
+    # forced, the rest of the run trains through the rotating loader
+    train(shards, _cfg(steps=4, ckpt_every=2, rotate_deg=15.0), run, force=True, progress=False)
     assert latest_checkpoint(run)["step"] == 4
+    assert json.loads((run / "config.json").read_text())["train"]["rotate_deg"] == 15.0
     with pytest.raises(ValueError, match="rotate_deg"):
         config_from_dict({"rotate_deg": 60})
 

@@ -76,19 +76,19 @@ def rotate(v: View, angle_deg: float) -> View:
     a = np.radians(float(angle_deg))
     ca, sa = np.cos(a), np.sin(a)
     o = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
-    # source of each output pixel: u = Qᵀ (u' - o) + o
-    du = np.arange(W, dtype=np.float64) - o[0]
-    dv = np.arange(H, dtype=np.float64)[:, None] - o[1]
-    su = np.rint(ca * du - sa * dv + o[0]).astype(np.int64)
-    sv = np.rint(sa * du + ca * dv + o[1]).astype(np.int64)
+    # source of each output pixel: u = Qᵀ (u' - o) + o, as one flat index (a 1-D take is much
+    # cheaper than 2-D fancy indexing); pixels from outside point at a spare empty element
+    du = np.arange(W, dtype=np.float32) - np.float32(o[0])
+    dv = np.arange(H, dtype=np.float32)[:, None] - np.float32(o[1])
+    su = np.rint(np.float32(ca) * du - np.float32(sa) * dv + np.float32(o[0])).astype(np.int32)
+    sv = np.rint(np.float32(sa) * du + np.float32(ca) * dv + np.float32(o[1])).astype(np.int32)
     inside = (su >= 0) & (su < W) & (sv >= 0) & (sv < H)
-    su, sv = np.clip(su, 0, W - 1), np.clip(sv, 0, H - 1)
+    flat = sv * np.int32(W) + su
+    flat[~inside] = H * W
 
     def near(arr, empty):
-        out = arr[sv, su]
-        if out.dtype == bool:
-            return out & inside
-        return np.where(inside, out, np.asarray(empty, out.dtype))
+        a = np.asarray(arr)
+        return np.append(a.ravel(), np.asarray(empty, a.dtype)).take(flat)
 
     out = {k: None if getattr(v, k) is None else near(getattr(v, k), np.nan)
            for k in ("ph_front_px", "ph_back_px", "latitude", "depth")}

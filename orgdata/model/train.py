@@ -78,8 +78,9 @@ class TrainConfig:
     brightness: float = 0.3
     contrast: float = 0.3
     saturation: float = 0.3
-    #: in-plane rotation ±rotate_deg (a camera roll; augment.rotate): more rolls per object
-    rotate_deg: float = 15.0
+    #: in-plane rotation ±rotate_deg (a camera roll; augment.rotate), off by default: measured
+    #: neutral on bench_learn (docs/benchmarks.md#learn_rotate)
+    rotate_deg: float = 0.0
     device: str = "auto"
     #: Training backgrounds (orgdata.model.backgrounds): kinds drawn per sample (black, solid,
     #: gradient, image; [] = none), the probability of one, the image folder, the contact-shadow
