@@ -95,15 +95,19 @@ class Dataset:
                        f"{next(iter(sorted(ids)), 'chairs/0001.glb')!r})")
 
     def get_record(self, object_id: str, view: int) -> dict:
-        try:
-            object_id = self.resolve_object_id(object_id)
-        except KeyError as e:
-            reason = str(e.args[0]).split(": ", 1)[-1]
-            raise KeyError(f"{self.root}: no row {object_id}:{view}: {reason}") from None
-        try:
-            si, g, r = self.index()[(object_id, int(view))]
-        except KeyError:
-            raise KeyError(f"{self.root}: no row {object_id}:{view}") from None
+        # exact ids first: resolving a short form walks every id, which per view of a dataset
+        # walk (export, predict) would cost O(views²)
+        loc = self.index().get((object_id, int(view)))
+        if loc is None:
+            try:
+                object_id = self.resolve_object_id(object_id)
+            except KeyError as e:
+                reason = str(e.args[0]).split(": ", 1)[-1]
+                raise KeyError(f"{self.root}: no row {object_id}:{view}: {reason}") from None
+            loc = self.index().get((object_id, int(view)))
+            if loc is None:
+                raise KeyError(f"{self.root}: no row {object_id}:{view}") from None
+        si, g, r = loc
         if self._group is None or self._group[0] != (si, g):
             # keep the last row group read: callers walking the index in order decode each once
             self._group = ((si, g), pq.ParquetFile(self.shard_paths[si]).read_row_group(g))

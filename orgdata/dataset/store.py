@@ -104,14 +104,6 @@ def _normalised(spec: dict) -> dict:
         return spec
 
 
-def _same_identity(old: dict, new: dict) -> bool:
-    """True if two spec dicts describe the same rows once absent keys take their defaults (a key
-    added to the spec schema later defaults to what older orgdata did)."""
-    from ..spec import spec_diff
-
-    return not spec_diff(_normalised(old), _normalised(new))
-
-
 @dataclass(frozen=True)
 class ObjectEntry:
     object_id: str
@@ -131,6 +123,7 @@ class DatasetStore:
         self.tmp_dir = self.root / ".tmp"
         self.plan_path = self.root / "plan.json"
         self.manifest_path = self.root / "manifest.json"
+        self._by_shard: tuple[dict, dict[int, list[ObjectEntry]]] | None = None
 
     # --- setup ---------------------------------------------------------------------------
     def ensure_dirs(self) -> None:
@@ -164,16 +157,18 @@ class DatasetStore:
                 atomic_write_json(self.plan_path, plan, self.tmp_dir)
                 return plan
             problems = []
-            if old["spec_hash"] != plan["spec_hash"] and not _same_identity(old["spec"], plan["spec"]):
+            diff = []
+            if old["spec_hash"] != plan["spec_hash"]:
                 from ..spec import spec_diff
 
+                # absent keys take their defaults: a key added to the schema later defaults to
+                # what older orgdata did, so such a dataset still resumes
                 diff = spec_diff(_normalised(old["spec"]), _normalised(plan["spec"]))
+            if diff:
                 shown = "; ".join(f"{k}: {a!r} (this dataset) vs {b!r} (requested)" for k, a, b in diff[:12])
                 if len(diff) > 12:
                     shown += f"; ... {len(diff) - 12} more"
-                problems.append(f"the spec differs in {len(diff)} key(s) that change the rows: "
-                                + (shown or f"hash {old['spec_hash'][:12]} vs {plan['spec_hash'][:12]} "
-                                   "(made by another orgdata version?)"))
+                problems.append(f"the spec differs in {len(diff)} key(s) that change the rows: {shown}")
             if old["seed"] != plan["seed"]:
                 problems.append(f"seed: {old['seed']} (this dataset) vs {plan['seed']} (requested)")
             if old.get("renderer", "blender") != plan.get("renderer", "blender"):
@@ -183,9 +178,9 @@ class DatasetStore:
                 a = {o[0] for o in old["objects"]}
                 b = {o[0] for o in plan["objects"]}
                 moved = [(o, n) for o, n in zip(old["objects"], plan["objects"]) if o[1] != n[1]]
-                axis = {o[0]: (o[3] if len(o) > 3 else "y") for o in old["objects"]}
-                turned = [(o[0], axis.get(o[0]), o[3] if len(o) > 3 else "y") for o in plan["objects"]
-                          if axis.get(o[0], "y") != (o[3] if len(o) > 3 else "y")]
+                axis = {e.object_id: e.up_axis for e in self.entries(old)}
+                turned = [(e.object_id, axis.get(e.object_id), e.up_axis) for e in self.entries(plan)
+                          if axis.get(e.object_id, "y") != e.up_axis]
                 if a == b and not moved and turned:
                     oid, was, now = turned[0]
                     problems.append(f"the up axis of {len(turned)} object(s) differs ({oid}: {was} in "
@@ -207,6 +202,16 @@ class DatasetStore:
     @staticmethod
     def entries(plan: dict) -> list[ObjectEntry]:
         return [ObjectEntry(o[0], o[1], int(o[2]), o[3] if len(o) > 3 else "y") for o in plan["objects"]]
+
+    def shard_members(self, plan: dict, index: int) -> list[ObjectEntry]:
+        """The entries of shard ``index``, grouped once per plan: :meth:`finalize_shard` runs
+        after every object, and walking an 800K-object plan each time would cost ~1 s."""
+        if self._by_shard is None or self._by_shard[0] is not plan:
+            by: dict[int, list[ObjectEntry]] = {}
+            for e in self.entries(plan):
+                by.setdefault(e.shard, []).append(e)
+            self._by_shard = (plan, by)  # holds the plan: an identity check stays valid
+        return self._by_shard[1].get(index, [])
 
     # --- manifest ---------------------------------------------------------------------------
     def read_manifest(self) -> dict:
@@ -242,11 +247,8 @@ class DatasetStore:
 
     def stage_rows(self, object_id: str, records: list[dict]) -> None:
         table = pa.Table.from_pylist(records, schema=SCHEMA)
-        tmp = self.tmp_dir / f"{object_key(object_id)}.{os.getpid()}.parquet.part"
-        pq.write_table(table, tmp, compression="zstd")
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, self.staged_rows_path(object_id))
+        with atomic_path(self.staged_rows_path(object_id), self.tmp_dir) as tmp:
+            pq.write_table(table, tmp, compression="zstd")
 
     def staged_warn_path(self, object_id: str) -> Path:
         return self.staging_dir / f"{object_key(object_id)}.warn.json"
@@ -332,7 +334,7 @@ class DatasetStore:
 
         A committed shard with objects reopened by ``--retry-failed`` is rewritten whole (under
         ``.tmp/``, then renamed over the old file) once those objects are staged again."""
-        members = [e for e in self.entries(plan) if e.shard == index]
+        members = self.shard_members(plan, index)
         # Cheap check first (no lock, no manifest read): called after every object.
         staged = [self.is_staged(e.object_id) for e in members]
         if not all(staged):
@@ -365,9 +367,11 @@ class DatasetStore:
                 if self.staged_rows_path(e.object_id).exists():
                     t = self._read_staged(e.object_id)
                     tables[e.object_id] = t
-                    first = t.slice(0, 1).to_pylist()[0] if t.num_rows else {}
+                    ex_keys = ("render_device", "blender_version", "orgdata_version")
+                    # the execution columns of the first row only (not its image payloads)
+                    first = t.select(list(ex_keys)).slice(0, 1).to_pylist()[0] if t.num_rows else {}
                     exec_of[e.object_id] = self._execution_index(manifest, {
-                        k: first.get(k) or "" for k in ("render_device", "blender_version", "orgdata_version")})
+                        k: first.get(k) or "" for k in ex_keys})
                     w = self.staged_warn_path(e.object_id)
                     if w.exists():
                         warnings += [{"object_id": e.object_id, "warning": x} for x in json.loads(w.read_text())]
@@ -383,17 +387,13 @@ class DatasetStore:
             if done:
                 table = pa.concat_tables([tables[o] for o in done])
                 name = self.shard_name(index)
-                tmp = self.tmp_dir / f"{name}.{os.getpid()}.part"
-                pq.write_table(table, tmp, row_group_size=row_group_rows, compression="zstd",
-                               write_page_checksum=True,
-                               # payload columns are already compressed (PNG, EXR)
-                               use_dictionary=["object_id", "source", "spec_hash", "render_device",
-                                               "blender_version", "orgdata_version"])
-                with open(tmp, "rb") as f:
-                    os.fsync(f.fileno())
                 final = self.shards_dir / name
-                os.replace(tmp, final)
-                _fsync_dir(self.shards_dir)
+                with atomic_path(final, self.tmp_dir) as tmp:
+                    pq.write_table(table, tmp, row_group_size=row_group_rows, compression="zstd",
+                                   write_page_checksum=True,
+                                   # payload columns are already compressed (PNG, EXR)
+                                   use_dictionary=["object_id", "source", "spec_hash", "render_device",
+                                                   "blender_version", "orgdata_version"])
                 manifest["shards"].append({
                     "index": index, "file": f"shards/{name}", "rows": table.num_rows,
                     "bytes": final.stat().st_size, "sha256": sha256_file(final),
@@ -409,9 +409,7 @@ class DatasetStore:
                 manifest["warnings"] = sorted(manifest.get("warnings", []) + warnings,
                                               key=lambda w: w["object_id"])
             for e in waiting:
-                retrying.pop(e.object_id, None)
-            if "retrying" in manifest or retrying:
-                manifest["retrying"] = retrying
+                retrying.pop(e.object_id, None)  # the manifest's own dict, when it has one
             manifest["complete"] = (len(self.committed_shards(manifest)) == plan["num_shards"]
                                     and not retrying)
             manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())

@@ -244,12 +244,16 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
         sweep_stale(prefix)
     if retry_classes:
         summary.retried = len(store.reopen_failures(plan, my_shards, retry_classes))
-    # Commit shards that were fully staged when a previous run died.
-    for s in sorted(my_shards):
+    shard_of = {e.object_id: e.shard for e in entries}
+    # Commit shards that were fully staged when a previous run died (a committed shard only
+    # when it holds objects reopened by --retry-failed).
+    manifest = store.read_manifest()
+    committed, retrying = store.committed_shards(manifest), store.retrying(manifest)
+    reopened = {shard_of[o] for o in retrying if o in shard_of}
+    for s in sorted(s for s in my_shards if s not in committed or s in reopened):
         store.finalize_shard(plan, s, spec.job.row_group_rows)
     manifest = store.read_manifest()
     committed, retrying = store.committed_shards(manifest), store.retrying(manifest)
-    shard_of = {e.object_id: e.shard for e in entries}
 
     def unfinished(e) -> bool:
         if store.is_staged(e.object_id):
@@ -312,8 +316,8 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
     # then (OOM killer, preemption) must not give up on the objects still to do. Rounds without
     # progress are bounded, so a pool that cannot start at all still ends.
     stalled = 0
+    state = (len(pending), _crash_counts(store, pending), len(isolate))
     while pending and not setup_error and stalled <= 2 * MAX_CRASHES + 2:
-        before = (len(pending), _crash_counts(store, pending), len(isolate))
         groups = [([e for e in pending if e.object_id not in isolate], workers)]
         groups += [([e], 1) for e in pending if e.object_id in isolate]
         for group, n in groups:
@@ -329,8 +333,9 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
         manifest = store.read_manifest()  # one manifest read per round, not per object
         committed, retrying = store.committed_shards(manifest), store.retrying(manifest)
         pending = [e for e in pending if unfinished(e)]
-        progressed = (len(pending), _crash_counts(store, pending), len(isolate)) != before
-        stalled = 0 if progressed else stalled + 1
+        new_state = (len(pending), _crash_counts(store, pending), len(isolate))
+        stalled = 0 if new_state != state else stalled + 1
+        state = new_state
     if bar is not None:
         bar.close()
     if setup_error:
