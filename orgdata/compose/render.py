@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.camera import Camera
-from ..shadow.casting import OccluderScene, image_window, sample_colour
+from ..shadow.casting import OccluderScene, image_window, premultiplied, sample_premultiplied
 from ..shadow.slab import Slab
 from .placement import Placement
 
@@ -82,6 +82,7 @@ class _Texture:
 
         self.camera = slab.camera
         self.rgba = np.asarray(rgba)
+        self.pre = premultiplied(self.rgba)  # once, not per ray chunk
         self.scene = slab.scene()  # the unplaced slab, in the object's frame
         valid = slab.valid
         self.tree = cKDTree(slab.front[valid])
@@ -93,7 +94,7 @@ class _Texture:
         d = Xo - C
         occluded = self.scene.occluded(np.broadcast_to(C, d.shape), d,
                                        np.full(len(d), 1.0 - VISIBLE_REL))
-        rgb, a = sample_colour(self.camera, self.rgba, Xo)
+        rgb, a = sample_premultiplied(self.camera, self.pre, Xo)
         seen = ~occluded & (a >= SEEN_ALPHA)
         if (~seen).any():
             _, k = self.tree.query(Xo[~seen])

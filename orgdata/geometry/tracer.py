@@ -24,7 +24,11 @@ def bounding_sphere(triangles: np.ndarray) -> tuple[np.ndarray, float]:
     the farthest vertex. (What :class:`Tracer` exposes as ``origin``/``radius``, without building
     the Embree scene.)"""
     pts = np.asarray(triangles, dtype=np.float64).reshape(-1, 3)
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return _sphere(pts, pts.min(axis=0), pts.max(axis=0))
+
+
+def _sphere(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, float]:
+    """:func:`bounding_sphere` of vertices ``pts`` (n, 3) whose box ``lo``/``hi`` is known."""
     origin = (lo + hi) / 2.0
     d = pts - origin
     # sqrt of the largest squared norm: the same float as the largest norm, at half the cost
@@ -131,7 +135,7 @@ class Tracer:
         pts = tris.reshape(-1, 3)
         self.bounds = np.stack([pts.min(axis=0), pts.max(axis=0)])
         # Embree is float32: work relative to the box centre to keep its precision.
-        self.origin, self.radius = bounding_sphere(tris)
+        self.origin, self.radius = _sphere(pts, *self.bounds)
         self._v0 = tris[:, 0]
         e1 = tris[:, 1] - tris[:, 0]
         e2 = tris[:, 2] - tris[:, 0]

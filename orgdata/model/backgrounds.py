@@ -130,15 +130,11 @@ def composite(image: np.ndarray, alpha: np.ndarray, shadow_alpha: np.ndarray | N
     return np.clip(out, 0.0, 1.0, out=out)
 
 
-def composite_view(view, record: dict, rng: np.random.Generator, cfg: BackgroundConfig):
-    """:func:`composite` on a loader :class:`~orgdata.model.augment.View` (its row ``record``
-    supplies ``shadow_alpha`` when the row has one): the same View with an opaque picture, or
-    the View itself for a ``black`` draw. Labels and camera are not touched."""
-    from ..dataset.format import decode_labels
-
-    shadow = None
-    if cfg.shadow_opacity[1] > 0:
-        shadow = decode_labels(record["labels_exr"], channels=("shadow_alpha",)).get("shadow_alpha")
+def composite_view(view, shadow_alpha, rng: np.random.Generator, cfg: BackgroundConfig):
+    """:func:`composite` on a loader :class:`~orgdata.model.augment.View` with the row's
+    ``shadow_alpha`` label (None when the row has none): the same View with an opaque picture,
+    or the View itself for a ``black`` draw. Labels and camera are not touched."""
+    shadow = shadow_alpha if cfg.shadow_opacity[1] > 0 else None
     rgba = view.rgba
     out = composite(rgba[..., :3].astype(np.float32) / 255.0, rgba[..., 3].astype(np.float32) / 255.0,
                     shadow, rng, cfg)

@@ -197,6 +197,11 @@ class ShardDataset(torch.utils.data.Dataset):
     def view(self, i: int, stored_fields: bool = True) -> View:
         """Decoded :class:`View` of item ``i`` (no augmentation); ``stored_fields``: keep the
         stored latitude/up maps. ``depth`` is the front camera z-depth."""
+        return self._decode(i, stored_fields)[0]
+
+    def _decode(self, i: int, stored_fields: bool) -> tuple[View, dict]:
+        """:meth:`view` and the decoded label channels it came from (the loader takes
+        ``shadow_alpha`` from them: one EXR decode per item)."""
         rec = self.record(i)
         where = f"{self.paths[int(self.index.file[i])]} row group {int(self.index.group[i])}"
         try:
@@ -215,7 +220,7 @@ class ShardDataset(torch.utils.data.Dataset):
                                  "channel (needed by the depth objective)")
             depth = f32("depth_front")
         fields = (f32("latitude"), f32("up_x"), f32("up_y")) if stored_fields else (None, None, None)
-        return View(rgba, f32("ph_front"), f32("ph_back"), lab["mask"] > 0.5, cam, *fields, depth=depth)
+        return View(rgba, f32("ph_front"), f32("ph_back"), lab["mask"] > 0.5, cam, *fields, depth=depth), lab
 
     def __getitem__(self, key):
         if isinstance(key, (tuple, list)):
@@ -223,13 +228,13 @@ class ShardDataset(torch.utils.data.Dataset):
         else:
             i = int(key)
             aug_seed = None
-        v = self.view(i, stored_fields=not self.recompute_fields)
+        v, lab = self._decode(i, stored_fields=not self.recompute_fields)
         if self.backgrounds is not None:  # before the geometric augmentations: they crop it too
             from .backgrounds import composite_view
 
             bg_rng = np.random.default_rng([self.seed, aug_seed if aug_seed is not None else i, 1]) \
                 if aug_seed is not None or not self.augment else np.random.default_rng()
-            v = composite_view(v, self.record(i), bg_rng, self.backgrounds)
+            v = composite_view(v, lab.get("shadow_alpha"), bg_rng, self.backgrounds)
         if self.augment:
             if aug_seed is None:  # plain samplers: fresh randomness per worker and call
                 rng = np.random.default_rng()

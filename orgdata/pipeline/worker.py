@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..dataset.format import ViewRow, encode_labels, row_to_record
+from ..dataset.format import ViewRow, row_to_record
 from ..dataset.store import DatasetStore, atomic_write_json
 from ..errors import InputError, SetupError
 from ..spec import spec_from_dict
@@ -237,7 +237,8 @@ def render_object(task: ObjectTask) -> ObjectResult:
             labels = view_labels(trace, cam)
             if shift_px:  # fault drill: a label that does not match its image
                 labels = {k: np.roll(a, shift_px, axis=(0, 1)) for k, a in labels.items()}
-            return trace, labels, encode_labels(labels), time.perf_counter() - ts
+            # (the EXR is encoded with the row, once the optional shadow channel is known)
+            return trace, labels, time.perf_counter() - ts
 
         maps = _hdri_maps(spec.lights)
         pending = []
@@ -259,10 +260,10 @@ def render_object(task: ObjectTask) -> ObjectResult:
                                       exposure=spec.exposure)
                 rgba = out.rgba
                 res.render_s += time.perf_counter() - tr
-                trace, labels, exr, dt = fut.result()
+                trace, labels, dt = fut.result()
                 res.label_s += dt
-                if out.shadow_alpha is not None:  # an optional channel: encode with it
-                    labels, exr = {**labels, "shadow_alpha": out.shadow_alpha}, None
+                if out.shadow_alpha is not None:  # an optional channel, stored with the labels
+                    labels = {**labels, "shadow_alpha": out.shadow_alpha}
                 facts = tracer_job.result()[1]
                 row = ViewRow(
                     object_id=task.object_id, view=v, source=task.source, seed=task.seed,
@@ -272,7 +273,7 @@ def render_object(task: ObjectTask) -> ObjectResult:
                     rgba=rgba, labels=labels, elevation_deg=sv.elevation_deg, fill=sv.fill,
                     attempts=sv.attempts, lights=[l.__dict__ for l in lights] + [world_rec],
                     spec_hash=task.spec_hash or spec.hash, **execution, **facts, exposure_scale=out.exposure_scale)
-                pending.append(side.submit(row_to_record, row, exr))  # PNG during the next render
+                pending.append(side.submit(row_to_record, row))  # PNG, EXR during the next render
             records = [f.result() for f in pending]
         store.stage_warnings(task.object_id, mesh.warnings)
         store.stage_rows(task.object_id, records)

@@ -30,7 +30,8 @@ from ..geometry.camera import Camera
 from ..geometry.tracer import Tracer
 
 __all__ = ["OccluderScene", "Light", "light_direction", "ground_points", "hard_shadow", "soft_shadow",
-           "reflection", "disc_samples", "image_window", "sample_colour"]
+           "reflection", "disc_samples", "image_window", "sample_colour", "premultiplied",
+           "sample_premultiplied"]
 
 
 class OccluderScene:
@@ -338,8 +339,20 @@ def sample_colour(camera: Camera, rgba: np.ndarray, X: np.ndarray) -> tuple[np.n
     """Bilinear lookup of the object's straight-alpha RGBA ``(H, W, 4)`` uint8 at the projections
     of ``X`` (n, 3) into ``camera``: premultiplied interpolation (no background colour bleeds into
     the object's edge), returned as straight RGB (n, 3) in [0, 1] and alpha (n,) (0 for points
-    behind the camera)."""
-    H, W = rgba.shape[:2]
+    behind the camera). Callers that look up one image many times convert it once with
+    :func:`premultiplied` and call :func:`sample_premultiplied`."""
+    return sample_premultiplied(camera, premultiplied(rgba), X)
+
+
+def premultiplied(rgba: np.ndarray) -> np.ndarray:
+    """Straight-alpha RGBA ``(H, W, 4)`` uint8 → premultiplied float64 in [0, 1]."""
+    img = np.asarray(rgba).astype(np.float64) / 255.0
+    return np.concatenate([img[..., :3] * img[..., 3:], img[..., 3:]], axis=-1)
+
+
+def sample_premultiplied(camera: Camera, pre: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sample_colour` on an image already converted by :func:`premultiplied`."""
+    H, W = pre.shape[:2]
     uv, z = camera.project(X)
     uv = np.where(np.isfinite(uv), uv, 0.0)
     u = np.clip(uv[:, 0], 0, W - 1)
@@ -347,8 +360,6 @@ def sample_colour(camera: Camera, rgba: np.ndarray, X: np.ndarray) -> tuple[np.n
     u0 = np.minimum(np.floor(u).astype(np.int64), W - 2 if W > 1 else 0)
     v0 = np.minimum(np.floor(v).astype(np.int64), H - 2 if H > 1 else 0)
     fu, fv = u - u0, v - v0
-    img = rgba.astype(np.float64) / 255.0
-    pre = np.concatenate([img[..., :3] * img[..., 3:], img[..., 3:]], axis=-1)
     u1, v1 = np.minimum(u0 + 1, W - 1), np.minimum(v0 + 1, H - 1)
     c = (pre[v0, u0] * ((1 - fu) * (1 - fv))[:, None] + pre[v0, u1] * (fu * (1 - fv))[:, None]
          + pre[v1, u0] * ((1 - fu) * fv)[:, None] + pre[v1, u1] * (fu * fv)[:, None])

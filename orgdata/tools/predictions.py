@@ -266,11 +266,15 @@ class PredictionFolder:
         self.results.append(r)
         return r
 
-    def add(self, key, source: str, rgba, labels: dict, pictures: bool = True) -> ViewResult:
-        """Write one predicted view (its folder and its index row)."""
+    def add(self, key, source: str, rgba, labels: dict, pictures: bool = True,
+            stored: bool = False) -> ViewResult:
+        """Write one predicted view (its folder and its index row). ``stored``: ``labels`` are
+        already at the row format's precision (:meth:`Predictor.labels` returns them so), which
+        saves a second EXR round trip."""
         oid, view = key[0], int(key[1])
         stem = view_stem(oid, view)
-        labels = fmt.as_stored(labels)  # the geometry of exactly what the index will hold
+        if not stored:
+            labels = fmt.as_stored(labels)  # the geometry of exactly what the index will hold
         geo, reason, files = write_view_files(
             self.root / stem, rgba, labels, source, pictures,
             extra={"object_id": oid, "view": view, "image": source,
@@ -338,7 +342,7 @@ def predict_images(predictor, images, out_dir, masks=None, masker=None, pictures
             except ValueError as e:
                 folder.fail(key, src, str(e))
                 continue
-            folder.add(key, src, rgba, predictor.labels(rgba), pictures)
+            folder.add(key, src, rgba, predictor.labels(rgba), pictures, stored=True)
     return folder.summary()
 
 
@@ -380,5 +384,5 @@ def predict_dataset(predictor, data, out_dir, split: str = "all", index=None, li
                 continue
             rgba = rgba.copy()
             rgba[..., 3] = np.where(rgba[..., 3] > 127, 255, 0)
-            folder.add(key, src, rgba, predictor.labels(rgba), pictures)
+            folder.add(key, src, rgba, predictor.labels(rgba), pictures, stored=True)
     return folder.summary()
