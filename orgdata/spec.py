@@ -182,11 +182,6 @@ class RenderSpec:
         """sha256 over :meth:`identity`: equal hashes ⇔ the same rows from the same objects and seed."""
         return hashlib.sha256(json.dumps(self.identity(), sort_keys=True).encode()).hexdigest()
 
-    def execution(self) -> dict[str, Any]:
-        """The execution settings of this spec (``{"render.device": "auto", ...}``)."""
-        d = self.to_dict()
-        return {k: d[k.split(".")[0]][k.split(".")[1]] for k in sorted(EXECUTION_KEYS)}
-
     def with_overrides(self, views: int | None = None, device: str | None = None) -> "RenderSpec":
         spec = self
         if views is not None:

@@ -35,6 +35,14 @@ class AssetError(InputError):
         self.path = None if path is None else str(path)
 
 
+def check_triangle_budget(n: int | None, max_triangles: int | None, path=None) -> None:
+    """Fail (:class:`AssetError`) an asset of ``n`` triangles over ``job.max_triangles``
+    (``None`` for either: nothing to check). Called before import with the file's own count and
+    after import with the mesh's, since the file's count is only a lower bound."""
+    if n is not None and max_triangles is not None and n > max_triangles:
+        raise AssetError(f"{n} triangles exceed the triangle budget job.max_triangles = {max_triangles}", path)
+
+
 @dataclass
 class PreparedInput:
     """What to hand to Blender's importer: ``import_path`` (the original, or a sanitised copy in
@@ -392,9 +400,7 @@ def prepare_input(path: str | os.PathLike, tmp: Path, max_triangles: int | None 
     ``max_triangles`` (as far as the file says: :func:`triangle_lower_bound`)."""
     path = Path(path)
     if max_triangles is not None and path.is_file():  # before a huge file is copied or imported
-        n = triangle_lower_bound(path)
-        if n is not None and n > max_triangles:
-            raise AssetError(f"{n} triangles exceed the triangle budget job.max_triangles = {max_triangles}", path)
+        check_triangle_budget(triangle_lower_bound(path), max_triangles, path)
     return _prepare(path, tmp)
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import SetupError
 from ..tempdirs import process_tmpdir
-from ._inputs import AssetError, prepare_input
+from ._inputs import AssetError, check_triangle_budget, prepare_input
 
 __all__ = ["AssetError", "LoadedObject", "RenderOutput", "BlenderSession", "blender_camera_matrix"]
 
@@ -111,9 +111,7 @@ def _check_triangle_budget(keep, max_triangles: int | None) -> None:
     evaluated, and fail a mesh over the budget."""
     if max_triangles is None:
         return
-    n = sum(len(ob.data.loops) - 2 * len(ob.data.polygons) for ob in keep)
-    if n > max_triangles:
-        raise AssetError(f"{n} triangles exceed the triangle budget job.max_triangles = {max_triangles}")
+    check_triangle_budget(sum(len(ob.data.loops) - 2 * len(ob.data.polygons) for ob in keep), max_triangles)
 
 
 def _used_vertices(n: int, tris: np.ndarray) -> np.ndarray:

@@ -40,8 +40,6 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
     from ..pipeline.run import render_dataset
     from ..spec import SpecError, load_spec
 
-    if renderer == "embree" and device == "gpu":
-        raise click.UsageError("--renderer embree runs on the CPU only: --device gpu does not apply")
     classes = None
     if retry_classes is not None:
         if not retry_failed:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.camera import Camera
-from ..shadow.casting import OccluderScene, image_window, premultiplied, sample_premultiplied
+from ..shadow.casting import OccluderScene, box_corners, image_window, premultiplied, sample_premultiplied
 from ..shadow.slab import Slab
 from .placement import Placement
 
@@ -121,10 +121,7 @@ def render_slab(slab: Slab, rgba, placement: Placement, camera: Camera,
                          f"{slab.camera.width}x{slab.camera.height} (RGBA expected)")
     H, W = camera.height, camera.width
     scene_b = scene if scene is not None else OccluderScene(placement.apply(slab.vertices), slab.faces)
-    lo, hi = scene_b.bounds
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                        for z in (lo[2], hi[2])])
-    win = image_window(camera, corners, pad=1) or (0, H, 0, W)
+    win = image_window(camera, box_corners(scene_b.bounds), pad=1) or (0, H, 0, W)
     y0, y1, x0, x1 = win
     rgb = np.zeros((H, W, 3), np.float32)
     alpha = np.zeros((H, W), np.float32)

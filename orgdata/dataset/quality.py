@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry.exposure import REC709
+
 __all__ = ["view_measures", "ground_contact_fraction", "VIEW_MEASURES", "DARK_LUMA",
            "COMPONENT_MIN_SHARE", "CONTACT_HEIGHT_SHARE"]
 
 DARK_LUMA = 0.04
 COMPONENT_MIN_SHARE = 0.005
 CONTACT_HEIGHT_SHARE = 0.01
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
 #: Column name → Arrow type name of the per-view measures.
 VIEW_MEASURES = {"alpha_iou": "float32", "clipped_fraction": "float32", "dark_fraction": "float32",
                  "luminance_std": "float32", "luminance_median": "float32", "mask_components": "int32"}
@@ -54,7 +55,7 @@ def view_measures(rgba: np.ndarray, mask: np.ndarray) -> dict:
     n = int(np.count_nonzero(obj))
     if n:
         rgb = rgba[obj][:, :3]
-        luma = (rgb.astype(np.float64) / 255.0) @ _LUMA
+        luma = (rgb.astype(np.float64) / 255.0) @ REC709
         clipped = float(np.count_nonzero((rgb == 255).any(axis=1))) / n
         dark = float(np.count_nonzero(luma < DARK_LUMA)) / n
         std, med = float(luma.std()), float(np.median(luma))

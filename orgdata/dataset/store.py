@@ -259,6 +259,19 @@ class DatasetStore:
         if warnings:
             atomic_write_json(self.staged_warn_path(object_id), list(warnings), self.tmp_dir)
 
+    def stage_timeout(self, object_id: str, source: str, info: dict, note: str) -> str:
+        """Stage the ``timeout`` failure of an object whose run marker says ``info``; ``note``
+        ends the line appended to its log (who noticed, and what happens now). Returns the reason."""
+        reason = f"timed out after {info.get('timeout_s')} s"
+        log = self.log_path(object_id)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "a") as f:
+            f.write(f"\n--- orgdata: the object ran past job.timeout_s = {info.get('timeout_s')} s on "
+                    f"{info.get('host')}{note} ---\n")
+        self.stage_failure(object_id, source, reason, str(log.relative_to(self.root)), "timeout",
+                           info.get("execution"))
+        return reason
+
     def stage_failure(self, object_id: str, source: str, reason: str, log: str | None,
                       failure_class: str, execution: dict | None = None) -> None:
         """Stage one object's failure: ``failure_class`` is one of

@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..geometry.camera import Camera
 
 __all__ = ["view_stem", "parse_view_stem", "find_view_file", "read_map", "write_map", "read_camera",
-           "read_camera_file", "CameraFile",
+           "read_camera_file", "CameraFile", "exr_bytes",
            "MAP_SUFFIXES"]
 
 MAP_SUFFIXES = (".npy", ".exr", ".png")
@@ -100,6 +100,18 @@ def read_map(path: str | Path) -> np.ndarray:
     return a.astype(np.float32)
 
 
+def exr_bytes(chans: dict[str, np.ndarray]) -> bytes:
+    """Float32 ZIP-compressed scanline EXR of equal ``(H, W)`` channels."""
+    import io
+
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    buf = io.BytesIO()
+    OpenEXR.File(header, {k: np.ascontiguousarray(v, np.float32) for k, v in chans.items()}).write(buf)
+    return buf.getvalue()
+
+
 def write_map(directory: str | Path, object_id: str, view: int, arr: np.ndarray, suffix: str = ".npy") -> Path:
     """Write a float map for one view (atomically) and return its path."""
     import io
@@ -115,12 +127,7 @@ def write_map(directory: str | Path, object_id: str, view: int, arr: np.ndarray,
         np.save(buf, a)
         data = buf.getvalue()
     elif suffix == ".exr":
-        import OpenEXR
-
-        buf = io.BytesIO()
-        OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
-                     {"Z": np.ascontiguousarray(a)}).write(buf)
-        data = buf.getvalue()
+        data = exr_bytes({"Z": a})
     else:
         raise ValueError(f"write_map: unsupported suffix {suffix!r} (.npy or .exr)")
     atomic_write_bytes(p, data)

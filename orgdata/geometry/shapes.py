@@ -60,8 +60,8 @@ def write_procedural_assets(out_dir: str | Path, n: int, seed: int = 0, y_up: bo
     paths = []
     for i in range(n):
         m = composite_shape(rng)
-        if y_up:  # world (x, y, z) = file (x, -z, y)  ⇒  file = (x, z, -y)
-            m.vertices = np.column_stack([m.vertices[:, 0], m.vertices[:, 2], -m.vertices[:, 1]])
+        if y_up:
+            m.vertices = _to_y_up(m.vertices)
         p = out / f"shape_{i:04d}.obj"
         m.export(p)
         paths.append(p)
@@ -128,6 +128,13 @@ def separated_pair(a, b, gap: float = 1.2):
     return trimesh.util.concatenate([a, b])
 
 
+def _to_y_up(vertices: np.ndarray) -> np.ndarray:
+    """Z-up world vertices (n, 3) in a Y-up file's frame: world (x, y, z) = file (x, -z, y)
+    ⇒ file = (x, z, -y) (the inverse of the importers' Y-up → Z-up turn)."""
+    v = np.asarray(vertices)
+    return np.column_stack([v[:, 0], v[:, 2], -v[:, 1]])
+
+
 def write_obj(mesh, path: str | Path, y_up: bool = True, color: tuple[float, float, float] | None = None,
               emission: tuple[float, float, float] | None = None) -> Path:
     """Write ``mesh`` (Z-up world frame) as an OBJ, Y-up like ordinary exports unless ``y_up`` is
@@ -136,8 +143,8 @@ def write_obj(mesh, path: str | Path, y_up: bool = True, color: tuple[float, flo
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     m = mesh.copy()
-    if y_up:  # world (x, y, z) = file (x, -z, y)  ⇒  file = (x, z, -y)
-        m.vertices = np.column_stack([m.vertices[:, 0], m.vertices[:, 2], -m.vertices[:, 1]])
+    if y_up:
+        m.vertices = _to_y_up(m.vertices)
     text = m.export(file_type="obj", include_normals=False, include_texture=False)
     if color is not None or emission is not None:
         c = color if color is not None else (0.8, 0.8, 0.8)

@@ -14,7 +14,6 @@ picture is refused (a whole-image "object" gives meaningless pixel heights).
 """
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +22,7 @@ import numpy as np
 import torch
 
 from ..dataset import format as fmt
+from ..dataset.store import sha256_file
 from .targets import decode_outputs
 
 __all__ = ["Predictor", "load_predictor", "checkpoint_identity", "predict_image", "load_rgba",
@@ -57,11 +57,7 @@ def checkpoint_identity(path) -> dict:
         weights, step = Path(info["weights"]).resolve(), int(info["step"])
     else:
         weights, step = p, -1
-    h = hashlib.sha256()
-    with open(weights, "rb") as f:
-        while b := f.read(1 << 20):
-            h.update(b)
-    return {"path": str(p), "weights": str(weights), "sha256": h.hexdigest(), "step": step}
+    return {"path": str(p), "weights": str(weights), "sha256": sha256_file(weights), "step": step}
 
 
 def load_predictor(checkpoint, device="auto", size: int | None = None) -> Predictor:
@@ -72,15 +68,10 @@ def load_predictor(checkpoint, device="auto", size: int | None = None) -> Predic
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                        ("cpu" if device == "auto" else device))
     ident = checkpoint_identity(checkpoint)
-    net, cfg, step = load_checkpoint(checkpoint, dev)
-    objective = getattr(cfg, "objective", "org")
-    if objective not in ("org", None):
-        raise ValueError(f"{checkpoint}: trained with objective {objective!r}, not ORG's labels: "
-                         "`orgdata predict` needs an ORG checkpoint (score depth-objective maps "
-                         "with `orgdata eval --depth`)")
+    # the weights file identified above (a run's latest.json is read once), refused by
+    # load_checkpoint unless it is an ORG-objective checkpoint
+    net, cfg, _ = load_checkpoint(ident["weights"], dev)
     ident["objective"] = "org"
-    if ident["step"] < 0:
-        ident["step"] = int(step)
     S = int(size or cfg.size)
     if S < 16:
         raise ValueError(f"network input size must be ≥ 16, got {S}")

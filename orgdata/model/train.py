@@ -426,8 +426,9 @@ def _check_run_dir(run: Path, record: dict, force: bool) -> list[str]:
 def _train(data, cfg, run, env, device, stop_at, progress, time_limit_s, force, echo) -> dict:
     from tqdm import tqdm
 
-    if cfg.background_config is not None:
-        cfg.background_config.check()  # a missing background folder fails before anything is written
+    bgs = cfg.background_config  # (a property that builds and validates one)
+    if bgs is not None:
+        bgs.check()  # a missing background folder fails before anything is written
     obj = get_objective(cfg.objective)
     if cfg.batch_size % env.world:
         raise ValueError(f"batch_size {cfg.batch_size} (the global batch) must be a multiple of the "
@@ -447,7 +448,6 @@ def _train(data, cfg, run, env, device, stop_at, progress, time_limit_s, force, 
             atomic_write_json(run / "config.json", record)
     ds_kw = dict(size=cfg.size, index=cfg.index, split_seed=cfg.split_seed,
                  split_fractions=tuple(cfg.split_fractions), targets=obj.name)
-    bgs = cfg.background_config
     train_ds = ShardDataset(data, "train", augment=True, aug=cfg.augment, seed=cfg.seed, backgrounds=bgs,
                             **ds_kw)
     val_ds = ShardDataset(data, "val", augment=False, seed=cfg.seed,

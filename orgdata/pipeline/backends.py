@@ -55,14 +55,8 @@ def run_task(task: ObjectTask) -> ObjectResult:
         except (OSError, ValueError):
             info = {}
         if info.get("timed_out"):
-            reason = f"timed out after {info.get('timeout_s')} s"
-            lp = store.log_path(task.object_id)
-            lp.parent.mkdir(parents=True, exist_ok=True)
-            with open(lp, "a") as f:
-                f.write(f"\n--- orgdata: the object ran past job.timeout_s = {info.get('timeout_s')} s on "
-                        f"{info.get('host')}; the engine retried it, the failure is recorded instead ---\n")
-            store.stage_failure(task.object_id, task.source, reason, str(lp.relative_to(store.root)),
-                                "timeout", info.get("execution"))
+            reason = store.stage_timeout(task.object_id, task.source, info,
+                                         "; the engine retried it, the failure is recorded instead")
             marker.unlink(missing_ok=True)
             return ObjectResult(task.object_id, "failed", reason=reason, failure_class="timeout",
                                 pid=os.getpid())

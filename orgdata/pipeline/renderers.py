@@ -73,7 +73,7 @@ class EmbreeRenderer:
 
         import trimesh
 
-        from ..blender._inputs import AssetError, prepare_input  # file checks only, no bpy
+        from ..blender._inputs import check_triangle_budget, prepare_input  # file checks only, no bpy
         from ..geometry.normalize import YUP_TO_ZUP, apply_transform, ground_normalisation
 
         # The same checks and reference sanitising as the Blender session: import the
@@ -89,9 +89,7 @@ class EmbreeRenderer:
         geoms = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh)] if scene.geometry else []
         if not geoms:
             raise InputError("imports no mesh")
-        n_tri = sum(len(g.faces) for g in geoms)
-        if max_triangles is not None and n_tri > max_triangles:
-            raise AssetError(f"{n_tri} triangles exceed the triangle budget job.max_triangles = {max_triangles}")
+        check_triangle_budget(sum(len(g.faces) for g in geoms), max_triangles)
         tris = np.concatenate([g.triangles for g in geoms])
         if len(tris) == 0:
             raise InputError("mesh has no faces")

@@ -405,11 +405,8 @@ def _attribute_crashes(store: DatasetStore, group, isolated: bool, isolate: set[
         timed_out = info.get("timed_out") or (
             time.time() - float(info.get("started", time.time())) >= float(info.get("timeout_s", 1e18)))
         if timed_out:
-            with open(log, "a") as f:
-                f.write(f"\n--- orgdata: the object ran past job.timeout_s = {info.get('timeout_s')} s "
-                        f"on {info.get('host')} (worker {info.get('pid')} ended by its watchdog) ---\n")
-            store.stage_failure(e.object_id, e.source, f"timed out after {info.get('timeout_s')} s",
-                                log_ref, "timeout", info.get("execution"))
+            store.stage_timeout(e.object_id, e.source, info,
+                                f" (worker {info.get('pid')} ended by its watchdog)")
             continue
         if not isolated:
             isolate.add(e.object_id)

@@ -72,9 +72,6 @@ class ProbeResult:
     ok: bool
     message: str = ""  # the setup error, when not ok
     device_note: str = ""  # one line for the user: what renders (and any fallback)
-    execution: dict | None = None
-    host: str = ""
-    pid: int = 0
 
 
 def _renderer(name: str, device: str):
@@ -99,16 +96,15 @@ def _renderer(name: str, device: str):
 def probe_renderer(renderer: str, spec: dict) -> ProbeResult:
     """Start this process's renderer and check the spec's render settings on it (a tiny frame).
     Runs in a worker before any object is dispatched; the renderer stays warm for the objects."""
-    host, pid = socket.gethostname(), os.getpid()
     try:
         s = spec_from_dict(spec, where="<plan spec>")
         r = _renderer(renderer, s.render.device)
         r.check(s)
-        return ProbeResult(True, device_note=r.device_note, execution=_execution(r), host=host, pid=pid)
+        return ProbeResult(True, device_note=r.device_note)
     except SetupError as e:
-        return ProbeResult(False, message=str(e), host=host, pid=pid)
+        return ProbeResult(False, message=str(e))
     except Exception as e:  # noqa: BLE001 - anything here stops the run, so say what it was
-        return ProbeResult(False, message=f"{type(e).__name__}: {e}", host=host, pid=pid)
+        return ProbeResult(False, message=f"{type(e).__name__}: {e}")
 
 
 def _execution(renderer) -> dict:
@@ -150,18 +146,21 @@ def _request_recycle() -> None:
         pass
 
 
+def _faults_for(object_id: str) -> list[str]:
+    """The fault kinds ``ORGDATA_FAULT_INJECT="KIND:ID,..."`` asks for on ``object_id``, in order."""
+    items = filter(None, os.environ.get("ORGDATA_FAULT_INJECT", "").split(","))
+    return [kind for kind, _, oid in (item.partition(":") for item in items) if oid == object_id]
+
+
 def _inject_fault(object_id: str) -> None:
     """Fault injection for tests and drills: ``ORGDATA_FAULT_INJECT="crash:ID,hang:ID"`` makes
     the worker segfault (SIGSEGV) or hang on that object, as a broken importer would."""
-    spec = os.environ.get("ORGDATA_FAULT_INJECT", "")
-    for item in filter(None, spec.split(",")):
-        kind, _, oid = item.partition(":")
-        if oid == object_id:
-            if kind == "crash":
-                os.kill(os.getpid(), signal.SIGSEGV)
-            elif kind == "hang":
-                while True:
-                    time.sleep(0.1)
+    for kind in _faults_for(object_id):
+        if kind == "crash":
+            os.kill(os.getpid(), signal.SIGSEGV)
+        elif kind == "hang":
+            while True:
+                time.sleep(0.1)
 
 
 def render_object(task: ObjectTask) -> ObjectResult:
@@ -331,8 +330,4 @@ def _object_facts(task: ObjectTask, mesh, tracer) -> dict:
 def _misalign_px(object_id: str) -> int:
     """Fault drill ``ORGDATA_FAULT_INJECT="misalign:ID"``: shift that object's labels by 4 px
     against its image (an annotation corruption ``orgdata qc`` must catch)."""
-    for item in filter(None, os.environ.get("ORGDATA_FAULT_INJECT", "").split(",")):
-        kind, _, oid = item.partition(":")
-        if kind == "misalign" and oid == object_id:
-            return 4
-    return 0
+    return 4 if "misalign" in _faults_for(object_id) else 0

@@ -30,7 +30,7 @@ from ..geometry.camera import Camera
 from ..geometry.tracer import Tracer
 
 __all__ = ["OccluderScene", "Light", "light_direction", "ground_points", "hard_shadow", "soft_shadow",
-           "reflection", "disc_samples", "image_window", "sample_colour", "premultiplied",
+           "reflection", "disc_samples", "image_window", "box_corners", "sample_colour", "premultiplied",
            "sample_premultiplied"]
 
 
@@ -184,7 +184,8 @@ def _select(camera, ground_z, skip, window=None):
     return G, r, ok, flat
 
 
-def _corners(bounds) -> np.ndarray:
+def box_corners(bounds) -> np.ndarray:
+    """The 8 corners (8, 3) of the axis-aligned box ``bounds = (lo, hi)``."""
     lo, hi = bounds
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
@@ -210,7 +211,7 @@ def _shadow_footprint(bounds, ground_z: float, directions=None, position=None) -
     """Ground points whose convex hull contains the shadow of the box ``bounds``: the corners
     moved along the light rays onto ``z = ground_z`` (and the box's bottom corners). ``directions``
     (k, 3) toward a sun, or a point light ``position``. None when the shadow is unbounded."""
-    c = _corners(bounds)
+    c = box_corners(bounds)
     base = c.copy()
     base[:, 2] = ground_z
     out = [base]
@@ -385,7 +386,7 @@ def reflection(tracer: Tracer, camera: Camera, rgba, ground_z: float = 0.0, skip
                          f"({camera.height}, {camera.width}, 4)")
     # Mirror rays that can reach the box are camera rays toward the mirrored box (a glossy lobe
     # widens that: no window then).
-    mirrored = _corners(_pad_bounds(tracer))
+    mirrored = box_corners(_pad_bounds(tracer))
     mirrored[:, 2] = 2 * ground_z - mirrored[:, 2]
     win = image_window(camera, mirrored) if glossiness_deg <= 0 else None
     G, r, ok, flat = _select(camera, ground_z, skip, win)

@@ -21,14 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry.camera import Camera
+from ..geometry.from_fields import FIELD_CHANNELS  # re-exported: what an IMAGE + FIELDS input needs
 from .casting import Light, hard_shadow, reflection, soft_shadow
 from .slab import Slab, build_slab
 
 __all__ = ["ShadowInput", "ShadowResult", "input_from_row", "input_from_fields", "read_fields",
            "cast", "composite", "parse_background", "FIELD_CHANNELS"]
 
-#: Channels an IMAGE + FIELDS input needs (``mask`` optional), as in LABEL_CHANNELS.
-FIELD_CHANNELS = ("ph_front", "ph_back", "latitude", "up_x", "up_y")
 
 
 @dataclass

@@ -25,14 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset.format import ViewRow, camera_of
+from ..dataset.format import ViewRow, camera_of, encode_png
 from ..dataset.store import atomic_write_bytes, atomic_write_json
+from ..dataset.viewfiles import exr_bytes  # re-exported
 from ..geometry.camera import Camera
 from ..geometry.from_fields import FieldGeometry, geometry_from_labels
 from ..geometry.reproject import Reprojection, reproject
 
 __all__ = ["Reconstruction", "reconstruct_row", "from_geometry", "camera_record", "write_geometry_files",
-           "write_outputs", "run", "png_bytes", "exr_bytes", "GROUND_GREY"]
+           "write_outputs", "run", "exr_bytes", "GROUND_GREY"]
 
 #: Colour (RGB) of the ground-plane points in cloud.ply.
 GROUND_GREY = (150, 150, 150)
@@ -101,25 +102,6 @@ def _cloud(rec: Reconstruction):
     return pts, cols, _ground_patch(pts)
 
 
-def exr_bytes(chans: dict[str, np.ndarray]) -> bytes:
-    """Float32 ZIP-compressed scanline EXR of equal ``(H, W)`` channels."""
-    import OpenEXR
-
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    buf = io.BytesIO()
-    OpenEXR.File(header, {k: np.ascontiguousarray(v, np.float32) for k, v in chans.items()}).write(buf)
-    return buf.getvalue()
-
-
-def png_bytes(rgba: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    a = np.ascontiguousarray(rgba, dtype=np.uint8)
-    Image.fromarray(a, "RGBA" if a.ndim == 3 and a.shape[2] == 4 else None).save(buf, format="PNG")
-    return buf.getvalue()
-
-
 def _depth_png(depth: np.ndarray, valid: np.ndarray) -> bytes:
     from matplotlib import colormaps
 
@@ -131,7 +113,7 @@ def _depth_png(depth: np.ndarray, valid: np.ndarray) -> bytes:
         col = (colormaps["turbo"](1.0 - np.clip(t, 0, 1))[..., :3] * 255).astype(np.uint8)
         rgba[..., :3] = np.where(valid[..., None], col, 0)
         rgba[..., 3] = np.where(valid, 255, 0)
-    return png_bytes(rgba)
+    return encode_png(rgba)
 
 
 def _render(pts, cols, ground, yaw_deg: float, max_points: int = 20000) -> bytes:
