@@ -283,12 +283,12 @@ def load_scene(session, name, path, textured, size, maps, out: Path, ref_spp: in
 
     from orgdata.blender.world import resolve_hdri
     from orgdata.geometry.sampler import sample_lights, sample_view, sample_world
-    from orgdata.geometry.tracer import Tracer
+    from orgdata.geometry.tracer import bounding_sphere
 
     lo = session.load_object(path)
-    tr = Tracer(lo.triangles)
-    sv = sample_view(load_spec("paper").camera, size, size, 0, name, 0, tr.origin, tr.radius)
-    lights, _ = sample_lights(LIGHTS, 0, name, 0, tr.origin, tr.radius)
+    centre, radius = bounding_sphere(lo.triangles)  # the sphere the sampler frames (no Embree scene)
+    sv = sample_view(load_spec("paper").camera, size, size, 0, name, 0, centre, radius)
+    lights, _ = sample_lights(LIGHTS, 0, name, 0, centre, radius)
     ws = sample_world(LIGHTS, 0, name, 0, maps)
     sc = Scene(name, path, sv.camera, lights, ws, textured)
     hdri = (resolve_hdri(ws.hdri, ""), ws.rotation_deg)

@@ -182,6 +182,12 @@ def org_estimate(pred: ViewRow, truth: Truth, camera: Camera | None = None) -> E
     """ORG: the prediction's pixel heights with the camera recovered from its fields (or the
     given ``camera``), via :func:`~orgdata.geometry.from_fields.geometry_from_labels` over the
     ground-truth object mask."""
+    return _org_estimate(pred, truth, camera)[0]
+
+
+def _org_estimate(pred: ViewRow, truth: Truth, camera: Camera | None) -> tuple[Estimate, Camera]:
+    """:func:`org_estimate` and the (uncentred) camera it used: the recovered one is what
+    ``--camera recovered`` needs for the same view."""
     _check_pred(pred, truth.row)
     geo = geometry_from_labels(pred.labels, mask=truth.row.mask, camera=camera)
     C = geo.camera.position
@@ -195,7 +201,7 @@ def org_estimate(pred: ViewRow, truth: Truth, camera: Camera | None = None) -> E
         pf = perspective_fields(geo.camera)
         fields = (pf.latitude, pf.up_x, pf.up_y)
     return Estimate(_centred(geo.camera), depth, "depth", front, back, depth, fields,
-                    (_f64(lab["ph_front"]), _f64(lab["ph_back"])))
+                    (_f64(lab["ph_front"]), _f64(lab["ph_back"]))), geo.camera
 
 
 def depth_estimate(depth_map: np.ndarray, kind: str, camera: Camera, truth: Truth) -> Estimate:
@@ -373,9 +379,13 @@ class _Methods:
                 for name, cam in (("ORG", None),
                                   ("ORG ph + constant camera", constant_camera(truth.row.width, truth.row.height))):
                     try:
-                        yield name, org_estimate(self._pred_row(key, cache), truth, cam)
+                        est, used = _org_estimate(self._pred_row(key, cache), truth, cam)
                     except ValueError as e:
                         yield name, e
+                        continue
+                    if cam is None:  # the camera recovered from the fields: recovered once per view
+                        cache["rec_cam"] = used
+                    yield name, est
         for ds in self.depths:
             f = find_view_file(ds.directory, *key)
             dmap = err = None

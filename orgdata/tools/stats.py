@@ -95,7 +95,6 @@ def _by_license(oids: list, lics: list) -> dict:
     """licence id → {objects, views}, most views first (rows without the column: ``unknown``)."""
     objs: dict[str, set] = {}
     views: Counter = Counter()
-    lics = lics if len(lics) == len(oids) else ["unknown"] * len(oids)
     for o, lic in zip(oids, lics):
         lic = lic or "unknown"
         objs.setdefault(lic, set()).add(o)

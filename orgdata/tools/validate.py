@@ -236,7 +236,6 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
             out.append(("schema", f"rgb_png is {rgba.shape[1]}x{rgba.shape[0]}, row says {W}x{H}"))
             rgba = None
     except Exception as e:
-        rgba = None
         out.append(("schema", f"rgb_png does not decode as PNG: {type(e).__name__}: {e}"))
     try:
         chans, comp = _exr_channels(rec["labels_exr"])
@@ -380,14 +379,13 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
 def _quality_problems(rec: dict, rgba, mask) -> list[tuple[str, str]]:
     """The provenance and quality columns (format 3): the per-view measures are recomputed from
     the stored PNG and mask (orgdata.dataset.quality) and must agree; the rest must be in range."""
-    import json as _json
 
     from ..dataset.quality import VIEW_MEASURES, view_measures
 
     out: list[tuple[str, str]] = []
     if "meta_json" in rec and rec["meta_json"] is not None:
         try:
-            ok = isinstance(_json.loads(rec["meta_json"]), dict)
+            ok = isinstance(json.loads(rec["meta_json"]), dict)
         except ValueError:
             ok = False
         if not ok:
