@@ -95,10 +95,9 @@ def compose(source, row_ref, predictions, fields, background, at, out, camera_js
         raise click.UsageError(f"--out {out} would overwrite an input: write the composite elsewhere")
     if debug_dir is not None and Path(debug_dir).exists() and not Path(debug_dir).is_dir():
         raise click.UsageError(f"--debug {debug_dir}: exists and is not a directory")
-    if device == "auto":
-        import torch
+    from ..model.infer import resolve_device
 
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = resolve_device(device)
     try:
         check_suffix(outp)
         light = None

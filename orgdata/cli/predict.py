@@ -76,7 +76,9 @@ def predict(checkpoint, images, dataset, split, index, limit, masks, mask_model,
         if dataset and checkpoint_objective(checkpoint) == "depth":  # Table-3 ablation: depth maps
             from ..model.depth import predict_depth_dataset
 
-            dev = "cuda" if device == "auto" and _cuda() else ("cpu" if device == "auto" else device)
+            from ..model.infer import resolve_device
+
+            dev = resolve_device(device)
             click.echo(str(predict_depth_dataset(checkpoint, dataset, out, split, index, size, dev,
                                                  not quiet, limit=limit)))
             return
@@ -93,9 +95,3 @@ def predict(checkpoint, images, dataset, split, index, limit, masks, mask_model,
     for f in summary["failures"]:
         click.echo(f"failed {f['object_id']}:{f['view']}: {f['reason']}", err=True)
     sys.exit(0 if summary["rows"] else 1)
-
-
-def _cuda() -> bool:
-    import torch
-
-    return torch.cuda.is_available()

@@ -5,7 +5,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["forward_letterboxed"]
+__all__ = ["forward_letterboxed", "resolve_device"]
+
+
+def resolve_device(name: str) -> str:
+    """``auto`` → ``cuda`` when torch sees a GPU, else ``cpu``; any other name as given."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
 
 
 @torch.no_grad()

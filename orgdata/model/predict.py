@@ -65,8 +65,9 @@ def load_predictor(checkpoint, device="auto", size: int | None = None) -> Predic
     ORG's labels (e.g. the depth ablation: score its maps with ``orgdata eval --depth``)."""
     from .train import load_checkpoint
 
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if device == "auto" else device))
+    from .infer import resolve_device
+
+    dev = torch.device(resolve_device(device))
     ident = checkpoint_identity(checkpoint)
     # the weights file identified above (a run's latest.json is read once), refused by
     # load_checkpoint unless it is an ORG-objective checkpoint

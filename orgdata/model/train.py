@@ -326,9 +326,9 @@ def resume_differences(old: dict, new: dict) -> tuple[list[str], list[str]]:
 
 # training -----------------------------------------------------------------------------------
 def _device(name: str, env: D.DistEnv) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(name)
+    from .infer import resolve_device
+
+    dev = torch.device(resolve_device(name))
     if dev.type == "cuda" and dev.index is None:
         dev = torch.device("cuda", env.local_rank)  # one GPU per local process
     return dev
