@@ -205,7 +205,7 @@ class DatasetStore:
 
     def shard_members(self, plan: dict, index: int) -> list[ObjectEntry]:
         """The entries of shard ``index``, grouped once per plan: :meth:`finalize_shard` runs
-        after every object, and walking an 800K-object plan each time would cost ~1 s."""
+        after every object, and walking the whole plan each time is O(plan) per object."""
         if self._by_shard is None or self._by_shard[0] is not plan:
             by: dict[int, list[ObjectEntry]] = {}
             for e in self.entries(plan):
