@@ -88,8 +88,8 @@ def main():
 
     def decode(i):
         rec = ds_val.record(i % m)
-        fmt.decode_png(rec["rgb_png"])
-        fmt.decode_labels(rec["labels_exr"])
+        fmt.decode_png(fmt.rgb_png_of(rec))
+        fmt.labels_of(rec)
 
     def rate(fn, n):  # views per CPU second of this process
         c = time.process_time()

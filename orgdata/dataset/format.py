@@ -17,7 +17,7 @@ from ..errors import WARNING_KINDS, warning_kind  # noqa: F401 - part of the row
 
 __all__ = [
     "FORMAT_VERSION", "SCHEMA", "REQUIRED_COLUMNS", "LABEL_CHANNELS", "OPTIONAL_CHANNELS", "QUANTIZED_CHANNELS", "ViewRow",
-    "encode_labels", "decode_labels", "encode_png", "decode_png", "row_to_record",
+    "encode_labels", "decode_labels", "labels_of", "rgb_png_of", "encode_png", "decode_png", "row_to_record",
     "record_to_row", "camera_of", "as_stored", "WARNING_KINDS", "warning_kind", "warning_counts",
 ]
 
@@ -185,6 +185,20 @@ def decode_labels(data: bytes, channels=None) -> dict[str, np.ndarray]:
     return out
 
 
+def labels_of(rec: dict, channels=None) -> dict[str, np.ndarray]:
+    """The label maps of a row (a record dict with ``labels_exr`` and the camera columns), as
+    ``{channel: (H, W) array}``; ``channels`` limits which. The one reader every consumer goes
+    through: what a format version stores and what it derives from the row's camera is decided
+    here."""
+    return decode_labels(rec["labels_exr"], channels)
+
+
+def rgb_png_of(rec: dict) -> bytes:
+    """The PNG bytes of a row's RGBA image, whatever the column's type in the row's version."""
+    v = rec["rgb_png"]
+    return v["bytes"] if isinstance(v, dict) else v
+
+
 def as_stored(labels: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """``labels`` (any subset of :data:`LABEL_CHANNELS`, ``(H, W)`` each, with ``ph_front``)
     rounded exactly as a row stores them (HALF channels to float16, FLOAT channels to PXR24's
@@ -257,8 +271,8 @@ def record_to_row(rec: dict, decode: bool = True) -> ViewRow:
         R=np.asarray(rec["R"], dtype=np.float64).reshape(3, 3),
         camera_position=np.asarray(rec["camera_position"], dtype=np.float64),
         object_to_world=np.asarray(rec["object_to_world"], dtype=np.float64).reshape(4, 4),
-        rgba=decode_png(rec["rgb_png"]) if decode else None,
-        labels=decode_labels(rec["labels_exr"]) if decode else {},
+        rgba=decode_png(rgb_png_of(rec)) if decode else None,
+        labels=labels_of(rec) if decode else {},
         elevation_deg=rec.get("elevation_deg", float("nan")), fill=rec.get("fill", float("nan")),
         attempts=int(rec.get("attempts", 1) or 1),
         lights=json.loads(rec.get("lights_json") or "[]"), spec_hash=rec.get("spec_hash") or "",

@@ -233,8 +233,8 @@ class ShardDataset(torch.utils.data.Dataset):
         """The :class:`View` of a raw row and its decoded label channels; ``where`` names the
         row's place in errors."""
         try:
-            rgba = fmt.decode_png(rec["rgb_png"])
-            lab = fmt.decode_labels(rec["labels_exr"])
+            rgba = fmt.decode_png(fmt.rgb_png_of(rec))
+            lab = fmt.labels_of(rec)
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"{where}: cannot decode view {rec['object_id']}/{rec['view']}: {e}") from None
         cam = fmt.camera_of(rec)

@@ -76,7 +76,7 @@ def predict_depth_dataset(checkpoint, data, out_dir, split: str = "test", index=
     out.mkdir(parents=True, exist_ok=True)
     for i in tqdm(range(n), disable=not progress, desc="predict depth"):
         rec = ds.record(i)
-        rgba = fmt.decode_png(rec["rgb_png"])
+        rgba = fmt.decode_png(fmt.rgb_png_of(rec))
         pred, _ = forward_letterboxed(net, rgba, S, device)
         write_map(out, rec["object_id"], int(rec["view"]), np.asarray(pred[0], np.float32), suffix)
     atomic_write_json(out / MARKER, {"checkpoint": ck, "step": step, "objective": "depth",

@@ -51,18 +51,18 @@ def export_view(record: dict, out_dir: str | Path) -> list[Path]:
     """Write one row (a ``to_pylist()`` record) into ``out_dir``; returns the paths written."""
     from PIL import Image
 
-    from ..dataset.format import camera_of, decode_labels
+    from ..dataset.format import camera_of, labels_of, rgb_png_of
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     p = out / "rgb.png"
-    p.write_bytes(record["rgb_png"])
+    p.write_bytes(rgb_png_of(record))
     paths.append(p)
     p = out / "labels.exr"
     p.write_bytes(record["labels_exr"])
     paths.append(p)
-    for name, a in decode_labels(record["labels_exr"]).items():
+    for name, a in labels_of(record).items():
         p = out / f"{name}.png"
         Image.fromarray(channel_image(a, name), mode="RGBA").save(p)
         paths.append(p)
@@ -102,7 +102,7 @@ def export_images(ds, out_dir: str | Path, keys, rgb: bool = False, progress: bo
     paths = []
     for oid, view in tqdm(list(keys), disable=not progress, desc="export", unit="view"):
         rec = ds.get_record(oid, view)
-        data = rec["rgb_png"]
+        data = rgb_png_of(rec)
         if rgb:
             rgba = decode_png(data).astype(np.float64)
             flat = np.round(rgba[..., :3] * rgba[..., 3:4] / 255.0).astype(np.uint8)

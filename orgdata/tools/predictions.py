@@ -455,7 +455,7 @@ def predict_dataset(predictor, data, out_dir, split: str | None = None, index=No
             src = f"{ds.shard_paths[si]}"
             try:
                 rec = ds.get_record(*key)
-                rgba = fmt.decode_png(rec["rgb_png"])
+                rgba = fmt.decode_png(fmt.rgb_png_of(rec))
                 if not (rgba[..., 3] > 127).any():
                     raise ValueError("the view's alpha is empty (no object pixel)")
             except Exception as e:  # noqa: BLE001 - a broken row is this view's failure

@@ -173,7 +173,7 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
 
     ``ctx`` may carry ``width``, ``height``, ``seed``, ``spec_hash``, ``views`` and ``sources``
     (object_id → source) from the plan. Returns ``[(check, message), ...]``; empty when clean."""
-    from ..dataset.format import decode_png
+    from ..dataset.format import decode_png, rgb_png_of
     from ..geometry.camera import Camera, focal_from_vfov, rotation_from_angles
     from ..geometry.fields import SINGULAR_COS_EPS, latitude_at, up_at
     from ..geometry.tracer import pixel_heights
@@ -238,7 +238,7 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
     # --- payloads (schema)
     rgba = None
     try:
-        rgba = decode_png(rec["rgb_png"])
+        rgba = decode_png(rgb_png_of(rec))
         if rgba.shape[:2] != (H, W):
             out.append(("schema", f"rgb_png is {rgba.shape[1]}x{rgba.shape[0]}, row says {W}x{H}"))
             rgba = None
@@ -436,7 +436,7 @@ _SESSIONS: dict = {}
 def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
     """Re-import ``rec['source']`` (cached per worker) and re-trace the row's camera.
     Returns (problems, note) where a note explains a skip."""
-    from ..dataset.format import camera_of, decode_labels
+    from ..dataset.format import camera_of, labels_of
     from ..geometry.tracer import Tracer
 
     src = rec["source"]
@@ -481,7 +481,7 @@ def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[s
         out.append(("deep", f"object_to_world differs from the re-imported normalisation by {dM:.3g}"))
     cam = camera_of(rec)
     tr = tracer.trace(cam)
-    L = {k: v.astype(np.float64) for k, v in decode_labels(rec["labels_exr"]).items()}
+    L = {k: v.astype(np.float64) for k, v in labels_of(rec).items()}
     m = L["mask"] > 0.5
     diff = _count(m != tr.mask)
     if diff > tol.deep_mask_frac * m.size:
