@@ -19,7 +19,16 @@ from .obj import obj_triangles, prepare_obj
 from .plystl import ply_triangles, prepare_ply, prepare_stl, stl_triangles
 from .refs import ImportDir
 
-__all__ = ["MeshFormat", "FORMATS", "SUPPORTED_SUFFIXES", "format_of", "SIDECAR_SUFFIXES"]
+__all__ = ["MeshFormat", "ALL_RENDERERS", "FORMATS", "SUPPORTED_SUFFIXES", "format_of", "SIDECAR_SUFFIXES"]
+
+
+def _fixed(value):
+    """A file fact that the format fixes for every file (or None: the file does not say)."""
+    return lambda path: value
+
+
+#: Every renderer (``orgdata.pipeline.renderers``) reads the format.
+ALL_RENDERERS = frozenset({"blender", "embree"})
 
 
 @dataclass(frozen=True)
@@ -35,10 +44,11 @@ class MeshFormat:
     up_axis: Callable[[Path], str | None]
     #: Empty files are valid (an empty OBJ fails later, as "imports no mesh").
     empty_ok: bool = False
-
-
-def _fixed(axis: str | None) -> Callable[[Path], str | None]:
-    return lambda path: axis
+    #: The renderers whose importer reads it (embree reads through trimesh).
+    renderers: frozenset = ALL_RENDERERS
+    #: Metres per file unit where the file states it (USD ``metersPerUnit``, FBX
+    #: ``UnitScaleFactor`` / 100, Collada ``<unit meter>``), else None.
+    meters_per_unit: Callable[[Path], float | None] = _fixed(None)
 
 
 _ENTRIES = (
