@@ -82,13 +82,21 @@ def data(tmp_path_factory):
             "split": object_splits(ids), "rows": rows}
 
 
+
+def strict_json(text: str):
+    """``--json`` output parsed as RFC 8259 JSON: a bare NaN/Infinity fails the test."""
+    def refuse(name):
+        raise AssertionError(f"--json printed {name}, which strict JSON parsers refuse")
+    return json.loads(text, parse_constant=refuse)
+
+
 def test_default_is_the_runs_test_split_and_training_views_are_refused(data):
     runner = CliRunner()
     test_objs = sorted(o for o, s in data["split"].items() if s == "test")
     r = runner.invoke(main, ["eval", str(data["model"]), str(data["ds"]), "--checkpoint", str(data["run"]),
                              "--json", "--quiet"])
     assert r.exit_code == 0, r.output
-    js = json.loads(r.stdout)
+    js = strict_json(r.stdout)
     assert sorted({v["object_id"] for v in js["per_view"]["ORG"]}) == test_objs
     assert js["split"]["name"] == "test" and js["split"]["run"] == str(data["run"].resolve())
     assert js["split"]["objects"] == len(test_objs) and js["split"]["views"] == 2 * len(test_objs)
@@ -223,5 +231,5 @@ def test_predict_resumes_into_its_own_folder(data, tmp_path, monkeypatch):
     # eval of this folder defaults to the run's test split recorded in predictions.json
     r = CliRunner().invoke(main, ["eval", str(out), str(data["ds"]), "--json", "--quiet"])
     assert r.exit_code == 0, r.output
-    js = json.loads(r.stdout)
+    js = strict_json(r.stdout)
     assert js["split"]["name"] == "test" and js["split"]["run"] == str(data["run"].resolve())

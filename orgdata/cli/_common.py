@@ -23,6 +23,26 @@ EXTRAS = {"torch": "train", "transformers": "train", "safetensors": "train", "bp
           "embreex": None, "OpenEXR": None, "pyarrow": None, "trimesh": None, "rembg": None}
 
 
+def json_text(obj, indent: int | None = 1) -> str:
+    """``obj`` as strict JSON (RFC 8259): NaN and ±inf, which ``json.dumps`` writes as bare
+    ``NaN``/``Infinity`` that jq, JavaScript and most parsers refuse, become ``null``."""
+    import json
+    import math
+
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if hasattr(v, "item") and hasattr(v, "dtype"):  # numpy scalars
+            return clean(v.item())
+        return v
+
+    return json.dumps(clean(obj), indent=indent, allow_nan=False)
+
+
 def missing_extra_message(e: ImportError) -> str | None:
     """The one-line advice for an optional dependency that is missing or cannot load here, or
     None for any other module (a bug: its traceback is shown)."""

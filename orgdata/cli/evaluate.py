@@ -44,10 +44,8 @@ def evaluate(paths, depth, depth_kinds, cameras, split, checkpoint, include_trai
     pixel height, latitude and up vector, and camera errors, per method and pitch split, each with
     a 95 % bootstrap interval over objects, beside the flat-depth and mean-predictor references.
     Exit status 2 on a usage problem or a refused split."""
-    import json
-
     from ..tools.evaluate import SplitRefused, evaluate as run, format_table
-    from ._common import UsageProblem
+    from ._common import UsageProblem, json_text
 
     if len(paths) > 2:
         raise click.UsageError(f"expected [PREDICTIONS] GROUND_TRUTH, got {len(paths)} paths")
@@ -63,4 +61,4 @@ def evaluate(paths, depth, depth_kinds, cameras, split, checkpoint, include_trai
                      split_seed=split_seed, checkpoint=checkpoint, include_train=include_train)
     except (SplitRefused, KeyError, ValueError, FileNotFoundError) as e:  # inputs that do not fit: before scoring
         raise UsageProblem(str(e.args[0] if e.args else e)) from None
-    click.echo(json.dumps(result, indent=2) if as_json else format_table(result))
+    click.echo(json_text(result, indent=2) if as_json else format_table(result))

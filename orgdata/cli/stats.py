@@ -1,7 +1,6 @@
 """`orgdata stats`: counts, distributions, histograms and bytes per view of a dataset."""
 from __future__ import annotations
 
-import json
 
 import click
 
@@ -19,14 +18,14 @@ def stats(dataset_dir, as_json, out_dir, no_plots):
 
     from ..tools.stats import dataset_stats, stats_table, write_histograms, write_stats_json
 
-    from ._common import usage_errors
+    from ._common import json_text, usage_errors
 
     with usage_errors(ValueError, FileNotFoundError):
         s = dataset_stats(dataset_dir)
     target = Path(out_dir) if out_dir else Path(dataset_dir) / "stats"
     written = [write_stats_json(s, target)] if no_plots else write_histograms(s, target)
     if as_json:
-        click.echo(json.dumps({k: v for k, v in s.items() if k != "_values"}, indent=1))
+        click.echo(json_text({k: v for k, v in s.items() if k != "_values"}))
     else:
         click.echo(stats_table(s))
         if written:

@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import sys
 
 import click
 
-from ._common import SetupFailed, UsageProblem, rerun_command
+from ._common import SetupFailed, UsageProblem, json_text, rerun_command
 
 
 @click.command(name="train", help="Train the ORG network on shards (resumes when RUN_DIR has a checkpoint). "
@@ -69,7 +68,7 @@ def train(ctx, data, config, out, objective, steps, batch_size, lr, size, worker
     except (ValueError, FileNotFoundError) as e:  # config, data or a refused resume: before step 1
         raise UsageProblem(str(e)) from None
     if int(os.environ.get("RANK", "0")) == 0:
-        click.echo(json.dumps(last))
+        click.echo(json_text(last, indent=None))
 
 
 def _dataset_location(value: str) -> str:

@@ -1,10 +1,11 @@
 """`orgdata validate`: manifest, schema, values and physics of a dataset (exit 1 on any problem)."""
 from __future__ import annotations
 
-import json
 import sys
 
 import click
+
+from ._common import json_text
 
 
 @click.command(name="validate")
@@ -26,7 +27,7 @@ def validate(dataset_dir, deep, jobs, max_details, max_failed_fraction, as_json,
     rep = validate_dataset(dataset_dir, deep=deep, jobs=jobs, max_failed_fraction=max_failed_fraction,
                            progress=not quiet)
     if as_json:
-        click.echo(json.dumps(rep.to_dict(), indent=1))
+        click.echo(json_text(rep.to_dict()))
     else:
         click.echo(rep.summary_table())
         for n in rep.notes:
