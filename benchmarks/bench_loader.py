@@ -123,7 +123,7 @@ def main():
 
     rec = ds_val.record(0)
     rep.text(f"{m} views ({a.objects} objects × {a.views}) at {a.size}², {n_groups} row groups of ≤ {a.row_group} "
-             f"rows; PNG {len(rec['rgb_png']) / 1e3:.0f} kB and EXR {len(rec['labels_exr']) / 1e3:.0f} kB per "
+             f"rows; PNG {len(fmt.rgb_png_of(rec)) / 1e3:.0f} kB and EXR {len(rec['labels_exr']) / 1e3:.0f} kB per "
              f"view; data written in {t_data:.0f} s; {a.epochs} epochs ({items} items) per sampler and repeat, "
              f"{a.repeat} repeats; torch threads {torch.get_num_threads()}.")
     rep.table("Samplers side by side (training items, batch 8)",

@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from _report import Report  # noqa: E402
+from orgdata.dataset.format import rgb_png_of  # noqa: E402
 from orgdata.dataset.reader import Dataset  # noqa: E402
 from orgdata.geometry.shapes import write_procedural_assets  # noqa: E402
 from orgdata.meshes import discover_assets  # noqa: E402
@@ -107,7 +108,7 @@ def baseline(src, out, spec, workers):
 def bytes_per_view(root) -> tuple[float, float, float]:
     ds = Dataset(root)
     recs = list(ds.records(columns=["rgb_png", "labels_exr"]))
-    png = sum(len(r["rgb_png"]) for r in recs) / len(recs)
+    png = sum(len(rgb_png_of(r)) for r in recs) / len(recs)
     exr = sum(len(r["labels_exr"]) for r in recs) / len(recs)
     files = sum(p.stat().st_size for p in ds.shard_paths) / len(recs)
     return png, exr, files

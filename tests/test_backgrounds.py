@@ -96,7 +96,7 @@ def shadow_shards(tmp_path_factory):
     t = pq.read_table(p)
     payload = []
     for b, png in zip(t["labels_exr"].to_pylist(), t["rgb_png"].to_pylist()):
-        a = decode_png(png)[..., 3] / 255.0
+        a = decode_png(png["bytes"])[..., 3] / 255.0
         sa = np.zeros_like(a)
         sa[-12:] = 0.8
         payload.append(encode_labels({**decode_labels(b), "shadow_alpha": ((1 - a) * sa).astype(np.float16)}))

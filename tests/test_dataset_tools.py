@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 from orgdata.cli import main
-from orgdata.dataset.format import decode_labels, decode_png
+from orgdata.dataset.format import decode_labels, decode_png, rgb_png_of
 from orgdata.dataset.reader import Dataset
 
 
@@ -77,9 +77,9 @@ def test_export_writes_plain_files(embree_dataset, tmp_path):
     assert code == 0, out
     rec = Dataset(embree_dataset).get_record("tower.obj", 1)
     d = tmp_path / "v"
-    assert (d / "rgb.png").read_bytes() == rec["rgb_png"]
+    assert (d / "rgb.png").read_bytes() == rgb_png_of(rec)
     assert (d / "labels.exr").read_bytes() == rec["labels_exr"]
-    assert np.array_equal(np.asarray(Image.open(d / "rgb.png")), decode_png(rec["rgb_png"]))
+    assert np.array_equal(np.asarray(Image.open(d / "rgb.png")), decode_png(rgb_png_of(rec)))
     with OpenEXR.File(str(d / "labels.exr")) as f:
         assert f.header()["dataWindow"][1].tolist() == [63, 63]
     L = decode_labels(rec["labels_exr"])

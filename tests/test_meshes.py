@@ -242,12 +242,12 @@ def _check_undecodable(out: Path) -> None:
     for oid in UNDECODABLE:
         assert any(x.startswith("texture-undecodable: ") for x in w[oid]), (oid, w.get(oid))
         assert not any(x.startswith("texture-missing") for x in w[oid]), (oid, w[oid])
-    from orgdata.dataset.format import decode_png
+    from orgdata.dataset.format import decode_png, rgb_png_of
 
     for sh in m["shards"]:
         for r in pq.read_table(out / sh["file"]).to_pylist():
             assert r["untextured"] is True, r["object_id"]
-            rgba = decode_png(r["rgb_png"]).astype(int)
+            rgba = decode_png(rgb_png_of(r)).astype(int)
             obj = rgba[..., 3] > 0
             magenta = (rgba[..., 0] > 180) & (rgba[..., 1] < 80) & (rgba[..., 2] > 180) & obj
             assert obj.sum() > 20 and magenta.sum() == 0, r["object_id"]

@@ -204,9 +204,9 @@ def test_triangle_budget_is_an_input_failure_and_plan_takes_the_table(meshes, tm
     # within the budget, the Blender-free renderer shades with the vertex colours
     s = render_dataset([box.parent], tmp_path / "ds2", SPEC, renderer="embree", progress=False)
     rec = next(Dataset(tmp_path / "ds2").records())
-    from orgdata.dataset.format import decode_png
+    from orgdata.dataset.format import decode_png, rgb_png_of
 
-    rgb = decode_png(rec["rgb_png"])[..., :3].reshape(-1, 3).astype(int)
+    rgb = decode_png(rgb_png_of(rec))[..., :3].reshape(-1, 3).astype(int)
     obj = rgb[rgb.sum(1) > 0]
     assert (obj[:, 0] > 2 * obj[:, 1]).any() and (obj[:, 2] > 2 * obj[:, 1]).any()  # red and blue faces
     assert rec["untextured"] is False and rec["triangles"] == 12

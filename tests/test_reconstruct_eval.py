@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from scipy.spatial import cKDTree
 
 from orgdata.cli import main
-from orgdata.dataset.format import SCHEMA, ViewRow, row_to_record
+from orgdata.dataset.format import SCHEMA, ViewRow, rgb_png_of, row_to_record
 from orgdata.dataset.reader import Dataset
 from orgdata.dataset.viewfiles import view_stem, write_map
 from orgdata.geometry.camera import Camera
@@ -353,7 +353,7 @@ def test_export_images_for_estimators(data, tmp_path):
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(f"{view_stem(*k)}.png" for k in ds.keys())
     rec = ds.get_record("cyl", 1)
-    assert (out / "cyl@1.png").read_bytes() == rec["rgb_png"]       # the stored RGBA as it is
+    assert (out / "cyl@1.png").read_bytes() == rgb_png_of(rec)       # the stored RGBA as it is
     rgb_out = tmp_path / "rgb"
     res = CliRunner().invoke(main, ["export", str(data["gt"]), "--images", str(rgb_out), "--rgb", "--split", "all"])
     assert res.exit_code == 0

@@ -8,6 +8,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 from orgdata.cli import main
+from orgdata.dataset.format import rgb_png_of
 from orgdata.dataset.reader import Dataset
 from orgdata.dataset.viewfiles import MAX_STEM_BYTES, find_view_file, view_stem, write_map
 
@@ -42,7 +43,7 @@ def test_export_images_and_eval_lookup_with_long_ids(data, tmp_path):
     assert len(list(out.iterdir())) == 8
     for o, v in ds.keys():
         p = find_view_file(out, o, v, (".png",))
-        assert p is not None and p.read_bytes() == ds.get_record(o, v)["rgb_png"]
+        assert p is not None and p.read_bytes() == rgb_png_of(ds.get_record(o, v))
     # an estimator's maps under the same names are found and scored by eval
     maps = tmp_path / "maps"
     for o, v in ds.keys():

@@ -193,7 +193,7 @@ def test_shadow_alpha_channel_checked(embree_dataset_copy):
             payload = []
             for i, (b, png) in enumerate(zip(t["labels_exr"].to_pylist(), t["rgb_png"].to_pylist())):
                 L = decode_labels(b)
-                a = decode_png(png)[..., 3] / 255.0
+                a = decode_png(png["bytes"])[..., 3] / 255.0
                 sa = (0.5 * (1 - a)).astype(np.float16)  # a valid shadow: never over the object
                 if bad and i == 0:
                     sa = np.full_like(sa, 0.7)  # also over the opaque object pixels

@@ -14,15 +14,22 @@ import numpy as np
 import pyarrow as pa
 
 from ..errors import WARNING_KINDS, warning_kind  # noqa: F401 - part of the row format's API
+from .hf import IMAGE_TYPE, with_features
 
 __all__ = [
-    "FORMAT_VERSION", "SCHEMA", "REQUIRED_COLUMNS", "LABEL_CHANNELS", "OPTIONAL_CHANNELS", "QUANTIZED_CHANNELS", "ViewRow",
+    "FORMAT_VERSION", "RGB_STRUCT_VERSION", "RGB_TYPE", "SCHEMA", "REQUIRED_COLUMNS", "LABEL_CHANNELS", "OPTIONAL_CHANNELS", "QUANTIZED_CHANNELS", "ViewRow",
     "encode_labels", "decode_labels", "labels_of", "rgb_png_of", "encode_png", "decode_png", "row_to_record",
-    "record_to_row", "camera_of", "as_stored", "WARNING_KINDS", "warning_kind", "warning_counts",
+    "record_to_row", "conform", "rgb_value", "camera_of", "as_stored", "WARNING_KINDS", "warning_kind", "warning_counts",
 ]
 
-#: 4: per-row ``warnings``. Rows of older versions stay readable (a missing column reads as none).
-FORMAT_VERSION = 4
+#: 4: per-row ``warnings``. 5: ``rgb_png`` is the Hugging Face image struct (``{bytes, path}``,
+#: :data:`RGB_TYPE`) and the schema carries ``datasets`` feature metadata. Rows of older versions
+#: stay readable (a missing column reads as none, a binary ``rgb_png`` as the PNG bytes).
+FORMAT_VERSION = 5
+#: The first format version whose ``rgb_png`` is :data:`RGB_TYPE` (``binary`` before).
+RGB_STRUCT_VERSION = 5
+#: ``rgb_png``'s type: the RGBA PNG bytes in ``datasets.Image()``'s struct (path null).
+RGB_TYPE = IMAGE_TYPE
 
 
 #: EXR channel → pixel type. The file uses PXR24 compression: lossless for HALF channels,
@@ -67,7 +74,7 @@ SCHEMA = pa.schema([
     ("R", pa.list_(_f64, 9)),
     ("camera_position", pa.list_(_f64, 3)),
     ("object_to_world", pa.list_(_f64, 16)),
-    ("rgb_png", pa.binary()),
+    ("rgb_png", RGB_TYPE),
     ("labels_exr", pa.binary()),
     # extras: useful for filtering without decoding
     ("elevation_deg", _f64),
@@ -101,6 +108,7 @@ SCHEMA = pa.schema([
     # import warnings of the object, ``kind: detail`` (WARNING_KINDS; format 4)
     ("warnings", pa.list_(pa.string())),
 ], metadata={"orgdata_format": str(FORMAT_VERSION)})
+SCHEMA = with_features(SCHEMA, images=("rgb_png",))
 
 REQUIRED_COLUMNS = [f.name for f in SCHEMA][:16]
 
@@ -199,6 +207,37 @@ def rgb_png_of(rec: dict) -> bytes:
     return v["bytes"] if isinstance(v, dict) else v
 
 
+def rgb_value(png: bytes) -> dict:
+    """The ``rgb_png`` value of a row holding PNG bytes ``png`` (:data:`RGB_TYPE`)."""
+    return {"bytes": png, "path": None}
+
+
+def conform(table: pa.Table, schema: pa.Schema = SCHEMA, where: str = "") -> pa.Table:
+    """``table`` (rows of any format version) with ``schema``'s columns, types and metadata: a
+    binary ``rgb_png`` of versions before :data:`RGB_STRUCT_VERSION` becomes :data:`RGB_TYPE`
+    (the same bytes), a column it lacks is null, others are cast. Raises ``ValueError`` naming
+    ``where`` (a file) and the column when a column cannot be converted."""
+    cols = []
+    for f in schema:
+        if f.name not in table.column_names:
+            cols.append(pa.nulls(table.num_rows, f.type))
+            continue
+        c = table.column(f.name)
+        try:
+            if f.type == RGB_TYPE and (pa.types.is_binary(c.type) or pa.types.is_large_binary(c.type)):
+                c = pa.chunked_array(
+                    [pa.StructArray.from_arrays([ch.cast(pa.binary()), pa.nulls(len(ch), pa.string())],
+                                                fields=list(RGB_TYPE), mask=ch.is_null())
+                     for ch in c.chunks], RGB_TYPE)
+            elif c.type != f.type:
+                c = c.cast(f.type)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, TypeError) as e:
+            raise ValueError(f"{where or 'table'}: column {f.name!r} has type {c.type}, which does not "
+                             f"convert to {f.type} ({e})") from None
+        cols.append(c)
+    return pa.Table.from_arrays(cols, schema=schema)
+
+
 def as_stored(labels: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """``labels`` (any subset of :data:`LABEL_CHANNELS`, ``(H, W)`` each, with ``ph_front``)
     rounded exactly as a row stores them (HALF channels to float16, FLOAT channels to PXR24's
@@ -245,7 +284,7 @@ def row_to_record(row: ViewRow, labels_exr: bytes | None = None) -> dict:
         "R": np.asarray(row.R, dtype=np.float64).ravel().tolist(),
         "camera_position": np.asarray(row.camera_position, dtype=np.float64).ravel().tolist(),
         "object_to_world": np.asarray(row.object_to_world, dtype=np.float64).ravel().tolist(),
-        "rgb_png": encode_png(row.rgba),
+        "rgb_png": rgb_value(encode_png(row.rgba)),
         "labels_exr": encode_labels(row.labels) if labels_exr is None else labels_exr,
         "elevation_deg": float(row.elevation_deg), "fill": float(row.fill),
         "attempts": int(row.attempts), "mask_fraction": float(m.mean()),

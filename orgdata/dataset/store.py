@@ -33,7 +33,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .format import FORMAT_VERSION, SCHEMA
+from .format import FORMAT_VERSION, SCHEMA, conform
 
 __all__ = ["DatasetStore", "PlanMismatch", "ManifestDamaged", "DatasetLocked", "RunLock",
            "object_key", "sha256_file", "atomic_write_bytes", "atomic_write_json", "atomic_path",
@@ -380,7 +380,14 @@ class DatasetStore:
             return opened
 
     def _read_staged(self, object_id: str):
-        return pq.read_table(self.staged_rows_path(object_id), schema=SCHEMA).sort_by("view")
+        return self._read_rows(self.staged_rows_path(object_id)).sort_by("view")
+
+    @staticmethod
+    def _read_rows(path: Path) -> pa.Table:
+        """The rows of a staged or committed file in this version's :data:`SCHEMA` (rows an older
+        orgdata wrote are converted: :func:`~orgdata.dataset.format.conform`), so a shard
+        rewritten from old and new rows has one schema."""
+        return conform(pq.read_table(path), SCHEMA, str(path))
 
     def finalize_shard(self, plan: dict, index: int, row_group_rows: int) -> bool:
         """Assemble shard ``index`` from staging if all its objects are staged. Returns True
@@ -411,7 +418,7 @@ class DatasetStore:
             tables: dict[str, pa.Table] = {}
             exec_of: dict[str, int | None] = {}
             if old is not None:  # rows already committed stay as they are
-                t_old = pq.read_table(self.root / old["file"], schema=SCHEMA)
+                t_old = self._read_rows(self.root / old["file"])
                 oids = t_old.column("object_id").to_pylist()
                 ex_old = dict(zip(old["objects"], old.get("object_execution") or [None] * len(old["objects"])))
                 for oid in old["objects"]:

@@ -58,6 +58,7 @@ import numpy as np
 import pyarrow as pa
 
 from ..dataset import format as fmt
+from ..dataset.hf import with_features
 import pyarrow.parquet as pq
 
 from ..dataset.store import atomic_path, atomic_write_bytes, atomic_write_json
@@ -74,8 +75,8 @@ VIEW_FILES = ("fields.png", "ph_front.png", "ph_back.png", "labels.exr", "camera
 LABEL_FILE_CHANNELS = ("ph_front", "ph_back", "latitude", "up_x", "up_y", "mask")
 _EXTRA = [("status", pa.string()), ("reason", pa.string()), ("dir", pa.string()),
           ("residual_deg", pa.float64()), ("checkpoint_sha256", pa.string())]
-INDEX_SCHEMA = pa.schema(list(fmt.SCHEMA) + [pa.field(n, t) for n, t in _EXTRA],
-                         metadata=fmt.SCHEMA.metadata)
+INDEX_SCHEMA = with_features(pa.schema(list(fmt.SCHEMA) + [pa.field(n, t) for n, t in _EXTRA],
+                                       metadata=fmt.SCHEMA.metadata), images=("rgb_png",))
 _ROW_GROUP = 16
 
 
@@ -277,7 +278,7 @@ class PredictionFolder:
                     keys = zip(t.column("object_id").to_pylist(), t.column("view").to_pylist())
                     keep = [(o, int(v)) not in planned and (o, int(v)) not in newer for o, v in keys]
                     if any(keep):
-                        t = t.filter(pa.array(keep)).cast(INDEX_SCHEMA)
+                        t = fmt.conform(t.filter(pa.array(keep)), INDEX_SCHEMA, str(self.index_path))
                         writer.write_table(t)
                         kept += t.num_rows
                 self._writer = writer

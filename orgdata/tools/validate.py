@@ -553,15 +553,40 @@ def _group_unit(path: str, shard: str, group: int, row0: int, ctx: dict, deep: b
 # --- the dataset-level driver ------------------------------------------------------------------
 
 def _schema_problems(pf: pq.ParquetFile, shard: str) -> list[Problem]:
+    import pyarrow as pa
+
+    from ..dataset.format import RGB_STRUCT_VERSION, RGB_TYPE
+    from ..dataset.hf import HF_METADATA_KEY
+
     out = []
-    have = {f.name: f.type for f in pf.schema_arrow}
+    schema = pf.schema_arrow
+    have = {f.name: f.type for f in schema}
+    meta = schema.metadata or {}
+    try:
+        version = int(meta.get(b"orgdata_format", b"0"))
+    except ValueError:
+        version = 0
     for f in SCHEMA:
+        want = f.type
+        if f.type == RGB_TYPE and version < RGB_STRUCT_VERSION:
+            want = pa.binary()  # the PNG bytes themselves, before the image struct
         if f.name not in have:
             if f.name in REQUIRED_COLUMNS:
                 out.append(Problem("schema", f"required column {f.name!r} is missing", shard))
-        elif have[f.name] != f.type:
-            out.append(Problem("schema", f"column {f.name!r} has type {have[f.name]}, documented {f.type}",
-                               shard))
+        elif have[f.name] != want:
+            out.append(Problem("schema", f"column {f.name!r} has type {have[f.name]}, documented {want}"
+                               + (f" for format version {version}" if want != f.type else ""), shard))
+    if version >= RGB_STRUCT_VERSION:
+        try:
+            feats = json.loads(meta[HF_METADATA_KEY.encode()])["info"]["features"]
+            ok = feats.get("rgb_png") == {"_type": "Image"}
+        except (KeyError, ValueError, TypeError, AttributeError):
+            ok = False
+        if not ok:
+            out.append(Problem("schema", f"the schema metadata {HF_METADATA_KEY!r} lacks the datasets "
+                               "features (rgb_png as Image) of format version "
+                               f"{RGB_STRUCT_VERSION}: `datasets` would load rgb_png as a struct, "
+                               "not as images", shard))
     return out
 
 
