@@ -22,7 +22,10 @@ holds what the examples name:
 
 A block that cannot run on one machine (a Slurm submission, servers on cluster nodes, an external
 estimator) carries ``<!-- docs-test: skip (reason) -->`` on the line before it; the reason must
-name the test that covers it instead. ``docs/benchmarks.md`` is generated from benchmark results
+name the test that covers it instead. A ```python block runs too (in the same order and sandbox,
+as its own ``python`` process) when the line before it says ``<!-- docs-test: python -->``;
+``<!-- docs-test: python without orgdata OpenEXR -->`` runs it with those top-level modules
+unimportable, proving a reader snippet needs neither. ``docs/benchmarks.md`` is generated from benchmark results
 and not run here.
 """
 from __future__ import annotations
@@ -33,23 +36,61 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md"] + sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "benchmarks.md")
-BLOCK = re.compile(r"(?P<pre>(?:<!--[^\n]*?-->\s*\n)?)```bash[^\n]*\n(?P<body>.*?)```", re.S)
+BLOCK = re.compile(r"(?P<pre>(?:<!--[^\n]*?-->\s*\n)?)```(?P<lang>bash|python)[^\n]*\n(?P<body>.*?)```", re.S)
 SKIP = re.compile(r"<!--\s*docs-test:\s*skip\s*\((?P<why>.+?)\)\s*-->", re.S)
+PYTHON = re.compile(r"<!--\s*docs-test:\s*python(?:\s+without\s+(?P<without>[\w .-]+?))?\s*-->")
 
 
-def blocks(path: Path) -> list[tuple[int, str, str | None]]:
-    """``(line number, body, skip reason or None)`` of every ```bash block of ``path``."""
+class Block(NamedTuple):
+    line: int
+    body: str
+    skip: str | None  # the reason, for a skipped block
+    lang: str = "bash"
+    without: tuple[str, ...] = ()  # python blocks: top-level modules they must not import
+
+
+def blocks(path: Path) -> list[Block]:
+    """Every ```bash block of ``path``, and every ```python block marked to run (module docstring)."""
     text = path.read_text()
     out = []
     for m in BLOCK.finditer(text):
-        skip = SKIP.search(m.group("pre") or "")
-        out.append((text[:m.start("body")].count("\n"), m.group("body"), skip.group("why") if skip else None))
+        pre = m.group("pre") or ""
+        skip = SKIP.search(pre)
+        py = PYTHON.search(pre)
+        if m.group("lang") == "python" and not py:
+            continue  # an illustration, not run
+        without = tuple(py.group("without").split()) if py and py.group("without") else ()
+        out.append(Block(text[:m.start("body")].count("\n"), m.group("body"), skip.group("why") if skip else None,
+                         m.group("lang"), without))
     return out
+
+
+#: Put before a python block that must run without some modules: importing one fails as if it
+#: were not installed.
+_WITHOUT = """import sys
+class _Without:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in {names!r}:
+            raise ModuleNotFoundError(f"No module named {{name!r}} (docs-test: this block runs without it)",
+                                      name=name)
+sys.meta_path.insert(0, _Without())
+del sys, _Without
+"""
+
+
+def _command(block: Block, script: str, where: Path) -> list[str]:
+    """The command that runs one block (its text already rewritten) from folder ``where``."""
+    if block.lang == "bash":
+        return ["bash", "-c", "set -euo pipefail\n" + script.replace("python ", f"{sys.executable} ")]
+    path = where / f".docs-block-{block.line}.py"
+    path.write_text((_WITHOUT.format(names=set(block.without)) if block.without else "") + script)
+    return [sys.executable, str(path)]
 
 
 def _sandbox(base: Path, quickstart: Path | None, meshes: Path | None = None) -> dict[str, str]:
@@ -122,7 +163,7 @@ def test_doc_commands_run_as_written(doc, tmp_path, request):
     bs = blocks(doc)
     if not bs:
         return  # a page without shell examples
-    for line, body, why in bs:
+    for line, body, why, *_ in bs:
         if why is not None:
             assert re.search(r"tests/test_\w+\.py", why), \
                 f"{doc.name}:{line}: a skipped block must name the test that covers it ({why!r})"
@@ -132,12 +173,12 @@ def test_doc_commands_run_as_written(doc, tmp_path, request):
     bindir = Path(sys.executable).parent
     env = {**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}", "PYTHONUNBUFFERED": "1",
            "MPLBACKEND": "Agg"}
-    for line, body, why in bs:
+    for b in bs:
+        line, body, why = b.line, b.body, b.skip
         if why is not None:
             continue
-        script = "set -euo pipefail\n" + _rewrite(body, paths).replace("python ", f"{sys.executable} ")
-        r = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
-                           timeout=1200)
+        r = subprocess.run(_command(b, _rewrite(body, paths), tmp_path), cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=1200)
         assert r.returncode == 0, (f"{doc.relative_to(ROOT)}:{line}: block failed (exit {r.returncode})\n"
                                    f"{body}\n--- stdout ---\n{r.stdout[-3000:]}\n--- stderr ---\n{r.stderr[-3000:]}")
         assert "Traceback (most recent call last)" not in r.stdout + r.stderr, \
@@ -148,10 +189,24 @@ def test_skip_markers_are_parsed():
     text = "x\n<!-- docs-test: skip (needs Slurm; tests/test_cluster.py covers it) -->\n```bash\nsbatch x\n```\n"
     p = ROOT / ".pytest_cache" / "doc_probe.md"
     p.parent.mkdir(exist_ok=True)
-    p.write_text(text + "```bash\necho hi\n```\n")
-    (l1, b1, w1), (l2, b2, w2) = blocks(p)
+    p.write_text(text + "```bash\necho hi\n```\n```python\nshown only\n```\n"
+                 "<!-- docs-test: python without orgdata OpenEXR -->\n```python\nimport json\n```\n")
+    (l1, b1, w1, *_), (l2, b2, w2, *_), py = blocks(p)
     assert b1 == "sbatch x\n" and "tests/test_cluster.py" in w1
     assert b2 == "echo hi\n" and w2 is None
+    assert py.lang == "python" and py.body == "import json\n" and py.without == ("orgdata", "OpenEXR")
+
+
+def test_a_python_block_without_a_module_cannot_import_it(tmp_path):
+    """The guard of ``docs-test: python without ...`` blocks: importing orgdata (importable
+    here) fails inside such a block, other imports work."""
+    b = Block(1, "", None, "python", ("orgdata", "OpenEXR"))
+    env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    ok = subprocess.run(_command(b, "import json, numpy\n", tmp_path), capture_output=True, text=True, env=env)
+    assert ok.returncode == 0, ok.stderr
+    bad = subprocess.run(_command(b, "import orgdata.dataset.format\n", tmp_path), capture_output=True, text=True,
+                         env=env)
+    assert bad.returncode != 0 and "No module named 'orgdata' (docs-test" in bad.stderr, bad.stderr
 
 
 @pytest.mark.slow
