@@ -48,7 +48,7 @@ def main():
     from orgdata.geometry.shapes import write_procedural_assets
     from orgdata.pipeline.run import render_dataset
     from orgdata.spec import load_spec
-    from orgdata.tools.arrays import export_arrays
+    from orgdata.tools.arrays import ZSTD_LEVEL, export_arrays
 
     spec = load_spec(a.spec).with_overrides(views=a.views)
     root = Path(a.data)
@@ -74,7 +74,7 @@ def main():
     for p in out_files:  # the same rows and maps, plain encoding: what BYTE_STREAM_SPLIT saves
         pf = pq.ParquetFile(p)
         t = pf.read()
-        pq.write_table(t, plain / p.name, compression="zstd", use_dictionary=False,
+        pq.write_table(t, plain / p.name, compression="zstd", compression_level=ZSTD_LEVEL, use_dictionary=False,
                        row_group_size=pf.metadata.row_group(0).num_rows)
     cin, cout, cplain = column_bytes(in_files), column_bytes(out_files), column_bytes(sorted(plain.glob("*.parquet")))
     fin = sum(p.stat().st_size for p in in_files)
@@ -90,8 +90,9 @@ def main():
         f"`{a.spec}` ({W}×{H}), embree renderer (shaded RGB, traced labels), rendered once into `{src}`. "
         "`orgdata.tools.arrays.export_arrays` copies it; bytes are Parquet compressed column-chunk bytes "
         "(file bytes for the totals), per view. The plain baseline rewrites the copy's tables with "
-        "plain encoding + ZSTD (no BYTE_STREAM_SPLIT), the same rows. The EXR holds what this "
-        "orgdata's format version stores (with format 5's derived channels, fewer maps than the copy)."))
+        "plain encoding + ZSTD at the same level (no BYTE_STREAM_SPLIT), the same rows. The EXR column "
+        "holds the maps this checkout's format stores; the copy holds every map, derived ones included "
+        "(a format that stores fewer maps in the EXR makes the ratio larger)."))
     rep.table(f"KiB per view ({n} views)", ["layout", "shard file", "labels", "rgb_png", "labels × EXR"], [
         ["EXR dataset (labels_exr)", kb(fin), kb(cin["labels_exr"]), kb(cin["rgb_png"]), "1.00"],
         ["arrays copy (BYTE_STREAM_SPLIT + ZSTD)", kb(fout), kb(lab_out), kb(cout["rgb_png"]),

@@ -29,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-__all__ = ["ARRAY_LAYOUT", "ArraysReport", "arrays_schema", "check_out_dir", "export_arrays",
+__all__ = ["ARRAY_LAYOUT", "ZSTD_LEVEL", "ArraysReport", "arrays_schema", "check_out_dir", "export_arrays",
            "map_type", "to_arrays"]
 
 #: schema metadata ``orgdata_layout`` of the copy
@@ -39,6 +39,9 @@ _ORDER = ("ph_front", "ph_back", "depth_front", "depth_back", "latitude", "up_x"
           "shadow_alpha")
 _DICTIONARY = ["object_id", "source", "spec_hash", "render_device", "blender_version", "orgdata_version",
                "license"]
+#: ZSTD level of the copy: a one-off export, read many times (level 9 is ~20 % smaller than the
+#: default 1 on 512² maps for about twice the write time; reading is as fast)
+ZSTD_LEVEL = 9
 #: columns the label reader needs (``labels_of`` may derive maps from the camera)
 _LABEL_INPUTS = ["labels_exr", "width", "height", "K", "R", "camera_position"]
 
@@ -200,7 +203,8 @@ def export_arrays(dataset_dir: str | Path, out_dir: str | Path, progress: bool =
             pf = pq.ParquetFile(p)
             rows = 0
             with atomic_path(final, tmp_dir) as tmp:
-                writer = pq.ParquetWriter(tmp, schema, compression="zstd", use_byte_stream_split=floats,
+                writer = pq.ParquetWriter(tmp, schema, compression="zstd", compression_level=ZSTD_LEVEL,
+                                          use_byte_stream_split=floats,
                                           use_dictionary=[c for c in _DICTIONARY if c in schema.names],
                                           write_page_checksum=True)
                 try:
