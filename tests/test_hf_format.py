@@ -128,3 +128,29 @@ def test_validate_names_a_version_5_shard_without_the_datasets_features(embree_d
     rep = validate_dataset(root)
     assert not rep.ok
     assert any(p.check == "schema" and "huggingface" in p.message for p in rep.problems), rep.problems
+
+
+def test_every_writer_writes_the_same_schema_with_features(embree_dataset, tmp_path):
+    """Rendered shards, the test helper's shards and a prediction index all carry the
+    `datasets` features, so each loads with images."""
+    import datasets
+
+    from orgdata.dataset.reader import Dataset
+    from orgdata.model._testdata import write_shards
+    from orgdata.tools.predictions import INDEX_NAME, PredictionFolder
+
+    (rendered,) = sorted((embree_dataset / "shards").glob("*.parquet"))
+    (helper,) = write_shards(tmp_path / "helper", ["a", "b"], views=1, size=32)
+    for p in (rendered, helper):
+        s = pq.read_schema(p)
+        assert s.equals(fmt.SCHEMA) and s.metadata == fmt.SCHEMA.metadata, p
+    d = Dataset(embree_dataset)
+    folder = PredictionFolder(tmp_path / "pred", {"path": "ground truth", "sha256": "0" * 64, "step": 0}, 64)
+    keys = d.keys()[:2]
+    with folder.writing(keys):
+        for k in keys:
+            row = d.get(*k)
+            folder.add(k, row.source, row.rgba, row.labels, pictures=False)
+    hf = _load_hf([tmp_path / "pred" / INDEX_NAME], tmp_path)
+    assert hf.features["rgb_png"] == datasets.Image() and hf.features["status"] == datasets.Value("string")
+    assert np.array_equal(np.asarray(hf[0]["rgb_png"].convert("RGBA")), d.get(hf[0]["object_id"], hf[0]["view"]).rgba)
