@@ -110,3 +110,28 @@ def test_a_non_empty_out_is_refused_and_kept(embree_dataset, tmp_path):
     r = _export(embree_dataset, out)
     assert r.returncode == 2 and "is not empty" in r.stderr and r.stdout == "", r.stdout + r.stderr
     assert sorted(p.name for p in out.iterdir()) == ["mine.txt"] and (out / "mine.txt").read_text() == "keep me"
+
+
+def test_an_optional_map_some_rows_lack_is_null_there(embree_dataset):
+    import pyarrow as pa
+    import pytest
+
+    from orgdata.tools.arrays import _channels, arrays_schema, to_arrays
+
+    t = pq.read_table(next((embree_dataset / "shards").glob("*.parquet"))).slice(0, 3)
+    recs = t.to_pylist()
+    labels = fmt.labels_of(recs[0])
+    sa = np.where(labels["mask"] > 0.5, 0, 0.5).astype(np.float16)
+    exr = [fmt.encode_labels({**fmt.decode_labels(recs[0]["labels_exr"]), "shadow_alpha": sa})] + \
+          [r["labels_exr"] for r in recs[1:]]
+    t = t.set_column(t.schema.get_field_index("labels_exr"), "labels_exr", pa.array(exr, pa.binary()))
+    first = t.slice(0, 1).to_pylist()[0]
+    chans = _channels(first)
+    assert "shadow_alpha" in chans
+    schema = arrays_schema(chans, recs[0]["height"], recs[0]["width"])
+    out = to_arrays(t, schema, "probe.parquet").to_pylist()
+    assert _same(out[0]["shadow_alpha"], fmt.labels_of(first)["shadow_alpha"]) and out[1]["shadow_alpha"] is None and out[2]["shadow_alpha"] is None
+    # a row with a map the copy has no column for is refused, naming the row
+    schema = arrays_schema(_channels(recs[1]), recs[0]["height"], recs[0]["width"])
+    with pytest.raises(ValueError, match=r"probe\.parquet row 0 .*shadow_alpha"):
+        to_arrays(t, schema, "probe.parquet")
