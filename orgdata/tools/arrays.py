@@ -42,8 +42,6 @@ _DICTIONARY = ["object_id", "source", "spec_hash", "render_device", "blender_ver
 #: ZSTD level of the copy: a one-off export, read many times (level 9 is ~20 % smaller than the
 #: default 1 on 512² maps for about twice the write time; reading is as fast)
 ZSTD_LEVEL = 9
-#: columns the label reader needs (``labels_of`` may derive maps from the camera)
-_LABEL_INPUTS = ["labels_exr", "width", "height", "K", "R", "camera_position"]
 
 
 def _dtype(channel: str):
@@ -91,8 +89,7 @@ def to_arrays(table: pa.Table, schema: pa.Schema, where: str = "") -> pa.Table:
     maps = [f for f in schema if f.name not in SCHEMA.names]
     shape = (maps[0].type.list_size, maps[0].type.value_type.list_size)
     stacks: dict[str, list] = {f.name: [] for f in maps}
-    cols = [c for c in _LABEL_INPUTS if c in base.column_names]
-    for i, rec in enumerate(base.select(cols).to_pylist()):
+    for i, rec in enumerate(base.drop_columns(["rgb_png"]).to_pylist()):  # what labels_of may need
         here = f"{where} row {i} ({table.column('object_id')[i].as_py()}:{table.column('view')[i].as_py()})"
         if (rec["height"], rec["width"]) != shape:
             raise ValueError(f"{here}: {rec['width']}x{rec['height']} pixels, the copy's maps are "
@@ -178,8 +175,7 @@ def export_arrays(dataset_dir: str | Path, out_dir: str | Path, progress: bool =
         try:
             pf = pq.ParquetFile(p)
             if pf.metadata.num_rows:
-                cols = [c for c in _LABEL_INPUTS if c in pf.schema_arrow.names]
-                first = pf.read_row_group(0, columns=cols).slice(0, 1).to_pylist()[0]
+                first = pf.read_row_group(0).slice(0, 1).to_pylist()[0]
                 break
         except Exception:  # noqa: BLE001 - an unreadable shard is reported when its turn comes
             continue
