@@ -81,6 +81,14 @@ def test_version_4_shards_read_validate_and_merge_with_new_rows(embree_dataset, 
         assert np.array_equal(ds.get(*k).rgba, fmt.decode_png(png))
     rep = validate_dataset(root)
     assert rep.ok, rep.problems
+    # its arrays copy has images (the column is converted there too)
+    from orgdata.tools.arrays import export_arrays
+
+    assert not export_arrays(root, tmp_path / "arrays").failures
+    (copy,) = (tmp_path / "arrays" / "shards").glob("*.parquet")
+    hf = _load_hf([copy], tmp_path)
+    assert np.array_equal(np.asarray(hf[0]["rgb_png"].convert("RGBA")),
+                          fmt.decode_png(before[(hf[0]["object_id"], hf[0]["view"])]))
     # a retried object of the old shard: its new rows (format 5) and the kept old rows (format 4)
     # are rewritten as one shard of this version's schema
     store = DatasetStore(root)
