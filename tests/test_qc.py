@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from orgdata.cli import main
 from orgdata.dataset.splits import ViewIndex, split_of
 from orgdata.dataset.store import sha256_file
-from orgdata.geometry.shapes import on_slab, separated_pair, simple_shape, write_obj
+from orgdata.geometry.shapes import on_slab, separated_pair, simple_shape, wire_chair, write_obj
 from orgdata.tools.qc import QCError, load_rules, run_qc
 
 DEFECT = {"slab": "ground_plane", "pair": "several_objects", "shifted": "misaligned"}
@@ -23,8 +23,9 @@ DEFECT = {"slab": "ground_plane", "pair": "several_objects", "shifted": "misalig
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):
-    """6 clean objects and one of each geometric defect, a table with mixed licences, rendered
-    with 3 views each; `shifted` has its labels moved 4 px against its image (fault drill)."""
+    """6 clean objects, a clean chair on wire legs (thinner than a pixel: its silhouette breaks
+    up) and one of each geometric defect, a table with mixed licences, rendered with 3 views
+    each; `shifted` has its labels moved 4 px against its image (fault drill)."""
     import os
 
     root = tmp_path_factory.mktemp("qc")
@@ -35,6 +36,8 @@ def corpus(tmp_path_factory):
         write_obj(simple_shape(rng), root / "m" / f"clean{i}.obj")
         rows.append({"object_id": f"clean{i}", "path": f"m/clean{i}.obj", "license": lic[i % 4],
                      "attribution": f"Shape {i} by Ann" if i != 3 else ""})
+    write_obj(wire_chair(), root / "m" / "chair.obj")
+    rows.append({"object_id": "chair", "path": "m/chair.obj", "license": "by", "attribution": "Chair by Di"})
     write_obj(on_slab(simple_shape(rng)), root / "m" / "slab.obj")
     write_obj(separated_pair(simple_shape(rng), simple_shape(rng), gap=1.2), root / "m" / "pair.obj")
     write_obj(simple_shape(rng), root / "m" / "shifted.obj")
@@ -64,7 +67,7 @@ def test_qc_flags_each_defect_and_splits_by_object(corpus, tmp_path):
     assert r.exit_code == 0, r.output
     assert {p.name: sha256_file(p) for p in (ds / "shards").iterdir()} == before  # never rewritten
     t = pq.read_table(idx).to_pylist()
-    assert len(t) == 27
+    assert len(t) == 30
     failed = {}
     for row in t:
         failed.setdefault(row["object_id"], set()).update(row["failed_rules"])
@@ -74,13 +77,18 @@ def test_qc_flags_each_defect_and_splits_by_object(corpus, tmp_path):
     for name, rule in DEFECT.items():
         assert failed[name] - lighting == {rule}, (name, failed[name])
     assert all(not failed[f"clean{i}"] - lighting for i in range(6)), failed
+    # the chair's legs split its mask (the mask_components rule dropped it), yet it is one body
+    shards = pq.read_table(ds / "shards").to_pylist()
+    assert max(r["mask_components"] for r in shards if r["object_id"] == "chair") >= 2
+    assert not failed["chair"] - lighting, failed["chair"]
+    assert {r["object_id"]: r["bodies"] for r in shards} == {**{o: 1 for o in failed}, "pair": 2}
     for row in t:  # a lighting rule fired only where its measure says so
         if "flat" in row["failed_rules"]:
             assert row["luminance_std"] < 0.02
         if "overexposed" in row["failed_rules"]:
             assert row["clipped_fraction"] > 0.05
     vi = ViewIndex(idx)
-    assert sum(vi.counts().values()) == 27 and vi.counts()["dropped"] == sum(not r["keep"] for r in t) >= 9
+    assert sum(vi.counts().values()) == 30 and vi.counts()["dropped"] == sum(not r["keep"] for r in t) >= 9
     assert "ground_plane" in r.output and "several_objects" in r.output
 
 
@@ -132,7 +140,7 @@ def test_credits_stats_and_validate(corpus, tmp_path):
     assert r.exit_code == 0, r.output
     assert "slab" not in text and "Shape 3 by Cy" in text
     s = json.loads(CliRunner().invoke(main, ["stats", str(ds), "--json", "--no-plots"]).output)
-    assert s["licenses"] == {"cc-by-4.0": {"objects": 6, "views": 18}, "cc0-1.0": {"objects": 2, "views": 6},
+    assert s["licenses"] == {"cc-by-4.0": {"objects": 7, "views": 21}, "cc0-1.0": {"objects": 2, "views": 6},
                              "cc-by-nc-4.0": {"objects": 1, "views": 3}}
     from orgdata.tools.validate import validate_dataset
 

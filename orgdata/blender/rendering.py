@@ -19,7 +19,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..spec import ExposureSpec, RenderSettings
 
 __all__ = ["RenderEnv", "RenderOutput", "blender_camera_matrix", "render_view", "setup_render",
-           "setup_camera", "setup_lights", "exposure_gain", "render_contact_shadow"]
+           "setup_camera", "setup_lights", "exposure_gain", "render_contact_shadow", "light_level_of",
+           "save_passes"]
 
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
 #: Blender 5.0's default per-type bounce limits (capped by ``max_bounces`` per render).
@@ -43,13 +44,15 @@ class RenderOutput:
     """``rgba`` (H, W, 4) uint8, straight alpha, row 0 = top; ``depth`` (H, W) float32 camera
     z-depth from Blender's Z pass (NaN on background) or None; ``shadow_alpha`` see
     :func:`render_contact_shadow`; ``exposure_scale`` the light factor the exposure rule applied
-    (1 when off)."""
+    (1 when off); ``light_level`` see :func:`light_level_of`."""
 
     rgba: np.ndarray
     depth: np.ndarray | None = None
     #: (H, W) float32 contact shadow, ``(1 - alpha) · density`` (``contact_shadows`` only).
     shadow_alpha: np.ndarray | None = None
     exposure_scale: float = 1.0
+    #: :func:`light_level_of` (NaN: Workbench, which has no light passes).
+    light_level: float = float("nan")
 
 
 def blender_camera_matrix(camera) -> np.ndarray:
@@ -100,18 +103,6 @@ def _upsample(img: np.ndarray, H: int, W: int) -> np.ndarray:
     return top * (1 - fy)[:, None] + bot * fy[:, None]
 
 
-def _read_depth(path: Path) -> np.ndarray:
-    import OpenEXR
-    with OpenEXR.File(str(path)) as f:
-        for part in f.parts:
-            for name, ch in part.channels.items():
-                if name.endswith("Depth.Z") or name.endswith(".Z") or name == "Z":
-                    z = np.array(ch.pixels, dtype=np.float32)
-                    z[~np.isfinite(z) | (z >= 1e9)] = np.nan
-                    return z
-    raise RuntimeError(f"{path}: Blender wrote no Z pass")
-
-
 def enable_gpu(scene, backend: str) -> None:
     """Render ``scene`` on every non-CPU device of Cycles backend ``backend``."""
     import bpy
@@ -140,7 +131,10 @@ def setup_render(scene, camera: Camera, settings: RenderSettings, want_depth: bo
     vs.exposure = 0.0
     vs.gamma = 1.0
     scene.display_settings.display_device = "sRGB"
-    scene.view_layers[0].use_pass_z = bool(want_depth)
+    layer = scene.view_layers[0]
+    layer.use_pass_z = bool(want_depth)
+    for name in _LIGHT_PASSES:  # the albedo-free light estimate (light_level_of)
+        setattr(layer, f"use_pass_{name}", settings.engine == "CYCLES")
     if settings.engine == "CYCLES":
         c = scene.cycles
         c.samples = int(settings.samples)
@@ -269,11 +263,16 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
     png = env.tmp / "view.png"
     exr = env.tmp / "view.exr"
     gain = 1.0
+    cycles = settings.engine == "CYCLES"
+    passes = None
     with capture_fds(env.log_path):
         bpy.ops.render.render(write_still=False)
         result = bpy.data.images["Render Result"]
-        if exposure is not None and exposure.mode == "median":
-            gain = exposure_gain(scene, result, exposure, env)
+        expose = exposure is not None and exposure.mode == "median"
+        if cycles or want_depth or expose:  # one scene-linear EXR: the light passes, the exposure, the depth
+            passes = save_passes(scene, result, exr, full_float=want_depth)
+        if expose:
+            gain = exposure_gain(passes["Combined"], exposure)
             scene.view_settings.exposure = float(np.log2(gain))
         img_settings.media_type = "IMAGE"
         img_settings.file_format = "PNG"
@@ -281,20 +280,76 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
         img_settings.color_depth = "8"
         img_settings.compression = 0
         result.save_render(str(png), scene=scene)
-        if want_depth:
-            img_settings.media_type = "MULTI_LAYER_IMAGE"
-            img_settings.file_format = "OPEN_EXR_MULTILAYER"
-            img_settings.color_depth = "32"
-            img_settings.exr_codec = "NONE"
-            result.save_render(str(exr), scene=scene)
     from PIL import Image
     with Image.open(png) as im:
         rgba = np.array(im.convert("RGBA"), dtype=np.uint8)
-    depth = _read_depth(exr) if want_depth else None
+    depth = _depth_of(passes, exr) if want_depth else None
+    level = light_level_of(passes, gain) if cycles and passes is not None else float("nan")
     shadow = None
-    if settings.engine == "CYCLES" and settings.contact_shadows:
+    if cycles and settings.contact_shadows:
         shadow = render_contact_shadow(scene, settings, rgba, env)
-    return RenderOutput(rgba=rgba, depth=depth, shadow_alpha=shadow, exposure_scale=gain)
+    return RenderOutput(rgba=rgba, depth=depth, shadow_alpha=shadow, exposure_scale=gain, light_level=level)
+
+
+#: Cycles' albedo-free light passes (``Diffuse Direct`` = light a white diffuse surface would
+#: return) and the albedo passes that say where each applies.
+_LIGHT_PASSES = ("diffuse_direct", "diffuse_indirect", "diffuse_color", "glossy_direct", "glossy_indirect",
+                 "glossy_color")
+
+
+def save_passes(scene, result, path: Path, full_float: bool = False) -> dict[str, np.ndarray]:
+    """Save the render ``result``'s passes as one multilayer EXR ``path`` (half floats unless
+    ``full_float``: the Z pass needs 32 bits) and read them back (:func:`_read_passes`)."""
+    ims = scene.render.image_settings
+    ims.media_type = "MULTI_LAYER_IMAGE"
+    ims.file_format = "OPEN_EXR_MULTILAYER"
+    ims.color_depth = "32" if full_float else "16"
+    ims.exr_codec = "NONE"
+    result.save_render(str(path), scene=scene)
+    return _read_passes(path)
+
+
+def _read_passes(path: Path) -> dict[str, np.ndarray]:
+    """``{pass name: (H, W[, C]) float32}`` of a multilayer EXR Blender wrote (``Combined``
+    RGBA, ``Diffuse Direct`` RGB, ``Depth`` …; the view layer's prefix dropped)."""
+    import OpenEXR
+    out = {}
+    with OpenEXR.File(str(path)) as f:
+        for part in f.parts:
+            for name, ch in part.channels.items():
+                key = name.split(".", 1)[1] if "." in name else name
+                if key.endswith(".Z"):
+                    key = key[:-2]
+                out[key] = np.array(ch.pixels, dtype=np.float32)
+    return out
+
+
+def _depth_of(passes, path: Path) -> np.ndarray:
+    z = passes.get("Depth") if passes else None
+    if z is None:
+        raise RuntimeError(f"{path}: Blender wrote no Z pass")
+    z = np.array(z, dtype=np.float32)
+    z[~np.isfinite(z) | (z >= 1e9)] = np.nan
+    return z
+
+
+def light_level_of(passes: dict[str, np.ndarray], scale: float) -> float:
+    """The view's ``light_level`` (orgdata.dataset.quality) from Cycles' passes: on the object's
+    pixels (alpha > 0.5) with a diffuse part, its diffuse light; on those with only a glossy
+    part (metals, glass), its glossy light."""
+    from ..dataset.quality import LIT_ALBEDO_MIN, light_level
+    from ..geometry.exposure import luminance
+
+    need = ("Combined", "Diffuse Direct", "Diffuse Indirect", "Diffuse Color", "Glossy Direct",
+            "Glossy Indirect", "Glossy Color")
+    if any(k not in passes for k in need):
+        return float("nan")
+    obj = passes["Combined"][..., 3] > 0.5
+    diff = (luminance(passes["Diffuse Color"]) > LIT_ALBEDO_MIN) & obj
+    gloss = (luminance(passes["Glossy Color"]) > LIT_ALBEDO_MIN) & obj & ~diff
+    light = np.where(diff[..., None], passes["Diffuse Direct"][..., :3] + passes["Diffuse Indirect"][..., :3],
+                     passes["Glossy Direct"][..., :3] + passes["Glossy Indirect"][..., :3])
+    return light_level(light, diff | gloss, scale)
 
 
 def render_contact_shadow(scene, settings: RenderSettings, rgba: np.ndarray, env: RenderEnv) -> np.ndarray:
@@ -352,21 +407,10 @@ def render_contact_shadow(scene, settings: RenderSettings, rgba: np.ndarray, env
     return (s * (1.0 - a)).astype(np.float32)
 
 
-def exposure_gain(scene, result, exposure: ExposureSpec, env: RenderEnv) -> float:
-    """The exposure rule's light factor, from the linear render (saved as float EXR)."""
-    import OpenEXR
-
+def exposure_gain(combined: np.ndarray, exposure: ExposureSpec) -> float:
+    """The exposure rule's light factor, from the linear render's ``Combined`` pass (H, W, 4)."""
     from ..geometry.exposure import exposure_gain as _gain
 
-    ims = scene.render.image_settings
-    ims.media_type = "IMAGE"
-    ims.file_format = "OPEN_EXR"
-    ims.color_mode = "RGBA"
-    ims.color_depth = "32"
-    ims.exr_codec = "NONE"
-    lin = env.tmp / "linear.exr"
-    result.save_render(str(lin), scene=scene)
-    with OpenEXR.File(str(lin)) as f:
-        px = np.asarray(f.parts[0].channels["RGBA"].pixels, dtype=np.float32)
+    px = np.asarray(combined, dtype=np.float32)
     return _gain(px[..., :3], px[..., 3] > 0.5, exposure.median_luminance, exposure.max_stops,
                  exposure.max_clipped_fraction)

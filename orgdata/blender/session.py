@@ -159,8 +159,11 @@ class BlenderSession:
                                                                  position=(0.0, -3.0, 1.0)))
                 rendering.setup_lights(scene, [], 1.0)
                 bpy.ops.render.render(write_still=False)
-                if exposure is not None and exposure.mode == "median":
-                    rendering.exposure_gain(scene, bpy.data.images["Render Result"], exposure, env)
+                expose = exposure is not None and exposure.mode == "median"
+                if settings.engine == "CYCLES" or expose:  # the light passes and the exposure rule read this EXR
+                    passes = rendering.save_passes(scene, bpy.data.images["Render Result"], self._tmp / "check.exr")
+                    if expose:
+                        rendering.exposure_gain(passes["Combined"], exposure)
                 if settings.denoise:  # OIDN is a separate library: check it loads too
                     scene.cycles.use_denoising = True
                     bpy.ops.render.render(write_still=False)

@@ -98,6 +98,10 @@ SCHEMA = pa.schema([
     ("untextured", pa.bool_()),
     ("triangles", pa.int64()),
     ("exposure_scale", pa.float32()),
+    # optional: light that reached the object, separate bodies in 3D (rows of older
+    # versions have neither; ``orgdata qc`` falls back to dark_fraction / mask_components)
+    ("light_level", pa.float32()),
+    ("bodies", pa.int32()),
     # import warnings of the object, ``kind: detail`` (WARNING_KINDS; format 4)
     ("warnings", pa.list_(pa.string())),
 ], metadata={"orgdata_format": str(FORMAT_VERSION)})
@@ -143,6 +147,8 @@ class ViewRow:
     untextured: bool = False  # no image texture on any material and no vertex colours
     triangles: int = 0
     exposure_scale: float = 1.0  # factor applied to every light and the world (spec [exposure])
+    light_level: float = float("nan")  # the renderer's albedo-free light estimate (dataset/quality.py)
+    bodies: int | None = None  # separate bodies of the mesh in 3D (dataset/quality.py); None: not measured
     warnings: list[str] = field(default_factory=list)  # the object's import warnings (WARNING_KINDS)
 
     @property
@@ -257,6 +263,7 @@ def row_to_record(row: ViewRow, labels_exr: bytes | None = None) -> dict:
         **view_measures(row.rgba, m),
         "ground_contact_fraction": float(row.ground_contact_fraction), "untextured": bool(row.untextured),
         "triangles": int(row.triangles), "exposure_scale": float(row.exposure_scale),
+        "light_level": float(row.light_level), "bodies": None if row.bodies is None else int(row.bodies),
         "warnings": [str(w) for w in row.warnings],
     }
 
@@ -283,7 +290,8 @@ def record_to_row(rec: dict, decode: bool = True) -> ViewRow:
         up_axis=rec.get("up_axis") or "y",
         ground_contact_fraction=_num(rec.get("ground_contact_fraction")),
         untextured=bool(rec.get("untextured") or False), triangles=int(rec.get("triangles") or 0),
-        exposure_scale=_num(rec.get("exposure_scale"), 1.0), warnings=list(rec.get("warnings") or []),
+        exposure_scale=_num(rec.get("exposure_scale"), 1.0), light_level=_num(rec.get("light_level")),
+        bodies=None if rec.get("bodies") is None else int(rec["bodies"]), warnings=list(rec.get("warnings") or []),
     )
 
 

@@ -17,6 +17,21 @@ sRGB-encoded 8-bit values / 255):
   have a tiny std).
 - ``mask_components``: 8-connected components of the mask larger than 0.5 % of the mask's area
   (two separate objects or a scene give > 1).
+- ``light_level``: how much light reached the object, whatever its colours: the sRGB-encoded
+  median, over the object pixels, of the light a white surface there would send to the
+  camera (the renderer's albedo-free light estimate: Cycles' diffuse light passes, or its
+  glossy ones on pixels without a diffuse part, times the exposure scale; the Embree
+  renderer's shading term). A black car under working lights has a dark image and a normal
+  light level; a render whose lights failed has a light level near 0. NaN where no object
+  pixel has a diffuse or glossy part (an all-black absorber) and on rows rendered before the
+  column (``orgdata qc`` then falls back to ``dark_fraction``). Recorded at render time: the
+  stored 8-bit image cannot separate light from albedo.
+- ``bodies`` (per object): separate bodies of the mesh in 3D: connected components of its
+  surface voxelised on a grid of ``BODY_GRID`` cells along its longest side (gaps up to about
+  two cells closed, parts enclosed by another merged into it) holding at least
+  ``BODY_MIN_SHARE`` of its surface area. A chair whose thin legs break up in an image is one
+  body; two objects side by side are two. Null on rows rendered before the column (``qc``
+  falls back to ``mask_components``).
 - ``ground_contact_fraction`` (per object): share of the object's footprint (its projection on
   the ground) where the surface seen from straight above lies within 1 % of the object's
   height of ``z = 0``: a baked-in floor, a thin slab or plinth under the object. A box standing
@@ -28,12 +43,19 @@ import numpy as np
 
 from ..geometry.exposure import REC709
 
-__all__ = ["view_measures", "ground_contact_fraction", "VIEW_MEASURES", "DARK_LUMA",
-           "COMPONENT_MIN_SHARE", "CONTACT_HEIGHT_SHARE"]
+__all__ = ["view_measures", "ground_contact_fraction", "object_bodies", "light_level", "VIEW_MEASURES",
+           "DARK_LUMA", "COMPONENT_MIN_SHARE", "CONTACT_HEIGHT_SHARE", "BODY_GRID", "BODY_MIN_SHARE",
+           "LIT_ALBEDO_MIN"]
 
 DARK_LUMA = 0.04
 COMPONENT_MIN_SHARE = 0.005
 CONTACT_HEIGHT_SHARE = 0.01
+#: Voxels along the object's longest side for :func:`object_bodies` (gaps ≲ 2/64 of it close).
+BODY_GRID = 64
+#: Share of the surface area a 3D component needs to count as a body.
+BODY_MIN_SHARE = 0.01
+#: Albedo luminance (linear) above which a pixel's light estimate is used by :func:`light_level`.
+LIT_ALBEDO_MIN = 1e-4
 #: Column name → Arrow type name of the per-view measures.
 VIEW_MEASURES = {"alpha_iou": "float32", "clipped_fraction": "float32", "dark_fraction": "float32",
                  "luminance_std": "float32", "luminance_median": "float32", "mask_components": "int32"}
@@ -94,3 +116,68 @@ def ground_contact_fraction(tracer, grid: int = 128) -> float:
         return 0.0
     z = z0 - t[hit]
     return float(np.count_nonzero(z <= lo[2] + CONTACT_HEIGHT_SHARE * height)) / float(np.count_nonzero(hit))
+
+
+def light_level(light: np.ndarray, valid: np.ndarray, scale: float = 1.0) -> float:
+    """``light_level`` (module docstring): ``light`` ``(N, 3)`` or ``(H, W, 3)`` linear RGB
+    light a white surface would return at each pixel (albedo divided out), ``valid`` the
+    matching bool mask of object pixels where that estimate exists, ``scale`` the exposure
+    scale the image was developed with. NaN when no pixel is valid."""
+    from ..geometry.exposure import luminance, srgb_encode
+
+    v = np.asarray(valid, dtype=bool)
+    if not v.any():
+        return float("nan")
+    y = float(np.median(luminance(np.asarray(light)[v][:, :3]))) * float(scale)
+    return float(srgb_encode(max(y, 0.0)))
+
+
+def object_bodies(triangles: np.ndarray, grid: int = BODY_GRID, min_share: float = BODY_MIN_SHARE) -> int:
+    """``bodies`` (module docstring) of ``triangles`` ``(n, 3, 3)`` (any frame, any unit).
+
+    The surface is sampled at half-cell spacing (a triangle larger than a cell gets a
+    barycentric lattice), the occupied cells dilated by one cell, enclosed cells filled, and the
+    26-connected components weighted by the area of the triangles whose centroid they hold."""
+    from scipy import ndimage
+
+    t = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+    t = t[np.isfinite(t).all(axis=(1, 2))]
+    if not len(t):
+        return 0
+    lo, hi = t.min(axis=(0, 1)), t.max(axis=(0, 1))
+    ext = float((hi - lo).max())
+    if not ext > 0:
+        return 1
+    h = ext / grid
+    lo = lo - 2 * h  # room for the dilation
+    dims = np.ceil((hi - lo) / h).astype(np.int64) + 3
+    occ = np.zeros(tuple(dims), dtype=bool)
+
+    def cells(p):
+        return tuple(np.clip(np.floor((p - lo) / h).astype(np.int64), 0, dims - 1).T)
+
+    a, e1, e2 = t[:, 0], t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    edge = np.max(np.linalg.norm(np.stack([e1, e2, t[:, 2] - t[:, 1]], 1), axis=2), axis=1)
+    k = np.clip(np.ceil(edge / (0.5 * h)), 1, 4 * grid).astype(np.int64)
+    for kk in np.unique(k):
+        idx = np.flatnonzero(k == kk)
+        i, j = np.meshgrid(np.arange(kk + 1), np.arange(kk + 1), indexing="ij")
+        keep = i + j <= kk
+        uv = np.column_stack([i[keep], j[keep]]).astype(np.float64) / kk  # (m, 2)
+        step = max(1, 2_000_000 // len(uv))
+        for s0 in range(0, len(idx), step):
+            sl = idx[s0:s0 + step]
+            p = a[sl, None] + uv[None, :, :1] * e1[sl, None] + uv[None, :, 1:] * e2[sl, None]
+            occ[cells(p.reshape(-1, 3))] = True
+    occ = ndimage.binary_dilation(occ, structure=np.ones((3, 3, 3), dtype=bool))
+    occ = ndimage.binary_fill_holes(occ)
+    lab, n = ndimage.label(occ, structure=np.ones((3, 3, 3), dtype=bool))
+    if n <= 1:
+        return int(n)
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    comp = lab[cells(a + (e1 + e2) / 3.0)]
+    per = np.bincount(comp, weights=area, minlength=n + 1)[1:]
+    total = float(per.sum())
+    if not total > 0:
+        return 1
+    return int(np.count_nonzero(per >= min_share * total))

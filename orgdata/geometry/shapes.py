@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["box", "cylinder", "composite_shape", "write_procedural_assets", "on_slab", "separated_pair",
-           "write_obj", "simple_shape"]
+           "write_obj", "simple_shape", "wire_chair", "write_textured_obj", "grid_texture"]
 
 
 def box(extents=(1.0, 1.0, 1.0)):
@@ -126,6 +126,72 @@ def separated_pair(a, b, gap: float = 1.2):
     a.apply_translation((-a.bounds[1][0] - gap * s / 2, 0, -a.bounds[0][2]))
     b.apply_translation((-b.bounds[0][0] + gap * s / 2, 0, -b.bounds[0][2]))
     return trimesh.util.concatenate([a, b])
+
+
+def wire_chair(leg_width: float = 0.012, size: float = 1.0):
+    """A chair on wire legs, resting on z = 0: a seat (``size`` square, 0.5 high) and a backrest
+    on four legs ``leg_width`` × ``size`` thick that stand on two floor runners (sled base). One
+    body, whose legs are thinner than a pixel at small image sizes, so its silhouette breaks
+    into the seat and the two runners in many views (a thin part's gap, not two objects)."""
+    import trimesh
+
+    s, w = float(size), float(leg_width) * float(size)
+    seat_z, seat_t, run_h, run_w = 0.5 * s, 0.06 * s, 0.05 * s, 0.08 * s
+    parts = []
+
+    def add(ext, centre):
+        b = trimesh.creation.box(extents=ext)
+        b.apply_translation(centre)
+        parts.append(b)
+
+    add((s, s, seat_t), (0, 0, seat_z + seat_t / 2))                        # seat
+    add((s, 0.06 * s, 0.55 * s), (0, s / 2 - 0.03 * s, seat_z + seat_t + 0.275 * s))  # backrest
+    inset = s / 2 - run_w / 2
+    for x in (-inset, inset):
+        add((run_w, s, run_h), (x, 0, run_h / 2))                            # runners
+        for y in (-inset, inset):                                            # legs, runner to seat
+            add((w, w, seat_z - run_h + 1e-3 * s), (x, y, run_h + (seat_z - run_h) / 2))
+    return trimesh.util.concatenate(parts)
+
+
+def grid_texture(size: int = 256, lines: int = 8, width: int = 3, background=(0, 0, 0),
+                 line=(255, 0, 255)) -> np.ndarray:
+    """``(size, size, 3)`` uint8: a ``background`` image with a ``lines`` × ``lines`` grid of
+    ``line``-coloured lines ``width`` px wide (by default black with magenta lines: a dark
+    material whose lines catch the light)."""
+    img = np.empty((size, size, 3), dtype=np.uint8)
+    img[:] = background
+    period = size // lines
+    on = (np.arange(size) % period) < width
+    img[on, :] = line
+    img[:, on] = line
+    return img
+
+
+def write_textured_obj(mesh, path: str | Path, texture: np.ndarray, y_up: bool = True) -> Path:
+    """Write ``mesh`` (Z-up world frame) as an OBJ with an MTL whose diffuse map is ``texture``
+    (``(H, W, 3)`` uint8, written as a PNG beside it; no specular). UVs are a cylindrical
+    projection about the object's vertical axis (u: angle, v: height)."""
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    c = v.mean(axis=0)
+    u = (np.arctan2(v[:, 1] - c[1], v[:, 0] - c[0]) / (2 * np.pi)) % 1.0
+    lo, hi = v[:, 2].min(), v[:, 2].max()
+    vv = (v[:, 2] - lo) / max(hi - lo, 1e-12)
+    out = _to_y_up(v) if y_up else v
+    png = path.with_suffix(".png")
+    Image.fromarray(np.ascontiguousarray(texture, dtype=np.uint8)).save(png)
+    mtl = path.with_suffix(".mtl")
+    mtl.write_text(f"newmtl m\nKd 1 1 1\nKs 0 0 0\nNs 1\nmap_Kd {png.name}\n")
+    lines = [f"mtllib {mtl.name}", "usemtl m"]
+    lines += [f"v {a:.7g} {b:.7g} {d:.7g}" for a, b, d in out]
+    lines += [f"vt {a:.7g} {b:.7g}" for a, b in zip(u, vv)]
+    lines += [f"f {a}/{a} {b}/{b} {d}/{d}" for a, b, d in np.asarray(mesh.faces, dtype=np.int64) + 1]
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def _to_y_up(vertices: np.ndarray) -> np.ndarray:

@@ -41,11 +41,14 @@ class LoadedMesh:
 class Rendered:
     """One rendered view: ``rgba`` (H, W, 4) uint8 straight alpha; ``shadow_alpha`` (H, W)
     float32 contact shadow (``[render] contact_shadows``) or None; ``exposure_scale`` the light
-    scale the exposure rule applied (1: none)."""
+    scale the exposure rule applied (1: none); ``light_level`` the renderer's albedo-free
+    estimate of the light that reached the object (:func:`orgdata.dataset.quality.light_level`;
+    NaN: none)."""
 
     rgba: np.ndarray
     shadow_alpha: np.ndarray | None = None
     exposure_scale: float = 1.0
+    light_level: float = float("nan")
 
 
 class Renderer(abc.ABC):

@@ -128,7 +128,11 @@ class EmbreeRenderer(Renderer):
         col = np.clip(col * gain, 0, 1)
         rgba[hit, :3] = np.round(col * 255).astype(np.uint8)
         rgba[hit, 3] = 255
-        return Rendered(rgba, None, gain)
+        from ..dataset.quality import light_level
+
+        # the shading term is the light a white surface would return: albedo-free by construction
+        level = light_level(np.repeat(shade[:, None], 3, axis=1), np.ones(len(shade), dtype=bool), gain)
+        return Rendered(rgba, None, gain, level)
 
     def end_object(self) -> None:
         pass
@@ -187,7 +191,7 @@ class BlenderRenderer(Renderer):
 
             hdri = (resolve_hdri(hdri[0], hdri[2]), hdri[1])
         out = self.session.render_view(camera, lights, world_strength, settings, hdri=hdri, exposure=exposure)
-        return Rendered(out.rgba, out.shadow_alpha, out.exposure_scale)
+        return Rendered(out.rgba, out.shadow_alpha, out.exposure_scale, out.light_level)
 
     def end_object(self) -> None:
         """The object is done: Blender's output no longer goes to its log (which is removed on

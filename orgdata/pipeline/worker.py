@@ -375,7 +375,7 @@ def render_object(task: ObjectTask) -> ObjectResult:
                     rgba=rgba, labels=labels, elevation_deg=sv.elevation_deg, fill=sv.fill,
                     attempts=sv.attempts, lights=[l.__dict__ for l in lights] + [world_rec],
                     spec_hash=task.spec_hash or spec.hash, **execution, **facts, exposure_scale=out.exposure_scale,
-                    warnings=mesh.warnings)
+                    light_level=out.light_level, warnings=mesh.warnings)
                 pending.append(side.submit(row_to_record, row))  # PNG, EXR during the next render
             records = [f.result() for f in pending]
         store.stage_rows(task.object_id, records)
@@ -442,13 +442,14 @@ def _tracer_and_facts(task: ObjectTask, mesh):
 def _object_facts(task: ObjectTask, mesh, tracer) -> dict:
     """The ViewRow fields that are the same for every view of the object: its metadata from
     the object table and its per-object quality facts."""
-    from ..dataset.quality import ground_contact_fraction
+    from ..dataset.quality import ground_contact_fraction, object_bodies
 
     meta = task.meta or {}
     return {"license": meta.get("license") or "unknown", "attribution": meta.get("attribution") or "",
             "source_url": meta.get("source_url") or "", "meta_json": meta.get("meta_json") or "{}",
             "up_axis": task.up_axis, "ground_contact_fraction": ground_contact_fraction(tracer),
-            "untextured": bool(mesh.untextured), "triangles": int(len(mesh.triangles))}
+            "untextured": bool(mesh.untextured), "triangles": int(len(mesh.triangles)),
+            "bodies": object_bodies(mesh.triangles)}
 
 
 def _misalign_px(object_id: str) -> int:

@@ -16,8 +16,15 @@ overrides them by name)::
     column = "warnings"        # a list column: the row's import warnings
     any_of = ["texture-missing", "texture-undecodable"]   # fails a row with a warning of these kinds
 
+    [rules.too_dark]
+    column = "light_level"     # a measure older rows lack ...
+    below = 0.1
+    fallback = { column = "dark_fraction", above = 0.5 }   # ... judged by this one where it is null/NaN
+
 A NaN measure never fails a rule (``alpha_iou`` is NaN for objects a few pixels large), nor does
-a missing list (rows of datasets written before the column).
+a missing list (rows of datasets written before the column). A rule with a ``fallback`` judges
+the views whose column is null, NaN or absent from their shard by the fallback's condition
+instead, and the report and the index (``fallback_rules``) say which views it judged so.
 """
 from __future__ import annotations
 
@@ -38,7 +45,8 @@ from ..dataset.splits import DEFAULT_FRACTIONS, SPLITS, object_splits
 __all__ = ["Rule", "QCConfig", "load_rules", "default_rules_text", "run_qc", "QCReport", "QCError"]
 
 _OPS = ("below", "above", "equals", "any_of")
-_RULE_KEYS = {"column", "below", "above", "equals", "any_of", "scope", "enabled", "description"}
+_RULE_KEYS = {"column", "below", "above", "equals", "any_of", "scope", "enabled", "description", "fallback"}
+_FALLBACK_KEYS = {"column", "below", "above", "equals", "any_of"}
 #: Columns every index carries besides the rule columns (cheap, useful for selecting).
 _CARRY = ("mask_fraction", "license")
 
@@ -56,13 +64,20 @@ class Rule:
     scope: str = "view"
     enabled: bool = True
     description: str = ""
+    #: judges the views whose ``column`` is null / NaN / absent (rows written before it)
+    fallback: Rule | None = None
 
     def text(self) -> str:
         sym = {"below": "<", "above": ">", "equals": "==", "not in": "not in", "any_of": "has a"}[self.op]
         v = str(self.value).lower() if isinstance(self.value, bool) else self.value
         if self.op == "any_of":
             v = " / ".join(self.value)
-        return f"{self.column} {sym} {v}" + (" (per object)" if self.scope == "object" else "")
+        fb = f", else {self.fallback.text()}" if self.fallback is not None else ""
+        return f"{self.column} {sym} {v}{fb}" + (" (per object)" if self.scope == "object" else "")
+
+    def unmeasured(self, values: np.ndarray) -> np.ndarray:
+        """Boolean array: which values are null or NaN (the fallback judges those)."""
+        return np.array([v is None or (isinstance(v, float) and math.isnan(v)) for v in values], dtype=bool)
 
     def fails(self, values: np.ndarray) -> np.ndarray:
         """Boolean array: which values fail (NaN / null never fails)."""
@@ -122,13 +137,24 @@ def _rule(name: str, d: dict, where: str) -> Rule:
         raise QCError(f"{where}: [rules.{name}] {op} must be a finite number, got {v!r}")
     if not isinstance(d.get("column"), str) or not d["column"]:
         raise QCError(f"{where}: [rules.{name}] needs column = \"NAME\" (a row column such as mask_fraction)")
+    fallback = None
+    if "fallback" in d:
+        fb = d["fallback"]
+        if not isinstance(fb, dict):
+            raise QCError(f"{where}: [rules.{name}] fallback must be a table such as "
+                          "{ column = \"dark_fraction\", above = 0.5 }")
+        bad = set(fb) - _FALLBACK_KEYS
+        if bad:
+            raise QCError(f"{where}: [rules.{name}] fallback: unknown key(s) {sorted(bad)} "
+                          f"(known: {', '.join(sorted(_FALLBACK_KEYS))})")
+        fallback = _rule(f"{name}.fallback", fb, where)
     scope = d.get("scope", "view")
     if scope not in ("view", "object"):
         raise QCError(f"{where}: [rules.{name}] scope must be \"view\" or \"object\", got {scope!r}")
     enabled = d.get("enabled", True)
     if not isinstance(enabled, bool):
         raise QCError(f"{where}: [rules.{name}] enabled must be true or false")
-    return Rule(name, d["column"], op, v, scope, enabled, str(d.get("description", "")))
+    return Rule(name, d["column"], op, v, scope, enabled, str(d.get("description", "")), fallback)
 
 
 def load_rules(path: str | Path | None = None, use_defaults: bool = True) -> QCConfig:
@@ -155,6 +181,8 @@ def load_rules(path: str | Path | None = None, use_defaults: bool = True) -> QCC
             if any(o in r for o in _OPS):  # a new condition replaces the default one
                 for o in _OPS:
                     base.pop(o, None)
+            if "column" in r and r["column"] != base.get("column") and "fallback" not in r:
+                base.pop("fallback", None)  # the default's fallback was for the default's column
             merged[name] = {**base, **r}
         split.update(d.get("split", {}))
         sources.append(str(p))
@@ -180,6 +208,7 @@ class QCReport:
     objects: int = 0
     kept: int = 0
     by_rule: dict = field(default_factory=dict)  # rule → (views failed, objects affected)
+    by_fallback: dict = field(default_factory=dict)  # rule → (views judged by its fallback, of them failed)
     by_split: dict = field(default_factory=dict)  # split → {"objects", "views", "kept"}
     rules: list = field(default_factory=list)
 
@@ -194,6 +223,10 @@ class QCReport:
                 continue
             v, o = self.by_rule.get(r.name, (0, 0))
             lines.append(f"  {r.name:<{w}}  {v:>12}  {o:>7}  {r.text()}")
+            nf, ff = self.by_fallback.get(r.name, (0, 0))
+            if nf:
+                lines.append(f"  {'':<{w}}  {'':>12}  {'':>7}  ({nf} views without {r.column} judged by "
+                             f"{r.fallback.text()}: {ff} failed)")
         lines.append(f"  {'split':<{w}}  {'objects':>12}  {'views':>7}  kept views")
         for s in SPLITS:
             d = self.by_split.get(s, {})
@@ -221,14 +254,17 @@ def run_qc(dataset: str | Path, out: str | Path, config: QCConfig | None = None,
     if not ds.shard_paths:
         raise QCError(f"{ds.root}: no shards to check (render first)")
     rules = [r for r in config.rules if r.enabled]
-    need = ["object_id", "view"] + sorted({r.column for r in rules} | set(_CARRY) | ({"license"} if licenses else set()))
+    columns = {r.column for r in rules} | {r.fallback.column for r in rules if r.fallback is not None}
+    #: columns a shard may lack: carried ones, and those of rules whose fallback judges such rows
+    optional = set(_CARRY) | {r.column for r in rules if r.fallback is not None}
+    need = ["object_id", "view"] + sorted(columns | set(_CARRY) | ({"license"} if licenses else set()))
     cols: dict[str, list] = defaultdict(list)
     total = sum(pq.ParquetFile(p).metadata.num_rows for p in ds.shard_paths)
     bar = tqdm(total=total, unit="row", desc="qc", disable=None if progress else True, leave=False)
     for p in ds.shard_paths:
         pf = pq.ParquetFile(p)
         have = set(pf.schema_arrow.names)
-        missing = [c for c in need if c not in have and c not in _CARRY]
+        missing = [c for c in need if c not in have and c not in optional]
         if missing:
             raise QCError(f"{p}: no column(s) {missing} (rendered by an orgdata without them?): switch the "
                           "rules that use them off in a rules file (enabled = false) or re-render")
@@ -241,8 +277,17 @@ def run_qc(dataset: str | Path, out: str | Path, config: QCConfig | None = None,
     oid = cols["object_id"]
     n = len(oid)
     fails = {}
+    fell_back: dict[str, np.ndarray] = {}  # rule → the views its fallback judged
+    fb_counts: dict[str, tuple[int, int]] = {}  # rule → (views judged by the fallback, of them failed)
     for r in rules:
-        f = r.fails(np.array(cols[r.column], dtype=object))
+        vals = np.array(cols[r.column], dtype=object)
+        f = r.fails(vals)
+        if r.fallback is not None:
+            fb = r.unmeasured(vals)
+            if fb.any():
+                f = np.where(fb, r.fallback.fails(np.array(cols[r.fallback.column], dtype=object)), f)
+            fell_back[r.name] = fb
+            fb_counts[r.name] = (int(fb.sum()), int((fb & f).sum()))
         if r.scope == "object":
             bad = {o for o, x in zip(oid, f) if x}
             f = np.array([o in bad for o in oid], dtype=bool)
@@ -254,9 +299,11 @@ def run_qc(dataset: str | Path, out: str | Path, config: QCConfig | None = None,
     keep = [not fr for fr in failed_rules]
     of = object_splits(oid, config.seed, config.fractions)  # the split training and eval use
     split = [of[o] for o in oid]
+    fallback_rules = [[nm for nm, fb in fell_back.items() if fb[i]] for i in range(n)]
     arrays = {"object_id": pa.array(oid, pa.string()), "view": pa.array(cols["view"], pa.int32()),
               "keep": pa.array(keep, pa.bool_()), "failed_rules": pa.array(failed_rules, pa.list_(pa.string())),
-              "split": pa.array(split, pa.string())}
+              "split": pa.array(split, pa.string()),
+              "fallback_rules": pa.array(fallback_rules, pa.list_(pa.string()))}
     for c in need[2:]:
         if c not in arrays:
             arrays[c] = pa.array(cols[c])
@@ -273,6 +320,7 @@ def run_qc(dataset: str | Path, out: str | Path, config: QCConfig | None = None,
                                                if licenses else []))
     for nm, f in fails.items():
         rep.by_rule[nm] = (int(f.sum()), len({o for o, x in zip(oid, f) if x}))
+    rep.by_fallback = fb_counts
     objs = defaultdict(set)
     views, kept = Counter(), Counter()
     for o, s, k in zip(oid, split, keep):

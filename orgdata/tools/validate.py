@@ -409,6 +409,12 @@ def _quality_problems(rec: dict, rgba, mask) -> list[tuple[str, str]]:
     ws = rec.get("warnings")
     if ws is not None and not all(isinstance(w, str) and w.strip() and "\n" not in w for w in ws):
         out.append(("values", "warnings holds an empty or multi-line entry (one line each, 'kind: detail')"))
+    lv = rec.get("light_level")
+    if lv is not None and not (math.isnan(lv) or 0.0 <= lv <= 1.0):
+        out.append(("values", f"light_level {lv} outside [0, 1] (NaN: no estimate)"))
+    b = rec.get("bodies")
+    if b is not None and b < 0:
+        out.append(("values", f"bodies {b} is negative"))
     e = rec.get("exposure_scale")
     if e is not None and not (e > 0 and math.isfinite(e)):
         out.append(("values", f"exposure_scale {e} is not a positive number"))
