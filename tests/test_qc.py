@@ -106,6 +106,13 @@ def test_rules_file_overrides_and_errors(corpus, tmp_path):
     (tmp_path / "bad.toml").write_text('[rules.x]\ncolumn = "mask_fraction"\nbelow = 1\nabove = 2\n')
     with pytest.raises(QCError, match=r"bad.toml.*\[rules.x\] needs exactly one of below / above / equals"):
         load_rules(tmp_path / "bad.toml")
+    (tmp_path / "fb.toml").write_text('[rules.too_dark]\nfallback = { column = "dark_fraction", over = 0.5 }\n')
+    with pytest.raises(QCError, match=r"fb.toml.*\[rules.too_dark\] fallback: unknown key\(s\) \['over'\]"):
+        load_rules(tmp_path / "fb.toml")
+    # a rule moved to another column loses the default's fallback (it was for the old column)
+    (tmp_path / "col.toml").write_text('[rules.too_dark]\ncolumn = "dark_fraction"\nabove = 0.6\n')
+    r_dark = next(r for r in load_rules(tmp_path / "col.toml").rules if r.name == "too_dark")
+    assert r_dark.fallback is None and r_dark.text() == "dark_fraction > 0.6"
     (tmp_path / "nocol.toml").write_text('[rules.x]\ncolumn = "no_such_column"\nbelow = 1\n')
     r = CliRunner().invoke(main, ["qc", str(ds), "--rules", str(tmp_path / "nocol.toml"), "--out", str(tmp_path / "j.parquet")])
     assert r.exit_code == 2 and "no column(s) ['no_such_column']" in r.output and not (tmp_path / "j.parquet").exists()
