@@ -133,8 +133,10 @@ def setup_render(scene, camera: Camera, settings: RenderSettings, want_depth: bo
     scene.display_settings.display_device = "sRGB"
     layer = scene.view_layers[0]
     layer.use_pass_z = bool(want_depth)
+    want = settings.engine == "CYCLES"
     for name in _LIGHT_PASSES:  # the albedo-free light estimate (light_level_of)
-        setattr(layer, f"use_pass_{name}", settings.engine == "CYCLES")
+        if getattr(layer, f"use_pass_{name}") != want:  # an unchanged write still resyncs the film
+            setattr(layer, f"use_pass_{name}", want)
     if settings.engine == "CYCLES":
         c = scene.cycles
         c.samples = int(settings.samples)
