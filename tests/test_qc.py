@@ -166,3 +166,32 @@ def test_credits_stats_and_validate(corpus, tmp_path):
     pq.write_table(t, p)
     rep = validate_dataset(bad)
     assert any("alpha_iou column 0.5 differs" in p.message and p.check == "values" for p in rep.problems), rep.details()
+
+
+def test_object_bodies_counts_separate_bodies_in_3d():
+    """Analytic cases: parts that touch, a gap below the closing tolerance, a part enclosed by a
+    shell, a speck below the area share are one body; two objects apart are two."""
+    import trimesh
+
+    from orgdata.dataset.quality import object_bodies
+    from orgdata.geometry.shapes import box
+
+    def at(m, x=0.0, z=0.0):
+        m = m.copy()
+        m.apply_translation((x, 0, z))
+        return m
+
+    cube = box((1.0, 1.0, 1.0))
+    cat = trimesh.util.concatenate
+    assert object_bodies(cube.triangles) == 1
+    assert object_bodies(wire_chair(leg_width=0.005).triangles) == 1  # legs far thinner than a cell
+    assert object_bodies(cat([cube, at(cube, x=1.0)]).triangles) == 1  # touching
+    assert object_bodies(cat([cube, at(cube, x=1.01)]).triangles) == 1  # a 0.5 % gap closes
+    assert object_bodies(cat([cube, at(cube, x=1.5)]).triangles) == 2  # 25 % apart: two bodies
+    assert object_bodies(cat([cube, at(cube, x=2.2), at(cube, x=4.4)]).triangles) == 3
+    shell = box((3.0, 3.0, 3.0))
+    assert object_bodies(cat([shell, at(box((0.5, 0.5, 0.5)), z=1.0)]).triangles) == 1  # enclosed
+    speck = at(box((0.05, 0.05, 0.05)), x=1.5)  # 0.25 % of the cube's area, 1 cube away
+    assert object_bodies(cat([cube, speck]).triangles) == 1
+    assert object_bodies(cat([cube, speck]).triangles, min_share=0.001) == 2
+    assert object_bodies(np.zeros((0, 3, 3))) == 0

@@ -108,3 +108,35 @@ def test_rows_without_the_measures_fall_back_and_say_so(rendered, tmp_path):
     for x in rows:
         failed[x["object_id"]] |= set(x["failed_rules"])
     assert "several_objects" in failed["chair"] and "too_dark" in failed["dark_capsule"]
+
+
+def test_light_level_is_the_light_not_the_albedo(blender_session, tmp_path):
+    """A near-black material (albedo 0.004, black paint) and a light grey one (0.8) under the
+    same lights and camera: the images differ by 200× in linear value, the light that reached
+    them does not."""
+    import trimesh
+
+    from orgdata.dataset.quality import view_measures
+    from orgdata.geometry.camera import Camera
+    from orgdata.geometry.sampler import LightSample
+    from orgdata.spec import load_spec
+
+    settings = dataclasses.replace(load_spec("test").render, samples=8)
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    sphere.apply_translation((0, 0, 0.5))
+    cam = Camera.look_at(64, 64, 40.0, (0.0, -3.0, 1.0), (0.0, 0.0, 0.5))
+    lights = [LightSample("POINT", (2.0, -2.0, 2.5), tuple(-np.array([2.0, -2.0, 2.0]) / np.linalg.norm([2, -2, 2])),
+                          40.0, 0.1)]
+    got = {}
+    for name, albedo in (("grey", 0.8), ("dark", 0.004)):
+        p = write_obj(sphere, tmp_path / f"{name}.obj", color=(albedo,) * 3)
+        blender_session.load_object(str(p))
+        out = blender_session.render_view(cam, lights, 0.3, settings)
+        m = view_measures(out.rgba, out.rgba[..., 3] > 127)
+        got[name] = (out.light_level, m["dark_fraction"], m["luminance_median"])
+    assert got["dark"][1] > 0.5 and got["grey"][1] < 0.05, got  # one looks black, one does not
+    assert got["grey"][2] > 5 * got["dark"][2], got
+    assert 0.3 < got["grey"][0] < 1.0 and abs(got["dark"][0] - got["grey"][0]) < 0.03, got
+    # without lights and world the same dark sphere reads (near) zero
+    out = blender_session.render_view(cam, [], 0.0, settings)
+    assert out.light_level < 0.02, out.light_level
