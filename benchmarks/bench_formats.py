@@ -211,6 +211,9 @@ def main() -> int:
         rc, wall = run_cli(["render", "--objects", str(table), "--out", str(ds), "--spec", str(spec_path),
                             "--workers", str(args.workers), "--renderer", "blender", "--quiet"], budget, log)
         hang = rc is None
+        if rc not in (None, 0, 1):  # 2: a usage or setup problem (a changed spec in a reused --work)
+            tail = "\n".join(log.read_text(errors="replace").splitlines()[-5:])
+            raise SystemExit(f"{suffix}: orgdata render exited {rc} (log {log}):\n{tail}")
         man = json.loads((ds / "manifest.json").read_text()) if (ds / "manifest.json").exists() else {}
         failures = {f["object_id"]: f for f in man.get("failures", [])}
         done = set(man.get("objects_done", []))

@@ -18,7 +18,9 @@ column              type            meaning
 ``split``           string          ``train`` / ``val`` / ``test`` (:func:`split_of`)
 ==================  ==============  ==============================================================
 
-plus any measure columns ``qc`` copied (``mask_fraction``, ...). Readers need only the five above.
+plus ``fallback_rules`` (list<string>: the rules that judged the view by their fallback, its
+measure missing) and any measure columns ``qc`` copied (``mask_fraction``, ...). Readers need
+only the five above.
 """
 from __future__ import annotations
 
