@@ -150,6 +150,9 @@ def main() -> int:
     unknown = [s for s in formats if s not in SUPPORTED_SUFFIXES]
     if unknown:
         raise SystemExit(f"--formats: {', '.join(unknown)} not in the registry ({', '.join(SUPPORTED_SUFFIXES)})")
+    # made first: its start time and load average are the run's
+    rep = Report("formats", "Formats: one view of every file of a third-party model folder",
+                 description=__doc__.split("\n\n    .venv")[0])
     work = args.work or Path(tempfile.mkdtemp(prefix="bench-formats-"))
     work.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -254,8 +257,6 @@ def main() -> int:
               + (" HANG (killed)" if hang else ""), flush=True)
 
     wall = time.perf_counter() - t_start
-    rep = Report("formats", "Formats: one view of every file of a third-party model folder",
-                 description=__doc__.split("\n\n    .venv")[0])
     rep.summary("files rendered or failed as `input`", "all of them, nothing internal, no hang",
                 f"{totals['rendered']} rendered + {totals['input']} input of {totals['chosen']}; internal "
                 f"{totals['internal']}, crash {totals['crash']}, timeout {totals['timeout']}, hang {totals['hang']}",
