@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from orgdata.cli import main
 from orgdata.dataset.splits import ViewIndex, split_of
 from orgdata.dataset.store import sha256_file
-from orgdata.geometry.shapes import on_slab, separated_pair, simple_shape, write_obj
+from orgdata.geometry.shapes import on_slab, separated_pair, simple_shape, wire_chair, write_obj
 from orgdata.tools.qc import QCError, load_rules, run_qc
 
 DEFECT = {"slab": "ground_plane", "pair": "several_objects", "shifted": "misaligned"}
@@ -23,8 +23,9 @@ DEFECT = {"slab": "ground_plane", "pair": "several_objects", "shifted": "misalig
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):
-    """6 clean objects and one of each geometric defect, a table with mixed licences, rendered
-    with 3 views each; `shifted` has its labels moved 4 px against its image (fault drill)."""
+    """6 clean objects, a clean chair on wire legs (thinner than a pixel: its silhouette breaks
+    up) and one of each geometric defect, a table with mixed licences, rendered with 3 views
+    each; `shifted` has its labels moved 4 px against its image (fault drill)."""
     import os
 
     root = tmp_path_factory.mktemp("qc")
@@ -35,6 +36,8 @@ def corpus(tmp_path_factory):
         write_obj(simple_shape(rng), root / "m" / f"clean{i}.obj")
         rows.append({"object_id": f"clean{i}", "path": f"m/clean{i}.obj", "license": lic[i % 4],
                      "attribution": f"Shape {i} by Ann" if i != 3 else ""})
+    write_obj(wire_chair(), root / "m" / "chair.obj")
+    rows.append({"object_id": "chair", "path": "m/chair.obj", "license": "by", "attribution": "Chair by Di"})
     write_obj(on_slab(simple_shape(rng)), root / "m" / "slab.obj")
     write_obj(separated_pair(simple_shape(rng), simple_shape(rng), gap=1.2), root / "m" / "pair.obj")
     write_obj(simple_shape(rng), root / "m" / "shifted.obj")
@@ -64,7 +67,7 @@ def test_qc_flags_each_defect_and_splits_by_object(corpus, tmp_path):
     assert r.exit_code == 0, r.output
     assert {p.name: sha256_file(p) for p in (ds / "shards").iterdir()} == before  # never rewritten
     t = pq.read_table(idx).to_pylist()
-    assert len(t) == 27
+    assert len(t) == 30
     failed = {}
     for row in t:
         failed.setdefault(row["object_id"], set()).update(row["failed_rules"])
@@ -74,13 +77,18 @@ def test_qc_flags_each_defect_and_splits_by_object(corpus, tmp_path):
     for name, rule in DEFECT.items():
         assert failed[name] - lighting == {rule}, (name, failed[name])
     assert all(not failed[f"clean{i}"] - lighting for i in range(6)), failed
+    # the chair's legs split its mask (the mask_components rule dropped it), yet it is one body
+    shards = pq.read_table(ds / "shards").to_pylist()
+    assert max(r["mask_components"] for r in shards if r["object_id"] == "chair") >= 2
+    assert not failed["chair"] - lighting, failed["chair"]
+    assert {r["object_id"]: r["bodies"] for r in shards} == {**{o: 1 for o in failed}, "pair": 2}
     for row in t:  # a lighting rule fired only where its measure says so
         if "flat" in row["failed_rules"]:
             assert row["luminance_std"] < 0.02
         if "overexposed" in row["failed_rules"]:
             assert row["clipped_fraction"] > 0.05
     vi = ViewIndex(idx)
-    assert sum(vi.counts().values()) == 27 and vi.counts()["dropped"] == sum(not r["keep"] for r in t) >= 9
+    assert sum(vi.counts().values()) == 30 and vi.counts()["dropped"] == sum(not r["keep"] for r in t) >= 9
     assert "ground_plane" in r.output and "several_objects" in r.output
 
 
@@ -98,6 +106,13 @@ def test_rules_file_overrides_and_errors(corpus, tmp_path):
     (tmp_path / "bad.toml").write_text('[rules.x]\ncolumn = "mask_fraction"\nbelow = 1\nabove = 2\n')
     with pytest.raises(QCError, match=r"bad.toml.*\[rules.x\] needs exactly one of below / above / equals"):
         load_rules(tmp_path / "bad.toml")
+    (tmp_path / "fb.toml").write_text('[rules.too_dark]\nfallback = { column = "dark_fraction", over = 0.5 }\n')
+    with pytest.raises(QCError, match=r"fb.toml.*\[rules.too_dark\] fallback: unknown key\(s\) \['over'\]"):
+        load_rules(tmp_path / "fb.toml")
+    # a rule moved to another column loses the default's fallback (it was for the old column)
+    (tmp_path / "col.toml").write_text('[rules.too_dark]\ncolumn = "dark_fraction"\nabove = 0.6\n')
+    r_dark = next(r for r in load_rules(tmp_path / "col.toml").rules if r.name == "too_dark")
+    assert r_dark.fallback is None and r_dark.text() == "dark_fraction > 0.6"
     (tmp_path / "nocol.toml").write_text('[rules.x]\ncolumn = "no_such_column"\nbelow = 1\n')
     r = CliRunner().invoke(main, ["qc", str(ds), "--rules", str(tmp_path / "nocol.toml"), "--out", str(tmp_path / "j.parquet")])
     assert r.exit_code == 2 and "no column(s) ['no_such_column']" in r.output and not (tmp_path / "j.parquet").exists()
@@ -132,7 +147,7 @@ def test_credits_stats_and_validate(corpus, tmp_path):
     assert r.exit_code == 0, r.output
     assert "slab" not in text and "Shape 3 by Cy" in text
     s = json.loads(CliRunner().invoke(main, ["stats", str(ds), "--json", "--no-plots"]).output)
-    assert s["licenses"] == {"cc-by-4.0": {"objects": 6, "views": 18}, "cc0-1.0": {"objects": 2, "views": 6},
+    assert s["licenses"] == {"cc-by-4.0": {"objects": 7, "views": 21}, "cc0-1.0": {"objects": 2, "views": 6},
                              "cc-by-nc-4.0": {"objects": 1, "views": 3}}
     from orgdata.tools.validate import validate_dataset
 
@@ -151,3 +166,32 @@ def test_credits_stats_and_validate(corpus, tmp_path):
     pq.write_table(t, p)
     rep = validate_dataset(bad)
     assert any("alpha_iou column 0.5 differs" in p.message and p.check == "values" for p in rep.problems), rep.details()
+
+
+def test_object_bodies_counts_separate_bodies_in_3d():
+    """Analytic cases: parts that touch, a gap below the closing tolerance, a part enclosed by a
+    shell, a speck below the area share are one body; two objects apart are two."""
+    import trimesh
+
+    from orgdata.dataset.quality import object_bodies
+    from orgdata.geometry.shapes import box
+
+    def at(m, x=0.0, z=0.0):
+        m = m.copy()
+        m.apply_translation((x, 0, z))
+        return m
+
+    cube = box((1.0, 1.0, 1.0))
+    cat = trimesh.util.concatenate
+    assert object_bodies(cube.triangles) == 1
+    assert object_bodies(wire_chair(leg_width=0.005).triangles) == 1  # legs far thinner than a cell
+    assert object_bodies(cat([cube, at(cube, x=1.0)]).triangles) == 1  # touching
+    assert object_bodies(cat([cube, at(cube, x=1.01)]).triangles) == 1  # a 0.5 % gap closes
+    assert object_bodies(cat([cube, at(cube, x=1.5)]).triangles) == 2  # 25 % apart: two bodies
+    assert object_bodies(cat([cube, at(cube, x=2.2), at(cube, x=4.4)]).triangles) == 3
+    shell = box((3.0, 3.0, 3.0))
+    assert object_bodies(cat([shell, at(box((0.5, 0.5, 0.5)), z=1.0)]).triangles) == 1  # enclosed
+    speck = at(box((0.05, 0.05, 0.05)), x=1.5)  # 0.25 % of the cube's area, 1 cube away
+    assert object_bodies(cat([cube, speck]).triangles) == 1
+    assert object_bodies(cat([cube, speck]).triangles, min_share=0.001) == 2
+    assert object_bodies(np.zeros((0, 3, 3))) == 0
