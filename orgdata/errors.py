@@ -39,6 +39,7 @@ WARNING_KINDS = {
     "texture-downscaled": "a texture imported downscaled to job.texture_max_side_px, as the spec asks",
     "reference-outside": "a reference outside the asset's folder, not followed",
     "vertex-colors": "vertex colours dropped or clamped (NaN or out of range)",
+    "script-blocked": "Python in the file (a driver expression) removed, never run: the stored value shows",
 }
 
 

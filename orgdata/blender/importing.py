@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import warning
 from ..meshes import AssetError, check_triangle_budget, prepare_input
 
 __all__ = ["AssetError", "LoadedObject", "import_object", "prepare_input", "check_triangle_budget"]
@@ -116,6 +117,10 @@ def _import(prep, up_axis: str = "y") -> None:
             r = bpy.ops.import_scene.gltf(filepath=p)
         elif prep.kind == "ply":
             r = bpy.ops.wm.ply_import(filepath=p, **axes)
+        elif prep.kind == "usd":
+            r = _import_usd(p)
+        elif prep.kind == "blend":
+            r = _import_blend(p, prep)
         else:
             r = bpy.ops.wm.stl_import(filepath=p, **axes)
     except MemoryError:
@@ -127,6 +132,119 @@ def _import(prep, up_axis: str = "y") -> None:
         raise AssetError(f"import failed: {reason}") from None
     if "FINISHED" not in r:
         raise AssetError(f"import failed: importer returned {sorted(r)}")
+
+
+def no_scripts() -> None:
+    """Make sure nothing in a file can run Python: Blender's "Auto Run Python Scripts" off
+    (the factory default, made explicit: text blocks registered to run on load and Python
+    driver expressions are then refused)."""
+    import bpy
+
+    bpy.context.preferences.filepaths.use_scripts_auto_execute = False
+    if bpy.context.preferences.filepaths.use_scripts_auto_execute:
+        raise RuntimeError("cannot switch off Blender's auto-run of scripts")
+
+
+def _import_usd(p: str):
+    """``wm.usd_import`` of a sanitised layer: meshes only (no cameras, lights, world or
+    volumes), render purpose, visible prims only, instances as real meshes (a prototype's
+    collection would be hidden), meshes validated (a file's indices may be out of range), the
+    stage's up axis and metersPerUnit applied by the importer."""
+    import bpy
+
+    no_scripts()
+    return bpy.ops.wm.usd_import(
+        filepath=p, import_cameras=False, import_lights=False, create_world_material=False,
+        import_volumes=False, set_frame_range=False, support_scene_instancing=False,
+        import_visible_only=True, import_render=True, import_proxy=False, import_guide=False,
+        import_usd_preview=True, import_textures_mode="IMPORT_PACK", validate_meshes=True,
+        relative_path=False)
+
+
+def _render_visible(scene, view_layer) -> list:
+    """Objects of ``scene`` that its render shows: in a collection the view layer does not
+    exclude, with no collection on the way hidden for render, and not hidden for render."""
+    seen, out = set(), []
+
+    def walk(lc, hidden: bool):
+        hidden = hidden or lc.exclude or lc.collection.hide_render
+        if lc.exclude:
+            return
+        for ob in lc.collection.objects:
+            if not hidden and not ob.hide_render and ob.name_full not in seen:
+                seen.add(ob.name_full)
+                out.append(ob)
+        for child in lc.children:
+            walk(child, hidden)
+
+    walk(view_layer.layer_collection, False)
+    return out
+
+
+def _drop_python_drivers() -> list[str]:
+    """Remove every driver whose expression needs Python (Blender's simple expressions are
+    evaluated without it): with auto-run off Blender would refuse them anyway; removed, the
+    property keeps the value the file stored. Returns the warnings."""
+    import bpy
+
+    dropped = []
+    for attr in dir(bpy.data):
+        coll = getattr(bpy.data, attr, None)
+        if not isinstance(coll, bpy.types.bpy_prop_collection):
+            continue
+        for idb in list(coll):
+            if not isinstance(idb, bpy.types.ID):
+                break
+            owners = [idb] + [t for t in (getattr(idb, "node_tree", None),) if isinstance(t, bpy.types.ID)]
+            for owner in owners:
+                ad = getattr(owner, "animation_data", None)
+                if ad is None:
+                    continue
+                for fc in list(ad.drivers):
+                    d = fc.driver
+                    if d.type == "SCRIPTED" and not d.is_simple_expression:
+                        dropped.append(f"{owner.name}.{fc.data_path}: {d.expression[:60]}")
+                        ad.drivers.remove(fc)
+    if not dropped:
+        return []
+    return [warning("script-blocked", f"{len(dropped)} Python driver(s) not run: {'; '.join(dropped[:3])}")]
+
+
+def _import_blend(p: str, prep):
+    """Append the scene the file opens with (pre-flight read its name) and move the objects
+    its render shows into the current scene: collection instances made real, the file's
+    frame. Nothing in the file runs (:func:`no_scripts`, :func:`_drop_python_drivers`)."""
+    import bpy
+
+    no_scripts()
+    name = prep.importer_options.get("scene")
+    with bpy.data.libraries.load(p, link=False) as (src, dst):
+        if name not in src.scenes:
+            raise AssetError(f"scene {name!r} not found in the file")
+        dst.scenes = [name]
+    sc = dst.scenes[0]
+    if sc is None:
+        raise AssetError(f"scene {name!r} could not be appended")
+    prep.warnings.extend(_drop_python_drivers())
+    for t in list(bpy.data.texts):  # never run; not part of the object
+        bpy.data.texts.remove(t)
+    layers = [v for v in sc.view_layers if v.use] or list(sc.view_layers)
+    target = bpy.context.scene
+    target.frame_current = sc.frame_current
+    shown = _render_visible(sc, layers[0])
+    for ob in shown:
+        target.collection.objects.link(ob)
+    instancers = [ob for ob in shown if ob.instance_type == "COLLECTION" and ob.instance_collection is not None]
+    bpy.data.scenes.remove(sc)
+    bpy.context.view_layer.update()
+    if instancers:
+        for ob in target.objects:
+            ob.select_set(ob in instancers)
+        bpy.context.view_layer.objects.active = instancers[0]
+        bpy.ops.object.duplicates_make_real(use_base_parent=False, use_hierarchy=True)
+        for ob in instancers:
+            ob.instance_type = "NONE"
+    return {"FINISHED"}
 
 
 _EXC_LINE = re.compile(r"^(?:[A-Za-z_][\w.]*\.)?[A-Z]\w*(?:Error|Exception|Exit|Interrupt|Warning)\b")

@@ -90,3 +90,5 @@ class PreparedInput:
     import_path: Path
     kind: str
     warnings: list[str] = field(default_factory=list)
+    #: What the importer needs to know that the file says (``.blend``: the ``scene`` to append).
+    importer_options: dict = field(default_factory=dict)

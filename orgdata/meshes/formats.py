@@ -14,10 +14,12 @@ from pathlib import Path
 from typing import Callable
 
 from .base import Limits, PreparedInput
+from .blend import blend_meters_per_unit, blend_triangles, prepare_blend
 from .gltf import gltf_triangles, prepare_gltf
 from .obj import obj_triangles, prepare_obj
 from .plystl import ply_triangles, prepare_ply, prepare_stl, stl_triangles
 from .refs import ImportDir
+from .usd import prepare_usd, usd_meters_per_unit, usd_triangles, usd_up_axis
 
 __all__ = ["MeshFormat", "ALL_RENDERERS", "FORMATS", "SUPPORTED_SUFFIXES", "format_of", "SIDECAR_SUFFIXES"]
 
@@ -57,6 +59,12 @@ _ENTRIES = (
     MeshFormat("glTF 2.0", (".glb", ".gltf"), "gltf", prepare_gltf, gltf_triangles, _fixed("y")),
     MeshFormat("PLY", (".ply",), "ply", prepare_ply, ply_triangles, _fixed(None)),
     MeshFormat("STL", (".stl",), "stl", prepare_stl, stl_triangles, _fixed(None)),
+    # the stage's upAxis / metersPerUnit (USD's fallbacks: Y, 0.01); Blender's importer applies them
+    MeshFormat("USD", (".usd", ".usda", ".usdc", ".usdz"), "usd", prepare_usd, usd_triangles, usd_up_axis,
+               renderers=frozenset({"blender"}), meters_per_unit=usd_meters_per_unit),
+    # Blender's own file: Z up, metres × the scene's unit scale
+    MeshFormat("Blender", (".blend",), "blend", prepare_blend, blend_triangles, _fixed("z"),
+               renderers=frozenset({"blender"}), meters_per_unit=blend_meters_per_unit),
 )
 
 #: suffix (lower case, with the dot) → its format.

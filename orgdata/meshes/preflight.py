@@ -64,7 +64,7 @@ def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = No
     real = path.resolve()
     out = ImportDir(Path(tmp), suffix=path.suffix.lower())
     prep = fmt.preflight(real, out, limits)
-    if prep.import_path.suffix.lower() != path.suffix.lower():
+    if format_of(prep.import_path) is not fmt:
         # imported in place from a name without the suffix (a content-addressed blob): give the
         # importer the name it knows the format by
         named = out.main_path(real)

@@ -1,0 +1,292 @@
+"""USD, USDA, USDC and USDZ files without bpy: counts, up axis, units and a sanitised copy.
+
+Read with ``pxr`` (the ``usd-core`` package, imported lazily; the bpy wheel's own USD lives in
+a versioned C++ namespace of its own, so both load in one process) at the layer level only
+(``Sdf``): nothing is composed, so no referenced file is opened to read a layer.
+
+Every asset path a layer names (sublayers, references, payloads, value clips, asset-valued
+attributes and metadata such as texture ``inputs:file``) goes through
+:func:`~orgdata.meshes.refs.resolve_reference` against the layer's own folder, inside the asset's
+folder: a layer is sanitised in turn and written into the import folder, any other file is
+copied there, and the path rewritten to the copy (``./r000_name``); everything else is removed
+from the copy with a ``reference-outside:`` warning (a missing texture: ``texture-missing:``).
+Path expressions (```${VAR}```) and URI schemes are never followed. A ``.usdz`` package is
+unpacked (its member names checked the same way) and its root layer sanitised like a file.
+No USD file can hold code: the importer's hooks are Blender add-ons, not file content.
+"""
+from __future__ import annotations
+
+import re
+import zipfile
+from pathlib import Path
+
+from .base import AssetError, Limits, PreparedInput
+from .refs import ImportDir, resolve_reference
+from ..errors import warning
+
+__all__ = ["usd_triangles", "usd_up_axis", "usd_meters_per_unit", "prepare_usd"]
+
+#: Suffixes of layers (sanitised recursively); any other asset path is a plain file.
+_LAYER_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
+#: Layers one asset may pull in (references of references ...).
+_MAX_LAYERS = 512
+#: Unpacked bytes of a .usdz package past which it is refused (a zip bomb).
+MAX_UNPACKED = 4 << 30
+
+
+def _sdf():
+    try:
+        from pxr import Sdf, UsdUtils  # noqa: F401
+    except ImportError as e:  # pragma: no cover - usd-core is a dependency of the render extra
+        from ..errors import SetupError
+
+        raise SetupError(f"reading USD files needs the usd-core package ({e}): pip install usd-core") from None
+    return Sdf
+
+
+def _open_layer(path: Path):
+    """The layer of a USD file, read afresh (never a cached layer), or AssetError."""
+    Sdf = _sdf()
+    from pxr import Tf
+
+    if path.suffix.lower() == ".usdz":
+        with _package(path) as (root, _names):
+            return _open_layer(root)
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    except Tf.ErrorException as e:
+        raise AssetError(f"unreadable USD file ({_tf_reason(e)})", path) from None
+    if layer is None:
+        raise AssetError("unreadable USD file", path)
+    return layer
+
+
+def _tf_reason(e: Exception) -> str:
+    text = " ".join(str(e).split())
+    m = re.search(r":\s*'([^']*)'", text)
+    return (m.group(1) if m else text)[:200]
+
+
+class _package:
+    """Context: a .usdz unpacked into a temporary folder → (root layer path, member names)."""
+
+    def __init__(self, path: Path, into: Path | None = None):
+        self.path, self.into = path, into
+
+    def __enter__(self):
+        import tempfile
+
+        if self.into is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="orgdata-usdz-")
+            into = Path(self._tmp.name)
+        else:
+            self._tmp, into = None, self.into
+        into.mkdir(parents=True, exist_ok=True)
+        return _unpack(self.path, into)
+
+    def __exit__(self, *exc):
+        if self._tmp is not None:
+            self._tmp.cleanup()
+
+
+def _unpack(path: Path, into: Path) -> tuple[Path, list[str]]:
+    """Unpack a .usdz into ``into``; returns its root layer (the first member, by the USDZ
+    spec) and the member names. Members whose names leave the package are not unpacked."""
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as e:
+        raise AssetError(f"not a USDZ package ({e})", path) from None
+    with zf:
+        infos = [i for i in zf.infolist() if not i.is_dir()]
+        if not infos:
+            raise AssetError("empty USDZ package", path)
+        if sum(i.file_size for i in infos) > MAX_UNPACKED:
+            raise AssetError(f"USDZ package unpacks to more than {MAX_UNPACKED >> 30} GiB", path)
+        names = []
+        root = None
+        for i in infos:
+            ref = resolve_reference(into, i.filename, uri=False) if not _bad_member(i.filename) else None
+            if ref is None or ref.problem == "outside":
+                continue  # a member named outside the package: never written
+            target = (into / i.filename.replace("\\", "/")).resolve()
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                with zf.open(i) as src, open(target, "wb") as dst:
+                    while chunk := src.read(1 << 20):
+                        dst.write(chunk)
+            except (zipfile.BadZipFile, OSError, EOFError) as e:
+                raise AssetError(f"corrupt USDZ package member {i.filename!r} ({e})", path) from None
+            names.append(i.filename)
+            if root is None:
+                root = target
+        if root is None or root.suffix.lower() not in (".usd", ".usda", ".usdc"):
+            raise AssetError("USDZ package does not start with a USD layer", path)
+    return root, names
+
+
+def _bad_member(name: str) -> bool:
+    n = name.replace("\\", "/")
+    return not n or n.startswith("/") or "\x00" in n or re.match(r"^[A-Za-z]:", n) is not None or \
+        any(part == ".." for part in n.split("/"))
+
+
+def _root_info(path: Path) -> dict:
+    layer = _open_layer(path)
+    return {"upAxis": layer.pseudoRoot.GetInfo("upAxis") if layer.pseudoRoot.HasInfo("upAxis") else None,
+            "metersPerUnit": layer.pseudoRoot.GetInfo("metersPerUnit")
+            if layer.pseudoRoot.HasInfo("metersPerUnit") else None}
+
+
+def usd_up_axis(path: Path) -> str | None:
+    """``y`` or ``z``: the root layer's ``upAxis`` (USD's fallback, Y, when not authored).
+    The importer applies it."""
+    try:
+        up = _root_info(path)["upAxis"]
+    except AssetError:
+        return "y"
+    return "z" if str(up).upper() == "Z" else "y"
+
+
+def usd_meters_per_unit(path: Path) -> float | None:
+    """The root layer's ``metersPerUnit`` (USD's fallback, 0.01, when not authored)."""
+    try:
+        m = _root_info(path)["metersPerUnit"]
+    except AssetError:
+        return None
+    return float(m) if m is not None and float(m) > 0 else 0.01
+
+
+def _layer_triangles(layer) -> int:
+    """Σ (count − 2) over the ``faceVertexCounts`` of every mesh spec in ``layer`` (its default
+    value, else its first time sample)."""
+    total = 0
+
+    def visit(path):
+        nonlocal total
+        if not path.IsPropertyPath() or path.name != "faceVertexCounts":
+            return
+        spec = layer.GetAttributeAtPath(path)
+        if spec is None:
+            return
+        val = spec.default if spec.HasDefaultValue() else None
+        if val is None:
+            times = layer.ListTimeSamplesForPath(path)
+            if times:
+                val = layer.QueryTimeSample(path, min(times))
+        if val is not None:
+            try:
+                total += sum(max(int(c) - 2, 0) for c in val)
+            except (TypeError, ValueError):
+                pass
+
+    layer.Traverse(layer.pseudoRoot.path, visit)
+    return total
+
+
+def usd_triangles(path: Path) -> int | None:
+    """Triangles the file's layers state (``faceVertexCounts``), over the root layer and the
+    layers inside the asset's folder it names (references, payloads, sublayers), each once.
+    A lower bound: instancing and subdivision add to it."""
+    path = Path(path)
+    if path.suffix.lower() == ".usdz":
+        with _package(path) as (root, _):
+            return _triangles_tree(root, root.parent)
+    return _triangles_tree(path, path.parent)
+
+
+def _triangles_tree(path: Path, boundary: Path) -> int:
+    todo, seen, total = [path.resolve()], set(), 0
+    while todo and len(seen) < _MAX_LAYERS:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        if p.suffix.lower() == ".usdz":
+            continue  # a nested package: counted by its import
+        layer = _open_layer(p)
+        total += _layer_triangles(layer)
+        for dep in layer.GetCompositionAssetDependencies():
+            if _expression(dep):
+                continue
+            ref = resolve_reference(p.parent, dep, uri=True, boundary=boundary)
+            if ref.target is not None and ref.target.suffix.lower() in _LAYER_SUFFIXES:
+                todo.append(ref.target)
+    return total
+
+
+def _expression(p: str) -> bool:
+    """An asset path expression (```${VAR}/x.usd```): evaluated by composition, never followed."""
+    return p.strip().startswith("`")
+
+
+class _Sanitiser:
+    def __init__(self, out: ImportDir, boundary: Path, warnings: list[str]):
+        self.out, self.boundary, self.warnings = out, boundary, warnings
+        self.layers: dict[Path, str] = {}
+
+    def layer(self, src: Path) -> str:
+        """Write the sanitised copy of layer ``src`` into the import folder; returns its name."""
+        if src in self.layers:
+            return self.layers[src]
+        if len(self.layers) >= _MAX_LAYERS:
+            raise AssetError(f"more than {_MAX_LAYERS} USD layers", src)
+        suffix = src.suffix.lower()
+        stem = re.sub(r"[^A-Za-z0-9._-]", "_", src.stem)[-60:] or "layer"
+        if suffix == ".usdz":  # a nested package: unpacked beside, its root layer sanitised
+            into = self.out.root / f"p{len(self.layers):03d}_{stem}"
+            self.layers[src] = ""  # cycle guard
+            root, _ = _unpack(src, into)
+            inner = _Sanitiser(self.out, into, self.warnings)
+            inner.layers = self.layers
+            name = inner.layer(root.resolve())
+            self.layers[src] = name
+            return name
+        name = f"l{len(self.layers):03d}_{stem}{suffix if suffix != '.usd' else '.usdc'}"
+        self.layers[src] = name
+        from pxr import UsdUtils
+
+        layer = _open_layer(src)
+        folder = src.parent
+
+        def fix(asset: str) -> str:
+            if not asset:
+                return asset
+            if _expression(asset):
+                self.warnings.append(warning("reference-outside", f"asset path expression {asset} not followed"))
+                return ""
+            if "<UDIM>" in asset or "<udim>" in asset:
+                self.warnings.append(warning("texture-missing", f"UDIM texture {asset} not followed"))
+                return ""
+            ref = resolve_reference(folder, asset, uri=True, boundary=self.boundary)
+            if ref.target is None:
+                if ref.problem == "outside":
+                    self.warnings.append(warning("reference-outside", f"{asset} not followed (outside the asset folder)"))
+                else:
+                    kind = "reference-outside" if asset.lower().endswith(_LAYER_SUFFIXES) else "texture-missing"
+                    what = "layer" if kind == "reference-outside" else "texture"
+                    self.warnings.append(warning(kind, f"{what} {asset} not found ({ref.why})"))
+                return ""
+            if ref.target.suffix.lower() in _LAYER_SUFFIXES:
+                new = self.layer(ref.target)
+                return f"./{new}" if new else ""
+            return f"./{self.out.name_for(ref.target)}"
+
+        UsdUtils.ModifyAssetPaths(layer, fix)
+        if not layer.Export(str(self.out.root / name)):
+            raise AssetError("USD layer could not be written back", src)
+        return name
+
+
+def prepare_usd(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
+    """Check a USD/USDA/USDC/USDZ file and write its sanitised copy (module docstring) into
+    ``out``; the importer reads the copy of the root layer."""
+    warnings: list[str] = []
+    if path.suffix.lower() == ".usdz" or zipfile.is_zipfile(path) and path.suffix.lower() == ".usd":
+        into = out.root / "package"
+        root, _ = _unpack(path, into)
+        s = _Sanitiser(out, into.resolve(), warnings)
+        name = s.layer(root.resolve())
+    else:
+        s = _Sanitiser(out, path.parent.resolve(), warnings)
+        name = s.layer(path.resolve())
+    return PreparedInput(path, out.root / name, "usd", list(dict.fromkeys(warnings)))
