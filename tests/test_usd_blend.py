@@ -398,3 +398,69 @@ def test_usd_and_blend_canary_never_read(session, hostile_usd_blend):
             assert r.untextured, name
         # the canary mesh (a 1 × 1 × 2 box) never joined the object: one unit cube / box stays
         assert r.n_meshes == 1, (name, r.n_meshes)
+
+
+def test_blend_visibility_and_instances_as_the_file_says(session, tmp_path):
+    """Without what the file's render hides (an object hidden for render, an excluded
+    collection, a collection hidden for render), with its collection instances made real
+    where they stand."""
+    import bmesh
+
+    made = []
+
+    def cube(name, at):
+        me = bpy.data.meshes.new(name)
+        bm = bmesh.new()
+        bmesh.ops.create_cube(bm, size=1.0)
+        bm.to_mesh(me)
+        bm.free()
+        ob = bpy.data.objects.new(name, me)
+        ob.location = at
+        made.extend([me, ob])
+        return ob
+
+    sc = bpy.data.scenes.new("Main")
+    shown, hidden = cube("shown", (0, 0, 0)), cube("hidden", (0, 0, 20))
+    hidden.hide_render = True
+    for ob in (shown, hidden):
+        sc.collection.objects.link(ob)
+    excluded = bpy.data.collections.new("excluded")
+    excluded.objects.link(cube("in_excluded", (0, 0, 30)))
+    off = bpy.data.collections.new("off")
+    off.hide_render = True
+    off.objects.link(cube("in_off", (0, 0, 40)))
+    proto = bpy.data.collections.new("proto")  # not in the scene: shown only through the instance
+    proto.objects.link(cube("proto_cube", (0, 0, 0.5)))
+    inst = bpy.data.objects.new("instance", None)
+    inst.instance_type = "COLLECTION"
+    inst.instance_collection = proto
+    inst.location = (3, 0, 0)
+    inst.scale = (1, 1, 2)
+    for c in (excluded, off):
+        sc.collection.children.link(c)
+    sc.collection.objects.link(inst)
+    sc.view_layers[0].layer_collection.children["excluded"].exclude = True
+    made += [sc, excluded, off, proto, inst]
+    path = tmp_path / "vis.blend"
+    bpy.data.libraries.write(str(path), set(made), path_remap="NONE")
+    bpy.data.batch_remove(made)
+    lo = session.load_object(path)
+    assert lo.n_meshes == 2 and len(lo.triangles) == 24
+    # the unit cube at the origin (z -0.5..0.5) and the instanced cube, its z 0..1 scaled by the
+    # instance to 0..2, at x = 3
+    P = lo.triangles.reshape(-1, 3) / lo.object_to_world[0, 0]  # back to file units
+    np.testing.assert_allclose(np.ptp(P, axis=0), [4.0, 1.0, 2.5], atol=1e-6)
+    assert "hidden" not in bpy.data.objects and "in_off" not in bpy.data.objects
+    assert "in_excluded" not in bpy.data.objects
+
+
+def test_usd_invisible_prims_stay_out(session, tmp_path):
+    p = tmp_path / "vis.usda"
+    box = _usda_box("Z").split(")\n", 1)[1]
+    hidden = box.replace('def Mesh "box"\n{\n', 'def Mesh "hidden"\n{\n    token visibility = "invisible"\n'
+                         '    double3 xformOp:translate = (0, 0, 10)\n    uniform token[] xformOpOrder = ["xformOp:translate"]\n')
+    guide = box.replace('def Mesh "box"\n{\n', 'def Mesh "guide"\n{\n    uniform token purpose = "guide"\n'
+                        '    double3 xformOp:translate = (0, 0, 20)\n    uniform token[] xformOpOrder = ["xformOp:translate"]\n')
+    p.write_text('#usda 1.0\n(\n    upAxis = "Z"\n)\n' + box + hidden + guide)
+    lo = session.load_object(p)
+    assert lo.n_meshes == 1 and len(lo.triangles) == 12
