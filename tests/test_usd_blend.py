@@ -464,3 +464,23 @@ def test_usd_invisible_prims_stay_out(session, tmp_path):
     p.write_text('#usda 1.0\n(\n    upAxis = "Z"\n)\n' + box + hidden + guide)
     lo = session.load_object(p)
     assert lo.n_meshes == 1 and len(lo.triangles) == 12
+
+
+def test_usd_blob_names_and_non_usd_arcs(session, tmp_path):
+    """A ``model.usdz`` / ``model.usda`` symlink to a content-addressed blob imports by the
+    link's suffix; a composition arc to a file of another format (an ``.mtlx`` could include
+    files of its own) is not followed."""
+    blobs = tmp_path / "blobs"
+    blobs.mkdir()
+    shutil.copyfile(ASSETS / "CesiumMan.usdz", blobs / "2e176a78")
+    (blobs / "9f0c11aa").write_text(_usda_box("Z"))
+    (tmp_path / "model.usdz").symlink_to(blobs / "2e176a78")
+    (tmp_path / "box.usda").symlink_to(blobs / "9f0c11aa")
+    assert session.load_object(tmp_path / "model.usdz").n_meshes == 1
+    assert len(session.load_object(tmp_path / "box.usda").triangles) == 12
+    folder = tmp_path / "arc"
+    folder.mkdir()
+    (folder / "look.mtlx").write_text('<?xml version="1.0"?>\n<materialx version="1.38"/>\n')
+    p = _usda(folder, extra='def "m" (\n    references = @./look.mtlx@\n)\n{\n}\n')
+    lo = session.load_object(p)
+    assert lo.warnings == ["reference-outside: layer ./look.mtlx not followed (not a USD layer)"]

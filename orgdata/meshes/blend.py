@@ -179,6 +179,7 @@ class BlendFile:
             tlen = list(struct.unpack_from(f"{e}{len(types)}h", d, pos))
             pos += 2 * len(types)
             expect(b"STRC")
+            info = [_name_info(n) for n in names]
             self.structs: dict[str, list[_Field]] = {}
             self.struct_names: list[str] = []
             for _ in range(count()):
@@ -188,13 +189,7 @@ class BlendFile:
                 pos += 4 * nf
                 off, fields = 0, []
                 for ft, fn in zip(pairs[0::2], pairs[1::2]):
-                    name = names[fn]
-                    ptr = name.startswith("*") or name.startswith("(*")
-                    arr = 1
-                    for k in re.findall(r"\[(\d+)\]", name):
-                        arr *= int(k)
-                    base = re.sub(r"[\[*(].*$", "", name.lstrip("*(")) if not name.startswith("(*") else \
-                        name[2:].split(")")[0]
+                    base, ptr, arr = info[fn]
                     size = (self.psize if ptr else tlen[ft]) * arr
                     fields.append(_Field(types[ft], base, off, size, ptr, arr))
                     off += size
@@ -229,10 +224,19 @@ class BlendFile:
     def elements(self, struct_name: str):
         """(block, element offset) of every stored instance of ``struct_name``."""
         size = self.struct_size(struct_name)
-        for b in self.blocks:
-            if self.struct_of(b) == struct_name and size:
-                for i in range(min(b.nr, b.length // size)):
-                    yield b, b.offset + i * size
+        if not size:
+            return
+        if not hasattr(self, "_by_sdna"):
+            self._by_sdna: dict[int, list[Block]] = {}
+            for b in self.blocks:
+                self._by_sdna.setdefault(b.sdna, []).append(b)
+        try:
+            index = self.struct_names.index(struct_name)
+        except ValueError:
+            return
+        for b in self._by_sdna.get(index, ()):
+            for i in range(min(b.nr, b.length // size)):
+                yield b, b.offset + i * size
 
     def read_int(self, at: int, f: _Field) -> int:
         fmt = {1: "b", 2: "h", 4: "i", 8: "q"}.get(f.size // f.array)
@@ -254,6 +258,19 @@ class BlendFile:
         if fp is None:
             return None
         return self.read_str(blk.offset + fp[0], fp[1]).decode("utf-8", "replace")
+
+
+def _name_info(name: str) -> tuple[str, bool, int]:
+    """An SDNA field name (``*next``, ``name[66]``, ``(*func)()``, ``mat[4][4]``) → (bare
+    name, is a pointer, element count)."""
+    ptr = name.startswith("*") or name.startswith("(*")
+    arr = 1
+    if "[" in name:
+        for k in re.findall(r"\[(\d+)\]", name):
+            arr *= int(k)
+    if name.startswith("(*"):
+        return name[2:].split(")")[0], True, arr
+    return name.lstrip("*").split("[", 1)[0], ptr, arr
 
 
 def _read_bytes(path: Path) -> bytes:
@@ -366,12 +383,12 @@ def _is_packed(bf: BlendFile, st: str, at: int) -> bool:
 
 
 def _sanitise(src: Path, out: ImportDir, boundary: Path, warnings: list[str], seen: dict[Path, str],
-              depth: int = 0) -> str:
+              depth: int = 0, bf: BlendFile | None = None) -> str:
     """Write the sanitised copy of ``src`` (a .blend inside ``boundary``) into ``out``; returns
     its name. Linked libraries are sanitised in turn (``seen``: cycles and repeats)."""
     name = f"b{len(seen):03d}_{re.sub(r'[^A-Za-z0-9._-]', '_', src.stem)[-60:] or 'lib'}.blend"
     seen[src] = name
-    bf = open_blend(src)
+    bf = bf or open_blend(src)
     data = bytearray(bf.data)
     bf.data = data
     folder = src.parent
@@ -425,6 +442,13 @@ _LABEL = {"Library": "linked library", "Image": "image", "bSound": "sound", "VFo
 
 
 def prepare_blend(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
+    try:
+        return _prepare_blend(path, out, limits)
+    except (struct.error, IndexError, ValueError, KeyError, UnicodeDecodeError) as e:
+        raise AssetError(f"corrupt .blend file ({type(e).__name__}: {e})"[:200], path) from None
+
+
+def _prepare_blend(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     """Check a .blend and write its sanitised copy (uncompressed) into ``out``: every path it
     names is a checked copy in the import folder or zeroed (module docstring). The importer
     appends the mesh objects of the scene the file opens with (``importer_options['scene']``)."""
@@ -433,8 +457,7 @@ def prepare_blend(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     scene = blend_scene_name(bf)
     if scene is None:
         raise AssetError(".blend file has no scene", path)
-    del bf
-    name = _sanitise(path, out, path.parent, warnings, {})
+    name = _sanitise(path, out, path.parent, warnings, {}, bf=bf)
     # duplicates: a library shared by several users is warned about once per reference
     prep = PreparedInput(path, out.root / name, "blend", list(dict.fromkeys(warnings)))
     prep.importer_options["scene"] = scene

@@ -49,10 +49,9 @@ def _open_layer(path: Path):
     Sdf = _sdf()
     from pxr import Tf
 
-    if path.suffix.lower() == ".usdz":
-        with _package(path) as (root, _names):
-            return _open_layer(root)
-    try:
+    if path.suffix.lower() == ".usdz" and not zipfile.is_zipfile(path):
+        raise AssetError("not a USDZ package (not a zip archive)", path)
+    try:  # a .usdz opens as its root layer, read inside the package
         layer = Sdf.Layer.OpenAsAnonymous(str(path))
     except Tf.ErrorException as e:
         raise AssetError(f"unreadable USD file ({_tf_reason(e)})", path) from None
@@ -224,13 +223,14 @@ class _Sanitiser:
         self.out, self.boundary, self.warnings = out, boundary, warnings
         self.layers: dict[Path, str] = {}
 
-    def layer(self, src: Path) -> str:
-        """Write the sanitised copy of layer ``src`` into the import folder; returns its name."""
+    def layer(self, src: Path, suffix: str | None = None) -> str:
+        """Write the sanitised copy of layer ``src`` (read as a ``suffix`` file; default its
+        own) into the import folder; returns its name."""
         if src in self.layers:
             return self.layers[src]
         if len(self.layers) >= _MAX_LAYERS:
             raise AssetError(f"more than {_MAX_LAYERS} USD layers", src)
-        suffix = src.suffix.lower()
+        suffix = suffix or src.suffix.lower()
         stem = re.sub(r"[^A-Za-z0-9._-]", "_", src.stem)[-60:] or "layer"
         if suffix == ".usdz":  # a nested package: unpacked beside, its root layer sanitised
             into = self.out.root / f"p{len(self.layers):03d}_{stem}"
@@ -245,8 +245,15 @@ class _Sanitiser:
         self.layers[src] = name
         from pxr import UsdUtils
 
-        layer = _open_layer(src)
+        opened = src
+        if src.suffix.lower() != suffix:  # a blob without the suffix: USD picks the format by it
+            opened = self.out.root / f"src_{stem}{suffix}"
+            opened.symlink_to(src)
+        layer = _open_layer(opened)
         folder = src.parent
+        # composition arcs may only name USD layers (an .mtlx or other plugin format could
+        # pull in files of its own)
+        arcs = set(layer.GetCompositionAssetDependencies())
 
         def fix(asset: str) -> str:
             if not asset:
@@ -256,6 +263,10 @@ class _Sanitiser:
                 return ""
             if "<UDIM>" in asset or "<udim>" in asset:
                 self.warnings.append(warning("texture-missing", f"UDIM texture {asset} not followed"))
+                return ""
+            if asset in arcs and not asset.lower().split("?")[0].endswith(_LAYER_SUFFIXES):
+                self.warnings.append(warning("reference-outside", f"layer {asset} not followed "
+                                                                  f"(not a USD layer)"))
                 return ""
             ref = resolve_reference(folder, asset, uri=True, boundary=self.boundary)
             if ref.target is None:
@@ -271,8 +282,14 @@ class _Sanitiser:
                 return f"./{new}" if new else ""
             return f"./{self.out.name_for(ref.target)}"
 
-        UsdUtils.ModifyAssetPaths(layer, fix)
-        if not layer.Export(str(self.out.root / name)):
+        from pxr import Tf
+
+        try:
+            UsdUtils.ModifyAssetPaths(layer, fix)
+            ok = layer.Export(str(self.out.root / name))
+        except Tf.ErrorException as e:
+            raise AssetError(f"unusable USD layer ({_tf_reason(e)})", src) from None
+        if not ok:
             raise AssetError("USD layer could not be written back", src)
         return name
 
@@ -281,12 +298,13 @@ def prepare_usd(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     """Check a USD/USDA/USDC/USDZ file and write its sanitised copy (module docstring) into
     ``out``; the importer reads the copy of the root layer."""
     warnings: list[str] = []
-    if path.suffix.lower() == ".usdz" or zipfile.is_zipfile(path) and path.suffix.lower() == ".usd":
+    suffix = out.suffix or path.suffix.lower()  # a symlinked model.usdz may point to a blob
+    if suffix == ".usdz":
         into = out.root / "package"
         root, _ = _unpack(path, into)
         s = _Sanitiser(out, into.resolve(), warnings)
         name = s.layer(root.resolve())
     else:
         s = _Sanitiser(out, path.parent.resolve(), warnings)
-        name = s.layer(path.resolve())
+        name = s.layer(path.resolve(), suffix)
     return PreparedInput(path, out.root / name, "usd", list(dict.fromkeys(warnings)))
