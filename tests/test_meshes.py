@@ -332,7 +332,7 @@ def _mixed_folder(src: Path) -> None:
     (src / "box.obj").rename(src / "x.obj")
     (src / "m.mtl").rename(src / "x.mtl")
     (src / "x.obj").write_text((src / "x.obj").read_text().replace("mtllib m.mtl", "mtllib x.mtl"))
-    for name in ("cube.fbx", "scene.blend", "pack.zip", "README", ".DS_Store"):
+    for name in ("cube.fbx", "scene.max", "pack.zip", "README", ".DS_Store"):
         (src / name).write_bytes(b"\x00data")
     (src / ".git").mkdir()
     (src / ".git" / "HEAD").write_text("ref")
@@ -348,7 +348,7 @@ def _mixed_folder(src: Path) -> None:
 LEFT_OUT = {
     ".DS_Store": "hidden", ".git/": "hidden", "README": "no suffix",
     "cube.fbx": "unsupported suffix .fbx", "pack.zip": "unsupported suffix .zip",
-    "scene.blend": "unsupported suffix .blend", "tex.png": "sidecar of x.obj", "x.mtl": "sidecar of x.obj",
+    "scene.max": "unsupported suffix .max", "tex.png": "sidecar of x.obj", "x.mtl": "sidecar of x.obj",
     "textures/wood.jpg": "sidecar of x.obj", "orphans/lonely.png": "sidecar of x.obj",
     "same/alias.obj": "same file as x.obj", "more/": "symlink to the folder textures/, listed at its own path",
 }
@@ -379,7 +379,7 @@ def test_plan_and_summary_list_files_left_out(tmp_path):
                                   "--renderer", "embree", "--quiet"])
     assert r.exit_code == 0, r.output
     assert "left out (not objects): 12 files, listed in manifest.json" in r.output
-    assert ".blend: 1 file, unsupported suffix .blend (scene.blend)" in r.output
+    assert ".max: 1 file, unsupported suffix .max (scene.max)" in r.output
     m = _manifest(out)
     assert {x["path"]: x["reason"] for x in m["left_out"]} == LEFT_OUT
     assert m["objects_done"] == ["x.obj"]
