@@ -441,8 +441,9 @@ def test_symlinks_follow_one_rule(tmp_path):
 def test_registry_is_the_one_suffix_list():
     from orgdata.meshes import FORMATS, SUPPORTED_SUFFIXES, format_of
 
-    assert SUPPORTED_SUFFIXES == (".obj", ".glb", ".gltf", ".ply", ".stl")
-    assert {f.kind for f in FORMATS.values()} == {"obj", "gltf", "ply", "stl"}
+    assert SUPPORTED_SUFFIXES[:5] == (".obj", ".glb", ".gltf", ".ply", ".stl")
+    assert {".usd", ".usda", ".usdc", ".usdz", ".blend"} <= set(SUPPORTED_SUFFIXES)
+    assert {"obj", "gltf", "ply", "stl", "usd", "blend"} <= {f.kind for f in FORMATS.values()}
     assert format_of("A.GLB").kind == "gltf" and format_of("x.fbx") is None
     assert format_of("x.gltf").up_axis(Path("x.gltf")) == "y" and format_of("x.obj").up_axis(Path("x.obj")) is None
     # no other suffix tuple in the package
