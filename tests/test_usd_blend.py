@@ -187,7 +187,7 @@ def test_bad_blend_files(session, tmp_path):
 # --- no script inside a file ever runs ------------------------------------------------------
 def _write_blend(path: Path, n_cubes: int = 1, scale_length: float = 1.0, compress: bool = False,
                  canary: Path | None = None, link_from: Path | None = None, image: str | None = None,
-                 name: str = "cube") -> None:
+                 name: str = "cube", remap: str = "NONE") -> None:
     """Write a .blend with one scene of ``n_cubes`` cubes, without touching the current scene
     (``bpy.data.libraries.write``). ``canary``: a text block registered to run on load and a
     Python driver on the first cube, each writing a file in that folder. ``link_from``: also
@@ -235,7 +235,7 @@ def _write_blend(path: Path, n_cubes: int = 1, scale_length: float = 1.0, compre
         nt.links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
         first.data.materials.append(mat)
         made += [img, mat]
-    bpy.data.libraries.write(str(path), set(made), path_remap="NONE", compress=compress)
+    bpy.data.libraries.write(str(path), set(made), path_remap=remap, compress=compress)
     bpy.data.batch_remove([idb for idb in made if idb.library is None])
 
 
@@ -355,6 +355,12 @@ def hostile_usd_blend(tmp_path):
     (src / "blend_image_rel").mkdir()
     _write_blend(src / "blend_image_rel" / "img.blend", image="//../../outside/canary.png")
     cases["blend_image_rel"] = src / "blend_image_rel" / "img.blend"
+    # a library inside the folder is followed, and its own image outside is not
+    (src / "blend_library_inside" / "sub").mkdir(parents=True)
+    _write_blend(src / "blend_library_inside" / "sub" / "lib.blend", name="Linked", image=str(c / "canary.png"))
+    _write_blend(src / "blend_library_inside" / "main.blend",
+                 link_from=src / "blend_library_inside" / "sub" / "lib.blend", remap="RELATIVE")
+    cases["blend_library_inside"] = src / "blend_library_inside" / "main.blend"
     # inside references are followed: a sublayer with a texture, a .blend's // image
     inside = src / "usd_inside"
     _usda(inside / "sub", **_tex_material("./tex/t.png"))
@@ -391,6 +397,10 @@ def test_usd_and_blend_canary_never_read(session, hostile_usd_blend):
     for name, r in results.items():
         assert not isinstance(r, AssetError), (name, r)
         outside_warn = [w for w in r.warnings if w.startswith("reference-outside: ")]
+        if name == "blend_library_inside":  # its cube and the library's, the library's image refused
+            assert r.n_meshes == 2 and r.untextured and outside_warn == [
+                f"reference-outside: image {outside.resolve() / 'canary.png'} not followed (outside the asset folder)"], r.warnings
+            continue
         if name.endswith("_inside"):
             assert r.warnings == [] and not r.untextured, (name, r.warnings)
         else:
@@ -440,17 +450,24 @@ def test_blend_visibility_and_instances_as_the_file_says(session, tmp_path):
         sc.collection.children.link(c)
     sc.collection.objects.link(inst)
     sc.view_layers[0].layer_collection.children["excluded"].exclude = True
+    # a shown child of a parent hidden for render stays where the parent put it (x = -3)
+    parent, child = cube("hidden_parent", (-2, 0, 0)), cube("child", (-1, 0, 0))
+    parent.hide_render = True
+    child.parent = parent
+    sc.collection.objects.link(parent)
+    sc.collection.objects.link(child)
     made += [sc, excluded, off, proto, inst]
     path = tmp_path / "vis.blend"
     bpy.data.libraries.write(str(path), set(made), path_remap="NONE")
     bpy.data.batch_remove(made)
     lo = session.load_object(path)
-    assert lo.n_meshes == 2 and len(lo.triangles) == 24
-    # the unit cube at the origin (z -0.5..0.5) and the instanced cube, its z 0..1 scaled by the
-    # instance to 0..2, at x = 3
+    assert lo.n_meshes == 3 and len(lo.triangles) == 36
+    # the unit cube at the origin (z -0.5..0.5), the instanced cube, its z 0..1 scaled by the
+    # instance to 0..2, at x = 3, and the child at x = -3
     P = lo.triangles.reshape(-1, 3) / lo.object_to_world[0, 0]  # back to file units
-    np.testing.assert_allclose(np.ptp(P, axis=0), [4.0, 1.0, 2.5], atol=1e-6)
+    np.testing.assert_allclose(np.ptp(P, axis=0), [7.0, 1.0, 2.5], atol=1e-6)
     assert "hidden" not in bpy.data.objects and "in_off" not in bpy.data.objects
+    assert "hidden_parent" not in bpy.data.objects
     assert "in_excluded" not in bpy.data.objects
 
 

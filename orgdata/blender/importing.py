@@ -210,6 +210,16 @@ def _drop_python_drivers() -> list[str]:
     return [warning("script-blocked", f"{len(dropped)} Python driver(s) not run: {'; '.join(dropped[:3])}")]
 
 
+def _world_matrix(ob):
+    """``ob``'s world matrix from its parent chain (the file's stored ``matrix_world`` is only
+    as fresh as its last evaluation); bone and vertex parents: the stored one."""
+    if ob.parent is None:
+        return ob.matrix_basis.copy()
+    if ob.parent_type != "OBJECT":
+        return ob.matrix_world.copy()
+    return _world_matrix(ob.parent) @ ob.matrix_parent_inverse @ ob.matrix_basis
+
+
 def _import_blend(p: str, prep):
     """Append the scene the file opens with (pre-flight read its name) and move the objects
     its render shows into the current scene: collection instances made real, the file's
@@ -232,7 +242,14 @@ def _import_blend(p: str, prep):
     target = bpy.context.scene
     target.frame_current = sc.frame_current
     shown = _render_visible(sc, layers[0])
+    ids = {ob.name_full for ob in shown}
     for ob in shown:
+        p = ob.parent
+        if p is not None and p.name_full not in ids and p.type in _RENDERABLE:
+            # a hidden renderable parent is deleted with the rest: keep the child where it is
+            mw = _world_matrix(ob)
+            ob.parent = None
+            ob.matrix_world = mw
         target.collection.objects.link(ob)
     instancers = [ob for ob in shown if ob.instance_type == "COLLECTION" and ob.instance_collection is not None]
     bpy.data.scenes.remove(sc)

@@ -311,9 +311,10 @@ def open_blend(path: Path) -> BlendFile:
 
 
 def blend_triangles(path: Path) -> int | None:
-    """Triangles the file's own meshes state: Σ (corners − 2·faces) (``totloop``/``totpoly``),
-    or the legacy ``totface`` count of pre-2.63 files, whichever is larger. A lower bound:
-    modifiers, instances and linked meshes add to it."""
+    """Triangles the file's own meshes state, over the meshes its objects use (each once):
+    Σ (corners − 2·faces) (``totloop``/``totpoly``), or the legacy faces of pre-2.63 files
+    (a quad as two), whichever is larger. A lower bound for a single-scene file: modifiers,
+    instances and linked meshes add to it."""
     bf = open_blend(path)
     total = 0
     for name_loop, name_poly in (("totloop", "totpoly"), ("corners_num", "faces_num")):
@@ -324,7 +325,15 @@ def blend_triangles(path: Path) -> int | None:
     fm = bf.field("Mesh", "mface")
     v4 = bf.field("MFace", "v4")
     msize = bf.struct_size("MFace")
-    for _, at in bf.elements("Mesh"):
+    # meshes that objects use, each once (an orphan mesh or a library's renders nothing)
+    used = set()
+    od = bf.field("Object", "data")
+    for _, at in bf.elements("Object"):
+        if od is not None:
+            used.add(bf.read_int(at + od.offset, od))
+    for blk, at in bf.elements("Mesh"):
+        if blk.old not in used:
+            continue
         n = 0
         if fl and fp:
             n = bf.read_int(at + fl.offset, fl) - 2 * bf.read_int(at + fp.offset, fp)

@@ -156,14 +156,14 @@ def usd_meters_per_unit(path: Path) -> float | None:
 
 
 def _layer_triangles(layer) -> int:
-    """Σ (count − 2) over the ``faceVertexCounts`` of every mesh spec in ``layer`` (its default
-    value, else its first time sample)."""
+    """Σ (count − 2) over the ``faceVertexCounts`` of every mesh spec in ``layer`` outside
+    variants (its default value, else its first time sample)."""
     total = 0
 
     def visit(path):
         nonlocal total
-        if not path.IsPropertyPath() or path.name != "faceVertexCounts":
-            return
+        if not path.IsPropertyPath() or path.name != "faceVertexCounts" or path.ContainsPrimVariantSelection():
+            return  # a variant's mesh renders only when selected: not part of a lower bound
         spec = layer.GetAttributeAtPath(path)
         if spec is None:
             return
