@@ -17,7 +17,7 @@ pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 pytest.importorskip("pxr")
 
-from test_blender import SPEC, _check_alignment, session  # noqa: E402,F401 - the module's session fixture
+from test_blender import SPEC, _check_alignment, _reason, session  # noqa: E402,F401 - session: a fixture
 from test_containment import _OpenWatch  # noqa: E402
 
 from orgdata.blender import AssetError  # noqa: E402
@@ -141,13 +141,6 @@ def _usda_box(up: str) -> str:
 
 
 # --- bad files ------------------------------------------------------------------------------
-def _reason(session, path) -> str:
-    with pytest.raises(AssetError) as ei:
-        session.load_object(path)
-    assert "\n" not in str(ei.value)
-    return str(ei.value)
-
-
 def test_bad_usd_files(session, tmp_path):
     garbage = tmp_path / "garbage.usda"
     garbage.write_text("#usda 1.0\ndef Mesh \"m\" {{{ nonsense\n")
