@@ -494,3 +494,35 @@ def test_usd_blob_names_and_non_usd_arcs(session, tmp_path):
     p = _usda(folder, extra='def "m" (\n    references = @./look.mtlx@\n)\n{\n}\n')
     lo = session.load_object(p)
     assert lo.warnings == ["reference-outside: layer ./look.mtlx not followed (not a USD layer)"]
+
+
+def test_blend_packed_image_renders_textured(session, tmp_path):
+    """A packed image is used from the file (its path, here outside the folder, is never read
+    and draws no warning)."""
+    from PIL import Image
+
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    Image.new("RGB", (8, 8), (250, 30, 30)).save(elsewhere / "red.png")
+    img = bpy.data.images.load(str(elsewhere / "red.png"))
+    img.pack()
+    (tmp_path / "asset").mkdir()
+    path = tmp_path / "asset" / "packed.blend"
+    _write_blend(path, image=str(elsewhere / "red.png"))
+    bpy.data.images.remove(img)
+    # _write_blend made its own image at that path: pack it in the written file instead
+    with bpy.data.libraries.load(str(path)) as (src, dst):
+        dst.scenes = list(src.scenes)
+    sc = dst.scenes[0]
+    im = next(i for i in bpy.data.images if i.filepath == str(elsewhere / "red.png"))
+    im.reload()
+    im.pack()
+    made = [sc] + list(sc.objects) + [o.data for o in sc.objects] + list(bpy.data.materials) + [im]
+    bpy.data.libraries.write(str(path), set(made), path_remap="NONE")
+    bpy.data.batch_remove(made)
+    (elsewhere / "red.png").unlink()  # the packed copy is all there is
+    lo = session.load_object(path)
+    assert lo.warnings == [] and not lo.untextured
+    out = _render(session, lo, size=32)
+    rgb = out.rgba[..., :3][out.rgba[..., 3] > 250].astype(int)
+    assert (rgb[:, 0] > 2 * rgb[:, 1]).mean() > 0.9  # red, from the packed texture
