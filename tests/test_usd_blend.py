@@ -526,3 +526,27 @@ def test_blend_packed_image_renders_textured(session, tmp_path):
     out = _render(session, lo, size=32)
     rgb = out.rgba[..., :3][out.rgba[..., 3] > 250].astype(int)
     assert (rgb[:, 0] > 2 * rgb[:, 1]).mean() > 0.9  # red, from the packed texture
+
+
+def test_render_run_with_usd_and_blend(tmp_path):
+    """A render run plans, renders and records USD and .blend objects like the others (the
+    worker's pre-flight, import and rows), with their warnings on the rows."""
+    from _shards import shard_rows
+
+    from orgdata.pipeline.run import render_dataset
+
+    src = tmp_path / "in"
+    src.mkdir()
+    for name in ("CesiumMan.usdz", "HUMAN.blend"):
+        shutil.copyfile(ASSETS / name, src / name)
+    spec = dataclasses.replace(SPEC.with_overrides(views=1),
+                               image=dataclasses.replace(SPEC.image, width=32, height=32))
+    out = tmp_path / "ds"
+    s = render_dataset([src], out, spec, seed=0, workers=1, renderer="blender", progress=False)
+    assert s.exit_code == 0
+    rows = shard_rows(out)
+    assert sorted(oid for oid, _ in rows) == ["CesiumMan.usdz", "HUMAN.blend"]
+    assert rows[("CesiumMan.usdz", 0)]["untextured"] is False
+    assert list(rows[("HUMAN.blend", 0)]["warnings"]) == [
+        "reference-outside: image C:\\Users\\Tobias\\Pictures\\human-proportion2.jpeg not followed "
+        "(outside the asset folder)"]
