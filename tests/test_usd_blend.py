@@ -550,3 +550,57 @@ def test_render_run_with_usd_and_blend(tmp_path):
     assert list(rows[("HUMAN.blend", 0)]["warnings"]) == [
         "reference-outside: image C:\\Users\\Tobias\\Pictures\\human-proportion2.jpeg not followed "
         "(outside the asset folder)"]
+
+
+INSTANCED_USDA = '''#usda 1.0
+(
+    upAxis = "Z"
+    metersPerUnit = 1
+)
+class Xform "proto"
+{
+    def Cube "c"
+    {
+        double size = 1
+    }
+}
+def "a" (
+    instanceable = true
+    references = </proto>
+)
+{
+}
+def "b" (
+    instanceable = true
+    references = </proto>
+)
+{
+    double3 xformOp:translate = (3, 0, 0)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+def PointInstancer "pi"
+{
+    rel prototypes = [</pi/Protos/s>]
+    int[] protoIndices = [0, 0]
+    point3f[] positions = [(0, 0, 2), (0, 3, 0)]
+    def Xform "Protos"
+    {
+        def Sphere "s"
+        {
+            double radius = 0.5
+        }
+    }
+}
+'''
+
+
+def test_usd_instances_render_aligned(session, tmp_path):
+    """Instanceable references and a PointInstancer become real meshes: what Cycles renders is
+    what the labels are traced from (the instancer's points are not rendered twice)."""
+    p = tmp_path / "instanced.usda"
+    p.write_text(INSTANCED_USDA)
+    lo, rows = _check_alignment(session, p, views=1, size=SIZE)
+    assert lo.n_meshes == 4
+    P = lo.triangles.reshape(-1, 3) / lo.object_to_world[0, 0]
+    # boxes at x 0 and 3, spheres (tessellated: within 3 %) at z 2 and y 3
+    np.testing.assert_allclose(np.ptp(P, axis=0), [4.0, 4.0, 3.0], atol=0.03)

@@ -119,8 +119,10 @@ def _import(prep, up_axis: str = "y") -> None:
             r = bpy.ops.wm.ply_import(filepath=p, **axes)
         elif prep.kind == "usd":
             r = _import_usd(p)
+            _realise_instances()
         elif prep.kind == "blend":
             r = _import_blend(p, prep)
+            _realise_instances()
         else:
             r = bpy.ops.wm.stl_import(filepath=p, **axes)
     except MemoryError:
@@ -159,6 +161,44 @@ def _import_usd(p: str):
         import_visible_only=True, import_render=True, import_proxy=False, import_guide=False,
         import_usd_preview=True, import_textures_mode="IMPORT_PACK", validate_meshes=True,
         relative_path=False)
+
+
+def _realise_instances() -> None:
+    """Make every remaining instance real (a USD PointInstancer, a geometry-nodes scatter,
+    particles or dupli-verts in a .blend): Cycles renders instances, but the labels are traced
+    from the evaluated meshes, which do not hold them. Each instance becomes a mesh object at
+    its world matrix; the instancer keeps only its own geometry."""
+    import bpy
+
+    dg = bpy.context.evaluated_depsgraph_get()
+    dg.update()
+    made, instancers = [], set()
+    for inst in dg.object_instances:
+        if not inst.is_instance or inst.object.type != "MESH":
+            continue
+        instancers.add(inst.parent.original.name_full)
+        me = bpy.data.meshes.new_from_object(inst.object, preserve_all_data_layers=True, depsgraph=dg)
+        made.append((f"{inst.object.original.name}_instance", me, inst.matrix_world.copy()))
+    if not made:
+        return
+    coll = bpy.context.scene.collection
+    for name, me, mw in made:
+        ob = bpy.data.objects.new(name, me)
+        coll.objects.link(ob)
+        ob.matrix_world = mw
+    for name in instancers:
+        ob = bpy.data.objects.get(name)
+        if ob is None:
+            continue
+        ob.instance_type = "NONE"
+        if ob.type == "MESH":  # its own evaluated mesh, without the instances
+            ev = ob.evaluated_get(dg)
+            own = bpy.data.meshes.new_from_object(ev, preserve_all_data_layers=True, depsgraph=dg)
+            ob.modifiers.clear()
+            ob.data = own
+        else:  # a point cloud or empty that only carried instances: the copies replace it
+            bpy.data.objects.remove(ob, do_unlink=True)
+    bpy.context.view_layer.update()
 
 
 def _render_visible(scene, view_layer) -> list:
