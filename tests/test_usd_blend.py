@@ -172,6 +172,12 @@ def test_bad_blend_files(session, tmp_path):
     text = tmp_path / "text.blend"
     text.write_text("hello")
     assert "not a .blend file" in _reason(session, text)
+    blend5 = tmp_path / "blend5.blend"
+    _write_blend(blend5, compress=True)
+    z = blend5.read_bytes()
+    badz = tmp_path / "badz.blend"
+    badz.write_bytes(z[:100] + b"x" * 3000 + z[3100:])
+    assert "corrupt compressed .blend file (ZstdError" in _reason(session, badz)
     badgz = tmp_path / "badgz.blend"
     badgz.write_bytes(gzip.compress(data)[:2000])
     assert "corrupt compressed .blend file" in _reason(session, badgz)

@@ -289,6 +289,10 @@ def _read_bytes(path: Path) -> bytes:
 
 
 def _bounded(read, path: Path) -> bytes:
+    try:
+        from zstandard import ZstdError
+    except ImportError:  # pragma: no cover - bpy depends on zstandard
+        ZstdError = OSError
     chunks, n = [], 0
     try:
         while True:
@@ -299,9 +303,7 @@ def _bounded(read, path: Path) -> bytes:
             if n > MAX_DECOMPRESSED:
                 raise AssetError(f"compressed .blend file expands past {MAX_DECOMPRESSED >> 30} GiB", path)
             chunks.append(c)
-    except (OSError, EOFError, ValueError) as e:  # zstd/gzip errors
-        if isinstance(e, AssetError):
-            raise
+    except (OSError, EOFError, ValueError, ZstdError) as e:  # zstd/gzip errors
         raise AssetError(f"corrupt compressed .blend file ({type(e).__name__}: {e})", path) from None
     return b"".join(chunks)
 

@@ -108,8 +108,8 @@ def _unpack(path: Path, into: Path) -> tuple[Path, list[str]]:
             if ref is None or ref.problem == "outside":
                 continue  # a member named outside the package: never written
             target = (into / i.filename.replace("\\", "/")).resolve()
-            target.parent.mkdir(parents=True, exist_ok=True)
-            try:
+            try:  # a member under a name that another member made a file: OSError
+                target.parent.mkdir(parents=True, exist_ok=True)
                 with zf.open(i) as src, open(target, "wb") as dst:
                     while chunk := src.read(1 << 20):
                         dst.write(chunk)
