@@ -206,7 +206,7 @@ class BlenderSession:
         (:func:`orgdata.blender.importing.import_object`).
 
         ``up_axis`` (``y``/``z``): the up axis of an OBJ/PLY/STL file's coordinates (glTF is
-        always Y-up). ``limits`` (:class:`~orgdata.meshes.Limits`; None: the spec's defaults, no
+        always Y-up, a USD stage says its own, a .blend is Z-up). ``limits`` (:class:`~orgdata.meshes.Limits`; None: the spec's defaults, no
         triangle budget): a mesh with more than ``max_triangles`` fails (checked from the file
         before import where the format says, and after import); ``max_texture_px``: the pixel
         budget of one texture (checked from its header before import); ``texture_max_side_px``:
