@@ -162,38 +162,32 @@ class BlendFile:
 
         def strings(k: int) -> list[str]:
             nonlocal pos
-            out = []
-            for _ in range(k):
-                z = d.index(b"\0", pos, end)
-                out.append(bytes(d[pos:z]).decode("latin-1"))
-                pos = z + 1
-            return out
+            parts = bytes(d[pos:end]).split(b"\0", k)
+            if len(parts) <= k:
+                raise ValueError("SDNA strings run past the block")
+            pos += sum(len(x) for x in parts[:k]) + k
+            return [x.decode("latin-1") for x in parts[:k]]
 
         try:
             expect(b"SDNA")
             expect(b"NAME")
-            names = strings(count())
+            self._names = strings(count())
             expect(b"TYPE")
-            types = strings(count())
+            self._types = types = strings(count())
             expect(b"TLEN")
-            tlen = list(struct.unpack_from(f"{e}{len(types)}h", d, pos))
+            self._tlen = list(struct.unpack_from(f"{e}{len(types)}h", d, pos))
             pos += 2 * len(types)
             expect(b"STRC")
-            info = [_name_info(n) for n in names]
-            self.structs: dict[str, list[_Field]] = {}
+            # fields are laid out on first use (a file has ~1000 structs, we read ~15)
+            self._raw: dict[str, tuple[int, tuple]] = {}
+            self._fields: dict[str, list[_Field]] = {}
             self.struct_names: list[str] = []
             for _ in range(count()):
                 t, nf = struct.unpack_from(f"{e}2h", d, pos)
                 pos += 4
                 pairs = struct.unpack_from(f"{e}{2 * nf}h", d, pos)
                 pos += 4 * nf
-                off, fields = 0, []
-                for ft, fn in zip(pairs[0::2], pairs[1::2]):
-                    base, ptr, arr = info[fn]
-                    size = (self.psize if ptr else tlen[ft]) * arr
-                    fields.append(_Field(types[ft], base, off, size, ptr, arr))
-                    off += size
-                self.structs[types[t]] = fields
+                self._raw[types[t]] = (t, pairs)
                 self.struct_names.append(types[t])
         except (ValueError, IndexError, struct.error):
             raise AssetError("corrupt .blend file (unreadable SDNA)", self.path) from None
@@ -202,9 +196,22 @@ class BlendFile:
     def struct_of(self, blk: Block) -> str | None:
         return self.struct_names[blk.sdna] if 0 <= blk.sdna < len(self.struct_names) else None
 
+    def fields(self, struct_name: str) -> list[_Field]:
+        """The fields of ``struct_name`` with their offsets (empty: no such struct)."""
+        if struct_name not in self._fields:
+            raw = self._raw.get(struct_name)
+            off, fields = 0, []
+            for ft, fn in zip(raw[1][0::2], raw[1][1::2]) if raw else ():
+                base, ptr, arr = _name_info(self._names[fn])
+                size = (self.psize if ptr else self._tlen[ft]) * arr
+                fields.append(_Field(self._types[ft], base, off, size, ptr, arr))
+                off += size
+            self._fields[struct_name] = fields
+        return self._fields[struct_name]
+
     def field(self, struct_name: str, name: str) -> _Field | None:
         """A field of ``struct_name`` by name (first match), or None."""
-        return next((f for f in self.structs.get(struct_name, ()) if f.name == name), None)
+        return next((f for f in self.fields(struct_name) if f.name == name), None)
 
     def field_path(self, struct_name: str, *names: str) -> tuple[int, _Field] | None:
         """Offset and field of a nested member (``Scene``, ``unit``, ``scale_length``)."""
@@ -218,8 +225,8 @@ class BlendFile:
         return off, f
 
     def struct_size(self, struct_name: str) -> int:
-        fs = self.structs.get(struct_name, [])
-        return sum(f.size for f in fs)
+        raw = self._raw.get(struct_name)
+        return self._tlen[raw[0]] if raw else 0
 
     def elements(self, struct_name: str):
         """(block, element offset) of every stored instance of ``struct_name``."""
