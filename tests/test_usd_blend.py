@@ -610,3 +610,25 @@ def test_usd_instances_render_aligned(session, tmp_path):
     P = lo.triangles.reshape(-1, 3) / lo.object_to_world[0, 0]
     # boxes at x 0 and 3, spheres (tessellated: within 3 %) at z 2 and y 3
     np.testing.assert_allclose(np.ptp(P, axis=0), [4.0, 4.0, 3.0], atol=0.03)
+
+
+def test_usda_up_axis_from_the_header_agrees_with_pxr(tmp_path):
+    """Discovery asks every file its up axis: a USDA answers from its metadata block alone,
+    the same as pxr's full parse, with strings and nested dictionaries in the way."""
+    from pxr import Sdf
+
+    from orgdata.meshes.usd import _usda_header
+
+    tricky = tmp_path / "tricky.usda"
+    tricky.write_text('#usda 1.0\n# a comment (with a paren\n(\n    doc = """upAxis = "Q" ) ("""\n'
+                      '    customLayerData = {\n        string upAxis = "X"\n    }\n'
+                      '    metersPerUnit = 2.5e-2\n    upAxis = "Z"\n)\n'
+                      + _usda_box("Z").split(")\n", 1)[1])
+    plain = tmp_path / "plain.usda"
+    plain.write_text("#usda 1.0\n" + _usda_box("Z").split(")\n", 1)[1])
+    for p in (tricky, plain, ASSETS / "UtahTeapot.usd"):
+        layer = Sdf.Layer.OpenAsAnonymous(str(p))
+        ref = {k: layer.pseudoRoot.GetInfo(k) if layer.pseudoRoot.HasInfo(k) else None
+               for k in ("upAxis", "metersPerUnit")}
+        assert _usda_header(p) == ref, p
+    assert _usda_header(tricky) == {"upAxis": "Z", "metersPerUnit": 0.025}

@@ -379,7 +379,10 @@ def blend_scene_name(bf: BlendFile) -> str | None:
 def blend_meters_per_unit(path: Path) -> float | None:
     """Metres per Blender unit of the file's scene: ``unit_settings.scale_length`` (1.0 unless
     the file scales its units; 0 means 1 in Blender)."""
-    bf = open_blend(path)
+    try:
+        bf = open_blend(path)
+    except (AssetError, OSError):
+        return None  # a bad file fails in pre-flight, with its reason
     blk = _scene_block(bf)
     fp = bf.field_path("Scene", "unit", "scale_length")
     if blk is None or fp is None:

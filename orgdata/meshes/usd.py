@@ -129,7 +129,60 @@ def _bad_member(name: str) -> bool:
         any(part == ".." for part in n.split("/"))
 
 
+#: How much of a USDA file is read for its layer metadata before parsing it all.
+_HEADER_BYTES = 1 << 20
+_TOKEN = re.compile(r'\s+|#[^\n]*|"""(?:\\.|[^\\])*?"""|\'\'\'(?:\\.|[^\\])*?\'\'\'|"(?:\\.|[^"\\\n])*"'
+                    r"|'(?:\\.|[^'\\\n])*'|[()\[\]{}=]|[^\s()\[\]{}=\"'#]+")
+
+
+def _usda_header(path: Path) -> dict | None:
+    """The layer metadata of a USDA text file read from its header alone (discovery calls the
+    registry's ``up_axis`` for every file: a 100 MB USDA is not parsed for it), or None when
+    the file is not USDA text or its metadata block does not end within the first MiB."""
+    with open(path, "rb") as f:
+        head = f.read(_HEADER_BYTES)
+    if not head.startswith(b"#usda"):
+        return None
+    text = head.decode("utf-8", "replace").split("\n", 1)[-1]
+    toks, depth, pos = [], 0, 0
+    while pos < len(text):
+        m = _TOKEN.match(text, pos)
+        if m is None:
+            return None
+        pos, t = m.end(), m.group()
+        if t.isspace() or t.startswith("#"):
+            continue
+        if depth == 0 and t != "(":
+            return {"upAxis": None, "metersPerUnit": None}  # no layer metadata: USD's fallbacks
+        if t in "([{":
+            depth += 1
+        elif t in ")]}":
+            depth -= 1
+            if depth == 0:
+                break
+        elif depth == 1:  # the block's own entries, not nested dictionaries or lists
+            toks.append(t)
+    else:
+        return None  # not closed within the header bytes (or a string cut by them)
+    info: dict = {"upAxis": None, "metersPerUnit": None}
+    for k in range(len(toks) - 2):
+        if toks[k] in info and toks[k + 1] == "=":
+            v = toks[k + 2]
+            if toks[k] == "upAxis" and v[:1] in "\"'":
+                info["upAxis"] = v[1:-1] if v[1:-1].isalpha() else None
+            elif toks[k] == "metersPerUnit":
+                try:
+                    info["metersPerUnit"] = float(v)
+                except ValueError:
+                    return None
+    return info
+
+
 def _root_info(path: Path) -> dict:
+    if path.suffix.lower() != ".usdz":
+        info = _usda_header(path)
+        if info is not None:
+            return info
     layer = _open_layer(path)
     return {"upAxis": layer.pseudoRoot.GetInfo("upAxis") if layer.pseudoRoot.HasInfo("upAxis") else None,
             "metersPerUnit": layer.pseudoRoot.GetInfo("metersPerUnit")
