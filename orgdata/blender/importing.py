@@ -163,6 +163,11 @@ def _import_usd(p: str):
         relative_path=False)
 
 
+#: Instances one file may make real (each becomes an object; the triangle budget is checked
+#: on the result).
+MAX_INSTANCES = 100_000
+
+
 def _realise_instances() -> None:
     """Make every remaining instance real (a USD PointInstancer, a geometry-nodes scatter,
     particles or dupli-verts in a .blend): Cycles renders instances, but the labels are traced
@@ -172,13 +177,17 @@ def _realise_instances() -> None:
 
     dg = bpy.context.evaluated_depsgraph_get()
     dg.update()
-    made, instancers = [], set()
+    made, instancers, meshes = [], set(), {}
     for inst in dg.object_instances:
         if not inst.is_instance or inst.object.type != "MESH":
             continue
+        if len(made) >= MAX_INSTANCES:
+            raise AssetError(f"more than {MAX_INSTANCES} instances")
         instancers.add(inst.parent.original.name_full)
-        me = bpy.data.meshes.new_from_object(inst.object, preserve_all_data_layers=True, depsgraph=dg)
-        made.append((f"{inst.object.original.name}_instance", me, inst.matrix_world.copy()))
+        key = inst.object.data.as_pointer()  # the evaluated geometry the instance shows
+        if key not in meshes:  # one mesh per geometry, shared by its copies
+            meshes[key] = bpy.data.meshes.new_from_object(inst.object, preserve_all_data_layers=True, depsgraph=dg)
+        made.append((f"{inst.object.original.name}_instance", meshes[key], inst.matrix_world.copy()))
     if not made:
         return
     coll = bpy.context.scene.collection
