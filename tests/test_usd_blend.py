@@ -632,3 +632,33 @@ def test_usda_up_axis_from_the_header_agrees_with_pxr(tmp_path):
                for k in ("upAxis", "metersPerUnit")}
         assert _usda_header(p) == ref, p
     assert _usda_header(tricky) == {"upAxis": "Z", "metersPerUnit": 0.025}
+
+
+def test_blend_dupli_verts_made_real(session, tmp_path):
+    """A mesh instancing its child at each vertex (dupli-verts): the copies render, the child
+    itself and the instancer's bare vertices do not."""
+    import bmesh
+
+    me = bpy.data.meshes.new("proto")
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=1.0)
+    bm.to_mesh(me)
+    bm.free()
+    child = bpy.data.objects.new("proto", me)
+    child.location = (0, 0, 50)  # where it would stand if it rendered itself
+    pts = bpy.data.meshes.new("points")
+    pts.from_pydata([(0, 0, 0), (3, 0, 0), (0, 3, 0)], [], [])
+    parent = bpy.data.objects.new("points", pts)
+    parent.instance_type = "VERTS"
+    child.parent = parent
+    sc = bpy.data.scenes.new("S")
+    sc.collection.objects.link(parent)
+    sc.collection.objects.link(child)
+    made = [me, child, pts, parent, sc]
+    path = tmp_path / "dupli.blend"
+    bpy.data.libraries.write(str(path), set(made), path_remap="NONE")
+    bpy.data.batch_remove(made)
+    lo = session.load_object(path)
+    assert lo.n_meshes == 3 and len(lo.triangles) == 36
+    P = lo.triangles.reshape(-1, 3) / lo.object_to_world[0, 0]
+    np.testing.assert_allclose(np.ptp(P, axis=0), [4.0, 4.0, 1.0], atol=1e-6)

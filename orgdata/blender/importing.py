@@ -199,12 +199,19 @@ def _realise_instances() -> None:
         ob = bpy.data.objects.get(name)
         if ob is None:
             continue
+        if ob.instance_type in ("VERTS", "FACES"):  # its children render only as the copies
+            for child in list(ob.children):
+                bpy.data.objects.remove(child, do_unlink=True)
         ob.instance_type = "NONE"
-        if ob.type == "MESH":  # its own evaluated mesh, without the instances
+        if not ob.show_instancer_for_render:  # the file renders the copies, not the instancer
+            bpy.data.objects.remove(ob, do_unlink=True)
+        elif ob.type == "MESH":  # its own evaluated mesh, without the instances
             ev = ob.evaluated_get(dg)
             own = bpy.data.meshes.new_from_object(ev, preserve_all_data_layers=True, depsgraph=dg)
             ob.modifiers.clear()
             ob.data = own
+            if not len(own.polygons):  # bare points that only placed the copies
+                bpy.data.objects.remove(ob, do_unlink=True)
         else:  # a point cloud or empty that only carried instances: the copies replace it
             bpy.data.objects.remove(ob, do_unlink=True)
     bpy.context.view_layer.update()
