@@ -53,6 +53,42 @@ Exit status:
      committed, no process is left; rerun the same command to resume"""
 
 
+class DatasetLocation(click.ParamType):
+    """A dataset folder (which must exist) or an ``s3://bucket/prefix`` URI. A URI is read through
+    a local view (:func:`orgdata.dataset.remote.local_view`: its manifest, plan, logs and shards,
+    the shards from the shard cache), removed when the command ends: the command receives a local
+    folder either way. :func:`remote_origin` gives the URI back for messages and output rules."""
+
+    name = "DATASET"
+
+    def convert(self, value, param, ctx):
+        from ..dataset.remote import is_remote
+
+        if not is_remote(str(value)):
+            return click.Path(exists=True, file_okay=False).convert(value, param, ctx)
+        import shutil
+
+        from ..dataset.remote import local_view
+
+        try:
+            view = local_view(str(value))
+        except (FileNotFoundError, ValueError) as e:
+            raise UsageProblem(str(e)) from None
+        except OSError as e:  # object storage refused or unreachable: the setup, not the data
+            raise SetupFailed(f"{value}: cannot read it ({e})".replace("\n", " ")) from None
+        if ctx is not None:
+            ctx.call_on_close(lambda: shutil.rmtree(view, ignore_errors=True))
+            ctx.meta.setdefault("orgdata.remote_views", {})[str(view)] = str(value)
+        click.echo(f"{value}: reading a local copy in {view}", err=True)
+        return str(view)
+
+
+def remote_origin(path) -> str | None:
+    """The ``s3://`` URI a :class:`DatasetLocation` argument was read from, None for a local one."""
+    ctx = click.get_current_context(silent=True)
+    return None if ctx is None else ctx.meta.get("orgdata.remote_views", {}).get(str(path))
+
+
 def rerun_command() -> str:
     """This command line as the user can type it again (a stopped render or training resumes)."""
     import shlex

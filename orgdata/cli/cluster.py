@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import UsageProblem, plan_options, resolve_objects
+from ._common import DatasetLocation, UsageProblem, remote_origin, plan_options, resolve_objects
 
 
 @click.command(name="plan")
@@ -70,7 +70,7 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
 
 
 @click.command(name="merge")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @click.option("--verify-sha256", is_flag=True, help="Also re-hash every shard file (reads all bytes).")
 def merge(dataset_dir, verify_sha256):
     """Combine rendered slices in DATASET_DIR into one dataset and mark it complete.
@@ -84,6 +84,6 @@ def merge(dataset_dir, verify_sha256):
         rep = merge_dataset(dataset_dir, verify_sha256=verify_sha256)
     except (FileNotFoundError, ManifestDamaged) as e:  # not a planned dataset, or its manifest is damaged
         raise UsageProblem(str(e)) from None
-    click.echo(f"merge of {dataset_dir}:")
+    click.echo(f"merge of {remote_origin(dataset_dir) or dataset_dir}:")
     click.echo(rep.text())
     sys.exit(0 if rep.complete else 1)

@@ -5,11 +5,11 @@ import sys
 
 import click
 
-from ._common import UsageProblem
+from ._common import DatasetLocation, UsageProblem
 
 
 @click.command(name="credits")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False),
               help="File to write (CREDITS.md, credits.csv, credits.json).")
 @click.option("--format", "fmt", type=click.Choice(["md", "csv", "json"]), default=None,

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import click
 
-from ._common import UsageProblem, row_option, usage_errors
+from ._common import DatasetLocation, UsageProblem, row_option, usage_errors
 
 
 @click.command(name="export")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @row_option("OBJECT_ID:VIEW of the view to export (with --out; `orgdata ls DATASET_DIR` lists them).")
 @click.option("--out", default=None, type=click.Path(file_okay=False), help="With --row: directory to write into.")
 @click.option("--images", "images_dir", default=None, type=click.Path(file_okay=False),

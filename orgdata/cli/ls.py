@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import click
 
-from ._common import UsageProblem, usage_errors
+from ._common import DatasetLocation, UsageProblem, usage_errors
 
 
 @click.command(name="ls")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @click.option("--objects", "objects_only", is_flag=True, help="One line per object id instead of per view.")
 @click.option("--split", type=click.Choice(["all", "train", "val", "test"]), default="all", show_default=True,
               help="Only views of this object split (8:1:1 by object hash) or of --index.")

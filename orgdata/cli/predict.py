@@ -5,7 +5,7 @@ import sys
 
 import click
 
-from ._common import SetupFailed, UsageProblem
+from ._common import DatasetLocation, SetupFailed, UsageProblem
 
 
 @click.command(name="predict")
@@ -13,7 +13,7 @@ from ._common import SetupFailed, UsageProblem
               help="Run directory (latest checkpoint) or a .safetensors file inside RUN_DIR/checkpoints.")
 @click.option("--images", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="Image files (repeat the option, or pass several after one --images).")
-@click.option("--dataset", type=click.Path(exists=True, file_okay=False), default=None,
+@click.option("--dataset", type=DatasetLocation(), default=None,
               help="Instead of --images: predict the views of a dataset (keeps object ids, for `eval`).")
 @click.option("--split", type=click.Choice(["all", "train", "val", "test"]), default=None,
               help="With --dataset: views of this object split of the checkpoint's run (its split seed "

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import click
 
-from ._common import UsageProblem, problems, row_option, usage_errors
+from ._common import DatasetLocation, UsageProblem, problems, row_option, usage_errors
 
 
 @click.command(name="preview")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @click.argument("more_objects", nargs=-1, metavar="")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG to write.")
 @click.option("--rows", type=click.IntRange(min=0), default=8, show_default=True, help="Views on the sheet (0 = all selected).")

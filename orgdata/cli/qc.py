@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import UsageProblem
+from ._common import DatasetLocation, UsageProblem
 
 
 def _show_rules(ctx, _param, value):
@@ -15,7 +15,7 @@ def _show_rules(ctx, _param, value):
 
 
 @click.command(name="qc")
-@click.argument("dataset_dir", required=False, type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", required=False, type=DatasetLocation())
 @click.option("--out", "out", required=False, type=click.Path(dir_okay=False),
               help="Index file to write (INDEX.parquet: one row per view with keep, failed_rules, split).")
 @click.option("--rules", "rules", default=None, type=click.Path(exists=True, dir_okay=False),

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import click
 
-from ._common import problems, row_option, usage_errors
+from ._common import DatasetLocation, problems, row_option, usage_errors
 
 
 @click.command(name="reconstruct")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @row_option("OBJECT_ID:VIEW of the view to reconstruct (`orgdata ls DATASET_DIR` lists them).", required=True)
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Directory to write into.")
 @click.option("--source", default="gt", show_default=True,

@@ -33,16 +33,21 @@ from ._common import (RENDER_EXIT_CODES, SetupFailed, UsageProblem, plan_options
 @click.option("--break-lock", "break_lock", is_flag=True,
               help="Break another host's lock on these shards when its heartbeat is older than "
                    "10 minutes (its run is gone: a node that died). A live lock is never broken.")
+@click.option("--stage", "stage", default=None, type=click.Path(file_okay=False),
+              help="With an s3:// --out: the local staging folder shards are closed in before "
+                   "they are uploaded (default: under the temp folder, named after --out, so a "
+                   "rerun on this host resumes from it). docs/storage.md.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, seed, workers, limit, device,
            renderer, backend, address, slice_index, num_slices, retry_failed, retry_classes, verify,
-           break_lock, quiet):
+           break_lock, stage, quiet):
     """Render every .obj/.glb/.gltf/.ply/.stl under INPUTS (or every row of --objects TABLE)
     into the dataset at --out.
 
     Rerunning the same command resumes. A different spec (in any key that changes the rows),
     seed, renderer or object set into the same directory is refused, naming each difference;
     execution settings (--device, --workers, --backend, timeouts) may change freely."""
+    from ..dataset.staged import RemoteUnavailable
     from ..dataset.store import DatasetLocked, ManifestDamaged, PlanMismatch
     from ..pipeline.interrupt import RunInterrupted
     from ..signals import exit_code
@@ -84,7 +89,7 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
                                  progress=not quiet, assets=assets, retry_failed=classes,
                                  echo=lambda m: click.echo(m, err=True), left_out=left_out,
                                  verify=verify,
-                                 break_lock=break_lock)
+                                 break_lock=break_lock, stage=stage)
     except RunInterrupted as e:
         click.echo(f"render: {e}; resume with: {rerun_command()}", err=True)
         if backend != "loky":
@@ -94,7 +99,7 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
             sys.stderr.flush()
             os._exit(exit_code(e.signum))
         sys.exit(exit_code(e.signum))
-    except (DatasetLocked, ManifestDamaged) as e:
+    except (DatasetLocked, ManifestDamaged, RemoteUnavailable) as e:
         raise SetupFailed(str(e)) from None
     except SetupError as e:
         raise SetupFailed(f"{e}\nThis is a setup error: nothing was recorded against any object; fix "

@@ -5,9 +5,11 @@ import json
 
 import click
 
+from ._common import DatasetLocation, UsageProblem, remote_origin
+
 
 @click.command(name="stats")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
 @click.option("--out-dir", type=click.Path(file_okay=False), default=None,
               help="Where the histogram PNGs and stats.json go (default DATASET_DIR/stats).")
@@ -23,6 +25,9 @@ def stats(dataset_dir, as_json, out_dir, no_plots):
 
     with usage_errors(ValueError, FileNotFoundError):
         s = dataset_stats(dataset_dir)
+    if out_dir is None and remote_origin(dataset_dir):
+        raise UsageProblem(f"{remote_origin(dataset_dir)}: give --out-dir DIR for the statistics of a "
+                           "dataset in object storage (stats/ is written next to a local one)")
     target = Path(out_dir) if out_dir else Path(dataset_dir) / "stats"
     written = [write_stats_json(s, target)] if no_plots else write_histograms(s, target)
     if as_json:

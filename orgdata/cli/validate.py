@@ -6,9 +6,11 @@ import sys
 
 import click
 
+from ._common import DatasetLocation
+
 
 @click.command(name="validate")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @click.option("--deep", is_flag=True, help="Also re-import each source asset and re-trace its views.")
 @click.option("--jobs", "-j", type=int, default=1, show_default=True,
               help="Parallel worker processes (units: shard row groups; -1 = all cores).")

@@ -36,7 +36,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 __all__ = ["REMOTE_SCHEMES", "is_remote", "open_location", "join", "s3_settings", "list_shards",
-           "read_bytes", "ShardCache", "default_cache_dir", "DEFAULT_CACHE_BYTES"]
+           "read_bytes", "ShardCache", "default_cache_dir", "DEFAULT_CACHE_BYTES", "local_view"]
 
 REMOTE_SCHEMES = ("s3",)
 #: a cache entry's name: 24 hex digits of its key, then the remote file name
@@ -343,3 +343,61 @@ class ShardCache:
                     if time.time() - t.stat().st_mtime > 3600:
                         t.unlink()
         return removed
+
+
+#: A view folder older than this (seconds) was left by a killed tool: removed by the next one.
+_VIEW_STALE_S = 24 * 3600
+
+
+def local_view(location, cache: ShardCache | None = None) -> Path:
+    """A local dataset folder to read ``location`` through: ``location`` itself when it is a
+    local path; for a URI a new folder ``<cache dir>/.views/<name>`` holding its top-level files
+    (``manifest.json``, ``plan.json``, ...), its ``logs/`` and, under their own relative paths,
+    its shards (:func:`list_shards`) as hard links to whole copies in ``cache`` (so an eviction
+    never removes a shard from under a reader; a copy where the cache folder cannot hold links).
+    The caller removes the folder (``shutil.rmtree``) when done; views older than a day, left by
+    killed tools, are removed here. Tools that read dataset folders thus read object storage
+    unchanged; what they write goes elsewhere (the view is not the dataset)."""
+    import shutil
+    import tempfile
+
+    import pyarrow.fs as pafs
+
+    if not is_remote(str(location)):
+        return Path(location)
+    loc = str(location).rstrip("/")
+    shards = list_shards(loc)  # FileNotFoundError naming the location when it holds none
+    cache = cache or ShardCache()
+    views = cache.dir / ".views"
+    views.mkdir(parents=True, exist_ok=True)
+    for old in views.iterdir():
+        with contextlib.suppress(OSError):
+            if time.time() - old.stat().st_mtime > _VIEW_STALE_S:
+                shutil.rmtree(old, ignore_errors=True)
+    u = urlparse(loc)
+    view = Path(tempfile.mkdtemp(prefix=f"{u.netloc}-{Path(u.path).name or 'root'}-", dir=views))
+    try:
+        fs, root = open_location(loc)
+        for sub in ("", "logs"):
+            d = f"{root}/{sub}".rstrip("/")
+            for info in fs.get_file_info(pafs.FileSelector(d, allow_not_found=True, recursive=bool(sub))):
+                if info.type != pafs.FileType.File:
+                    continue
+                dst = view / info.path[len(root) + 1:]
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                with fs.open_input_stream(info.path) as src, open(dst, "wb") as out:
+                    while chunk := src.read(8 << 20):
+                        out.write(chunk)
+        for uri in shards:
+            rel = uri[len(loc) + 1:] if uri.startswith(loc + "/") else Path(urlparse(uri).path).name
+            dst = view / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            src = cache.path(uri)
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copyfile(src, dst)
+    except BaseException:
+        shutil.rmtree(view, ignore_errors=True)
+        raise
+    return view

@@ -153,6 +153,11 @@ class DatasetStore:
         self.manifest_path = self.root / "manifest.json"
         self._by_shard: tuple[dict, dict[int, list[ObjectEntry]]] | None = None
 
+    @property
+    def location(self) -> str:
+        """Where the dataset is, as the user named it (its folder here; a URI for a staged store)."""
+        return str(self.root)
+
     # --- setup ---------------------------------------------------------------------------
     def ensure_dirs(self) -> None:
         for d in (self.shards_dir, self.staging_dir, self.logs_dir, self.tmp_dir):
@@ -411,7 +416,7 @@ class DatasetStore:
             tables: dict[str, pa.Table] = {}
             exec_of: dict[str, int | None] = {}
             if old is not None:  # rows already committed stay as they are
-                t_old = pq.read_table(self.root / old["file"], schema=SCHEMA)
+                t_old = self.read_committed(old)
                 oids = t_old.column("object_id").to_pylist()
                 ex_old = dict(zip(old["objects"], old.get("object_execution") or [None] * len(old["objects"])))
                 for oid in old["objects"]:
@@ -490,6 +495,26 @@ class DatasetStore:
             return m
 
     # --- completeness -------------------------------------------------------------------------
+    # Where committed shard files live: under ``shards/`` here; a store staged for object
+    # storage (orgdata.dataset.staged) answers these from the bucket.
+    def committed_size(self, sh: dict) -> int | None:
+        """Bytes of the committed shard ``sh`` (a manifest entry), None when its file is missing."""
+        path = self.root / sh["file"]
+        return path.stat().st_size if path.is_file() else None
+
+    def committed_sha256(self, sh: dict) -> str:
+        return sha256_file(self.root / sh["file"])
+
+    def read_committed(self, sh: dict) -> pa.Table:
+        return pq.read_table(self.root / sh["file"], schema=SCHEMA)
+
+    def set_aside(self, sh: dict) -> None:
+        """Move a committed shard file found damaged to ``damaged/`` (before it is rendered again)."""
+        path = self.root / sh["file"]
+        if path.exists():
+            (self.root / "damaged").mkdir(exist_ok=True)
+            os.replace(path, self.root / "damaged" / f"{path.name}.{int(time.time())}")
+
     def check_committed(self, plan: dict, shards: set[int], verify: bool = False) -> list[str]:
         """Check that each committed shard of ``shards`` exists with its recorded size (and its
         recorded sha256 when ``verify``). A shard that does not is taken out of the manifest so
@@ -502,15 +527,14 @@ class DatasetStore:
             index = int(sh["index"])
             if index not in shards:
                 continue
-            path = self.root / sh["file"]
-            if not path.is_file():
+            size = self.committed_size(sh)
+            if size is None:
                 bad[index] = f"shard {index} ({sh['file']}) is missing"
                 continue
-            size = path.stat().st_size
             if sh.get("bytes") is not None and size != int(sh["bytes"]):
                 bad[index] = (f"shard {index} ({sh['file']}) has {size} bytes, {sh['bytes']} were "
                               "committed")
-            elif verify and sh.get("sha256") and sha256_file(path) != sh["sha256"]:
+            elif verify and sh.get("sha256") and self.committed_sha256(sh) != sh["sha256"]:
                 bad[index] = f"shard {index} ({sh['file']}) does not match its recorded sha256"
         if not bad:
             return []
@@ -520,10 +544,7 @@ class DatasetStore:
             gone = {o for sh in drop for o in sh.get("objects", [])}
             executions = m.get("executions", [])
             for sh in drop:
-                path = self.root / sh["file"]
-                if path.exists():
-                    (self.root / "damaged").mkdir(exist_ok=True)
-                    os.replace(path, self.root / "damaged" / f"{path.name}.{int(time.time())}")
+                self.set_aside(sh)
                 for e in self.shard_members(plan, int(sh["index"])):
                     f = next((x for x in m.get("failures", []) if x["object_id"] == e.object_id), None)
                     if f is not None and not self.is_staged(e.object_id):
@@ -594,6 +615,7 @@ class RunLock:
         import threading
 
         self.store = store
+        self.store_name = str(store.root)  # how messages name the dataset
         self.name = "all" if num_slices is None else f"slice-{slice_index}-of-{num_slices}"
         self.path = store.locks_dir / f"{self.name}.json"
         self.shards = set(slice_shards(plan["num_shards"], slice_index, num_slices))
@@ -615,57 +637,59 @@ class RunLock:
         return (f"pid {h.get('pid')} on {h.get('host')}, started {h.get('started')} ({what}"
                 + (f", Slurm job {h['slurm_job']}" if h.get("slurm_job") else "") + ")")
 
-    def _acquire(self, plan: dict, break_lock: bool) -> None:
+    def judge(self, h: dict, where: str, plan: dict, break_lock: bool) -> str | None:
+        """What to do about the lock record ``h`` (found at ``where``) of another run: None when
+        its shards do not overlap this run's, a note when it may be taken over or broken (see the
+        class docstring); raises :class:`DatasetLocked` naming its holder otherwise."""
         import socket
 
         from ..tempdirs import pid_alive
 
+        sl = h.get("slice")
+        theirs = set(slice_shards(plan["num_shards"], sl[0] if sl else None, sl[1] if sl else None))
+        if not theirs & self.shards:
+            return None
+        who = self._holder_text(h)
+        if h.get("host") == socket.gethostname():
+            pid = int(h.get("pid", 0))
+            start = _process_start(pid) if pid else None
+            same = (pid_alive(pid) and pid != os.getpid()
+                    and (h.get("process_start") is None or start is None
+                         or abs(start - float(h["process_start"])) < 1.0))
+            if not same:
+                return f"took over the lock of a run that is gone ({who})"
+        elif h.get("slurm_job") and h.get("slurm_job") == self.record["slurm_job"]:
+            return f"took over the lock of an earlier run of this Slurm job ({who})"
+        else:
+            age = time.time() - float(h.get("heartbeat", 0))
+            if break_lock and age > LOCK_STALE_S:
+                return f"broke the lock of {who}: no heartbeat for {age:.0f} s"
+            raise DatasetLocked(
+                f"{self.store_name} is being rendered by another run: {who}; last heartbeat "
+                f"{age:.0f} s ago (lock file {where}). Wait for it to finish, or render another "
+                f"slice. If that run is gone (its node died), --break-lock breaks a lock "
+                f"whose heartbeat is older than {LOCK_STALE_S:.0f} s"
+                + ("." if age > LOCK_STALE_S or not break_lock else
+                   f"; this one beat {age:.0f} s ago, so it is treated as alive."))
+        raise DatasetLocked(
+            f"{self.store_name} is being rendered by another run: {who} (lock file {where}). Wait "
+            "for it to finish, or render another slice; two runs of the same shards would "
+            "render every object twice.")
+
+    def _acquire(self, plan: dict, break_lock: bool) -> None:
         store = self.store
         store.locks_dir.mkdir(parents=True, exist_ok=True)
-        host = socket.gethostname()
         with store.lock():
             for p in sorted(store.locks_dir.glob("*.json")):
                 try:
                     h = json.loads(p.read_text())
-                    sl = h.get("slice")
-                    theirs = set(slice_shards(plan["num_shards"], sl[0] if sl else None, sl[1] if sl else None))
+                    note = self.judge(h, str(p), plan, break_lock)
                 except (OSError, ValueError, TypeError, IndexError):
                     p.unlink(missing_ok=True)  # an unreadable lock protects nothing
                     continue
-                if not theirs & self.shards:
-                    continue
-                who = self._holder_text(h)
-                if h.get("host") == host:
-                    pid = int(h.get("pid", 0))
-                    start = _process_start(pid) if pid else None
-                    same = (pid_alive(pid) and pid != os.getpid()
-                            and (h.get("process_start") is None or start is None
-                                 or abs(start - float(h["process_start"])) < 1.0))
-                    if not same:
-                        self.notes.append(f"took over the lock of a run that is gone ({who})")
-                        p.unlink(missing_ok=True)
-                        continue
-                elif h.get("slurm_job") and h.get("slurm_job") == self.record["slurm_job"]:
-                    self.notes.append(f"took over the lock of an earlier run of this Slurm job ({who})")
+                if note is not None:
+                    self.notes.append(note)
                     p.unlink(missing_ok=True)
-                    continue
-                else:
-                    age = time.time() - float(h.get("heartbeat", 0))
-                    if break_lock and age > LOCK_STALE_S:
-                        self.notes.append(f"broke the lock of {who}: no heartbeat for {age:.0f} s")
-                        p.unlink(missing_ok=True)
-                        continue
-                    raise DatasetLocked(
-                        f"{store.root} is being rendered by another run: {who}; last heartbeat "
-                        f"{age:.0f} s ago (lock file {p}). Wait for it to finish, or render another "
-                        f"slice. If that run is gone (its node died), --break-lock breaks a lock "
-                        f"whose heartbeat is older than {LOCK_STALE_S:.0f} s"
-                        + ("." if age > LOCK_STALE_S or not break_lock else
-                           f"; this one beat {age:.0f} s ago, so it is treated as alive."))
-                raise DatasetLocked(
-                    f"{store.root} is being rendered by another run: {who} (lock file {p}). Wait "
-                    "for it to finish, or render another slice; two runs of the same shards would "
-                    "render every object twice.")
             atomic_write_json(self.path, self.record, store.tmp_dir)
         import threading
 
@@ -674,10 +698,14 @@ class RunLock:
 
     def _beat(self) -> None:
         while not self._stop.wait(LOCK_HEARTBEAT_S):
-            try:
-                atomic_write_json(self.path, {**self.record, "heartbeat": time.time()}, self.store.tmp_dir)
-            except OSError:  # a full disk: the run stops on its own writes, not here
-                pass
+            self.beat()
+
+    def beat(self) -> None:
+        """Rewrite the lock file with a fresh heartbeat."""
+        try:
+            atomic_write_json(self.path, {**self.record, "heartbeat": time.time()}, self.store.tmp_dir)
+        except OSError:  # a full disk: the run stops on its own writes, not here
+            pass
 
     def release(self) -> None:
         """Stop the heartbeat and remove the lock file if it is still this run's."""

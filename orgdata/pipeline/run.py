@@ -15,6 +15,7 @@ from concurrent.futures import CancelledError
 from dataclasses import dataclass, field
 from typing import Callable
 
+from ..dataset.staged import RemoteUnavailable, open_store
 from ..dataset.store import DatasetStore, slice_shards
 from ..errors import FAILURE_CLASSES, SetupError
 from ..meshes import Asset, discover
@@ -219,8 +220,14 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
                    progress: bool = True, assets: list[Asset] | None = None,
                    retry_failed: tuple[str, ...] | None = None,
                    echo: Callable[[str], None] | None = None, left_out: list | None = None,
-                   verify: bool = False, break_lock: bool = False) -> RenderSummary:
+                   verify: bool = False, break_lock: bool = False,
+                   stage=None) -> RenderSummary:
     """Render every object under ``inputs`` into dataset ``out``; resumes what is there.
+
+    ``out`` is a folder or an ``s3://bucket/prefix``; the latter is rendered through the local
+    staging folder ``stage`` (default: :func:`orgdata.dataset.staged.default_stage_dir`), and
+    a failure of object storage is :class:`~orgdata.dataset.staged.RemoteUnavailable`, a setup
+    error (see :mod:`orgdata.dataset.staged`).
 
     ``device`` overrides the spec's ``render.device`` (an execution setting: it never changes
     the dataset's identity). ``retry_failed``: failure classes to attempt again (see
@@ -243,12 +250,12 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
     with catch_signals(stop):
         return _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, address,
                        slice_index, num_slices, progress, assets, retry_failed, echo, left_out,
-                       verify, break_lock, stop)
+                       verify, break_lock, stop, stage)
 
 
 def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, address,
             slice_index, num_slices, progress, assets, retry_failed, echo, left_out, verify,
-            break_lock, stop: StopRequest) -> RenderSummary:
+            break_lock, stop: StopRequest, stage=None) -> RenderSummary:
     t_start = time.perf_counter()
     say = echo if echo is not None else (lambda m: warnings.warn(m, stacklevel=3))
     if backend not in BACKENDS:
@@ -271,7 +278,7 @@ def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, 
         assets, left_out = found.assets, found.left_out
     if limit is not None:
         assets = assets[:limit]
-    store = DatasetStore(out)
+    store = open_store(out, stage)
     try:
         plan = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
         my_shards = set(slice_shards(plan["num_shards"], slice_index, num_slices))
@@ -287,6 +294,9 @@ def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, 
                               progress, retry_classes, echo, say, verify, stop, t_start)
     except RunInterrupted as e:
         raise _abort(ctx, e.signum) from None
+    except RemoteUnavailable:  # object storage went away: end the workers, keep what is staged
+        _abort(ctx, None)
+        raise
     except OSError as e:
         code = environment_errno(e)
         if code is None:
@@ -349,7 +359,7 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
         # the half-written files of the workers it killed
         store.drop_partial_writes(lambda pid: pid in killed or not pid_alive(pid))
     done = committed = 0
-    with contextlib.suppress(OSError):
+    with contextlib.suppress(OSError, RemoteUnavailable):  # (a staged store publishes here)
         for s in sorted(ctx.my_shards):
             store.finalize_shard(plan, s, ctx.spec.job.row_group_rows)
     with contextlib.suppress(OSError, ValueError, RuntimeError):
@@ -371,7 +381,7 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
     out = store.root
     store.ensure_manifest({**plan, "left_out": [x.record() for x in left_out or []]})
     entries = [e for e in store.entries(plan) if e.shard in my_shards]
-    summary = RenderSummary(out=str(out), planned=len(entries), left_out=list(left_out or []))
+    summary = RenderSummary(out=store.location, planned=len(entries), left_out=list(left_out or []))
     for prefix in _TMP_PREFIXES:  # scratch folders of workers that died on this host
         sweep_stale(prefix)
     # Completeness is checked, not remembered: a committed shard that is gone or damaged is
@@ -520,7 +530,7 @@ def _report_other_slices(store: DatasetStore, plan: dict, my_shards: set, say) -
     run renders them again)."""
     manifest = store.read_manifest()
     lost = [int(sh["index"]) for sh in manifest.get("shards", [])
-            if int(sh["index"]) not in my_shards and not (store.root / sh["file"]).is_file()]
+            if int(sh["index"]) not in my_shards and store.committed_size(sh) is None]
     if lost:
         say(f"render: {len(lost)} committed shard(s) of other slices are missing ({lost[:8]}"
             f"{' ...' if len(lost) > 8 else ''}); this slice does not render them: run their slices "
