@@ -157,6 +157,25 @@ def read_bytes(location) -> bytes:
         raise OSError(f"{location}: cannot read it ({e})") from None
 
 
+def _read_settled(fs, path: str, what: str) -> bytes:
+    """The content of a small object that a running render may be replacing (``manifest.json``):
+    S3 reads are a HEAD then ranged GETs, which can mix two versions when it is replaced in
+    between, so a JSON object is read again until it parses (a few tries)."""
+    for attempt in range(5):
+        with fs.open_input_stream(path) as f:
+            data = f.read()
+        if not path.endswith(".json"):
+            return data
+        try:
+            json.loads(data)
+            return data
+        except ValueError as e:
+            if attempt == 4:
+                raise ValueError(f"{what}: not valid JSON ({e})") from None
+            time.sleep(0.05 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
 def _exists(fs, path: str) -> bool:
     import pyarrow.fs as pafs
 
@@ -180,11 +199,7 @@ def list_shards(location) -> list[str]:
         return [s]
     man = f"{root}/manifest.json"
     if _exists(fs, man):
-        with fs.open_input_stream(man) as f:
-            try:
-                shards = json.loads(f.read()).get("shards") or []
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{join(s, 'manifest.json')}: not valid JSON ({e})") from None
+        shards = json.loads(_read_settled(fs, man, join(s, "manifest.json"))).get("shards") or []
         if shards:
             return [join(s, x["file"]) for x in shards]
     for sub in ("shards", ""):
@@ -385,9 +400,7 @@ def local_view(location, cache: ShardCache | None = None) -> Path:
                     continue
                 dst = view / info.path[len(root) + 1:]
                 dst.parent.mkdir(parents=True, exist_ok=True)
-                with fs.open_input_stream(info.path) as src, open(dst, "wb") as out:
-                    while chunk := src.read(8 << 20):
-                        out.write(chunk)
+                dst.write_bytes(_read_settled(fs, info.path, join(loc, info.path[len(root) + 1:])))
         for uri in shards:
             rel = uri[len(loc) + 1:] if uri.startswith(loc + "/") else Path(urlparse(uri).path).name
             dst = view / rel

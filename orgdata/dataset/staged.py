@@ -6,11 +6,13 @@ S3 has no rename and no ``flock``, so a render into a bucket runs against a loca
 
 1. a shard is closed locally as always (written under ``.tmp/``, renamed into ``shards/``,
    entered in the local manifest);
-2. it is uploaded whole to its final key ``<prefix>/shards/shard-NNNNN.parquet``: one
-   ``PutObject`` carrying the shard's SHA-256, which the server checks before the object
-   exists (a multipart upload, completed in one call, above :data:`SINGLE_PUT_MAX`), then its
-   size is read back. An S3 object becomes visible only when its upload completes, so no
-   reader ever sees part of a shard under its key;
+2. it is re-hashed (a file that changed since it was closed is set aside and rendered again,
+   never uploaded) and uploaded whole to its final key ``<prefix>/shards/shard-NNNNN.parquet``:
+   one ``PutObject`` carrying the shard's SHA-256, which the server checks before the object
+   exists (AWS S3, MinIO; moto stores it unchecked), or a multipart upload with per-part
+   checksums, completed in one call, above :data:`SINGLE_PUT_MAX`; then its size is read back.
+   An S3 object becomes visible only when its upload completes, so no reader ever sees part of
+   a shard under its key;
 3. only then ``manifest.json`` is rewritten to list it: a read-modify-write conditional on the
    ETag it read (``If-Match``; ``If-None-Match: *`` for the first), so slices on other hosts
    publishing into one manifest never undo each other's entries; a slice replaces only its own
@@ -286,6 +288,9 @@ class StagedStore(DatasetStore):
         self.run_lock_held: RemoteRunLock | None = None
         self._remote_sizes: dict[str, tuple[int, str]] | None = None
         self._synced = False
+        self._logs_up: set[str] = set()
+        #: what publishing found and did that the user should hear (a damaged staged shard)
+        self.notes: list[str] = []
 
     @property
     def location(self) -> str:
@@ -334,17 +339,28 @@ class StagedStore(DatasetStore):
     def publish(self) -> None:
         """Upload the shards committed here and not uploaded yet, then list them in the bucket's
         manifest (this run's shards only), then delete their local files."""
+        damaged = self._publish()
+        if damaged:  # taken out of the manifest (its objects are rendered again), then published
+            self.notes += super().check_committed(self.read_plan(), damaged, verify=True)
+            self._publish()
+
+    def _publish(self) -> set[int]:
         with self.lock():
             plan = self.read_plan()
             m = self.read_manifest()
             if plan is None or not m:
-                return
-            uploaded = []
+                return set()
+            uploaded, damaged = [], set()
             for sh in m.get("shards", []):
                 path = self.root / sh["file"]
                 if path.is_file():
+                    if sha256_file(path) != sh["sha256"]:  # changed since it was closed: never uploaded
+                        damaged.add(int(sh["index"]))
+                        continue
                     self.bucket.put_file(sh["file"], path, sh["sha256"])
                     uploaded.append(path)
+            if damaged:
+                return damaged
             held = self.run_lock_held
             if held is not None and held.lost:
                 raise DatasetLocked(held.lost)
@@ -363,6 +379,17 @@ class StagedStore(DatasetStore):
                                         "changing it; 50 conditional writes lost")
             for p in uploaded:
                 p.unlink(missing_ok=True)
+            self._publish_logs(m, members)
+        return set()
+
+    def _publish_logs(self, m: dict, members: set[str]) -> None:
+        """Upload the logs the manifest's failures of this run's objects name (once each)."""
+        for f in m.get("failures", []):
+            log = f.get("log")
+            if f["object_id"] in members and log and log not in self._logs_up and (self.root / log).is_file():
+                data = (self.root / log).read_bytes()
+                self.bucket.put_bytes(log, data)
+                self._logs_up.add(log)
 
     # --- the store's operations, published --------------------------------------------------------
     def write_or_check_plan(self, plan: dict) -> dict:
