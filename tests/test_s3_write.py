@@ -266,6 +266,7 @@ def test_a_staged_shard_changed_before_its_upload_is_never_uploaded(s3, work, tm
         f.write(bytes([b[0] ^ 0xFF]))
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert "does not match its recorded sha256: its objects are rendered again" in r.stderr, r.stderr
     final = _manifest(s3, prefix)
     assert final["complete"] and final["shards"][0]["sha256"] == first["sha256"]
     assert list((stage / "damaged").glob("shard-00000.parquet.*"))

@@ -289,7 +289,7 @@ class StagedStore(DatasetStore):
         self._remote_sizes: dict[str, tuple[int, str]] | None = None
         self._synced = False
         self._logs_up: set[str] = set()
-        #: what publishing found and did that the user should hear (a damaged staged shard)
+        #: staged shards publishing found damaged (reported by the next check_committed)
         self.notes: list[str] = []
 
     @property
@@ -423,7 +423,8 @@ class StagedStore(DatasetStore):
             self._remote_sizes = None
         if out:
             self.publish()
-        return out
+        found, self.notes = self.notes, []  # staged shards publishing set aside, said once
+        return found + out
 
     def reopen_failures(self, plan: dict, shards: set[int], classes: set[str]) -> list[str]:
         out = super().reopen_failures(plan, shards, classes)
