@@ -270,3 +270,18 @@ def test_a_staged_shard_changed_before_its_upload_is_never_uploaded(s3, work, tm
     final = _manifest(s3, prefix)
     assert final["complete"] and final["shards"][0]["sha256"] == first["sha256"]
     assert list((stage / "damaged").glob("shard-00000.parquet.*"))
+
+
+def test_two_slices_on_two_staging_folders_publish_into_one_manifest(s3, work, tmp_path):  # noqa: F811
+    """Slices started at the same moment (as on two hosts): each publishes its shards into the
+    one manifest with conditional writes, and neither undoes the other's entries."""
+    uri, prefix = f"s3://{BUCKET}/sliced/ds", f"{BUCKET}/sliced/ds"
+    procs = [subprocess.Popen(_render_cmd(work, uri, tmp_path / f"stage-{i}", "--limit", "8",
+                                          "--slice-index", str(i), "--num-slices", "2"), stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=240)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    m = _manifest(s3, prefix)
+    assert [sh["index"] for sh in m["shards"]] == list(range(4)) and m["complete"], m
+    assert len(m["objects_done"]) == 8 and not m["failures"]
+    assert all(0 <= i < len(m["executions"]) for sh in m["shards"] for i in sh["object_execution"])
