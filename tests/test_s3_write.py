@@ -272,10 +272,18 @@ def test_a_staged_shard_changed_before_its_upload_is_never_uploaded(s3, work, tm
     assert list((stage / "damaged").glob("shard-00000.parquet.*"))
 
 
-def test_two_slices_on_two_staging_folders_publish_into_one_manifest(s3, work, tmp_path):  # noqa: F811
-    """Slices started at the same moment (as on two hosts): each publishes its shards into the
-    one manifest with conditional writes, and neither undoes the other's entries."""
+def test_two_slices_on_two_staging_folders_publish_into_one_manifest(s3, work, tmp_path, monkeypatch):  # noqa: F811
+    """`orgdata plan` into the bucket, then slices started at the same moment (as on two hosts):
+    each publishes its shards into the one manifest with conditional writes, and neither undoes
+    the other's entries."""
+    import tempfile
+
     uri, prefix = f"s3://{BUCKET}/sliced/ds", f"{BUCKET}/sliced/ds"
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # plan's default staging folder
+    r = CliRunner().invoke(main, ["plan", str(work / "assets"), "--out", uri, "--spec", str(work / "spec.toml"),
+                                  "--renderer", "embree", "--limit", "8", "--num-slices", "2"])
+    assert r.exit_code == 0 and f"plan written to {uri}/plan.json" in r.output, r.output
+    assert _manifest(s3, prefix)["num_shards"] == 4 and list((tmp_path / "orgdata-stage").iterdir())
     procs = [subprocess.Popen(_render_cmd(work, uri, tmp_path / f"stage-{i}", "--limit", "8",
                                           "--slice-index", str(i), "--num-slices", "2"), stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True) for i in range(2)]

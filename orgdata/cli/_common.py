@@ -48,7 +48,8 @@ Exit status:
   2  usage or setup error (bad option or spec, another dataset in --out, no bpy,
      --device gpu without a GPU, a spec value Blender refuses, a full disk or a
      read-only --out or TMPDIR, another run holding these shards, a damaged
-     manifest.json): nothing was recorded against any object
+     manifest.json, an s3:// --out that cannot be reached or written): nothing
+     was recorded against any object
   130, 143, 129  stopped by SIGINT (Ctrl-C), SIGTERM, SIGHUP: complete shards are
      committed, no process is left; rerun the same command to resume"""
 

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import DatasetLocation, UsageProblem, remote_origin, plan_options, resolve_objects
+from ._common import DatasetLocation, SetupFailed, UsageProblem, remote_origin, plan_options, resolve_objects
 
 
 @click.command(name="plan")
@@ -19,7 +19,9 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
     Every machine that runs `orgdata render` with the same INPUTS, spec, seed and limit computes
     the same plan; slices (--slice-index I --num-slices N) then render disjoint sets of shards
     into the same directory, and `orgdata merge` checks the result."""
-    from ..dataset.store import DatasetStore, ManifestDamaged, PlanMismatch
+    from ..dataset.remote import join
+    from ..dataset.staged import RemoteUnavailable, open_store
+    from ..dataset.store import ManifestDamaged, PlanMismatch
     from ..pipeline.run import make_plan
     from ..spec import SpecError, load_spec
 
@@ -32,14 +34,16 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
         click.echo(f"objects: {note}")
     if limit is not None:
         assets = assets[:limit]
-    store = DatasetStore(out)
+    store = open_store(out)  # an s3:// --out: the plan goes to the bucket (docs/storage.md)
     try:
         p = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
         store.ensure_manifest({**p, "left_out": [x.record() for x in left_out]})
     except (PlanMismatch, ManifestDamaged) as e:
         raise UsageProblem(str(e)) from None
+    except RemoteUnavailable as e:
+        raise SetupFailed(str(e)) from None
     n = p["num_shards"]
-    click.echo(f"plan written to {store.plan_path}")
+    click.echo(f"plan written to {join(store.location, 'plan.json')}")
     click.echo(f"  objects {len(p['objects'])}, views/object {p['views']}, "
                f"rows {len(p['objects']) * p['views']}")
     click.echo(f"  shards {n} ({p['objects_per_shard']} objects each, the last may hold fewer)")
