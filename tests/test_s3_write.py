@@ -293,3 +293,51 @@ def test_two_slices_on_two_staging_folders_publish_into_one_manifest(s3, work, t
     assert [sh["index"] for sh in m["shards"]] == list(range(4)) and m["complete"], m
     assert len(m["objects_done"]) == 8 and not m["failures"]
     assert all(0 <= i < len(m["executions"]) for sh in m["shards"] for i in sh["object_execution"])
+
+
+def test_refused_credentials_are_one_line_naming_the_location():
+    """The error mapping of every bucket call, on the client's own stubbed responses (moto's
+    server accepts any credentials)."""
+    from botocore.stub import Stubber
+
+    from orgdata.dataset.staged import Bucket, Conflict, RemoteUnavailable
+
+    b = Bucket(f"s3://{BUCKET}/creds/ds")
+    with Stubber(b.client) as st:
+        st.add_client_error("head_bucket", service_error_code="403", http_status_code=403)
+        st.add_client_error("put_object", service_error_code="InvalidAccessKeyId", http_status_code=403,
+                            service_message="The AWS Access Key Id you provided does not exist.")
+        st.add_client_error("put_object", service_error_code="PreconditionFailed", http_status_code=412)
+        with pytest.raises(RemoteUnavailable, match=rf"^s3://{BUCKET}/creds/ds: access denied \(403\) "
+                                                    r"while trying to reach the bucket; check the AWS credentials"):
+            b.check()
+        with pytest.raises(RemoteUnavailable, match=r"access denied \(InvalidAccessKeyId\) while trying "
+                                                    rf"to write s3://{BUCKET}/creds/ds/locks/all.json"):
+            b.put_bytes("locks/all.json", b"{}", if_none_match=True)
+        with pytest.raises(Conflict):
+            b.put_bytes("locks/all.json", b"{}", if_none_match=True)
+
+
+def test_a_full_staging_folder_is_a_setup_error_and_the_rerun_completes(s3, work, tmp_path):  # noqa: F811
+    """The full-disk rule of a local render, on the staging folder: exit 2 naming it, nothing
+    recorded against any object, the rerun with space completes."""
+    import resource
+
+    from test_disk_full import _remount, small_fs
+
+    stage, prefix = tmp_path / "stage", f"{BUCKET}/full/ds"
+    cmd = _render_cmd(work, f"s3://{prefix}", stage, "--limit", "4")
+    with small_fs(stage, "160k") as mounted:
+        pre = None
+        if not mounted:  # no tmpfs without root: the same failure from a file-size limit
+            def pre():
+                resource.setrlimit(resource.RLIMIT_FSIZE, (40_000, 40_000))
+        r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=pre)
+        assert r.returncode == 2 and str(stage) in r.stderr, r.stdout + r.stderr
+        assert not list(stage.rglob("*.fail.json")) and not _manifest(s3, prefix).get("failures")
+        if mounted:
+            _remount(stage, "size=64m")
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+    m = _manifest(s3, prefix)
+    assert m["complete"] and len(m["objects_done"]) == 4 and not m["failures"]

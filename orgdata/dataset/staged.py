@@ -68,6 +68,8 @@ __all__ = ["RemoteUnavailable", "Conflict", "Bucket", "StagedStore", "RemoteRunL
 #: Shards up to this size go up in one PutObject (the server checks their SHA-256; S3's limit is 5 GiB).
 SINGLE_PUT_MAX = 4 * 2**30
 _PART = 256 * 2**20
+#: How long a listing of the bucket's shards/ answers questions about committed shards (seconds).
+_LISTING_FRESH_S = 10.0
 
 
 class RemoteUnavailable(SetupError):
@@ -286,7 +288,8 @@ class StagedStore(DatasetStore):
         self.bucket = Bucket(self._location)
         self.my_shards: set[int] | None = None  # the slice this run holds (None: every shard)
         self.run_lock_held: RemoteRunLock | None = None
-        self._remote_sizes: dict[str, tuple[int, str]] | None = None
+        self._remote_sizes: dict[str, tuple[int, str]] | None = None  # a listing of shards/
+        self._listed_at = 0.0
         self._synced = False
         self._logs_up: set[str] = set()
         #: staged shards publishing found damaged (reported by the next check_committed)
@@ -416,11 +419,9 @@ class StagedStore(DatasetStore):
         return out
 
     def check_committed(self, plan: dict, shards: set[int], verify: bool = False) -> list[str]:
-        self._remote_sizes = self.bucket.list("shards")  # one listing, not a HEAD per shard
-        try:
-            out = super().check_committed(plan, shards, verify)
-        finally:
-            self._remote_sizes = None
+        # one listing for every shard, not a HEAD each
+        self._remote_sizes, self._listed_at = self.bucket.list("shards"), time.monotonic()
+        out = super().check_committed(plan, shards, verify)
         if out:
             self.publish()
         found, self.notes = self.notes, []  # staged shards publishing set aside, said once
@@ -449,8 +450,9 @@ class StagedStore(DatasetStore):
     def committed_size(self, sh: dict) -> int | None:
         if (self.root / sh["file"]).is_file():
             return super().committed_size(sh)
-        sizes = self._remote_sizes if self._remote_sizes is not None else self.bucket.list("shards")
-        got = sizes.get(sh["file"])
+        if self._remote_sizes is None or time.monotonic() - self._listed_at > _LISTING_FRESH_S:
+            self._remote_sizes, self._listed_at = self.bucket.list("shards"), time.monotonic()
+        got = self._remote_sizes.get(sh["file"])
         return got[0] if got else None
 
     def committed_sha256(self, sh: dict) -> str:

@@ -15,8 +15,8 @@ from concurrent.futures import CancelledError
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..dataset.staged import RemoteUnavailable, open_store
-from ..dataset.store import DatasetStore, slice_shards
+from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
+from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
 from ..errors import FAILURE_CLASSES, SetupError
 from ..meshes import Asset, discover
 from ..signals import catch as catch_signals, ignore_in_worker
@@ -294,7 +294,9 @@ def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, 
                               progress, retry_classes, echo, say, verify, stop, t_start)
     except RunInterrupted as e:
         raise _abort(ctx, e.signum) from None
-    except RemoteUnavailable:  # object storage went away: end the workers, keep what is staged
+    except (RemoteUnavailable, DatasetLocked):
+        # object storage went away, or another run broke the bucket's lock: end the workers,
+        # keep what is staged
         _abort(ctx, None)
         raise
     except OSError as e:
@@ -539,7 +541,11 @@ def _report_other_slices(store: DatasetStore, plan: dict, my_shards: set, say) -
 
 def _warn_free_space(store: DatasetStore, spec: RenderSpec, objects: int, say) -> None:
     """Warn when the output folder has less free space than the objects still to render need
-    (views × bytes per view of the spec, as estimated for the shard size)."""
+    (views × bytes per view of the spec, as estimated for the shard size). A staging folder
+    holds the open shards' objects and a shard waiting for its upload, not the dataset."""
+    if isinstance(store, StagedStore):
+        plan = store.read_plan() or {}
+        objects = min(objects, 2 * int(plan.get("objects_per_shard", objects)))
     need = objects * spec.job.views * spec.image.width * spec.image.height * _EST_BYTES_PER_PIXEL
     free = free_bytes(store.root)
     if free is not None and free < need:
