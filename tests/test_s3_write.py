@@ -341,3 +341,12 @@ def test_a_full_staging_folder_is_a_setup_error_and_the_rerun_completes(s3, work
         assert r.returncode == 0, r.stdout + r.stderr
     m = _manifest(s3, prefix)
     assert m["complete"] and len(m["objects_done"]) == 4 and not m["failures"]
+
+
+def test_a_staging_folder_serves_one_destination(rendered, work):
+    r = subprocess.run(_render_cmd(work, f"s3://{BUCKET}/elsewhere/ds", rendered["stage"]),
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and (f"the staging folder {rendered['stage']} belongs to {rendered['uri']}, "
+                                  f"not s3://{BUCKET}/elsewhere/ds") in r.stderr, r.stderr
+    r = CliRunner().invoke(main, ["validate", "s3://no-such-bucket-y/ds"])
+    assert r.exit_code == 2 and "s3://no-such-bucket-y/ds: the bucket 'no-such-bucket-y' does not exist" in r.output

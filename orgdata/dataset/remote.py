@@ -197,6 +197,12 @@ def list_shards(location) -> list[str]:
         raise FileNotFoundError(f"{s}: cannot reach it ({e})") from None
     if info.type == pafs.FileType.File:
         return [s]
+    if info.type == pafs.FileType.NotFound and is_remote(s) and "/" in root:
+        bucket, gone = root.split("/", 1)[0], False
+        with contextlib.suppress(OSError):
+            gone = fs.get_file_info(bucket).type == pafs.FileType.NotFound
+        if gone:
+            raise FileNotFoundError(f"{s}: the bucket {bucket!r} does not exist")
     man = f"{root}/manifest.json"
     if _exists(fs, man):
         shards = json.loads(_read_settled(fs, man, join(s, "manifest.json"))).get("shards") or []

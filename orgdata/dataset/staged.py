@@ -307,6 +307,14 @@ class StagedStore(DatasetStore):
         remote_plan, _ = self.bucket.get_json("plan.json")
         self.ensure_dirs()
         with self.lock():
+            mark = self.root / "destination.txt"  # which dataset this staging folder is for
+            if mark.is_file() and mark.read_text().strip() != self.location:
+                raise PlanMismatch(f"the staging folder {self.root} belongs to {mark.read_text().strip()}, "
+                                   f"not {self.location}: pass another --stage folder")
+            if not mark.is_file():
+                from .store import atomic_write_bytes
+
+                atomic_write_bytes(mark, f"{self.location}\n".encode(), self.tmp_dir)
             local_plan = self.read_plan()
             if remote_plan is not None and local_plan is not None and local_plan != remote_plan:
                 raise PlanMismatch(
@@ -333,9 +341,9 @@ class StagedStore(DatasetStore):
         """Shards committed here that the bucket's manifest does not list as they are here."""
         if not local_m:
             return set()
-        theirs = {int(sh["index"]): sh.get("sha256") for sh in (remote_m or {}).get("shards", [])}
-        out = {int(sh["index"]) for sh in local_m.get("shards", [])
-               if (self.root / sh["file"]).is_file() or theirs.get(int(sh["index"])) != sh.get("sha256")}
+        # a shard whose file is here can still be uploaded; one that is neither here nor in the
+        # bucket's manifest is lost (its objects are rendered again), never listed
+        out = {int(sh["index"]) for sh in local_m.get("shards", []) if (self.root / sh["file"]).is_file()}
         return out | (set(local_m.get("empty_shards", [])) - set((remote_m or {}).get("empty_shards", [])))
 
     # --- staging folder → bucket ---------------------------------------------------------------
