@@ -240,8 +240,17 @@ def test_a_live_lock_in_the_bucket_refuses_and_a_stale_one_breaks(s3, work, tmp_
         f.write(json.dumps({**holder, "heartbeat": time.time() - 3600}).encode())
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 2 and "--break-lock" in r.stderr, r.stderr
-    r = subprocess.run(cmd + ["--break-lock"], capture_output=True, text=True)
-    assert r.returncode == 0 and "broke the lock of pid 4242 on node-7" in r.stderr, r.stderr
+    # two runs with staging folders of their own (as on two hosts) break it at the same moment:
+    # one deletes it (If-Match) and creates its own (If-None-Match); no object is rendered twice
+    procs = [subprocess.Popen(_render_cmd(work, f"s3://{prefix}", tmp_path / f"stage-{i}", "--limit", "2",
+                                          "--break-lock"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    outs = [p.communicate(timeout=240) for p in procs]
+    rcs = [p.returncode for p in procs]
+    assert 0 in rcs and set(rcs) <= {0, 2}, outs
+    assert sum("broke the lock of pid 4242 on node-7" in err for _, err in outs) == 1, outs
+    now = [int(ln.split()[-1]) for out, _ in outs for ln in out.splitlines() if "rendered now" in ln]
+    assert sum(now) == 2, outs
     assert _manifest(s3, prefix)["complete"]
 
 
