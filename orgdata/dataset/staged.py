@@ -60,7 +60,8 @@ import pyarrow.parquet as pq
 from ..errors import SetupError
 from .format import SCHEMA
 from .remote import is_remote, join, s3_settings
-from .store import DatasetLocked, DatasetStore, PlanMismatch, RunLock, sha256_file, slice_shards
+from .store import (DatasetLocked, DatasetStore, PlanMismatch, RunLock, atomic_write_bytes,
+                    atomic_write_json, sha256_file, slice_shards)
 
 __all__ = ["RemoteUnavailable", "Conflict", "Bucket", "StagedStore", "RemoteRunLock", "overlay",
            "open_store", "default_stage_dir", "SINGLE_PUT_MAX"]
@@ -312,8 +313,6 @@ class StagedStore(DatasetStore):
                 raise PlanMismatch(f"the staging folder {self.root} belongs to {mark.read_text().strip()}, "
                                    f"not {self.location}: pass another --stage folder")
             if not mark.is_file():
-                from .store import atomic_write_bytes
-
                 atomic_write_bytes(mark, f"{self.location}\n".encode(), self.tmp_dir)
             local_plan = self.read_plan()
             if remote_plan is not None and local_plan is not None and local_plan != remote_plan:
@@ -322,8 +321,6 @@ class StagedStore(DatasetStore):
                     "(its plan.json differs from the bucket's): remove that folder, or pass another "
                     "--stage folder")
             if remote_plan is not None and local_plan is None:
-                from .store import atomic_write_json
-
                 atomic_write_json(self.plan_path, remote_plan, self.tmp_dir)
             remote_m, _ = self.bucket.get_json("manifest.json")
             plan = remote_plan or local_plan
@@ -331,8 +328,6 @@ class StagedStore(DatasetStore):
                 local_m = self.read_manifest()
                 pending = self._pending(local_m, remote_m)
                 members = {e.object_id for s in pending for e in self.shard_members(plan, s)}
-                from .store import atomic_write_json
-
                 atomic_write_json(self.manifest_path, overlay(remote_m, local_m, pending, members)
                                   if local_m else remote_m, self.tmp_dir)
         self._synced = True

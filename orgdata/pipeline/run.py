@@ -380,7 +380,6 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
                    progress, retry_classes, echo, say, verify, stop: StopRequest,
                    t_start) -> RenderSummary:
     store, plan, my_shards = ctx.store, ctx.plan, ctx.my_shards
-    out = store.root
     store.ensure_manifest({**plan, "left_out": [x.record() for x in left_out or []]})
     entries = [e for e in store.entries(plan) if e.shard in my_shards]
     summary = RenderSummary(out=store.location, planned=len(entries), left_out=list(left_out or []))
