@@ -361,7 +361,7 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
         # the half-written files of the workers it killed
         store.drop_partial_writes(lambda pid: pid in killed or not pid_alive(pid))
     done = committed = 0
-    with contextlib.suppress(OSError, RemoteUnavailable):  # (a staged store publishes here)
+    with contextlib.suppress(OSError, RemoteUnavailable, DatasetLocked):  # (a staged store publishes here)
         for s in sorted(ctx.my_shards):
             store.finalize_shard(plan, s, ctx.spec.job.row_group_rows)
     with contextlib.suppress(OSError, ValueError, RuntimeError):
