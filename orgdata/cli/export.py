@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import click
 
-from ._common import Problems, UsageProblem, row_option, usage_errors
+from ._common import DatasetLocation, Problems, UsageProblem, row_option, usage_errors
 
 
 @click.command(name="export")
-@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("dataset_dir", type=DatasetLocation())
 @row_option("OBJECT_ID:VIEW of the view to export (with --out; `orgdata ls DATASET_DIR` lists them).")
 @click.option("--out", default=None, type=click.Path(file_okay=False),
               help="With --row or --format: directory to write into (for --format: new or empty).")

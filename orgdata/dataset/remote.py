@@ -36,7 +36,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 __all__ = ["REMOTE_SCHEMES", "is_remote", "open_location", "join", "s3_settings", "list_shards",
-           "read_bytes", "ShardCache", "default_cache_dir", "DEFAULT_CACHE_BYTES"]
+           "read_bytes", "ShardCache", "default_cache_dir", "DEFAULT_CACHE_BYTES", "local_view"]
 
 REMOTE_SCHEMES = ("s3",)
 #: a cache entry's name: 24 hex digits of its key, then the remote file name
@@ -157,6 +157,25 @@ def read_bytes(location) -> bytes:
         raise OSError(f"{location}: cannot read it ({e})") from None
 
 
+def _read_settled(fs, path: str, what: str) -> bytes:
+    """The content of a small object that a running render may be replacing (``manifest.json``):
+    S3 reads are a HEAD then ranged GETs, which can mix two versions when it is replaced in
+    between, so a JSON object is read again until it parses (a few tries)."""
+    for attempt in range(5):
+        with fs.open_input_stream(path) as f:
+            data = f.read()
+        if not path.endswith(".json"):
+            return data
+        try:
+            json.loads(data)
+            return data
+        except ValueError as e:
+            if attempt == 4:
+                raise ValueError(f"{what}: not valid JSON ({e})") from None
+            time.sleep(0.05 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
 def _exists(fs, path: str) -> bool:
     import pyarrow.fs as pafs
 
@@ -178,13 +197,15 @@ def list_shards(location) -> list[str]:
         raise FileNotFoundError(f"{s}: cannot reach it ({e})") from None
     if info.type == pafs.FileType.File:
         return [s]
+    if info.type == pafs.FileType.NotFound and is_remote(s) and "/" in root:
+        bucket, gone = root.split("/", 1)[0], False
+        with contextlib.suppress(OSError):
+            gone = fs.get_file_info(bucket).type == pafs.FileType.NotFound
+        if gone:
+            raise FileNotFoundError(f"{s}: the bucket {bucket!r} does not exist")
     man = f"{root}/manifest.json"
     if _exists(fs, man):
-        with fs.open_input_stream(man) as f:
-            try:
-                shards = json.loads(f.read()).get("shards") or []
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{join(s, 'manifest.json')}: not valid JSON ({e})") from None
+        shards = json.loads(_read_settled(fs, man, join(s, "manifest.json"))).get("shards") or []
         if shards:
             return [join(s, x["file"]) for x in shards]
     for sub in ("shards", ""):
@@ -343,3 +364,59 @@ class ShardCache:
                     if time.time() - t.stat().st_mtime > 3600:
                         t.unlink()
         return removed
+
+
+#: A view folder older than this (seconds) was left by a killed tool: removed by the next one.
+_VIEW_STALE_S = 24 * 3600
+
+
+def local_view(location, cache: ShardCache | None = None) -> Path:
+    """A local dataset folder to read ``location`` through: ``location`` itself when it is a
+    local path; for a URI a new folder ``<cache dir>/.views/<name>`` holding its top-level files
+    (``manifest.json``, ``plan.json``, ...), its ``logs/`` and, under their own relative paths,
+    its shards (:func:`list_shards`) as hard links to whole copies in ``cache`` (so an eviction
+    never removes a shard from under a reader; a copy where the cache folder cannot hold links).
+    The caller removes the folder (``shutil.rmtree``) when done; views older than a day, left by
+    killed tools, are removed here. Tools that read dataset folders thus read object storage
+    unchanged; what they write goes elsewhere (the view is not the dataset)."""
+    import shutil
+    import tempfile
+
+    import pyarrow.fs as pafs
+
+    if not is_remote(str(location)):
+        return Path(location)
+    loc = str(location).rstrip("/")
+    shards = list_shards(loc)  # FileNotFoundError naming the location when it holds none
+    cache = cache or ShardCache()
+    views = cache.dir / ".views"
+    views.mkdir(parents=True, exist_ok=True)
+    for old in views.iterdir():
+        with contextlib.suppress(OSError):
+            if time.time() - old.stat().st_mtime > _VIEW_STALE_S:
+                shutil.rmtree(old, ignore_errors=True)
+    u = urlparse(loc)
+    view = Path(tempfile.mkdtemp(prefix=f"{u.netloc}-{Path(u.path).name or 'root'}-", dir=views))
+    try:
+        fs, root = open_location(loc)
+        for sub in ("", "logs"):
+            d = f"{root}/{sub}".rstrip("/")
+            for info in fs.get_file_info(pafs.FileSelector(d, allow_not_found=True, recursive=bool(sub))):
+                if info.type != pafs.FileType.File:
+                    continue
+                dst = view / info.path[len(root) + 1:]
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                dst.write_bytes(_read_settled(fs, info.path, join(loc, info.path[len(root) + 1:])))
+        for uri in shards:
+            rel = uri[len(loc) + 1:] if uri.startswith(loc + "/") else Path(urlparse(uri).path).name
+            dst = view / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            src = cache.path(uri)
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copyfile(src, dst)
+    except BaseException:
+        shutil.rmtree(view, ignore_errors=True)
+        raise
+    return view
