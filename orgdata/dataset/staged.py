@@ -55,10 +55,8 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from ..errors import SetupError
-from .format import SCHEMA
 from .remote import is_remote, join, s3_settings
 from .store import (DatasetLocked, DatasetStore, PlanMismatch, RunLock, atomic_write_bytes,
                     atomic_write_json, sha256_file, slice_shards)
