@@ -220,7 +220,7 @@ class BlenderSession:
         try:
             with _capture_fds(self.log_path):
                 self._reset_scene()
-                prep = prepare_input(path, job_tmp, limits)
+                prep = prepare_input(path, job_tmp, limits, up_axis=up_axis)
                 loaded = import_object(path, prep, up_axis, limits and limits.max_triangles)
         except AssetError as e:
             e.path = e.path or str(path)

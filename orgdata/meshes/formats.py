@@ -13,11 +13,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from .archive import prepare_zip, zip_meters_per_unit, zip_up_axis
 from .base import Limits, PreparedInput
+from .collada import dae_meters_per_unit, dae_triangles, dae_up_axis, prepare_dae
 from .gltf import gltf_triangles, prepare_gltf
 from .obj import obj_triangles, prepare_obj
+from .off import off_triangles, prepare_off
 from .plystl import ply_triangles, prepare_ply, prepare_stl, stl_triangles
 from .refs import ImportDir
+from .threemf import prepare_3mf, threemf_meters_per_unit, threemf_triangles
 
 __all__ = ["MeshFormat", "ALL_RENDERERS", "FORMATS", "SUPPORTED_SUFFIXES", "format_of", "SIDECAR_SUFFIXES"]
 
@@ -35,7 +39,8 @@ ALL_RENDERERS = frozenset({"blender", "embree"})
 class MeshFormat:
     name: str
     suffixes: tuple[str, ...]
-    #: The importer (``obj``, ``gltf``, ``ply``, ``stl``): what a renderer calls.
+    #: The importer (``obj``, ``gltf``, ``ply``, ``stl``): what a renderer calls (a converted
+    #: format names the importer of what it is converted to; ``archive``: its member's).
     kind: str
     preflight: Callable[[Path, ImportDir, Limits], PreparedInput]
     #: A lower bound on the triangles, read from the file without importing it (None: unknown).
@@ -57,6 +62,17 @@ _ENTRIES = (
     MeshFormat("glTF 2.0", (".glb", ".gltf"), "gltf", prepare_gltf, gltf_triangles, _fixed("y")),
     MeshFormat("PLY", (".ply",), "ply", prepare_ply, ply_triangles, _fixed(None)),
     MeshFormat("STL", (".stl",), "stl", prepare_stl, stl_triangles, _fixed(None)),
+    # Blender 5 reads none of these three: pre-flight converts them to a +Y-up GLB
+    # (orgdata.meshes.convert), which both renderers import as glTF.
+    MeshFormat("Collada", (".dae",), "gltf", prepare_dae, dae_triangles, dae_up_axis,
+               meters_per_unit=dae_meters_per_unit),
+    # 3MF is +Z up by its specification, millimetres unless its `unit` says otherwise
+    MeshFormat("3MF", (".3mf",), "gltf", prepare_3mf, threemf_triangles, _fixed("z"),
+               meters_per_unit=threemf_meters_per_unit),
+    MeshFormat("OFF", (".off",), "gltf", prepare_off, off_triangles, _fixed(None)),
+    # one mesh member per archive (orgdata.meshes.archive); its own entry does the rest
+    MeshFormat("zip archive", (".zip",), "archive", prepare_zip, _fixed(None), zip_up_axis,
+               meters_per_unit=zip_meters_per_unit),
 )
 
 #: suffix (lower case, with the dot) → its format.

@@ -35,7 +35,8 @@ def triangle_lower_bound(path: str | os.PathLike) -> int | None:
         return None
 
 
-def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = None) -> PreparedInput:
+def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = None,
+                  up_axis: str | None = None) -> PreparedInput:
     """Check ``path`` and return what to import (a sanitised copy in the empty folder ``tmp``
     where needed).
 
@@ -46,7 +47,9 @@ def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = No
     the spec's ``job.max_texture_px``). Unusable references (outside the asset's folder,
     missing, undecodable) are dropped from the copy with a warning; textures with a side over
     ``limits.texture_max_side_px`` (when set) are imported as a downscaled copy, with a warning.
-    ``limits`` None: the spec's defaults (no triangle budget)."""
+    ``limits`` None: the spec's defaults (no triangle budget). ``up_axis`` (``y``/``z``, as
+    :func:`~orgdata.meshes.discovery.resolve_up_axis` resolved it; None: the format's own, else
+    ``y``): formats converted to glTF in pre-flight (Collada, 3MF, OFF) are turned +Y up by it."""
     limits = limits or Limits()
     max_triangles = limits.max_triangles
     path = Path(path)
@@ -62,9 +65,9 @@ def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = No
         raise AssetError("empty file", path)
     # A symlinked mesh is read where it lies: its references resolve against its own folder.
     real = path.resolve()
-    out = ImportDir(Path(tmp), suffix=path.suffix.lower())
+    out = ImportDir(Path(tmp), suffix=path.suffix.lower(), up_axis=up_axis)
     prep = fmt.preflight(real, out, limits)
-    if prep.import_path.suffix.lower() != path.suffix.lower():
+    if prep.import_path == real and real.suffix.lower() != path.suffix.lower():
         # imported in place from a name without the suffix (a content-addressed blob): give the
         # importer the name it knows the format by
         named = out.main_path(real)

@@ -68,7 +68,7 @@ class EmbreeRenderer(Renderer):
         if self._tmp is None:
             self._tmp = process_tmpdir("orgdata_embree_")
         with tempfile.TemporaryDirectory(dir=self._tmp) as tmp:
-            prep = prepare_input(path, Path(tmp), limits)
+            prep = prepare_input(path, Path(tmp), limits, up_axis=up_axis)
             try:
                 geoms = _trimesh_geometry(prep.import_path)
                 check_triangle_budget(sum(len(g.faces) for g in geoms), limits and limits.max_triangles)
@@ -87,8 +87,9 @@ class EmbreeRenderer(Renderer):
             raise InputError("mesh has no faces")
         if not np.isfinite(tris).all():
             raise InputError("NaN/inf vertex coordinates")
-        # the same convention as the Blender importers: Y-up → Z-up unless the file is Z-up
-        up = YUP_TO_ZUP if up_axis == "y" else np.eye(4)
+        # the same convention as the Blender importers: Y-up → Z-up unless the file is Z-up;
+        # what is imported as glTF is +Y up (a converted Collada/3MF/OFF file was made so)
+        up = YUP_TO_ZUP if up_axis == "y" or prep.kind == "gltf" else np.eye(4)
         tris = apply_transform(tris, up)
         T = ground_normalisation(tris)
         self._tris = apply_transform(tris, T)
@@ -199,12 +200,16 @@ class BlenderRenderer(Renderer):
 
 
 def _trimesh_geometry(path):
-    """The triangle meshes of a file, read by trimesh with references resolved only inside the
-    import folder (the sanitised copy names nothing else)."""
-    import trimesh
-    from trimesh.resolvers import FilePathResolver
+    """The triangle meshes of a file, read by trimesh with every reference decided by
+    ``orgdata.meshes.refs.resolve_reference`` inside the file's folder (the sanitised copy
+    names nothing else)."""
+    from pathlib import Path
 
-    scene = trimesh.load(str(path), force="scene", resolver=FilePathResolver(str(path)))
+    import trimesh
+
+    from ..meshes.convert import ContainedResolver
+
+    scene = trimesh.load(str(path), force="scene", resolver=ContainedResolver(Path(path).parent))
     return [g for g in scene.dump() if isinstance(g, trimesh.Trimesh)] if scene.geometry else []
 
 

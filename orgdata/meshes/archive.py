@@ -1,0 +1,230 @@
+"""``.zip`` archives: checked extraction into the import folder, then the archive's one mesh
+through the same pre-flight as a plain file (no bpy here).
+
+**Which member is the object.** An archive is one object, as a row of an object table is one
+file: exactly one member of a supported format (hidden members and macOS ``__MACOSX/``
+resource forks aside) is the object; the rest are its sidecars (textures, MTL, buffers). An
+archive with several meshes is an ``input`` failure naming them, not one object per member:
+Objaverse-XL's GitHub and Thingiverse archives that hold several meshes are mostly the same
+model in several formats or levels of detail, and rendering each would put one object into
+several ids (and across the train/test split). An archive with none names what it holds.
+
+**Containment** (the rules of :mod:`orgdata.meshes.refs`, applied to member names): a member
+whose name is absolute (``/x``, ``C:\\x``), climbs out (``..``), holds a NUL byte, or is a
+symlink fails the archive; names are normalised (``\\`` → ``/``, Unicode NFC) before the
+check. Against zip bombs: at most :data:`MAX_MEMBERS` members, :data:`MAX_UNCOMPRESSED_BYTES`
+in all, and no member over :data:`MAX_RATIO` × its compressed size (sizes are checked from the
+central directory before anything is written, then again while each member is decompressed,
+since a directory can lie). The mesh member then goes through its own format's pre-flight:
+its triangle budget, its references (inside its own folder of the extracted tree), its
+textures.
+"""
+from __future__ import annotations
+
+import os
+import stat
+import unicodedata
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+from .base import AssetError, Limits, PreparedInput
+from .refs import ImportDir
+
+__all__ = ["MAX_MEMBERS", "MAX_UNCOMPRESSED_BYTES", "MAX_RATIO", "Member", "open_zip", "safe_members",
+           "extract_members", "archive_mesh", "prepare_zip", "zip_up_axis", "zip_meters_per_unit"]
+
+#: Members an archive may hold (an Objaverse-XL archive holds a mesh and its textures).
+MAX_MEMBERS = 10_000
+#: Uncompressed bytes of all members together.
+MAX_UNCOMPRESSED_BYTES = 4 << 30
+#: Uncompressed / compressed size of one member above which it is a zip bomb (deflate's own
+#: limit is ~1032; text meshes compress 3-20×; a member under 1 MiB is not held to it).
+MAX_RATIO = 200
+_RATIO_FLOOR = 1 << 20
+_CHUNK = 1 << 20
+
+
+@dataclass(frozen=True)
+class Member:
+    """One file of an archive: ``name`` (normalised, ``/``-separated, relative) and its
+    ``ZipInfo``."""
+
+    name: str
+    info: zipfile.ZipInfo
+
+    @property
+    def hidden(self) -> bool:
+        """A dot-file or folder, or macOS's ``__MACOSX/`` resource forks: never the object."""
+        parts = self.name.split("/")
+        return parts[0] == "__MACOSX" or any(p.startswith(".") for p in parts)
+
+
+def _normalise(raw: str) -> str | None:
+    """The member's normalised name, or None when it is not a safe relative name."""
+    if "\x00" in raw:
+        return None
+    name = unicodedata.normalize("NFC", raw.replace("\\", "/"))
+    if name.startswith("/") or (len(name) >= 2 and name[1] == ":" and name[0].isalpha()):
+        return None
+    parts = [p for p in PurePosixPath(name).parts if p not in ("", ".")]
+    if not parts or any(p == ".." for p in parts):
+        return None
+    return "/".join(parts)
+
+
+def open_zip(path: Path, what: str = "zip archive") -> zipfile.ZipFile:
+    try:
+        return zipfile.ZipFile(path)
+    except zipfile.BadZipFile as e:
+        raise AssetError(f"not a valid {what} ({e})", path) from None
+    except (OSError, EOFError, ValueError, NotImplementedError) as e:
+        raise AssetError(f"not a valid {what} ({type(e).__name__}: {e})", path) from None
+
+
+def safe_members(zf: zipfile.ZipFile, path: Path, what: str = "archive") -> list[Member]:
+    """The file members of ``zf`` after the containment and bomb checks of the module docstring
+    (folders dropped); :class:`AssetError` naming the first member that breaks a rule."""
+    infos = zf.infolist()
+    if len(infos) > MAX_MEMBERS:
+        raise AssetError(f"{what} holds {len(infos)} members, more than {MAX_MEMBERS} (zip bomb guard)", path)
+    members, seen, total = [], {}, 0
+    for info in infos:
+        name = _normalise(info.filename)
+        if name is None:
+            raise AssetError(f"{what} member {info.filename!r} is not a relative path inside the archive "
+                             "(absolute, '..' or NUL): refused", path)
+        mode = info.external_attr >> 16
+        if info.create_system == 3 and stat.S_ISLNK(mode):
+            raise AssetError(f"{what} member {name!r} is a symlink: refused", path)
+        if info.is_dir():
+            continue
+        if info.flag_bits & 0x1:
+            raise AssetError(f"{what} member {name!r} is encrypted", path)
+        key = name.lower()
+        if key in seen:
+            raise AssetError(f"{what} holds {name!r} twice ({seen[key]!r}): ambiguous", path)
+        seen[key] = name
+        total += info.file_size
+        if total > MAX_UNCOMPRESSED_BYTES:
+            raise AssetError(f"{what} members exceed {MAX_UNCOMPRESSED_BYTES >> 20} MiB uncompressed "
+                             "(zip bomb guard)", path)
+        if info.file_size > _RATIO_FLOOR and info.file_size > MAX_RATIO * max(info.compress_size, 1):
+            raise AssetError(f"{what} member {name!r} expands {info.file_size / max(info.compress_size, 1):.0f}× "
+                             f"({info.compress_size} → {info.file_size} bytes), over {MAX_RATIO}× (zip bomb guard)", path)
+        members.append(Member(name, info))
+    return members
+
+
+def _extract_one(zf: zipfile.ZipFile, m: Member, dest: Path, path: Path, what: str) -> Path:
+    target = dest.joinpath(*m.name.split("/"))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    limit = m.info.file_size
+    if limit > _RATIO_FLOOR:
+        limit = min(limit, MAX_RATIO * max(m.info.compress_size, 1))
+    n = 0
+    try:
+        with zf.open(m.info) as src, open(target, "xb") as dst:
+            while True:
+                chunk = src.read(_CHUNK)
+                if not chunk:
+                    break
+                n += len(chunk)
+                if n > limit:  # zipfile stops at the declared size; this guards a lie below it
+                    raise AssetError(f"{what} member {m.name!r} decompresses past its declared size", path)
+                dst.write(chunk)
+    except (zipfile.BadZipFile, EOFError, OSError, NotImplementedError, RuntimeError) as e:
+        msg = " ".join(str(e).split())[:160] or type(e).__name__
+        raise AssetError(f"{what} member {m.name!r} does not extract ({msg})", path) from None
+    return target
+
+
+def extract_members(path: Path, dest: Path, *, what: str = "zip archive") -> list[Member]:
+    """Check the archive ``path`` (:func:`safe_members`) and extract every file member under
+    ``dest`` (created; hidden members are not written). Returns the members written."""
+    with open_zip(path, f"{what}") as zf:
+        members = [m for m in safe_members(zf, path, what) if not m.hidden]
+        dest.mkdir(parents=True, exist_ok=True)
+        for m in members:
+            _extract_one(zf, m, dest, path, what)
+    return members
+
+
+def archive_mesh(members: list[Member], path: Path) -> Member:
+    """The archive's object: its one member of a supported format (rule: module docstring)."""
+    from .formats import SUPPORTED_SUFFIXES, format_of
+
+    meshes = [m for m in members if not m.hidden and format_of(m.name) is not None
+              and format_of(m.name).suffixes != (".zip",)]
+    if len(meshes) == 1:
+        return meshes[0]
+    if not meshes:
+        held = sorted({os.path.splitext(m.name)[1].lower() or "(no suffix)" for m in members if not m.hidden})
+        raise AssetError(f"archive holds no mesh file of a supported type (it holds {', '.join(held) or 'nothing'}; "
+                         f"supported: {', '.join(s for s in SUPPORTED_SUFFIXES if s != '.zip')})", path)
+    names = ", ".join(m.name for m in meshes[:6]) + (", ..." if len(meshes) > 6 else "")
+    raise AssetError(f"archive holds {len(meshes)} mesh files ({names}): one object per archive, "
+                     "unpack it to render each", path)
+
+
+def _mesh_member(path: Path) -> tuple[zipfile.ZipFile, Member]:
+    zf = open_zip(path)
+    try:
+        return zf, archive_mesh(safe_members(zf, path), path)
+    except BaseException:
+        zf.close()
+        raise
+
+
+def _member_fact(path: Path, fact: str):
+    """The registry fact (``up_axis`` / ``meters_per_unit``) of the archive's mesh, read from a
+    temporary extraction of that member alone (bounded by the checks); None when unknown."""
+    import tempfile
+
+    from .formats import format_of
+
+    try:
+        zf, m = _mesh_member(path)
+    except AssetError:
+        return None
+    with zf, tempfile.TemporaryDirectory(prefix="orgdata_zipfact_") as tmp:
+        fmt = format_of(m.name)
+        try:
+            target = _extract_one(zf, m, Path(tmp), path, "zip archive")
+        except AssetError:
+            return None
+        return getattr(fmt, fact)(target)
+
+
+def zip_up_axis(path: Path) -> str | None:
+    """The up axis the archive's mesh fixes (a glTF member: ``y``; a Collada member: its
+    ``<up_axis>``), else None."""
+    return _member_fact(path, "up_axis")
+
+
+def zip_meters_per_unit(path: Path) -> float | None:
+    """Metres per unit of the archive's mesh where it states them, else None."""
+    return _member_fact(path, "meters_per_unit")
+
+
+def prepare_zip(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
+    """Extract ``path`` into ``out.root/archive`` (checks: module docstring) and pre-flight its
+    mesh member like a plain file (its own triangle budget, references and textures)."""
+    from .preflight import prepare_input
+
+    members = extract_members(path, out.root / "archive")
+    mesh = archive_mesh(members, path)
+    member_path = (out.root / "archive").joinpath(*mesh.name.split("/"))
+    member_out = out.root / "member"
+    member_out.mkdir()
+    try:
+        prep = prepare_input(member_path, member_out, limits, up_axis=out.up_axis)
+    except AssetError as e:
+        raise AssetError(f"member {mesh.name}: {e.reason}", path) from None
+    prep.warnings = [_in_member(w, mesh.name) for w in prep.warnings]
+    return prep
+
+
+def _in_member(line: str, name: str) -> str:
+    kind, sep, detail = line.partition(": ")
+    return f"{kind}: member {name}: {detail}" if sep else line

@@ -1,0 +1,507 @@
+"""Collada, 3MF, OFF (converted to GLB in pre-flight) and .zip archives: orientation by the
+up-axis rule in both renderers, real assimp files rendered by Blender within the alignment
+bounds, triangle budgets before conversion, bad files as ``input`` failures, XML and zip
+bombs refused, and nothing outside the asset's folder read (inotify canary)."""
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import resource
+import stat
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from _shards import shard_rows
+
+from orgdata.meshes import AssetError, Limits, discover, prepare_input, triangle_lower_bound
+from orgdata.meshes.archive import MAX_MEMBERS, MAX_RATIO
+from orgdata.meshes.formats import format_of
+from orgdata.pipeline.run import render_dataset
+from orgdata.spec import load_spec
+
+ASSETS = Path(__file__).parent / "assets"
+SPEC = load_spec("test").with_overrides(views=1)
+
+#: +Z-up coordinates from +Y-up ones: (x, y, z) → (x, -z, y).
+Y_TO_Z = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+
+
+def _asym() -> trimesh.Trimesh:
+    """A +Y-up shape no rotation or flip maps onto itself: a box, a cone on it off-centre."""
+    base = trimesh.creation.box(extents=(1.0, 0.3, 0.6))
+    cone = trimesh.creation.cone(radius=0.2, height=0.7, sections=24)
+    cone.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))  # apex +Y
+    cone.apply_translation([0.3, 0.15, 0.1])
+    return trimesh.util.concatenate([base, cone])
+
+
+def _dae(mesh: trimesh.Trimesh, up: str = "Y") -> bytes:
+    from trimesh.exchange.dae import export_collada
+
+    if up == "Z":
+        mesh = mesh.copy()
+        mesh.apply_transform(Y_TO_Z)
+    return export_collada(mesh).replace(b"<up_axis>Y_UP</up_axis>", f"<up_axis>{up}_UP</up_axis>".encode())
+
+
+def _textured_dae(mesh: trimesh.Trimesh, image_ref: str) -> bytes:
+    """A Collada 1.4.1 file of ``mesh`` (+Y up) whose diffuse colour is the image ``image_ref``
+    (``<init_from>``), UVs from x and y: the layout Blender's and Max's exporters write."""
+    v = " ".join(f"{x:.6f}" for x in np.asarray(mesh.vertices).ravel())
+    uv = np.c_[mesh.vertices[:, 0] + 0.5, mesh.vertices[:, 1] + 0.5]
+    t = " ".join(f"{x:.6f}" for x in uv.ravel())
+    p = " ".join(f"{i} {i}" for i in np.asarray(mesh.faces).ravel())
+    nv, nf = len(mesh.vertices), len(mesh.faces)
+    return f"""<?xml version="1.0" encoding="utf-8"?>
+<COLLADA xmlns="http://www.collada.org/2005/11/COLLADASchema" version="1.4.1">
+ <asset><unit name="meter" meter="1"/><up_axis>Y_UP</up_axis></asset>
+ <library_images><image id="img"><init_from>{image_ref}</init_from></image></library_images>
+ <library_effects><effect id="fx"><profile_COMMON>
+  <newparam sid="surf"><surface type="2D"><init_from>img</init_from></surface></newparam>
+  <newparam sid="samp"><sampler2D><source>surf</source></sampler2D></newparam>
+  <technique sid="common"><lambert><diffuse><texture texture="samp" texcoord="UV0"/></diffuse></lambert></technique>
+ </profile_COMMON></effect></library_effects>
+ <library_materials><material id="mat"><instance_effect url="#fx"/></material></library_materials>
+ <library_geometries><geometry id="g"><mesh>
+  <source id="pos"><float_array id="pos-a" count="{3 * nv}">{v}</float_array><technique_common>
+   <accessor source="#pos-a" count="{nv}" stride="3"><param name="X" type="float"/><param name="Y" type="float"/><param name="Z" type="float"/></accessor>
+  </technique_common></source>
+  <source id="uv"><float_array id="uv-a" count="{2 * nv}">{t}</float_array><technique_common>
+   <accessor source="#uv-a" count="{nv}" stride="2"><param name="S" type="float"/><param name="T" type="float"/></accessor>
+  </technique_common></source>
+  <vertices id="vtx"><input semantic="POSITION" source="#pos"/></vertices>
+  <triangles material="m" count="{nf}"><input semantic="VERTEX" source="#vtx" offset="0"/>
+   <input semantic="TEXCOORD" source="#uv" offset="1" set="0"/><p>{p}</p></triangles>
+ </mesh></geometry></library_geometries>
+ <library_visual_scenes><visual_scene id="s"><node id="n"><instance_geometry url="#g"><bind_material>
+  <technique_common><instance_material symbol="m" target="#mat"/></technique_common>
+ </bind_material></instance_geometry></node></visual_scene></library_visual_scenes>
+ <scene><instance_visual_scene url="#s"/></scene>
+</COLLADA>
+""".encode()
+
+
+def _3mf(mesh: trimesh.Trimesh) -> bytes:
+    m = mesh.copy()
+    m.apply_transform(Y_TO_Z)  # 3MF is +Z up
+    return m.export(file_type="3mf")
+
+
+def _write_zip(path: Path, members: dict[str, bytes], symlinks: dict[str, str] | None = None) -> Path:
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+        for name, target in (symlinks or {}).items():
+            info = zipfile.ZipInfo(name)
+            info.create_system = 3
+            info.external_attr = (stat.S_IFLNK | 0o777) << 16
+            z.writestr(info, target)
+    return path
+
+
+def _orientation_inputs(tmp_path: Path) -> dict[str, tuple[Path, str | None]]:
+    """The same shape in every format: name → (path, --up-axis)."""
+    m = _asym()
+    d = tmp_path / "in"
+    d.mkdir()
+    m.export(d / "shape.obj")
+    (d / "y.dae").write_bytes(_dae(m, "Y"))
+    (d / "z.dae").write_bytes(_dae(m, "Z"))
+    (d / "shape.3mf").write_bytes(_3mf(m))
+    m.export(d / "shape.off")
+    mz = m.copy()
+    mz.apply_transform(Y_TO_Z)
+    mz.export(d / "zup.off")
+    _write_zip(d / "archive.zip", {"model/z.dae": _dae(m, "Z"), "readme.txt": b"x"})
+    return {"obj": (d / "shape.obj", None), "dae Y_UP": (d / "y.dae", None), "dae Z_UP": (d / "z.dae", None),
+            "3mf": (d / "shape.3mf", None), "off": (d / "shape.off", None), "off --up-axis z": (d / "zup.off", "z"),
+            "zip of a Z_UP dae": (d / "archive.zip", None)}
+
+
+def _vertex_set(tris: np.ndarray) -> np.ndarray:
+    v = np.unique(np.round(tris.reshape(-1, 3), 5), axis=0)
+    return v[np.lexsort(v.T[::-1])]
+
+
+def _load_all(renderer, inputs):
+    out = {}
+    for name, (path, up) in inputs.items():
+        asset = discover([path], up).assets[0]
+        out[name] = renderer.load(asset.source, up_axis=asset.up_axis)
+    return out
+
+
+def test_up_axis_rule_embree(tmp_path):
+    """Every format stands the shape as the OBJ does: the file's own up axis (Collada
+    ``<up_axis>``, 3MF's +Z) or the run's (OFF) is baked into the converted GLB."""
+    from orgdata.pipeline.renderers import EmbreeRenderer
+
+    inputs = _orientation_inputs(tmp_path)
+    loaded = _load_all(EmbreeRenderer(), inputs)
+    ref = _vertex_set(loaded["obj"].triangles)
+    for name, lm in loaded.items():
+        np.testing.assert_allclose(_vertex_set(lm.triangles), ref, atol=2e-5, err_msg=name)
+    # the apex of the cone is the highest point (z = 1 after normalisation), off-centre in +x
+    top = loaded["dae Z_UP"].triangles.reshape(-1, 3)
+    apex = top[np.argmax(top[:, 2])]
+    assert apex[2] == pytest.approx(1.0, abs=1e-6) and apex[0] > 0.2
+
+
+@pytest.mark.blender
+def test_up_axis_rule_blender_masks(tmp_path):
+    """Blender renders every converted format with the OBJ's silhouette (alpha masks at 64²)
+    and the OBJ's vertices."""
+    from orgdata.geometry.sampler import sample_lights, sample_view
+    from orgdata.pipeline.renderers import BlenderRenderer
+
+    inputs = _orientation_inputs(tmp_path)
+    r = BlenderRenderer("cpu")
+    try:
+        ref_tris = None
+        masks = {}
+        settings = dataclasses.replace(SPEC.render, samples=4)
+        for name, (path, up) in inputs.items():
+            asset = discover([path], up).assets[0]
+            lm = r.load(asset.source, up_axis=asset.up_axis)
+            if ref_tris is None:
+                ref_tris = lm.triangles
+            np.testing.assert_allclose(_vertex_set(lm.triangles), _vertex_set(ref_tris), atol=2e-5, err_msg=name)
+            P = ref_tris.reshape(-1, 3)
+            c = (P.min(0) + P.max(0)) / 2
+            rad = float(np.linalg.norm(P - c, axis=1).max())
+            sv = sample_view(SPEC.camera, 64, 64, 3, "shape", 0, c, rad)
+            lights, world = sample_lights(SPEC.lights, 3, "shape", 0, c, rad)
+            out = r.session.render_view(sv.camera, lights, world, settings)
+            masks[name] = out.rgba[..., 3] > 127
+    finally:
+        r.close()
+    ref = masks["obj"]
+    assert ref.sum() > 300
+    for name, m in masks.items():
+        iou = (m & ref).sum() / (m | ref).sum()
+        assert iou >= 0.99, (name, iou)
+
+
+# --- real files (assimp's test/models; licences: assets/LICENSES.md) ----------------------------
+REAL = ["kwxport_test_vcolors.dae", "cube_with_2UVs.DAE", "box.3mf", "production_components.3mf",
+        "Wuson.off", "Cube.off"]
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    pytest.importorskip("bpy")
+    from orgdata.blender import BlenderSession
+
+    s = BlenderSession(device="cpu", log_path=str(tmp_path_factory.mktemp("blog") / "blender.log"))
+    yield s
+    s.close()
+
+
+@pytest.mark.blender
+@pytest.mark.parametrize("name", REAL)
+def test_alignment_real_files(session, name, monkeypatch):
+    """Blender's alpha and depth agree with the traced labels on each real file (the alignment
+    test of tests/test_blender.py, at 128²), and the file's facts are the registry's."""
+    import test_blender
+
+    monkeypatch.setattr(test_blender, "SIZE", 128)
+    path = ASSETS / name
+    asset = discover([path]).assets[0]
+
+    class _AtUpAxis:  # _check_alignment calls load_object(path): give it the file's up axis
+        def __init__(self, s):
+            self.s = s
+
+        def load_object(self, p):
+            return self.s.load_object(p, up_axis=asset.up_axis)
+
+        def __getattr__(self, k):
+            return getattr(self.s, k)
+
+    lo, _ = test_blender._check_alignment(_AtUpAxis(session), path, views=1)
+    expected = {"kwxport_test_vcolors.dae": ("z", 0.0254, 12), "cube_with_2UVs.DAE": ("z", 0.0254, 12),
+                "box.3mf": ("z", 1e-3, 12), "production_components.3mf": ("z", 1e-3, 8),
+                "Wuson.off": ("y", None, 3732), "Cube.off": ("y", None, 12)}[name]
+    fmt = format_of(path)
+    assert (asset.up_axis, fmt.meters_per_unit(path), len(lo.triangles)) == expected
+    if name == "kwxport_test_vcolors.dae":
+        # its textures live in ../X/: not followed, said once each; its vertex colours render
+        assert lo.vertex_colors and len(lo.warnings) == 3
+        assert all(w.startswith("reference-outside: init_from ./../X/") for w in lo.warnings)
+    else:
+        assert lo.warnings == []
+
+
+def test_textured_dae_keeps_its_texture(tmp_path):
+    """A Collada texture next to the file reaches the GLB (both renderers import it)."""
+    from PIL import Image
+
+    d = tmp_path / "tex"
+    (d / "maps").mkdir(parents=True)
+    Image.new("RGB", (8, 8), (200, 40, 40)).save(d / "maps" / "red tex.png")
+    (d / "m.dae").write_bytes(_textured_dae(_asym(), "maps/red%20tex.png"))
+    prep = prepare_input(d / "m.dae", _imp(tmp_path, "m"))
+    assert prep.kind == "gltf" and prep.warnings == []
+    glb = trimesh.load(prep.import_path, force="scene")
+    mat = next(iter(glb.geometry.values())).visual.material
+    assert mat.baseColorTexture is not None
+    assert np.asarray(mat.baseColorTexture.convert("RGB"))[0, 0].tolist() == [200, 40, 40]
+
+
+# --- budgets: from the file's own counts, before anything is converted ---------------------------
+def _imp(base: Path, name: str) -> Path:
+    """An empty import folder (what a renderer gives pre-flight)."""
+    d = base / f"imp_{name}"
+    d.mkdir()
+    return d
+
+
+def _budget_reason(path: Path, n: int) -> str:
+    with pytest.raises(AssetError) as e:
+        prepare_input(path, _imp(path.parent, f"{path.name}_{n}_{os.urandom(4).hex()}"), Limits(max_triangles=n))
+    return str(e.value)
+
+
+def test_triangle_budget_before_conversion(tmp_path, monkeypatch):
+    m = trimesh.creation.icosphere(subdivisions=2)  # 320 triangles
+    (tmp_path / "s.dae").write_bytes(_dae(m))
+    (tmp_path / "s.3mf").write_bytes(_3mf(m))
+    m.export(tmp_path / "s.off")
+    _write_zip(tmp_path / "s.zip", {"inner/s.off": (tmp_path / "s.off").read_bytes()})
+    for p in ("s.dae", "s.3mf", "s.off"):
+        assert triangle_lower_bound(tmp_path / p) == 320, p
+    # refused from the counts: the converter never runs
+    import orgdata.meshes.convert as conv
+
+    def boom(*a, **k):
+        raise AssertionError("converted although the file states too many triangles")
+
+    for mod in ("orgdata.meshes.collada", "orgdata.meshes.threemf", "orgdata.meshes.off"):
+        monkeypatch.setattr(f"{mod}.write_glb", boom)
+    monkeypatch.setattr(conv, "write_glb", boom)
+    for p in ("s.dae", "s.3mf", "s.off", "s.zip"):
+        reason = _budget_reason(tmp_path / p, 100)
+        assert "320 triangles exceed the triangle budget job.max_triangles = 100" in reason, (p, reason)
+    assert _budget_reason(tmp_path / "s.zip", 100).startswith("member inner/s.off: ")
+
+
+def test_polygon_counts_are_a_lower_bound_then_exact(tmp_path):
+    """Cube.off states 6 quads: 6 ≤ budget 10 passes the header check, the 12 triangles fail."""
+    src = ASSETS / "Cube.off"
+    assert triangle_lower_bound(src) == 6
+    import shutil
+
+    shutil.copy(src, tmp_path / "Cube.off")
+    reason = _budget_reason(tmp_path / "Cube.off", 10)
+    assert "12 triangles exceed" in reason
+
+
+# --- bad files ------------------------------------------------------------------------------------
+BOMB = b"""<?xml version="1.0"?>
+<!DOCTYPE COLLADA [
+ <!ENTITY a "aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa">
+ <!ENTITY b "&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;">
+ <!ENTITY c "&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;">
+ <!ENTITY d "&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;&c;">
+ <!ENTITY e "&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;&d;">
+ <!ENTITY f "&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;&e;">
+ <!ENTITY g "&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;&f;">
+]>
+<COLLADA xmlns="http://www.collada.org/2005/11/COLLADASchema" version="1.4.1"><asset><contributor><author>&g;</author></contributor></asset></COLLADA>
+"""
+XXE = b"""<?xml version="1.0"?>
+<!DOCTYPE model [<!ENTITY x SYSTEM "file:///etc/hostname">]>
+<model xmlns="http://schemas.microsoft.com/3dmanufacturing/core/2015/02" unit="millimeter"><metadata name="Title">&x;</metadata></model>
+"""
+
+
+def _bad_files(d: Path) -> dict[str, tuple[Path, str]]:
+    """name → (file, the words its reason must hold)."""
+    d.mkdir()
+    dae = _dae(_asym())
+    (d / "truncated.dae").write_bytes(dae[: len(dae) // 2])
+    (d / "garbage.dae").write_bytes(os.urandom(4096))
+    (d / "bomb.dae").write_bytes(BOMB)
+    (d / "notcollada.dae").write_bytes(b"<?xml version='1.0'?><svg/>")
+    tm = _3mf(_asym())
+    (d / "truncated.3mf").write_bytes(tm[: len(tm) // 2])
+    (d / "garbage.3mf").write_bytes(os.urandom(4096))
+    with zipfile.ZipFile(io.BytesIO(tm)) as z:
+        parts = {n: z.read(n) for n in z.namelist()}
+    model = next(n for n in parts if n.lower().endswith(".model"))
+    _write_zip(d / "bomb.3mf", {**parts, model: XXE})
+    (d / "garbage.off").write_bytes(os.urandom(4096).replace(b"\x00", b"\x01"))
+    (d / "invalid.off").write_bytes((ASSETS / "invalid.off").read_bytes())  # assimp's bad OFF
+    (d / "nan.off").write_text("OFF\n3 1 0\n0 0 0\n1 nan 0\n0 1 0\n3 0 1 2\n")
+    (d / "range.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    (d / "huge_counts.off").write_text("OFF\n2000000000 1 0\n0 0 0\n")
+    return {
+        "truncated.dae": (d / "truncated.dae", "not a valid Collada file (XML:"),
+        "garbage.dae": (d / "garbage.dae", "not a valid Collada file"),
+        "bomb.dae": (d / "bomb.dae", "declares 7 XML entities (entity expansion is refused"),
+        "notcollada.dae": (d / "notcollada.dae", "root element <svg>"),
+        "truncated.3mf": (d / "truncated.3mf", "not a valid 3MF file"),
+        "garbage.3mf": (d / "garbage.3mf", "not a valid 3MF file"),
+        "bomb.3mf": (d / "bomb.3mf", "declares 1 XML entity"),
+        "garbage.off": (d / "garbage.off", "not a valid OFF file"),
+        "invalid.off": (d / "invalid.off", "not a valid OFF file (face 0 lists 0 of 20 indices)"),
+        "nan.off": (d / "nan.off", "NaN/inf vertex coordinates (vertex 1)"),
+        "range.off": (d / "range.off", "face index out of range"),
+        "huge_counts.off": (d / "huge_counts.off", "truncated OFF file"),
+    }
+
+
+def test_bad_files_fail_with_their_reason(tmp_path):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for name, (path, words) in _bad_files(tmp_path / "bad").items():
+        with pytest.raises(AssetError) as e:
+            prepare_input(path, _imp(tmp_path, name))
+        assert words in str(e.value), (name, str(e.value))
+    # the bomb (30⁶ × 80 bytes ≈ 58 GB expanded) was refused without expanding it
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200_000  # KiB
+
+
+def test_bad_files_are_input_failures_in_a_run(tmp_path):
+    """A run renders the good files and records each bad one as ``input`` with its reason."""
+    bad = _bad_files(tmp_path / "in")
+    _asym().export(tmp_path / "in" / "good.off")
+    out = tmp_path / "ds"
+    s = render_dataset([tmp_path / "in"], out, SPEC, workers=1, renderer="embree", progress=False)
+    m = json.loads((out / "manifest.json").read_text())
+    fails = {f["object_id"]: f for f in m["failures"]}
+    assert m["objects_done"] == ["good.off"] and s.exit_code == 0
+    for name, (_, words) in bad.items():
+        assert fails[name]["class"] == "input" and words in fails[name]["reason"], fails[name]
+
+
+# --- archives ---------------------------------------------------------------------------------------
+def test_zip_member_rules(tmp_path):
+    m = _asym()
+    obj = m.export(file_type="obj")
+    cases = {
+        "one.zip": ({"a/shape.obj": obj, "a/notes.txt": b"x", "__MACOSX/a/._shape.obj": b"junk",
+                     ".hidden/x.obj": obj}, None),
+        "several.zip": ({"a.obj": obj, "b/a.obj": obj, "c.off": m.export(file_type="off")},
+                        "archive holds 3 mesh files (a.obj, b/a.obj, c.off)"),
+        "none.zip": ({"readme.txt": b"x", "t.png": b"y"}, "archive holds no mesh file of a supported type (it holds .png, .txt"),
+        "dotdot.zip": ({"../escape.obj": obj}, "is not a relative path inside the archive"),
+        "absolute.zip": ({"/etc/x.obj": obj}, "is not a relative path inside the archive"),
+        "drive.zip": ({"C:\\x\\a.obj": obj}, "is not a relative path inside the archive"),
+        "backslash.zip": ({"sub\\..\\..\\a.obj": obj}, "is not a relative path inside the archive"),
+        "twice.zip": ({"A.obj": obj, "a.OBJ": obj}, "holds 'a.OBJ' twice"),
+    }
+    for name, (members, want) in cases.items():
+        _write_zip(tmp_path / name, members)
+    _write_zip(tmp_path / "link.zip", {"shape.obj": obj}, symlinks={"tex.png": "/etc/passwd"})
+    cases["link.zip"] = ({}, "member 'tex.png' is a symlink: refused")
+    (tmp_path / "garbage.zip").write_bytes(os.urandom(2048))
+    cases["garbage.zip"] = ({}, "not a valid zip archive")
+    z = (tmp_path / "one.zip").read_bytes()
+    (tmp_path / "truncated.zip").write_bytes(z[: len(z) // 2])
+    cases["truncated.zip"] = ({}, "not a valid zip archive")
+    for name, (_, want) in cases.items():
+        if want is None:
+            prep = prepare_input(tmp_path / name, _imp(tmp_path, name))
+            assert prep.kind == "obj" and prep.import_path.is_file()
+            continue
+        with pytest.raises(AssetError) as e:
+            prepare_input(tmp_path / name, _imp(tmp_path, name))
+        assert want in str(e.value), (name, str(e.value))
+    # discovery lists the archive as one object; its up axis is its member's
+    (tmp_path / "d").mkdir()
+    _write_zip(tmp_path / "d" / "z.zip", {"m.dae": _dae(m, "Z")})
+    assert [(a.object_id, a.up_axis) for a in discover([tmp_path / "d"]).assets] == [("z.zip", "z")]
+
+
+def test_zip_bombs_refused_before_writing(tmp_path):
+    ratio = tmp_path / "ratio.zip"
+    with zipfile.ZipFile(ratio, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as z:
+        z.writestr("big.obj", b"\0" * (64 << 20))  # 64 MiB of zeros: ~1000×
+    many = tmp_path / "many.zip"
+    with zipfile.ZipFile(many, "w", zipfile.ZIP_STORED) as z:
+        for i in range(MAX_MEMBERS + 1):
+            z.writestr(f"f{i}.txt", b"")
+    for p, want in ((ratio, f"over {MAX_RATIO}× (zip bomb guard)"),
+                    (many, f"more than {MAX_MEMBERS} (zip bomb guard)")):
+        imp = _imp(tmp_path, p.stem)
+        with pytest.raises(AssetError) as e:
+            prepare_input(p, imp)
+        assert want in str(e.value)
+        assert not any(f.is_file() for f in imp.rglob("*")), "members were written before the checks"
+
+
+# --- containment: nothing outside the asset's folder is opened --------------------------------------
+def _hostile(tmp_path: Path):
+    from test_containment import _png, _write_canaries
+
+    outside = tmp_path / "outside"
+    _write_canaries(outside, (0, 255, 0))
+    c = outside.resolve()
+    src = tmp_path / "in"
+    m = _asym()
+    dae = _textured_dae(m, "TEXTURE")
+    tag = b"<init_from>TEXTURE</init_from>"
+    refs = {"dae_abs": str(c / "canary.png"), "dae_file": (c / "canary.png").as_uri(),
+            "dae_dotdot": "../../outside/canary.png", "dae_pct": "..%2F..%2Foutside%2Fcanary.png",
+            "dae_win": "C:\\x\\..\\..\\outside\\canary.png", "dae_link": "tex.png"}
+    for name, ref in refs.items():
+        (src / name).mkdir(parents=True)
+        (src / name / "m.dae").write_bytes(dae.replace(tag, f"<init_from>{ref}</init_from>".encode()))
+    (src / "dae_link" / "tex.png").symlink_to(c / "canary.png")
+    (src / "dae_inside").mkdir()
+    (src / "dae_inside" / "m.dae").write_bytes(dae.replace(tag, b"<init_from>t.png</init_from>"))
+    _png(src / "dae_inside" / "t.png", (40, 120, 200))
+    # archives: a member mesh whose references climb out of the extracted tree, a symlink member
+    obj = m.export(file_type="obj", include_texture=False)
+    (src / "zips").mkdir()
+    _write_zip(src / "zips" / "mtl_out.zip", {"a/m.obj": f"mtllib ../../../../outside/canary.mtl\n{obj}".encode()})
+    _write_zip(src / "zips" / "map_out.zip", {"m.obj": f"mtllib m.mtl\nusemtl x\n{obj}".encode(),
+                                            "m.mtl": f"newmtl x\nmap_Kd {c / 'canary.png'}\n".encode()})
+    _write_zip(src / "zips" / "link.zip", {"m.obj": obj.encode()}, symlinks={"t.png": str(c / "canary.png")})
+    _write_zip(src / "zips" / "dotdot.zip", {"m.obj": obj.encode(), "../../outside/canary.png": b"x"})
+    expected = {f"{k}/m.dae": "warn" for k in refs} | {"dae_inside/m.dae": "ok",
+                                                       "zips/mtl_out.zip": "warn", "zips/map_out.zip": "warn",
+                                                       "zips/link.zip": "input", "zips/dotdot.zip": "input"}
+    return src, outside, expected
+
+
+@pytest.mark.parametrize("renderer", ["embree", pytest.param("blender", marks=pytest.mark.blender)])
+def test_canary_never_read(tmp_path, renderer):
+    from test_containment import MARKER, _OpenWatch
+
+    src, outside, expected = _hostile(tmp_path)
+    spec = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32))
+    watch = _OpenWatch(outside)
+    try:
+        out = tmp_path / "ds"
+        s = render_dataset([src], out, spec, seed=0, workers=1, renderer=renderer, progress=False)
+        events = watch.events()
+    finally:
+        watch.close()
+    assert events == [], f"files in the canary folder were opened: {events}"
+    m = json.loads((out / "manifest.json").read_text())
+    fails = {f["object_id"]: f for f in m["failures"]}
+    rows = shard_rows(out)
+    warns = {oid: list(r["warnings"] or []) for (oid, _), r in rows.items()}
+    assert set(fails) | set(m["objects_done"]) == set(expected), (fails, m["objects_done"])
+    for oid, want in expected.items():
+        if want == "input":
+            assert fails[oid]["class"] == "input", fails[oid]
+            assert "refused" in fails[oid]["reason"] or "not a relative path" in fails[oid]["reason"], fails[oid]
+        elif want == "warn":
+            assert oid in m["objects_done"], fails.get(oid)
+            assert any(w.startswith("reference-outside: ") for w in warns[oid]), (oid, warns[oid])
+            assert rows[(oid, 0)]["untextured"] is True, oid
+        else:
+            assert oid in m["objects_done"] and not warns.get(oid), (oid, fails.get(oid), warns.get(oid))
+            assert rows[(oid, 0)]["untextured"] is False, oid
+    for r in rows.values():
+        for v in r.values():
+            if isinstance(v, (bytes, str)):
+                assert MARKER not in (v if isinstance(v, bytes) else v.encode())
+    assert s.exit_code == 0
