@@ -332,7 +332,7 @@ def _mixed_folder(src: Path) -> None:
     (src / "box.obj").rename(src / "x.obj")
     (src / "m.mtl").rename(src / "x.mtl")
     (src / "x.obj").write_text((src / "x.obj").read_text().replace("mtllib m.mtl", "mtllib x.mtl"))
-    for name in ("cube.fbx", "scene.blend", "pack.zip", "README", ".DS_Store"):
+    for name in ("cube.fbx", "scene.blend", "pack.rar", "README", ".DS_Store"):
         (src / name).write_bytes(b"\x00data")
     (src / ".git").mkdir()
     (src / ".git" / "HEAD").write_text("ref")
@@ -347,7 +347,7 @@ def _mixed_folder(src: Path) -> None:
 
 LEFT_OUT = {
     ".DS_Store": "hidden", ".git/": "hidden", "README": "no suffix",
-    "cube.fbx": "unsupported suffix .fbx", "pack.zip": "unsupported suffix .zip",
+    "cube.fbx": "unsupported suffix .fbx", "pack.rar": "unsupported suffix .rar",
     "scene.blend": "unsupported suffix .blend", "tex.png": "sidecar of x.obj", "x.mtl": "sidecar of x.obj",
     "textures/wood.jpg": "sidecar of x.obj", "orphans/lonely.png": "sidecar of x.obj",
     "same/alias.obj": "same file as x.obj", "more/": "symlink to the folder textures/, listed at its own path",
@@ -373,7 +373,7 @@ def test_plan_and_summary_list_files_left_out(tmp_path):
     r = CliRunner().invoke(main, ["plan", str(src), "--out", str(tmp_path / "p"), "--spec", "test"])
     assert r.exit_code == 0, r.output
     assert "left out (not objects): 12 files" in r.output
-    assert ".zip: 1 file, unsupported suffix .zip (pack.zip)" in r.output
+    assert ".rar: 1 file, unsupported suffix .rar (pack.rar)" in r.output
     out = tmp_path / "ds"
     r = CliRunner().invoke(main, ["render", str(src), "--out", str(out), "--spec", "test", "--views", "1",
                                   "--renderer", "embree", "--quiet"])
@@ -441,8 +441,11 @@ def test_symlinks_follow_one_rule(tmp_path):
 def test_registry_is_the_one_suffix_list():
     from orgdata.meshes import FORMATS, SUPPORTED_SUFFIXES, format_of
 
-    assert SUPPORTED_SUFFIXES == (".obj", ".glb", ".gltf", ".ply", ".stl")
-    assert {f.kind for f in FORMATS.values()} == {"obj", "gltf", "ply", "stl"}
+    assert SUPPORTED_SUFFIXES[:5] == (".obj", ".glb", ".gltf", ".ply", ".stl")
+    assert {".dae", ".3mf", ".off", ".zip"} <= set(SUPPORTED_SUFFIXES)
+    assert {"obj", "gltf", "ply", "stl", "archive"} <= {f.kind for f in FORMATS.values()}
+    # converted in pre-flight: imported as the glTF they become
+    assert {format_of(f"x{s}").kind for s in (".dae", ".3mf", ".off")} == {"gltf"}
     assert format_of("A.GLB").kind == "gltf" and format_of("x.fbx") is None
     assert format_of("x.gltf").up_axis(Path("x.gltf")) == "y" and format_of("x.obj").up_axis(Path("x.obj")) is None
     # no other suffix tuple in the package
