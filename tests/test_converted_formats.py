@@ -146,6 +146,11 @@ def test_up_axis_rule_embree(tmp_path):
     ref = _vertex_set(loaded["obj"].triangles)
     for name, lm in loaded.items():
         np.testing.assert_allclose(_vertex_set(lm.triangles), ref, atol=2e-5, err_msg=name)
+    # a file that states its axis keeps it when the caller passes the default (or another) axis
+    for name in ("dae Z_UP", "3mf", "zip of a Z_UP dae"):
+        for up in ("y", "z"):
+            lm = EmbreeRenderer().load(str(inputs[name][0]), up_axis=up)
+            np.testing.assert_allclose(_vertex_set(lm.triangles), ref, atol=2e-5, err_msg=f"{name} at {up}")
     # the apex of the cone is the highest point (z = 1 after normalisation), off-centre in +x
     top = loaded["dae Z_UP"].triangles.reshape(-1, 3)
     apex = top[np.argmax(top[:, 2])]

@@ -138,6 +138,5 @@ def prepare_dae(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     except Exception as e:  # noqa: BLE001 - pycollada raises many types for bad files
         msg = " ".join(str(e).split())[:200] or type(e).__name__
         raise AssetError(f"Collada import failed: {type(e).__name__}: {msg}", path) from None
-    declared = _declared_up(_asset_head(path))
-    up = "x" if declared == "x" else (out.up_axis or declared)
-    return write_glb(scene, out, path, up, limits, list(dict.fromkeys(warnings)))
+    # the file fixes its axis (as resolve_up_axis rules): the run's --up-axis does not apply
+    return write_glb(scene, out, path, _declared_up(_asset_head(path)), limits, list(dict.fromkeys(warnings)))

@@ -47,9 +47,9 @@ def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = No
     the spec's ``job.max_texture_px``). Unusable references (outside the asset's folder,
     missing, undecodable) are dropped from the copy with a warning; textures with a side over
     ``limits.texture_max_side_px`` (when set) are imported as a downscaled copy, with a warning.
-    ``limits`` None: the spec's defaults (no triangle budget). ``up_axis`` (``y``/``z``, as
-    :func:`~orgdata.meshes.discovery.resolve_up_axis` resolved it; None: the format's own, else
-    ``y``): formats converted to glTF in pre-flight (Collada, 3MF, OFF) are turned +Y up by it."""
+    ``limits`` None: the spec's defaults (no triangle budget). ``up_axis`` (``y``/``z``; None: ``y``):
+    the up axis of a file converted to glTF in pre-flight whose format states none (OFF; Collada
+    and 3MF are turned +Y up by their own)."""
     limits = limits or Limits()
     max_triangles = limits.max_triangles
     path = Path(path)

@@ -97,4 +97,4 @@ def prepare_3mf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     except Exception as e:  # noqa: BLE001 - trimesh's 3MF reader raises many types
         msg = " ".join(str(e).split())[:200] or type(e).__name__
         raise AssetError(f"3MF import failed: {type(e).__name__}: {msg}", path) from None
-    return write_glb(scene, out, path, out.up_axis or "z", limits, [])
+    return write_glb(scene, out, path, "z", limits, [])  # +Z by the specification, whatever --up-axis says
