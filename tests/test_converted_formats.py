@@ -197,19 +197,9 @@ REAL = ["kwxport_test_vcolors.dae", "cube_with_2UVs.DAE", "box.3mf", "production
         "Wuson.off", "Cube.off"]
 
 
-@pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    pytest.importorskip("bpy")
-    from orgdata.blender import BlenderSession
-
-    s = BlenderSession(device="cpu", log_path=str(tmp_path_factory.mktemp("blog") / "blender.log"))
-    yield s
-    s.close()
-
-
 @pytest.mark.blender
 @pytest.mark.parametrize("name", REAL)
-def test_alignment_real_files(session, name, monkeypatch):
+def test_alignment_real_files(blender_session, name, monkeypatch):
     """Blender's alpha and depth agree with the traced labels on each real file (the alignment
     test of tests/test_blender.py, at 128²), and the file's facts are the registry's."""
     import test_blender
@@ -228,7 +218,7 @@ def test_alignment_real_files(session, name, monkeypatch):
         def __getattr__(self, k):
             return getattr(self.s, k)
 
-    lo, _ = test_blender._check_alignment(_AtUpAxis(session), path, views=1)
+    lo, _ = test_blender._check_alignment(_AtUpAxis(blender_session), path, views=1)
     expected = {"kwxport_test_vcolors.dae": ("z", 0.0254, 12), "cube_with_2UVs.DAE": ("z", 0.0254, 12),
                 "box.3mf": ("z", 1e-3, 12), "production_components.3mf": ("z", 1e-3, 8),
                 "Wuson.off": ("y", None, 3732), "Cube.off": ("y", None, 12)}[name]
@@ -325,8 +315,8 @@ XXE = b"""<?xml version="1.0"?>
 """
 
 
-def _bad_files(d: Path) -> dict[str, tuple[Path, str]]:
-    """name → (file, the words its reason must hold)."""
+def _bad_files(d: Path) -> dict[str, str]:
+    """Bad files written into ``d``: name → the words its reason must hold."""
     d.mkdir()
     dae = _dae(_asym())
     (d / "truncated.dae").write_bytes(dae[: len(dae) // 2])
@@ -346,26 +336,26 @@ def _bad_files(d: Path) -> dict[str, tuple[Path, str]]:
     (d / "range.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
     (d / "huge_counts.off").write_text("OFF\n2000000000 1 0\n0 0 0\n")
     return {
-        "truncated.dae": (d / "truncated.dae", "not a valid Collada file (XML:"),
-        "garbage.dae": (d / "garbage.dae", "not a valid Collada file"),
-        "bomb.dae": (d / "bomb.dae", "declares 7 XML entities (entity expansion is refused"),
-        "notcollada.dae": (d / "notcollada.dae", "root element <svg>"),
-        "truncated.3mf": (d / "truncated.3mf", "not a valid 3MF file"),
-        "garbage.3mf": (d / "garbage.3mf", "not a valid 3MF file"),
-        "bomb.3mf": (d / "bomb.3mf", "declares 1 XML entity"),
-        "garbage.off": (d / "garbage.off", "not a valid OFF file"),
-        "invalid.off": (d / "invalid.off", "not a valid OFF file (face 0 lists 0 of 20 indices)"),
-        "nan.off": (d / "nan.off", "NaN/inf vertex coordinates (vertex 1)"),
-        "range.off": (d / "range.off", "face index out of range"),
-        "huge_counts.off": (d / "huge_counts.off", "truncated OFF file"),
+        "truncated.dae": "not a valid Collada file (XML:",
+        "garbage.dae": "not a valid Collada file",
+        "bomb.dae": "declares 7 XML entities (entity expansion is refused",
+        "notcollada.dae": "root element <svg>",
+        "truncated.3mf": "not a valid 3MF file",
+        "garbage.3mf": "not a valid 3MF file",
+        "bomb.3mf": "declares 1 XML entity",
+        "garbage.off": "not a valid OFF file",
+        "invalid.off": "not a valid OFF file (face 0 lists 0 of 20 indices)",
+        "nan.off": "NaN/inf vertex coordinates (vertex 1)",
+        "range.off": "face index out of range",
+        "huge_counts.off": "truncated OFF file",
     }
 
 
 def test_bad_files_fail_with_their_reason(tmp_path):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    for name, (path, words) in _bad_files(tmp_path / "bad").items():
+    for name, words in _bad_files(tmp_path / "bad").items():
         with pytest.raises(AssetError) as e:
-            prepare_input(path, _imp(tmp_path, name))
+            prepare_input(tmp_path / "bad" / name, _imp(tmp_path, name))
         assert words in str(e.value), (name, str(e.value))
     # the bomb (30⁶ × 80 bytes ≈ 58 GB expanded) was refused without expanding it
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200_000  # KiB
@@ -380,7 +370,7 @@ def test_bad_files_are_input_failures_in_a_run(tmp_path):
     m = json.loads((out / "manifest.json").read_text())
     fails = {f["object_id"]: f for f in m["failures"]}
     assert m["objects_done"] == ["good.off"] and s.exit_code == 0
-    for name, (_, words) in bad.items():
+    for name, words in bad.items():
         assert fails[name]["class"] == "input" and words in fails[name]["reason"], fails[name]
 
 
