@@ -248,6 +248,43 @@ def test_textured_dae_keeps_its_texture(tmp_path):
     assert np.asarray(mat.baseColorTexture.convert("RGB"))[0, 0].tolist() == [200, 40, 40]
 
 
+def _package(model: str) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("_rels/.rels", '<?xml version="1.0"?><Relationships xmlns="http://schemas.openxmlformats.org/'
+                   'package/2006/relationships"><Relationship Target="/3D/model.model" Id="r0" '
+                   'Type="http://schemas.microsoft.com/3dmanufacturing/2013/01/3dmodel"/></Relationships>')
+        z.writestr("3D/model.model", model)
+    return buf.getvalue()
+
+
+def test_3mf_colours_components_and_instances(tmp_path):
+    """Base-material colours per triangle reach the GLB as vertex colours; an object placed by
+    two build items (one through a component) renders twice, each at its transform."""
+    box = trimesh.creation.box()
+    verts = "".join(f'<vertex x="{x}" y="{y}" z="{z}"/>' for x, y, z in box.vertices)
+    tris = "".join(f'<triangle v1="{a}" v2="{b}" v3="{c}" pid="5" p1="{k % 2}"/>'
+                   for k, (a, b, c) in enumerate(box.faces))
+    model = f"""<?xml version="1.0" encoding="UTF-8"?>
+<model unit="centimeter" xmlns="http://schemas.microsoft.com/3dmanufacturing/core/2015/02">
+ <resources>
+  <basematerials id="5"><base name="red" displaycolor="#FF0000"/><base name="blue" displaycolor="#0000FFFF"/></basematerials>
+  <object id="1" type="model"><mesh><vertices>{verts}</vertices><triangles>{tris}</triangles></mesh></object>
+  <object id="2" type="model"><components><component objectid="1" transform="1 0 0 0 1 0 0 0 1 3 0 0"/></components></object>
+ </resources>
+ <build><item objectid="1"/><item objectid="2" transform="1 0 0 0 1 0 0 0 1 0 0 2"/></build>
+</model>"""
+    (tmp_path / "c.3mf").write_bytes(_package(model))
+    assert format_of(tmp_path / "c.3mf").meters_per_unit(tmp_path / "c.3mf") == pytest.approx(0.01)
+    prep = prepare_input(tmp_path / "c.3mf", _imp(tmp_path, "c"))
+    g = trimesh.load(prep.import_path, force="scene").to_geometry()
+    assert len(g.faces) == 24
+    cols = {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]}
+    assert cols == {(255, 0, 0), (0, 0, 255)}
+    # +Z up file, +Y up GLB: the second box 3 cm along x and 2 cm up (GLB +y)
+    np.testing.assert_allclose(g.bounds, [[-0.5, -0.5, -0.5], [3.5, 2.5, 0.5]], atol=1e-6)
+
+
 # --- budgets: from the file's own counts, before anything is converted ---------------------------
 def _imp(base: Path, name: str) -> Path:
     """An empty import folder (what a renderer gives pre-flight)."""

@@ -3,19 +3,23 @@
 A 3MF file is a zip (an OPC package) of XML model parts. Its members are held to the archive
 rules (:func:`orgdata.meshes.archive.safe_members`: names, symlinks, zip-bomb caps), every
 ``.model`` part is parsed without entity expansion (:func:`~orgdata.meshes.xmlsafe.parse_xml`)
-and its ``<triangle>`` elements counted against the budget, and trimesh reads a rebuilt
-package holding only those re-serialised parts and the relationships (no other member is
-read). 3MF is +Z up by its specification (the build platform) in the model's ``unit``
-(``millimeter`` by default); the GLB is written +Y up (:mod:`orgdata.meshes.convert`).
-trimesh 5.2.5 reads geometry, components and build transforms, not materials: 3MF colours and
-textures are not carried into the render (a flat material).
+and its ``<triangle>`` elements counted against the budget. The scene is ours (trimesh 5.2.5's
+reader keeps no colour and drops build items whose ``p:path`` names another part): the root
+part's build items, their objects' meshes and components (across parts, Production extension),
+transforms composed, and the colours of ``<basematerials>`` and ``<m:colorgroup>`` (per
+triangle, or per corner through ``p2``/``p3``) as vertex colours; trimesh writes the GLB. No
+member but the model parts and ``_rels/.rels`` is read; textures (``m:texture2d``) are not
+carried (a flat or coloured material). 3MF is +Z up by its specification (the build platform)
+in the model's ``unit`` (``millimeter`` by default); the GLB is written +Y up
+(:mod:`orgdata.meshes.convert`).
 """
 from __future__ import annotations
 
-import io
 import re
 import zipfile
 from pathlib import Path
+
+import numpy as np
 
 from .archive import open_zip, safe_members
 from .base import AssetError, Limits, PreparedInput, check_triangle_budget
@@ -70,31 +74,171 @@ def threemf_meters_per_unit(path: Path) -> float:
     return UNITS_M.get(m.group(1).decode().lower(), 1e-3) if m else 1e-3
 
 
-def prepare_3mf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
+_MODEL_REL = "http://schemas.microsoft.com/3dmanufacturing/2013/01/3dmodel"
+_PROD_PATH = "{http://schemas.microsoft.com/3dmanufacturing/production/2015/06}path"
+#: Nested components deeper than this are a loop (or a file no printer would take).
+_MAX_DEPTH = 32
+
+
+def _part_name(ref: str) -> str:
+    """A part name as the package knows it: case-insensitive, without the leading ``/``."""
+    return ref.strip().lstrip("/").lower()
+
+
+def _transform(text: str | None, path: Path) -> np.ndarray:
+    """The 4×4 (column vectors) of a 3MF ``transform`` ``m00 m01 m02 m10 … m32`` (row vectors)."""
+    if not text:
+        return np.eye(4)
+    try:
+        m = np.array(text.split(), dtype=np.float64)
+    except ValueError:
+        raise AssetError(f"not a valid 3MF file (transform {text[:60]!r})", path) from None
+    if m.shape != (12,) or not np.isfinite(m).all():
+        raise AssetError(f"not a valid 3MF file (transform {text[:60]!r})", path)
+    out = np.eye(4)
+    out[:3, :4] = m.reshape(4, 3).T
+    return out
+
+
+def _colour(text: str | None) -> tuple[float, float, float, float] | None:
+    """``#RRGGBB`` / ``#RRGGBBAA`` in [0, 1], or None when it is not one."""
+    t = (text or "").strip()
+    if not t.startswith("#") or len(t) not in (7, 9):
+        return None
+    try:
+        v = [int(t[i:i + 2], 16) / 255 for i in range(1, len(t), 2)]
+    except ValueError:
+        return None
+    return (*v, 1.0)[:4] if len(v) == 3 else tuple(v)
+
+
+class _Part:
+    """One model part: its objects and colour resources (ids are per part)."""
+
+    def __init__(self, root, path: Path):
+        self.objects, self.colours = {}, {}
+        for el in root.iter("{*}object"):
+            self.objects[el.get("id")] = el
+        for el in root.iter("{*}basematerials"):
+            self.colours[el.get("id")] = [_colour(b.get("displaycolor")) for b in el.iter("{*}base")]
+        for el in root.iter("{*}colorgroup"):
+            self.colours[el.get("id")] = [_colour(c.get("color")) for c in el.iter("{*}color")]
+        self.build = root.find("{*}build")
+
+
+def _mesh(obj, part: _Part, path: Path):
+    """(vertices (n, 3), triangles (m, 3), corner RGBA (m, 3, 4) or None) of an object's mesh."""
+    mesh = obj.find("{*}mesh")
+    try:
+        V = np.array([(v.get("x"), v.get("y"), v.get("z")) for v in mesh.iter("{*}vertex")], dtype=np.float64)
+        tris = list(mesh.iter("{*}triangle"))
+        F = np.array([(t.get("v1"), t.get("v2"), t.get("v3")) for t in tris], dtype=np.int64)
+    except (TypeError, ValueError):
+        raise AssetError(f"not a valid 3MF file (object {obj.get('id')}: a vertex or triangle "
+                         "lacks a number)", path) from None
+    V, F = V.reshape(-1, 3), F.reshape(-1, 3)
+    if len(V) and not np.isfinite(V).all():
+        raise AssetError(f"NaN/inf vertex coordinates (3MF object {obj.get('id')})", path)
+    if len(F) and (F.min() < 0 or F.max() >= len(V)):
+        raise AssetError(f"3MF object {obj.get('id')}: triangle index out of range "
+                         f"(vertices 0..{len(V) - 1})", path)
+    default_pid, default_p = obj.get("pid"), obj.get("pindex")
+    if not part.colours or not len(F):
+        return V, F, None
+    grey = (0.8, 0.8, 0.8, 1.0)
+    rgba = np.empty((len(F), 3, 4))
+    any_colour = False
+    for k, t in enumerate(tris):
+        group = part.colours.get(t.get("pid", default_pid))
+        p1 = t.get("p1", default_p if t.get("pid") is None else None)
+        corner = []
+        for idx in (p1, t.get("p2", p1), t.get("p3", p1)):
+            c = None
+            if group is not None and idx is not None and idx.isdigit() and int(idx) < len(group):
+                c = group[int(idx)]
+            corner.append(c)
+        any_colour |= any(c is not None for c in corner)
+        rgba[k] = [c if c is not None else grey for c in corner]
+    return V, F, rgba if any_colour else None
+
+
+def _scene(parts: dict[str, _Part], root_name: str, path: Path):
+    """The build of the root part as a trimesh Scene: every item's object, components expanded
+    (across parts by ``p:path``), transforms composed; colours as per-corner vertex colours."""
     import trimesh
 
-    rebuilt = io.BytesIO()
+    scene = trimesh.Scene()
+    cache: dict[tuple[str, str], trimesh.Trimesh | None] = {}
+
+    def geometry(pname: str, oid: str, obj):
+        key = (pname, oid)
+        if key not in cache:
+            V, F, rgba = _mesh(obj, parts[pname], path)
+            if not len(F):
+                cache[key] = None
+            elif rgba is None:
+                cache[key] = trimesh.Trimesh(V, F, process=False)
+            else:  # glTF colours are per vertex: one vertex per corner
+                cache[key] = trimesh.Trimesh(V[F.ravel()], np.arange(3 * len(F)).reshape(-1, 3),
+                                             vertex_colors=np.round(rgba.reshape(-1, 4) * 255).astype(np.uint8),
+                                             process=False)
+        return cache[key]
+
+    def emit(pname: str, oid: str, M: np.ndarray, depth: int):
+        if depth > _MAX_DEPTH:
+            raise AssetError(f"3MF components nest deeper than {_MAX_DEPTH} (a loop?)", path)
+        part = parts.get(pname)
+        obj = part.objects.get(oid) if part is not None else None
+        if obj is None:
+            raise AssetError(f"3MF build references object {oid} of part /{pname}, which it does not "
+                             "define", path)
+        if obj.find("{*}mesh") is not None:
+            g = geometry(pname, oid, obj)
+            if g is not None:
+                scene.add_geometry(g, geom_name=f"{pname}#{oid}", transform=M)
+        comps = obj.find("{*}components")
+        for c in (comps.iter("{*}component") if comps is not None else ()):
+            sub = _part_name(c.get(_PROD_PATH)) if c.get(_PROD_PATH) else pname
+            emit(sub, c.get("objectid"), M @ _transform(c.get("transform"), path), depth + 1)
+
+    build = parts[root_name].build
+    items = list(build.iter("{*}item")) if build is not None else []
+    if not items:
+        raise AssetError("not a valid 3MF file (the root model has no build item)", path)
+    for it in items:
+        sub = _part_name(it.get(_PROD_PATH)) if it.get(_PROD_PATH) else root_name
+        emit(sub, it.get("objectid"), _transform(it.get("transform"), path), 0)
+    return scene
+
+
+def _root_part(rels, names: set[str]) -> str:
+    if rels is not None:
+        for r in rels.iter("{*}Relationship"):
+            if r.get("Type") == _MODEL_REL and _part_name(r.get("Target", "")) in names:
+                return _part_name(r.get("Target", ""))
+    return "3d/3dmodel.model" if "3d/3dmodel.model" in names else sorted(names)[0]
+
+
+def prepare_3mf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
+    parts: dict[str, _Part] = {}
+    rels = None
     n = 0
     with open_zip(path, "3MF file (a zip package)") as zf:
-        members, parts = _model_parts(zf, path)
-        with zipfile.ZipFile(rebuilt, "w", zipfile.ZIP_STORED) as dst:
-            for m in members:
-                low = m.name.lower()
-                if not (low.endswith(".model") or low.endswith(".rels") or low == "[content_types].xml"):
-                    continue  # textures, thumbnails: trimesh reads no material
-                try:
-                    data = zf.read(m.info)
-                except (zipfile.BadZipFile, EOFError, OSError, NotImplementedError) as e:
-                    raise AssetError(f"3MF part {m.name!r} does not extract ({e})", path) from None
-                root = parse_xml(data, path, f"3MF ({m.name})")
-                if low.endswith(".model"):
-                    n += sum(1 for _ in root.iter("{*}triangle"))
-                    check_triangle_budget(n, limits.max_triangles, path)
-                dst.writestr(m.name, serialise_xml(root))
-    rebuilt.seek(0)
-    try:
-        scene = trimesh.load(rebuilt, file_type="3mf", force="scene")
-    except Exception as e:  # noqa: BLE001 - trimesh's 3MF reader raises many types
-        msg = " ".join(str(e).split())[:200] or type(e).__name__
-        raise AssetError(f"3MF import failed: {type(e).__name__}: {msg}", path) from None
+        members, _ = _model_parts(zf, path)
+        for m in members:
+            low = m.name.lower()
+            if not (low.endswith(".model") or low == "_rels/.rels"):
+                continue  # textures, thumbnails, other relationships: not read
+            try:
+                data = zf.read(m.info)
+            except (zipfile.BadZipFile, EOFError, OSError, NotImplementedError) as e:
+                raise AssetError(f"3MF part {m.name!r} does not extract ({e})", path) from None
+            root = parse_xml(data, path, f"3MF ({m.name})")
+            if low == "_rels/.rels":
+                rels = root
+                continue
+            n += sum(1 for _ in root.iter("{*}triangle"))
+            check_triangle_budget(n, limits.max_triangles, path)
+            parts[low] = _Part(root, path)
+    scene = _scene(parts, _root_part(rels, set(parts)), path)
     return write_glb(scene, out, path, "z", limits, [])  # +Z by the specification, whatever --up-axis says
