@@ -248,6 +248,25 @@ def test_textured_dae_keeps_its_texture(tmp_path):
     assert np.asarray(mat.baseColorTexture.convert("RGB"))[0, 0].tolist() == [200, 40, 40]
 
 
+def test_dae_textures_held_to_the_image_limits(tmp_path):
+    """Collada textures pass the same checks as every texture: a PNG declaring 60000² fails
+    the object before anything decodes it; a corrupt one is dropped with a warning."""
+    import struct
+    import zlib
+
+    ihdr = struct.pack(">IIBBBBB", 60000, 60000, 8, 2, 0, 0, 0)
+    big = b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    (tmp_path / "big.png").write_bytes(big + b"\0" * 64)
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 20)
+    (tmp_path / "big.dae").write_bytes(_textured_dae(_asym(), "big.png"))
+    (tmp_path / "bad.dae").write_bytes(_textured_dae(_asym(), "bad.png"))
+    with pytest.raises(AssetError) as e:
+        prepare_input(tmp_path / "big.dae", _imp(tmp_path, "big"))
+    assert "texture big.png: PNG declares 60000×60000 = 3600000000 px, over job.max_texture_px" in str(e.value)
+    prep = prepare_input(tmp_path / "bad.dae", _imp(tmp_path, "bad"))
+    assert [w.split(":")[0] for w in prep.warnings] == ["texture-undecodable"], prep.warnings
+
+
 def _package(model: str) -> bytes:
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as z:

@@ -5,7 +5,11 @@
 - :mod:`~orgdata.meshes.discovery`: the objects under the inputs, and the files left out;
 - :mod:`~orgdata.meshes.preflight`: checks and sanitised copies (containment, budgets);
 - :mod:`~orgdata.meshes.refs` / :mod:`~orgdata.meshes.images`: reference containment and
-  texture checks, each in one place.
+  texture checks, each in one place;
+- :mod:`~orgdata.meshes.convert` (with :mod:`~orgdata.meshes.collada`,
+  :mod:`~orgdata.meshes.threemf`, :mod:`~orgdata.meshes.off`): formats Blender cannot read,
+  turned into a +Y-up GLB; :mod:`~orgdata.meshes.xmlsafe`: their XML, never expanded;
+- :mod:`~orgdata.meshes.archive`: ``.zip`` archives of one mesh, extracted under the checks.
 
 No bpy here (or anywhere below): the Embree renderer and the Blender session both call it.
 """

@@ -177,8 +177,10 @@ def _mesh_member(path: Path) -> tuple[zipfile.ZipFile, Member]:
 
 
 def _member_fact(path: Path, fact: str):
-    """The registry fact (``up_axis`` / ``meters_per_unit``) of the archive's mesh, read from a
-    temporary extraction of that member alone (bounded by the checks); None when unknown."""
+    """The registry fact (``up_axis`` / ``meters_per_unit``) of the archive's mesh; None when
+    unknown. A fact the member's format fixes (glTF: +Y) is read without extracting anything;
+    one the file states (Collada ``<up_axis>``) from a temporary extraction of that member
+    alone (bounded by the checks)."""
     import tempfile
 
     from .formats import format_of
@@ -189,11 +191,15 @@ def _member_fact(path: Path, fact: str):
         return None
     with zf, tempfile.TemporaryDirectory(prefix="orgdata_zipfact_") as tmp:
         fmt = format_of(m.name)
+        reader = getattr(fmt, fact)
+        try:  # a fact fixed by the format answers for a file that is not there
+            return reader(Path(tmp) / f"absent{os.path.splitext(m.name)[1].lower()}")
+        except (OSError, ValueError, AssetError):
+            pass
         try:
-            target = _extract_one(zf, m, Path(tmp), path, "zip archive")
-        except AssetError:
+            return reader(_extract_one(zf, m, Path(tmp), path, "zip archive"))
+        except (AssetError, OSError, ValueError):
             return None
-        return getattr(fmt, fact)(target)
 
 
 def zip_up_axis(path: Path) -> str | None:
