@@ -353,6 +353,9 @@ def test_polygon_counts_are_a_lower_bound_then_exact(tmp_path):
 
 
 # --- bad files ------------------------------------------------------------------------------------
+#: assimp's own bad OFF, test/models/OFF/invalid.off @ 21bea12 (BSD-3-Clause, assets/LICENSES.md),
+#: byte for byte: kept here so that tests/assets holds only files that render.
+ASSIMP_INVALID_OFF = b"OFF\n3 4\n0.1 0.2 0.3\n0.2 0.3 0.4\n0.3 0.4 0.5\n0\n2\r20\n4\n"
 BOMB = b"""<?xml version="1.0"?>
 <!DOCTYPE COLLADA [
  <!ENTITY a "aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa">
@@ -387,7 +390,7 @@ def _bad_files(d: Path) -> dict[str, str]:
     model = next(n for n in parts if n.lower().endswith(".model"))
     _write_zip(d / "bomb.3mf", {**parts, model: XXE})
     (d / "garbage.off").write_bytes(os.urandom(4096).replace(b"\x00", b"\x01"))
-    (d / "invalid.off").write_bytes((ASSETS / "invalid.off").read_bytes())  # assimp's bad OFF
+    (d / "invalid.off").write_bytes(ASSIMP_INVALID_OFF)
     (d / "nan.off").write_text("OFF\n3 1 0\n0 0 0\n1 nan 0\n0 1 0\n3 0 1 2\n")
     (d / "range.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
     (d / "huge_counts.off").write_text("OFF\n2000000000 1 0\n0 0 0\n")
