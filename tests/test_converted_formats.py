@@ -267,6 +267,36 @@ def test_dae_textures_held_to_the_image_limits(tmp_path):
     assert [w.split(":")[0] for w in prep.warnings] == ["texture-undecodable"], prep.warnings
 
 
+def _glb_colours(prep) -> set[tuple[int, ...]]:
+    g = trimesh.load(prep.import_path, force="scene").to_geometry()
+    return {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]} if g.visual.kind == "vertex" else set()
+
+
+def test_off_variants_and_colours(tmp_path):
+    """COFF vertex colours (0..255) and per-face colours of mixed polygons reach the GLB; NOFF
+    normals are skipped; a NaN colour drops the colours with a warning, the mesh renders."""
+    quad = "0 0 0\n1 0 0\n1 1 0\n0 1 0\n0.5 0.5 1\n"
+    files = {
+        "v.off": "COFF\n4 2 0\n0 0 0 255 0 0 255\n1 0 0 255 0 0 255\n1 1 0 0 0 255 255\n0 1 0 0 0 255 255\n"
+                 "3 0 1 2\n3 0 2 3\n",
+        "f.off": f"OFF\n5 3 0\n{quad}4 0 1 2 3 0 1 0\n3 0 1 4 1 0 0\n3 2 3 4 1 0 0\n",
+        "n.off": "NOFF\n3 1 0\n0 0 0 0 0 1\n1 0 0 0 0 1\n0 1 0 0 0 1\n3 0 1 2\n",
+        "nan.off": "COFF\n3 1 0\n0 0 0 1 0 0 1\n1 0 0 nan 0 0 1\n0 1 0 1 0 0 1\n3 0 1 2\n",
+    }
+    preps = {}
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+        preps[name] = prepare_input(tmp_path / name, _imp(tmp_path, name))
+    assert _glb_colours(preps["v.off"]) == {(255, 0, 0), (0, 0, 255)}
+    assert _glb_colours(preps["f.off"]) == {(0, 255, 0), (255, 0, 0)}
+    g = trimesh.load(preps["f.off"].import_path, force="scene").to_geometry()
+    assert len(g.faces) == 4  # the quad fanned into 2
+    assert _glb_colours(preps["n.off"]) == set() and preps["n.off"].warnings == []
+    assert _glb_colours(preps["nan.off"]) == set()
+    assert preps["nan.off"].warnings == ["vertex-colors: vertex colours: 1 of 3 vertices have NaN/inf colours: "
+                                         "vertex colours dropped"]
+
+
 def _package(model: str) -> bytes:
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as z:

@@ -29,16 +29,11 @@ UP_TO_Y = {
 }
 
 
-def _resolver_base():
-    from trimesh.resolvers import Resolver
-
-    return Resolver
-
-
-class ContainedResolver(_resolver_base()):
+class _Contained:
     """A trimesh resolver for the import folder: every name is decided by
     :func:`~orgdata.meshes.refs.resolve_reference` (as a URI, inside ``root``), so trimesh can
-    read nothing but the checked copies placed there."""
+    read nothing but the checked copies placed there. Made a ``trimesh.resolvers.Resolver``
+    by :func:`ContainedResolver` (trimesh is imported only when a file is read)."""
 
     def __init__(self, root: Path, folder: Path | None = None):
         self.root = Path(root)
@@ -53,7 +48,7 @@ class ContainedResolver(_resolver_base()):
     def write(self, name, data):
         raise PermissionError("the import folder is read-only to importers")
 
-    def namespaced(self, namespace: str) -> "ContainedResolver":
+    def namespaced(self, namespace: str):
         """The same boundary, names resolved from the subfolder ``namespace`` (one that leaves
         the root resolves nothing)."""
         sub = (self.folder / str(namespace)).resolve()
@@ -65,6 +60,19 @@ class ContainedResolver(_resolver_base()):
 
     def keys(self):
         return [p.relative_to(self.folder).as_posix() for p in self.folder.rglob("*") if p.is_file()]
+
+
+_RESOLVER_CLASS: list = []
+
+
+def ContainedResolver(root: Path, folder: Path | None = None):  # noqa: N802 - a class to its callers
+    """A ``trimesh.resolvers.Resolver`` reading only what :func:`resolve_reference` allows
+    inside ``root`` (names relative to ``folder``, default ``root``)."""
+    if not _RESOLVER_CLASS:
+        from trimesh.resolvers import Resolver
+
+        _RESOLVER_CLASS.append(type("ContainedResolver", (_Contained, Resolver), {"__module__": __name__}))
+    return _RESOLVER_CLASS[0](root, folder)
 
 
 def write_glb(scene, out: ImportDir, source: Path, up: str, limits: Limits,
