@@ -8,6 +8,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 import resource
 import stat
 import zipfile
@@ -267,6 +268,30 @@ def test_dae_textures_held_to_the_image_limits(tmp_path):
     assert [w.split(":")[0] for w in prep.warnings] == ["texture-undecodable"], prep.warnings
 
 
+def test_collada_files_pycollada_would_lose(tmp_path):
+    """What real exporters write and pycollada drops the mesh for (assimp's teapots.DAE,
+    library_animation_clips.dae, cube_emptyTags.dae): decimal commas, a skinned mesh placed by
+    ``<instance_controller>``, a binding to a material that does not exist. Each converts to the
+    same vertices as the plain file."""
+    m = _asym()
+    good = _textured_dae(m, "t.png")
+    comma = re.sub(rb'(<float_array id="pos-a" count="\d+">)([^<]+)',
+                   lambda g: g.group(1) + g.group(2).replace(b".", b","), good)
+    skin = good.replace(b"<library_visual_scenes>", b'<library_controllers><controller id="c"><skin source="#g">'
+                        b"<bind_shape_matrix>1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1</bind_shape_matrix></skin></controller>"
+                        b"</library_controllers><library_visual_scenes>")
+    skin = skin.replace(b'<instance_geometry url="#g">', b'<instance_controller url="#c"><skeleton>#root</skeleton>')
+    skin = skin.replace(b"</instance_geometry>", b"</instance_controller>")
+    nomat = good.replace(b'target="#mat"', b'target="#missing"')
+    ref = None
+    for name, data in (("good", good), ("comma", comma), ("skin", skin), ("nomat", nomat)):
+        (tmp_path / f"{name}.dae").write_bytes(data)
+        prep = prepare_input(tmp_path / f"{name}.dae", _imp(tmp_path, name))
+        v = _vertex_set(trimesh.load(prep.import_path, force="scene").to_geometry().triangles)
+        ref = v if ref is None else ref
+        np.testing.assert_allclose(v, ref, atol=1e-6, err_msg=name)
+
+
 def _glb_colours(prep) -> set[tuple[int, ...]]:
     g = trimesh.load(prep.import_path, force="scene").to_geometry()
     return {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]} if g.visual.kind == "vertex" else set()
@@ -412,6 +437,9 @@ def _bad_files(d: Path) -> dict[str, str]:
     (d / "garbage.dae").write_bytes(os.urandom(4096))
     (d / "bomb.dae").write_bytes(BOMB)
     (d / "notcollada.dae").write_bytes(b"<?xml version='1.0'?><svg/>")
+    good = _textured_dae(_asym(), "t.png")
+    (d / "nan.dae").write_bytes(re.sub(rb'(<float_array id="pos-a" count="\d+">)[-\d.]+', rb"\1NaN", good))
+    (d / "library.dae").write_bytes(re.sub(rb"<scene>.*</scene>", b"", good, flags=re.S))
     tm = _3mf(_asym())
     (d / "truncated.3mf").write_bytes(tm[: len(tm) // 2])
     (d / "garbage.3mf").write_bytes(os.urandom(4096))
@@ -429,6 +457,8 @@ def _bad_files(d: Path) -> dict[str, str]:
         "garbage.dae": "not a valid Collada file",
         "bomb.dae": "declares 7 XML entities (entity expansion is refused",
         "notcollada.dae": "root element <svg>",
+        "nan.dae": "NaN/inf vertex coordinates (Collada source pos)",  # pycollada would read 0.0
+        "library.dae": "Collada file has no <scene><instance_visual_scene>",
         "truncated.3mf": "not a valid 3MF file",
         "garbage.3mf": "not a valid 3MF file",
         "bomb.3mf": "declares 1 XML entity",

@@ -79,6 +79,59 @@ def _local(tag) -> str:
     return tag.rsplit("}", 1)[-1] if isinstance(tag, str) else ""
 
 
+_DECIMAL_COMMA = re.compile(r"(\d),(\d)")
+_NONFINITE = re.compile(r"(?i)(?<![\w.])[-+]?(nan|inf)")
+
+
+def _check_positions(root, path: Path) -> None:
+    """NaN/inf in a POSITION source fails the object: pycollada reads ``nan`` as 0.0, so the
+    converted mesh would silently hold a vertex at the origin."""
+    ids = {i.get("source", "").lstrip("#") for i in root.iter("{*}input") if i.get("semantic") == "POSITION"}
+    for src in root.iter("{*}source"):
+        if src.get("id") in ids:
+            fa = src.find("{*}float_array")
+            if fa is not None and fa.text and _NONFINITE.search(fa.text):
+                raise AssetError(f"NaN/inf vertex coordinates (Collada source {src.get('id')})", path)
+
+
+def _repair_for_pycollada(root) -> None:
+    """Two things pycollada drops a whole mesh for, fixed in the sanitised copy: an
+    ``<instance_controller>`` (a skinned or morphed mesh: trimesh reads geometry nodes only)
+    becomes an ``<instance_geometry>`` of the controller's source mesh, in its bind pose; an
+    ``<instance_material>`` whose target material does not exist is removed (flat material)
+    instead of losing the geometry it is bound to. Numbers written with a decimal comma (an
+    exporter under a German or French locale: ``0,588235``) are read as decimals."""
+    for tag in ("float_array", "color", "float"):
+        for el in root.iter("{*}" + tag):
+            if el.text and "," in el.text:
+                el.text = _DECIMAL_COMMA.sub(r"\1.\2", el.text)
+    unit = root.find("{*}asset/{*}unit")
+    if unit is not None and "," in (unit.get("meter") or ""):
+        unit.set("meter", unit.get("meter").replace(",", "."))
+    ids = {el.get("id") for el in root.iter() if isinstance(el.tag, str) and el.get("id")}
+    sources = {}
+    for c in root.iter("{*}controller"):
+        body = c.find("{*}skin")
+        if body is None:
+            body = c.find("{*}morph")
+        if body is not None and body.get("source"):
+            sources[c.get("id")] = body.get("source")
+    for inst in list(root.iter("{*}instance_controller")):
+        src = sources.get((inst.get("url") or "").lstrip("#"))
+        seen = set()
+        while src and src.lstrip("#") in sources and src not in seen:  # a skin of a morph
+            seen.add(src)
+            src = sources[src.lstrip("#")]
+        if src:
+            inst.tag = inst.tag.replace("instance_controller", "instance_geometry")
+            inst.set("url", src)
+            for skel in inst.findall("{*}skeleton"):
+                inst.remove(skel)
+    for im in list(root.iter("{*}instance_material")):
+        if (im.get("target") or "").lstrip("#") not in ids:
+            im.getparent().remove(im)
+
+
 def _scene(loaded: dict, warnings: list[str]):
     """A trimesh Scene from trimesh's Collada kwargs, keeping vertex colours: trimesh gives a
     primitive with a material *and* a ``COLOR`` input the material only, so a mesh coloured
@@ -116,6 +169,10 @@ def prepare_dae(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     root = parse_xml(data, path, "Collada")
     if _local(root.tag) != "COLLADA":
         raise AssetError(f"not a valid Collada file (root element <{_local(root.tag)}>)", path)
+    if root.find("{*}scene/{*}instance_visual_scene") is None:
+        raise AssetError("Collada file has no <scene><instance_visual_scene> (a library: nothing is placed)", path)
+    _check_positions(root, path)
+    _repair_for_pycollada(root)
     warnings: list[str] = []
     for img in root.iter("{*}image"):
         init = img.find("{*}init_from")
