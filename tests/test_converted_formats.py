@@ -334,7 +334,8 @@ def _package(model: str) -> bytes:
 
 def test_3mf_colours_components_and_instances(tmp_path):
     """Base-material colours per triangle reach the GLB as vertex colours; an object placed by
-    two build items (one through a component) renders twice, each at its transform."""
+    two build items (one through a component) renders twice, each at its transform; a support
+    structure is not part of the object; a file requiring an extension we do not read fails."""
     box = trimesh.creation.box()
     verts = "".join(f'<vertex x="{x}" y="{y}" z="{z}"/>' for x, y, z in box.vertices)
     tris = "".join(f'<triangle v1="{a}" v2="{b}" v3="{c}" pid="5" p1="{k % 2}"/>'
@@ -344,11 +345,18 @@ def test_3mf_colours_components_and_instances(tmp_path):
  <resources>
   <basematerials id="5"><base name="red" displaycolor="#FF0000"/><base name="blue" displaycolor="#0000FFFF"/></basematerials>
   <object id="1" type="model"><mesh><vertices>{verts}</vertices><triangles>{tris}</triangles></mesh></object>
+  <object id="3" type="support"><mesh><vertices>{verts}</vertices><triangles>{tris}</triangles></mesh></object>
   <object id="2" type="model"><components><component objectid="1" transform="1 0 0 0 1 0 0 0 1 3 0 0"/></components></object>
  </resources>
- <build><item objectid="1"/><item objectid="2" transform="1 0 0 0 1 0 0 0 1 0 0 2"/></build>
+ <build><item objectid="1"/><item objectid="2" transform="1 0 0 0 1 0 0 0 1 0 0 2"/><item objectid="3"/></build>
 </model>"""
     (tmp_path / "c.3mf").write_bytes(_package(model))
+    lattice = model.replace('<model unit="centimeter"', '<model xmlns:b="http://schemas.microsoft.com/3dmanufacturing/'
+                            'beamlattice/2017/02" requiredextensions="b" unit="centimeter"')
+    (tmp_path / "lattice.3mf").write_bytes(_package(lattice))
+    with pytest.raises(AssetError, match="requires the extension http://schemas.microsoft.com/3dmanufacturing/"
+                                         "beamlattice/2017/02, which orgdata does not read"):
+        prepare_input(tmp_path / "lattice.3mf", _imp(tmp_path, "lattice"))
     assert format_of(tmp_path / "c.3mf").meters_per_unit(tmp_path / "c.3mf") == pytest.approx(0.01)
     prep = prepare_input(tmp_path / "c.3mf", _imp(tmp_path, "c"))
     g = trimesh.load(prep.import_path, force="scene").to_geometry()

@@ -5,7 +5,7 @@ rules (:func:`orgdata.meshes.archive.safe_members`: names, symlinks, zip-bomb ca
 ``.model`` part is parsed without entity expansion (:func:`~orgdata.meshes.xmlsafe.parse_xml`)
 and its ``<triangle>`` elements counted against the budget. The scene is ours (trimesh 5.2.5's
 reader keeps no colour and drops build items whose ``p:path`` names another part): the root
-part's build items, their objects' meshes and components (across parts, Production extension),
+part's build items, their objects' meshes and components (support structures left out) (across parts, Production extension),
 transforms composed, and the colours of ``<basematerials>`` and ``<m:colorgroup>`` (per
 triangle, or per corner through ``p2``/``p3``) as vertex colours; trimesh writes the GLB. No
 member but the model parts and ``_rels/.rels`` is read; textures (``m:texture2d``) are not
@@ -78,6 +78,13 @@ _MODEL_REL = "http://schemas.microsoft.com/3dmanufacturing/2013/01/3dmodel"
 _PROD_PATH = "{http://schemas.microsoft.com/3dmanufacturing/production/2015/06}path"
 #: Nested components deeper than this are a loop (or a file no printer would take).
 _MAX_DEPTH = 32
+#: Object types that are not part of the printed object (support structures the slicer made).
+_NOT_THE_OBJECT = {"support", "solidsupport"}
+#: Extensions whose content this reader renders: materials (colours) and production (parts).
+#: A file that *requires* another (beam lattice, slices, volumetric, secure content, ...)
+#: holds geometry we would drop, so it is refused, as the 3MF specification asks a consumer.
+_READ_EXTENSIONS = {"http://schemas.microsoft.com/3dmanufacturing/material/2015/02",
+                    "http://schemas.microsoft.com/3dmanufacturing/production/2015/06"}
 
 
 def _part_name(ref: str) -> str:
@@ -192,6 +199,8 @@ def _scene(parts: dict[str, _Part], root_name: str, path: Path):
         if obj is None:
             raise AssetError(f"3MF build references object {oid} of part /{pname}, which it does not "
                              "define", path)
+        if obj.get("type") in _NOT_THE_OBJECT:
+            return
         if obj.find("{*}mesh") is not None:
             g = geometry(pname, oid, obj)
             if g is not None:
@@ -209,6 +218,14 @@ def _scene(parts: dict[str, _Part], root_name: str, path: Path):
         sub = _part_name(it.get(_PROD_PATH)) if it.get(_PROD_PATH) else root_name
         emit(sub, it.get("objectid"), _transform(it.get("transform"), path), 0)
     return scene
+
+
+def _check_required(root, part: str, path: Path) -> None:
+    for prefix in (root.get("requiredextensions") or "").split():
+        ns = root.nsmap.get(prefix, prefix)
+        if ns not in _READ_EXTENSIONS:
+            raise AssetError(f"3MF part {part} requires the extension {ns}, which orgdata does not read "
+                             "(its content would be missing from the render)", path)
 
 
 def _root_part(rels, names: set[str]) -> str:
@@ -237,6 +254,7 @@ def prepare_3mf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
             if low == "_rels/.rels":
                 rels = root
                 continue
+            _check_required(root, m.name, path)
             n += sum(1 for _ in root.iter("{*}triangle"))
             check_triangle_budget(n, limits.max_triangles, path)
             parts[low] = _Part(root, path)
