@@ -256,7 +256,9 @@ def test_cli_render_refuses_inputs_without_meshes(tmp_path):
     (tmp_path / "in" / "notes.txt").write_text("no meshes here")
     r = CliRunner().invoke(main, ["render", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
                                   "--renderer", "embree"])
-    assert r.exit_code == 2 and "no .obj/.glb/.gltf/.ply/.stl files under" in r.output  # usage error
+    from orgdata.meshes import SUPPORTED_SUFFIXES
+
+    assert r.exit_code == 2 and f"no {'/'.join(SUPPORTED_SUFFIXES)} files under" in r.output  # usage error
     assert not (tmp_path / "o").exists()
 
 
