@@ -37,7 +37,8 @@ from ._common import (RENDER_EXIT_CODES, SetupFailed, UsageProblem, plan_options
 def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, seed, workers, limit, device,
            renderer, backend, address, slice_index, num_slices, retry_failed, retry_classes, verify,
            break_lock, quiet):
-    """Render every .obj/.glb/.gltf/.ply/.stl under INPUTS (or every row of --objects TABLE)
+    """Render every mesh file under INPUTS (.obj/.glb/.gltf/.ply/.stl/.dae/.3mf/.off, .zip archives
+    of one mesh; or every row of --objects TABLE)
     into the dataset at --out.
 
     Rerunning the same command resumes. A different spec (in any key that changes the rows),
