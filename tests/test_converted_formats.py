@@ -515,10 +515,11 @@ def test_zip_member_rules(tmp_path):
         "absolute.zip": ({"/etc/x.obj": obj}, "is not a relative path inside the archive"),
         "drive.zip": ({"C:\\x\\a.obj": obj}, "is not a relative path inside the archive"),
         "backslash.zip": ({"sub\\..\\..\\a.obj": obj}, "is not a relative path inside the archive"),
-        "twice.zip": ({"A.obj": obj, "a.OBJ": obj}, "holds 'a.OBJ' twice"),
     }
     for name, (members, want) in cases.items():
         _write_zip(tmp_path / name, members)
+    _write_zip(tmp_path / "twice.zip", {"a.obj": obj, "./a.obj": b"v 0 0 0"})  # one name once normalised
+    cases["twice.zip"] = ({}, "holds 'a.obj' twice ('a.obj' and './a.obj'): ambiguous")
     _write_zip(tmp_path / "link.zip", {"shape.obj": obj}, symlinks={"tex.png": "/etc/passwd"})
     cases["link.zip"] = ({}, "member 'tex.png' is a symlink: refused")
     (tmp_path / "garbage.zip").write_bytes(os.urandom(2048))

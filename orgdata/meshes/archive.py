@@ -101,10 +101,10 @@ def safe_members(zf: zipfile.ZipFile, path: Path, what: str = "archive") -> list
             continue
         if info.flag_bits & 0x1:
             raise AssetError(f"{what} member {name!r} is encrypted", path)
-        key = name.lower()
-        if key in seen:
-            raise AssetError(f"{what} holds {name!r} twice ({seen[key]!r}): ambiguous", path)
-        seen[key] = name
+        if name in seen:  # a zip may list one name twice: which one is the file is anyone's guess
+            raise AssetError(f"{what} holds {name!r} twice ({seen[name]!r} and {info.filename!r}): "
+                             "ambiguous", path)
+        seen[name] = info.filename
         total += info.file_size
         if total > MAX_UNCOMPRESSED_BYTES:
             raise AssetError(f"{what} members exceed {MAX_UNCOMPRESSED_BYTES >> 20} MiB uncompressed "
