@@ -14,7 +14,6 @@ Blender's importer.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 import tempfile

@@ -95,7 +95,7 @@ def _check_positions(root, path: Path) -> None:
 
 
 def _repair_for_pycollada(root) -> None:
-    """Two things pycollada drops a whole mesh for, fixed in the sanitised copy: an
+    """What pycollada drops a whole mesh for, fixed in the sanitised copy: an
     ``<instance_controller>`` (a skinned or morphed mesh: trimesh reads geometry nodes only)
     becomes an ``<instance_geometry>`` of the controller's source mesh, in its bind pose; an
     ``<instance_material>`` whose target material does not exist is removed (flat material)
@@ -163,8 +163,6 @@ def _scene(loaded: dict, warnings: list[str]):
 
 
 def prepare_dae(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
-    import trimesh
-
     data = path.read_bytes()
     root = parse_xml(data, path, "Collada")
     if _local(root.tag) != "COLLADA":

@@ -25,7 +25,7 @@ from .archive import open_zip, safe_members
 from .base import AssetError, Limits, PreparedInput, check_triangle_budget
 from .convert import write_glb
 from .refs import ImportDir
-from .xmlsafe import parse_xml, serialise_xml
+from .xmlsafe import parse_xml
 
 __all__ = ["prepare_3mf", "threemf_triangles", "threemf_meters_per_unit", "UNITS_M"]
 
