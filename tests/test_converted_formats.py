@@ -541,7 +541,7 @@ def test_zip_member_rules(tmp_path):
     assert [(a.object_id, a.up_axis) for a in discover([tmp_path / "d"]).assets] == [("z.zip", "z")]
 
 
-def test_zip_bombs_refused_before_writing(tmp_path):
+def test_zip_bombs_refused_before_writing(tmp_path, monkeypatch):
     ratio = tmp_path / "ratio.zip"
     with zipfile.ZipFile(ratio, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as z:
         z.writestr("big.obj", b"\0" * (64 << 20))  # 64 MiB of zeros: ~1000×
@@ -549,8 +549,13 @@ def test_zip_bombs_refused_before_writing(tmp_path):
     with zipfile.ZipFile(many, "w", zipfile.ZIP_STORED) as z:
         for i in range(MAX_MEMBERS + 1):
             z.writestr(f"f{i}.txt", b"")
+    total = tmp_path / "total.zip"  # the total cap, at 1 KiB: two incompressible 800-byte members
+    _write_zip(total, {"a.obj": os.urandom(800), "b.png": os.urandom(800)})
     for p, want in ((ratio, f"over {MAX_RATIO}× (zip bomb guard)"),
-                    (many, f"more than {MAX_MEMBERS} (zip bomb guard)")):
+                    (many, f"more than {MAX_MEMBERS} (zip bomb guard)"),
+                    (total, "members exceed 1,024 bytes uncompressed (zip bomb guard)")):
+        if p is total:
+            monkeypatch.setattr("orgdata.meshes.archive.MAX_UNCOMPRESSED_BYTES", 1024)
         imp = _imp(tmp_path, p.stem)
         with pytest.raises(AssetError) as e:
             prepare_input(p, imp)

@@ -107,7 +107,7 @@ def safe_members(zf: zipfile.ZipFile, path: Path, what: str = "archive") -> list
         seen[name] = info.filename
         total += info.file_size
         if total > MAX_UNCOMPRESSED_BYTES:
-            raise AssetError(f"{what} members exceed {MAX_UNCOMPRESSED_BYTES >> 20} MiB uncompressed "
+            raise AssetError(f"{what} members exceed {MAX_UNCOMPRESSED_BYTES:,} bytes uncompressed "
                              "(zip bomb guard)", path)
         if info.file_size > _RATIO_FLOOR and info.file_size > MAX_RATIO * max(info.compress_size, 1):
             raise AssetError(f"{what} member {name!r} expands {info.file_size / max(info.compress_size, 1):.0f}× "
