@@ -292,6 +292,37 @@ def test_collada_files_pycollada_would_lose(tmp_path):
         np.testing.assert_allclose(v, ref, atol=1e-6, err_msg=name)
 
 
+def _coloured_dae(values: str) -> bytes:
+    """The textured test file with a per-vertex COLOR source of ``values`` (RGB, one per
+    vertex) and no texture bound, so the colours are what renders."""
+    n = len(_asym().vertices)
+    col = (f'<source id="col"><float_array id="col-a" count="{3 * n}">{values}</float_array><technique_common>'
+           f'<accessor source="#col-a" count="{n}" stride="3"><param name="R" type="float"/><param name="G" '
+           'type="float"/><param name="B" type="float"/></accessor></technique_common></source>')
+    d = _textured_dae(_asym(), "t.png").replace(b'<vertices id="vtx">', col.encode() + b'<vertices id="vtx">')
+    d = d.replace(b'<input semantic="VERTEX" source="#vtx" offset="0"/>',
+                  b'<input semantic="VERTEX" source="#vtx" offset="0"/><input semantic="COLOR" source="#col" offset="0"/>')
+    d = re.sub(rb"<library_images>.*</library_images>", b"", d, flags=re.S)
+    return re.sub(rb"<bind_material>.*</bind_material>", b"", d, flags=re.S)
+
+
+def test_collada_vertex_colours_nan_and_out_of_range(tmp_path):
+    """Collada vertex colours render; NaN/inf ones (pycollada would read 0.0: black) are
+    dropped and out-of-range ones clamped, each with a warning; the mesh renders either way."""
+    n = len(_asym().vertices)
+    files = {"ok": " ".join(["0 0.5 1"] * n), "nan": " ".join(["nan 0.5 1"] + ["0 0.5 1"] * (n - 1)),
+             "big": " ".join(["0 2.0 1"] * n)}
+    preps = {}
+    for name, values in files.items():
+        (tmp_path / f"{name}.dae").write_bytes(_coloured_dae(values))
+        preps[name] = prepare_input(tmp_path / f"{name}.dae", _imp(tmp_path, name))
+    assert _glb_colours(preps["ok"]) == {(0, 128, 255)} and preps["ok"].warnings == []
+    assert _glb_colours(preps["nan"]) == set()
+    assert preps["nan"].warnings == ["vertex-colors: Collada colour source col holds NaN/inf: vertex colours dropped"]
+    assert _glb_colours(preps["big"]) == {(0, 255, 255)}
+    assert [w.split(":")[0] for w in preps["big"].warnings] == ["vertex-colors"]
+
+
 def _glb_colours(prep) -> set[tuple[int, ...]]:
     g = trimesh.load(prep.import_path, force="scene").to_geometry()
     return {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]} if g.visual.kind == "vertex" else set()

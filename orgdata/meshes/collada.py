@@ -83,15 +83,32 @@ _DECIMAL_COMMA = re.compile(r"(\d),(\d)")
 _NONFINITE = re.compile(r"(?i)(?<![\w.])[-+]?(nan|inf)")
 
 
-def _check_positions(root, path: Path) -> None:
-    """NaN/inf in a POSITION source fails the object: pycollada reads ``nan`` as 0.0, so the
-    converted mesh would silently hold a vertex at the origin."""
-    ids = {i.get("source", "").lstrip("#") for i in root.iter("{*}input") if i.get("semantic") == "POSITION"}
+def _nonfinite_sources(root, semantic: str) -> list[str]:
+    """Ids of the sources an ``<input semantic=…>`` reads whose float array holds nan/inf."""
+    ids = {i.get("source", "").lstrip("#") for i in root.iter("{*}input") if i.get("semantic") == semantic}
+    bad = []
     for src in root.iter("{*}source"):
         if src.get("id") in ids:
             fa = src.find("{*}float_array")
             if fa is not None and fa.text and _NONFINITE.search(fa.text):
-                raise AssetError(f"NaN/inf vertex coordinates (Collada source {src.get('id')})", path)
+                bad.append(src.get("id"))
+    return bad
+
+
+def _check_values(root, path: Path, warnings: list[str]) -> bool:
+    """pycollada reads ``nan`` as 0.0, so this is said from the XML: NaN/inf in a POSITION
+    source fails the object (a vertex would sit at the origin); in a COLOR source the file's
+    vertex colours are not used (the mesh renders with its materials), with a
+    ``vertex-colors:`` warning. Returns whether the colours may be used."""
+    bad = _nonfinite_sources(root, "POSITION")
+    if bad:
+        raise AssetError(f"NaN/inf vertex coordinates (Collada source {bad[0]})", path)
+    bad = sorted(_nonfinite_sources(root, "COLOR"))
+    if bad:
+        many = len(bad) > 1
+        warnings.append(warning("vertex-colors", f"Collada colour source{'s' if many else ''} {', '.join(bad)} "
+                                                 f"hold{'' if many else 's'} NaN/inf: vertex colours dropped"))
+    return not bad
 
 
 def _repair_for_pycollada(root) -> None:
@@ -132,7 +149,7 @@ def _repair_for_pycollada(root) -> None:
             im.getparent().remove(im)
 
 
-def _scene(loaded: dict, warnings: list[str]):
+def _scene(loaded: dict, warnings: list[str], colours_ok: bool = True):
     """A trimesh Scene from trimesh's Collada kwargs, keeping vertex colours: trimesh gives a
     primitive with a material *and* a ``COLOR`` input the material only, so a mesh coloured
     by its vertices would render flat. Where no texture is bound, the colours win (NaN/inf
@@ -145,6 +162,8 @@ def _scene(loaded: dict, warnings: list[str]):
     for edge in loaded["graph"]:
         kw = dict(loaded["geometry"][edge["geometry"]])
         col = kw.pop("vertex_colors", None)
+        if not colours_ok:
+            col = None
         vis = kw.get("visual")
         textured = vis is not None and getattr(vis.material, "baseColorTexture", None) is not None
         if col is not None and not textured:
@@ -169,9 +188,9 @@ def prepare_dae(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
         raise AssetError(f"not a valid Collada file (root element <{_local(root.tag)}>)", path)
     if root.find("{*}scene/{*}instance_visual_scene") is None:
         raise AssetError("Collada file has no <scene><instance_visual_scene> (a library: nothing is placed)", path)
-    _check_positions(root, path)
-    _repair_for_pycollada(root)
     warnings: list[str] = []
+    colours_ok = _check_values(root, path, warnings)
+    _repair_for_pycollada(root)
     for img in root.iter("{*}image"):
         init = img.find("{*}init_from")
         if init is None:
@@ -187,7 +206,7 @@ def prepare_dae(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
         from trimesh.exchange.dae import load_collada
 
         loaded = load_collada(io.BytesIO(serialise_xml(root)), resolver=ContainedResolver(out.root))
-        scene = _scene(loaded, warnings)
+        scene = _scene(loaded, warnings, colours_ok)
     except AssetError:
         raise
     except Exception as e:  # noqa: BLE001 - pycollada raises many types for bad files
