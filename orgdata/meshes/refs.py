@@ -85,6 +85,9 @@ class ImportDir:
     root: Path
     #: The suffix the main file is known by (a symlinked ``model.glb`` may point to a blob).
     suffix: str = ""
+    #: The run's up axis for the file (``y``/``z``; None: ``y``): a converter of a format that
+    #: states none (OFF) bakes it into the +Y-up glTF it writes.
+    up_axis: str | None = None
     _names: dict[Path, str] = field(default_factory=dict)
     #: Checked files imported as a derived copy (a downscaled texture): source → its name.
     derived: dict[Path, str] = field(default_factory=dict)
