@@ -347,7 +347,7 @@ def _mixed_folder(src: Path) -> None:
 
 LEFT_OUT = {
     ".DS_Store": "hidden", ".git/": "hidden", "README": "no suffix",
-    "cube.fbx": "unsupported suffix .fbx", "pack.zip": "unsupported suffix .zip",
+    "cube.fbx": "FBX needs --renderer blender", "pack.zip": "unsupported suffix .zip",
     "scene.blend": "unsupported suffix .blend", "tex.png": "sidecar of x.obj", "x.mtl": "sidecar of x.obj",
     "textures/wood.jpg": "sidecar of x.obj", "orphans/lonely.png": "sidecar of x.obj",
     "same/alias.obj": "same file as x.obj", "more/": "symlink to the folder textures/, listed at its own path",
@@ -359,20 +359,24 @@ def test_discovery_lists_every_file_left_out(tmp_path):
 
     src = tmp_path / "in"
     _mixed_folder(src)
-    d = discover([src])
+    d = discover([src], renderer="embree")
     assert [a.object_id for a in d.assets] == ["x.obj"]
     assert {x.path: x.reason for x in d.left_out} == LEFT_OUT
     lines = left_out_lines(d.left_out)
-    assert ".fbx: 1 file, unsupported suffix .fbx (cube.fbx)" in lines
+    assert ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in lines
+    # the Blender renderer reads FBX: an object (a bad one here, failed as input when rendered)
+    assert "cube.fbx" in [a.object_id for a in discover([src], renderer="blender").assets]
     assert ".png: 2 files, sidecar of x.obj (orphans/lonely.png, tex.png)" in lines
 
 
 def test_plan_and_summary_list_files_left_out(tmp_path):
     src = tmp_path / "in"
     _mixed_folder(src)
-    r = CliRunner().invoke(main, ["plan", str(src), "--out", str(tmp_path / "p"), "--spec", "test"])
+    r = CliRunner().invoke(main, ["plan", str(src), "--out", str(tmp_path / "p"), "--spec", "test",
+                                  "--renderer", "embree"])
     assert r.exit_code == 0, r.output
     assert "left out (not objects): 12 files" in r.output
+    assert ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in r.output
     assert ".zip: 1 file, unsupported suffix .zip (pack.zip)" in r.output
     out = tmp_path / "ds"
     r = CliRunner().invoke(main, ["render", str(src), "--out", str(out), "--spec", "test", "--views", "1",
@@ -392,16 +396,30 @@ def test_folder_without_meshes_says_what_it_holds(tmp_path):
     (src / "notes.txt").write_text("x")
     r = CliRunner().invoke(main, ["render", str(src), "--out", str(tmp_path / "o"), "--renderer", "embree"])
     assert r.exit_code == 2
-    assert "left out:" in r.output and ".fbx: 1 file, unsupported suffix .fbx (cube.fbx)" in r.output
+    assert "left out:" in r.output and ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in r.output
 
 
 def test_unsupported_file_given_by_name_is_a_usage_error(tmp_path):
-    p = tmp_path / "cube.fbx"
-    p.write_bytes(b"Kaydara FBX Binary")
+    from orgdata.meshes import SUPPORTED_SUFFIXES
+
+    p = tmp_path / "cube.xyz"
+    p.write_bytes(b"x")
     r = CliRunner().invoke(main, ["render", str(p), "--out", str(tmp_path / "o"), "--renderer", "embree"])
     assert r.exit_code == 2
-    assert "unsupported suffix .fbx" in r.output and ".obj, .glb, .gltf, .ply, .stl" in r.output
+    assert "unsupported suffix .xyz" in r.output and ", ".join(SUPPORTED_SUFFIXES) in r.output
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("name", ["cube.fbx", "anim.abc"])
+def test_blender_only_file_given_by_name_with_embree_is_a_usage_error(tmp_path, name):
+    p = tmp_path / name
+    p.write_bytes(b"x")
+    for cmd in ("render", "plan"):
+        r = CliRunner().invoke(main, [cmd, str(p), "--out", str(tmp_path / "o"), "--renderer", "embree"])
+        assert r.exit_code == 2, r.output
+        assert f"{p}: {'FBX' if name.endswith('fbx') else 'Alembic'} needs --renderer blender" in r.output
+        assert ".obj" in r.output and ".fbx, " not in r.output  # what embree reads instead
+        assert not (tmp_path / "o").exists()
 
 
 def test_symlinks_follow_one_rule(tmp_path):
@@ -441,9 +459,10 @@ def test_symlinks_follow_one_rule(tmp_path):
 def test_registry_is_the_one_suffix_list():
     from orgdata.meshes import FORMATS, SUPPORTED_SUFFIXES, format_of
 
-    assert SUPPORTED_SUFFIXES == (".obj", ".glb", ".gltf", ".ply", ".stl")
-    assert {f.kind for f in FORMATS.values()} == {"obj", "gltf", "ply", "stl"}
-    assert format_of("A.GLB").kind == "gltf" and format_of("x.fbx") is None
+    assert SUPPORTED_SUFFIXES[:5] == (".obj", ".glb", ".gltf", ".ply", ".stl")
+    assert {".fbx", ".abc"} <= set(SUPPORTED_SUFFIXES)
+    assert {"obj", "gltf", "ply", "stl", "fbx", "abc"} <= {f.kind for f in FORMATS.values()}
+    assert format_of("A.GLB").kind == "gltf" and format_of("X.FBX").kind == "fbx" and format_of("x.xyz") is None
     assert format_of("x.gltf").up_axis(Path("x.gltf")) == "y" and format_of("x.obj").up_axis(Path("x.obj")) is None
     # no other suffix tuple in the package
     hits = [p for p in (REPO / "orgdata").rglob("*.py")

@@ -116,6 +116,16 @@ def _import(prep, up_axis: str = "y") -> None:
             r = bpy.ops.import_scene.gltf(filepath=p)
         elif prep.kind == "ply":
             r = bpy.ops.wm.ply_import(filepath=p, **axes)
+        elif prep.kind == "fbx":
+            # ufbx (C++): reads binary and ASCII FBX and converts the file's GlobalSettings axes
+            # to Blender's; io_scene_fbx (Python) reads binary only and fails on lights in
+            # Blender 5 (docs/blender.md). Animation off: the bind pose is the object.
+            r = bpy.ops.wm.fbx_import(filepath=p, use_anim=False, import_subdivision=False,
+                                      use_custom_props=False)
+        elif prep.kind == "abc":
+            # no frame range change; the cache stays in the import folder until the next load
+            r = bpy.ops.wm.alembic_import(filepath=p, set_frame_range=False, validate_meshes=True,
+                                          is_sequence=False, as_background_job=False)
         else:
             r = bpy.ops.wm.stl_import(filepath=p, **axes)
     except MemoryError:
@@ -127,6 +137,35 @@ def _import(prep, up_axis: str = "y") -> None:
         raise AssetError(f"import failed: {reason}") from None
     if "FINISHED" not in r:
         raise AssetError(f"import failed: importer returned {sorted(r)}")
+    if prep.kind in ("fbx", "abc"):
+        _reorient(_converted_axis(prep), up_axis)
+
+
+def _converted_axis(prep) -> str:
+    """The up axis the importer converted from: FBX's GlobalSettings (Y when it states none,
+    the FBX default), Alembic's Y convention."""
+    if prep.kind == "fbx":
+        from ..meshes.fbx import fbx_up_axis
+
+        return fbx_up_axis(prep.import_path) or "y"
+    return "y"
+
+
+def _reorient(converted: str, wanted: str) -> None:
+    """Importers that convert axes themselves (FBX, Alembic) took the file as ``converted``-up;
+    an explicit ``--up-axis`` for the other axis is honoured by turning the imported roots
+    ±90° about X (Y-up → Z-up is +90°)."""
+    if converted == wanted:
+        return
+    import bpy
+    from mathutils import Matrix
+
+    R = Matrix.Rotation(np.pi / 2 if wanted == "y" else -np.pi / 2, 4, "X")
+    bpy.context.view_layer.update()
+    for ob in bpy.data.objects:
+        if ob.parent is None:
+            ob.matrix_world = R @ ob.matrix_world
+    bpy.context.view_layer.update()
 
 
 _EXC_LINE = re.compile(r"^(?:[A-Za-z_][\w.]*\.)?[A-Z]\w*(?:Error|Exception|Exit|Interrupt|Warning)\b")

@@ -138,9 +138,11 @@ def plan_options(f):
         click.option("--license", "licenses", default=None, metavar="IDS",
                      help="With --objects: keep only these licences, comma-separated ids in any spelling "
                           "or patterns (cc-by-4.0,cc0-1.0 or 'cc-by-*')."),
-        click.option("--up-axis", "up_axis", type=click.Choice(["y", "z"]), default=None,
-                     help="Up axis of OBJ/PLY/STL files without their own (a table's up_axis wins); "
-                          "default y. glTF is always Y-up. Part of the dataset's identity."),
+        click.option("--up-axis", "up_axis", type=click.Choice(["auto", "y", "z"]), default="auto",
+                     show_default=True,
+                     help="Up axis of the files: auto = the file's own where it states one (FBX, USD, "
+                          "Collada headers), else y; y or z override the files' headers (a table's "
+                          "up_axis wins). glTF is always Y-up. Part of the dataset's identity."),
         click.option("--out", "out", required=True, type=click.Path(file_okay=False),
                      help="Dataset directory."),
         click.option("--spec", "spec_path", default="preview", show_default=True,
@@ -193,21 +195,23 @@ def slice_options(f):
     return wrapper
 
 
-def resolve_objects(inputs, objects, id_from, licenses, up_axis):
+def resolve_objects(inputs, objects, id_from, licenses, up_axis, renderer=None):
     """The assets of `render`/`plan` (one function, so both compute the same plan), a note and
-    the files left out; bad arguments or tables are a UsageProblem (exit 2)."""
+    the files left out (formats ``renderer`` does not read among them); bad arguments or tables
+    are a UsageProblem (exit 2)."""
     from ..meshes import SUPPORTED_SUFFIXES, left_out_lines
     from ..pipeline.objects import select_assets
 
     wanted = [x.strip() for x in licenses.split(",") if x.strip()] if licenses else None
     try:
-        assets, note, left_out = select_assets(list(inputs), objects, id_from, wanted, up_axis)
+        assets, note, left_out = select_assets(list(inputs), objects, id_from, wanted, up_axis, renderer)
     except (FileNotFoundError, ValueError) as e:
         raise UsageProblem(str(e)) from None
     if not assets:
         where = objects or ", ".join(inputs)
         if objects:
-            raise UsageProblem(f"no objects to render in {where}" + (f" ({note})" if note else ""))
+            held = f"; left out: {'; '.join(left_out_lines(left_out))}" if left_out else ""
+            raise UsageProblem(f"no objects to render in {where}" + (f" ({note})" if note else "") + held)
         # one line, like every usage error: what the folder holds instead, by suffix
         held = f"; left out: {'; '.join(left_out_lines(left_out))}" if left_out else ""
         raise UsageProblem(f"no {'/'.join(SUPPORTED_SUFFIXES)} files under {where}{held}")

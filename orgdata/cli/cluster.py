@@ -27,7 +27,7 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
         spec = load_spec(spec_path).with_overrides(views=views)
     except (SpecError, FileNotFoundError, ValueError) as e:
         raise UsageProblem(str(e)) from None
-    assets, note, left_out = resolve_objects(inputs, objects, id_from, licenses, up_axis)
+    assets, note, left_out = resolve_objects(inputs, objects, id_from, licenses, up_axis, renderer)
     if note:
         click.echo(f"objects: {note}")
     if limit is not None:
@@ -55,7 +55,7 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
     if objects:
         base += ["--objects", objects] + (["--id-from", id_from] if id_from != "auto" else [])
         base += ["--license", licenses] if licenses else []
-    if up_axis:
+    if up_axis and up_axis != "auto":
         base += ["--up-axis", up_axis]
     if views is not None:
         base += ["--views", str(views)]

@@ -70,7 +70,7 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
 
     try:
         with catch(StopRequest()):  # a signal while the objects are listed (render_dataset has its own)
-            assets, note, left_out = resolve_objects(inputs, objects, id_from, licenses, up_axis)
+            assets, note, left_out = resolve_objects(inputs, objects, id_from, licenses, up_axis, renderer)
     except RunInterrupted as e:
         click.echo(f"render: stopped by {e.name} before rendering started; nothing was written. "
                    f"Rerun: {rerun_command()}", err=True)

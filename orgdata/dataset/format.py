@@ -87,6 +87,8 @@ SCHEMA = pa.schema([
     ("source_url", pa.string()),
     ("meta_json", pa.string()),
     ("up_axis", pa.string()),
+    # metres per file unit where the file states it (FBX, USD, Collada); NaN unknown
+    ("meters_per_unit", _f64),
     # quality measures (orgdata.dataset.quality), what `orgdata qc` filters on
     ("alpha_iou", pa.float32()),
     ("clipped_fraction", pa.float32()),
@@ -138,6 +140,7 @@ class ViewRow:
     source_url: str = ""
     meta_json: str = "{}"
     up_axis: str = "y"  # up axis of the file's coordinates used at import
+    meters_per_unit: float = float("nan")  # the file's own unit (NaN: it states none)
     # per-object quality facts (the per-view measures are computed from rgba and the mask)
     ground_contact_fraction: float = float("nan")
     untextured: bool = False  # no image texture on any material and no vertex colours
@@ -253,7 +256,7 @@ def row_to_record(row: ViewRow, labels_exr: bytes | None = None) -> dict:
         "spec_hash": row.spec_hash, "render_device": row.render_device,
         "blender_version": row.blender_version, "orgdata_version": row.orgdata_version,
         "license": row.license, "attribution": row.attribution, "source_url": row.source_url,
-        "meta_json": row.meta_json, "up_axis": row.up_axis,
+        "meta_json": row.meta_json, "up_axis": row.up_axis, "meters_per_unit": float(row.meters_per_unit),
         **view_measures(row.rgba, m),
         "ground_contact_fraction": float(row.ground_contact_fraction), "untextured": bool(row.untextured),
         "triangles": int(row.triangles), "exposure_scale": float(row.exposure_scale),
@@ -280,7 +283,7 @@ def record_to_row(rec: dict, decode: bool = True) -> ViewRow:
         orgdata_version=rec.get("orgdata_version") or "",
         license=rec.get("license") or "unknown", attribution=rec.get("attribution") or "",
         source_url=rec.get("source_url") or "", meta_json=rec.get("meta_json") or "{}",
-        up_axis=rec.get("up_axis") or "y",
+        up_axis=rec.get("up_axis") or "y", meters_per_unit=_num(rec.get("meters_per_unit")),
         ground_contact_fraction=_num(rec.get("ground_contact_fraction")),
         untextured=bool(rec.get("untextured") or False), triangles=int(rec.get("triangles") or 0),
         exposure_scale=_num(rec.get("exposure_scale"), 1.0), warnings=list(rec.get("warnings") or []),

@@ -18,10 +18,12 @@ from pathlib import Path
 from .formats import SIDECAR_SUFFIXES, SUPPORTED_SUFFIXES, format_of
 
 __all__ = ["Asset", "ObjectMeta", "LeftOut", "Discovery", "discover", "discover_assets",
-           "left_out_lines", "UP_AXES", "resolve_up_axis"]
+           "left_out_lines", "UP_AXES", "UP_AXIS_CHOICES", "resolve_up_axis", "renderer_problem"]
 
 #: Up axes a file may declare (``--up-axis``, a table's ``up_axis``); ``y`` is the importers' default.
 UP_AXES = ("y", "z")
+#: What ``--up-axis`` accepts: ``auto`` (the default) is the file's own axis where it states one.
+UP_AXIS_CHOICES = ("auto",) + UP_AXES
 
 
 @dataclass(frozen=True)
@@ -50,24 +52,43 @@ class Asset:
 
 
 def resolve_up_axis(source: str, requested: str | None) -> tuple[str, str]:
-    """``(up axis used, warning)`` for a file: a format that fixes its up axis (glTF: +Y up by
-    its specification) wins over a request for another axis, with a warning; OBJ/PLY/STL take
-    ``requested`` (default ``y``)."""
+    """``(up axis used, warning)`` for a file and the run's request (``auto``/None, ``y``, ``z``).
+
+    ``auto``: the axis the file states (the registry's ``up_axis``: FBX GlobalSettings, USD
+    ``upAxis``, Collada ``<up_axis>``), else ``y``. An explicit ``y``/``z`` wins over what the
+    file states, except where the format's specification fixes the axis (glTF: +Y up): a
+    request for another axis is then ignored, with a warning."""
     fmt = format_of(source)
-    fixed = fmt.up_axis(Path(source)) if fmt is not None else None
-    req = (requested or "y").lower()
-    if fixed is not None:
-        warn = (f"up_axis {req} ignored: {fmt.name} defines +{fixed.upper()} up"
-                if requested and req != fixed else "")
-        return fixed, warn
+    stated = None
+    if fmt is not None:
+        try:
+            stated = fmt.up_axis(Path(source))
+        except (OSError, ValueError):  # unreadable here: the file fails in pre-flight
+            stated = None
+    req = (requested or "auto").lower()
+    if fmt is not None and fmt.up_axis_by_spec and stated is not None:
+        warn = (f"up_axis {req} ignored: {fmt.name} defines +{stated.upper()} up"
+                if req not in ("auto", stated) else "")
+        return stated, warn
+    if req == "auto":
+        return stated or "y", ""
     return req, ""
+
+
+def renderer_problem(source: str, renderer: str | None) -> str:
+    """Why ``renderer`` cannot render the file (``"FBX needs --renderer blender"``), or ''."""
+    fmt = format_of(source)
+    if renderer is None or fmt is None or renderer in fmt.renderers:
+        return ""
+    return f"{fmt.name} needs --renderer {' or '.join(sorted(fmt.renderers))}"
 
 
 @dataclass(frozen=True)
 class LeftOut:
     """A file (or hidden folder) under the inputs that is not rendered: ``path`` in the ids'
     form (relative to its input root), ``kind`` (``unsupported``, ``sidecar``, ``hidden``,
-    ``symlink``, ``duplicate``) and a one-line ``reason``."""
+    ``symlink``, ``duplicate``, ``renderer``: a format the run's renderer does not read) and a
+    one-line ``reason``."""
 
     path: str
     kind: str
@@ -169,7 +190,7 @@ def _sidecar_of(rel: str, by_dir: dict[str, dict[str, list[str]]]) -> str | None
     return None
 
 
-def discover(inputs: list[str | Path], up_axis: str | None = None) -> Discovery:
+def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str | None = None) -> Discovery:
     """Every mesh file of a registered format (:data:`~orgdata.meshes.formats.FORMATS`) under
     ``inputs`` (recursively), sorted by id, and every other file, each with its reason.
 
@@ -177,10 +198,11 @@ def discover(inputs: list[str | Path], up_axis: str | None = None) -> Discovery:
     roots it is prefixed with the root's folder name so ids stay unique. A file given directly
     is its own root (id = file name); one of an unsupported type is a ``ValueError`` naming the
     supported suffixes. Hidden files and folders are left out, symlinks follow the rule in the
-    module docstring. ``up_axis`` (``y``/``z``) is the up axis of OBJ/PLY/STL files
-    (:func:`resolve_up_axis`)."""
-    if up_axis is not None and up_axis not in UP_AXES:
-        raise ValueError(f"up axis must be one of {', '.join(UP_AXES)}, got {up_axis!r}")
+    module docstring. ``up_axis`` (``auto``/None, ``y``, ``z``): :func:`resolve_up_axis`.
+    ``renderer``: files of formats it does not read are left out with the reason (kind
+    ``renderer``); one given directly is a ``ValueError`` naming it (None: no renderer rule)."""
+    if up_axis is not None and up_axis not in UP_AXIS_CHOICES:
+        raise ValueError(f"up axis must be one of {', '.join(UP_AXIS_CHOICES)}, got {up_axis!r}")
     roots = [Path(p) for p in inputs]
     for r in roots:
         if not r.exists():
@@ -194,6 +216,10 @@ def discover(inputs: list[str | Path], up_axis: str | None = None) -> Discovery:
             if format_of(r_abs) is None:
                 raise ValueError(f"{r}: unsupported suffix {r_abs.suffix.lower() or '(none)'}: "
                                  f"orgdata renders {', '.join(SUPPORTED_SUFFIXES)} files")
+            why = renderer_problem(str(r_abs), renderer)
+            if why:
+                reads = [s for s in SUPPORTED_SUFFIXES if not renderer_problem("x" + s, renderer)]
+                raise ValueError(f"{r}: {why} (--renderer {renderer} reads {', '.join(reads)})")
             found, base = [(r_abs.name, r_abs)], r_abs.parent
             others: list = []
 
@@ -208,10 +234,14 @@ def discover(inputs: list[str | Path], up_axis: str | None = None) -> Discovery:
             _walk(r_abs, show, left_out, found, others)
         by_dir: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
         for rel, f in found:
+            oid = show(rel)
+            why = renderer_problem(rel, renderer)
+            if why:  # not an object of this run: its sidecars belong to the meshes that are
+                left_out.append(LeftOut(oid, "renderer", why))
+                continue
             folder, _, name = rel.rpartition("/")
             by_dir[folder][""].append(rel)
             by_dir[folder][os.path.splitext(name)[0].lower()].append(rel)
-            oid = show(rel)
             if oid in assets:
                 raise ValueError(f"two inputs give the same object id {oid!r}: "
                                  f"{assets[oid].source} and {f}")
@@ -229,9 +259,10 @@ def discover(inputs: list[str | Path], up_axis: str | None = None) -> Discovery:
     return Discovery([assets[k] for k in sorted(assets)], left_out)
 
 
-def discover_assets(inputs: list[str | Path], up_axis: str | None = None) -> list[Asset]:
+def discover_assets(inputs: list[str | Path], up_axis: str | None = None,
+                    renderer: str | None = None) -> list[Asset]:
     """The assets of :func:`discover` (the files left out dropped)."""
-    return discover(inputs, up_axis).assets
+    return discover(inputs, up_axis, renderer).assets
 
 
 def left_out_lines(left_out: list[LeftOut], examples: int = 3) -> list[str]:

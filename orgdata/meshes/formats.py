@@ -13,7 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from .alembic import prepare_abc
 from .base import Limits, PreparedInput
+from .fbx import fbx_meters_per_unit, fbx_triangles, fbx_up_axis, prepare_fbx
 from .gltf import gltf_triangles, prepare_gltf
 from .obj import obj_triangles, prepare_obj
 from .plystl import ply_triangles, prepare_ply, prepare_stl, stl_triangles
@@ -40,7 +42,9 @@ class MeshFormat:
     preflight: Callable[[Path, ImportDir, Limits], PreparedInput]
     #: A lower bound on the triangles, read from the file without importing it (None: unknown).
     triangles: Callable[[Path], int | None]
-    #: The up axis the file fixes (``y``/``z``), or None when the run's ``--up-axis`` applies.
+    #: The up axis the file states (``y``/``z``: an FBX GlobalSettings, a USD ``upAxis``), or
+    #: None when it states none: ``--up-axis auto`` uses it, an explicit ``--up-axis`` wins over
+    #: it unless ``up_axis_by_spec`` (:func:`orgdata.meshes.discovery.resolve_up_axis`).
     up_axis: Callable[[Path], str | None]
     #: Empty files are valid (an empty OBJ fails later, as "imports no mesh").
     empty_ok: bool = False
@@ -49,14 +53,23 @@ class MeshFormat:
     #: Metres per file unit where the file states it (USD ``metersPerUnit``, FBX
     #: ``UnitScaleFactor`` / 100, Collada ``<unit meter>``), else None.
     meters_per_unit: Callable[[Path], float | None] = _fixed(None)
+    #: The format's specification fixes the up axis (glTF: +Y): no ``--up-axis`` overrides it.
+    up_axis_by_spec: bool = False
 
 
 _ENTRIES = (
     MeshFormat("Wavefront OBJ", (".obj",), "obj", prepare_obj, obj_triangles, _fixed(None), empty_ok=True),
     # glTF 2.0 defines +Y up
-    MeshFormat("glTF 2.0", (".glb", ".gltf"), "gltf", prepare_gltf, gltf_triangles, _fixed("y")),
+    MeshFormat("glTF 2.0", (".glb", ".gltf"), "gltf", prepare_gltf, gltf_triangles, _fixed("y"),
+               up_axis_by_spec=True),
     MeshFormat("PLY", (".ply",), "ply", prepare_ply, ply_triangles, _fixed(None)),
     MeshFormat("STL", (".stl",), "stl", prepare_stl, stl_triangles, _fixed(None)),
+    # Blender's FBX importer (ufbx) converts the file's GlobalSettings axes itself
+    MeshFormat("FBX", (".fbx",), "fbx", prepare_fbx, fbx_triangles, fbx_up_axis,
+               renderers=frozenset({"blender"}), meters_per_unit=fbx_meters_per_unit),
+    # Alembic states neither counts nor units; Y up by convention (Blender converts it)
+    MeshFormat("Alembic", (".abc",), "abc", prepare_abc, _fixed(None), _fixed(None),
+               renderers=frozenset({"blender"})),
 )
 
 #: suffix (lower case, with the dot) → its format.

@@ -18,7 +18,7 @@ from .base import AssetError, Limits, PreparedInput, check_triangle_budget
 from .formats import SUPPORTED_SUFFIXES, format_of
 from .refs import ImportDir
 
-__all__ = ["prepare_input", "triangle_lower_bound"]
+__all__ = ["prepare_input", "triangle_lower_bound", "file_meters_per_unit"]
 
 
 def triangle_lower_bound(path: str | os.PathLike) -> int | None:
@@ -33,6 +33,20 @@ def triangle_lower_bound(path: str | os.PathLike) -> int | None:
         return fmt.triangles(path)
     except (OSError, ValueError, AssetError, struct.error, UnicodeDecodeError, AttributeError, TypeError):
         return None
+
+
+def file_meters_per_unit(path: str | os.PathLike) -> float | None:
+    """Metres per unit of a mesh file where the file states it (the registry's
+    ``meters_per_unit``: FBX ``UnitScaleFactor``, USD ``metersPerUnit``, ...), else None."""
+    path = Path(path)
+    fmt = format_of(path)
+    if fmt is None:
+        return None
+    try:
+        v = fmt.meters_per_unit(path)
+    except (OSError, ValueError, AssetError, struct.error, UnicodeDecodeError, AttributeError, TypeError):
+        return None
+    return float(v) if v is not None and v > 0 and v == v and v != float("inf") else None
 
 
 def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = None) -> PreparedInput:

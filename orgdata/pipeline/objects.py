@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..dataset.licenses import license_matches, normalize_license
-from ..meshes import UP_AXES, Asset, LeftOut, ObjectMeta, resolve_up_axis
+from ..meshes import UP_AXES, UP_AXIS_CHOICES, Asset, LeftOut, ObjectMeta, renderer_problem, resolve_up_axis
 
 __all__ = ["TableError", "ObjectTable", "read_object_table", "select_assets", "ID_FROM", "TABLE_SUFFIXES"]
 
@@ -215,9 +215,11 @@ def _up_axis(v) -> tuple[str | None, str]:
     if s is None:
         return None, ""
     a = s.lower().replace("-up", "").replace("_up", "").lstrip("+").strip()
+    if a == "auto":
+        return None, ""
     if a in UP_AXES:
         return a, ""
-    return None, f"bad up_axis {s!r} in the object table (allowed: {', '.join(UP_AXES)})"
+    return None, f"bad up_axis {s!r} in the object table (allowed: {', '.join(UP_AXIS_CHOICES)})"
 
 
 def _relative_id(p: str, base: Path) -> str:
@@ -245,8 +247,8 @@ def read_object_table(path: str | Path, id_from: str = "auto", licenses: list[st
     path = Path(path)
     if not path.is_file():
         raise TableError(f"{path}: no such object table")
-    if up_axis is not None and up_axis not in UP_AXES:
-        raise TableError(f"up axis must be one of {', '.join(UP_AXES)}, got {up_axis!r}")
+    if up_axis is not None and up_axis not in UP_AXIS_CHOICES:
+        raise TableError(f"up axis must be one of {', '.join(UP_AXIS_CHOICES)}, got {up_axis!r}")
     base = path.resolve().parent
     out = ObjectTable(str(path), [])
     seen: dict[str, tuple[int, str]] = {}
@@ -322,11 +324,13 @@ def read_object_table(path: str | Path, id_from: str = "auto", licenses: list[st
 
 def select_assets(inputs, objects: str | None = None, id_from: str = "auto",
                   licenses: list[str] | None = None,
-                  up_axis: str | None = None) -> tuple[list[Asset], str, list[LeftOut]]:
+                  up_axis: str | None = None,
+                  renderer: str | None = None) -> tuple[list[Asset], str, list[LeftOut]]:
     """The objects of a run: from folders/files ``inputs`` or from the object table ``objects``
     (exactly one of them), with ``--license`` and ``--up-axis`` applied. Returns the assets, a
-    one-line note for the user ('' for folders) and the files of the folders left out. ``render`` and ``plan`` both call this, so
-    they compute the same plan. Raises ValueError (TableError, FileNotFoundError) for bad
+    one-line note for the user ('' for folders) and the files left out (of the folders; of a
+    table, the rows whose format ``renderer`` does not read). ``render`` and ``plan`` both call
+    this, so they compute the same plan. Raises ValueError (TableError, FileNotFoundError) for bad
     arguments."""
     from ..meshes import discover
 
@@ -334,12 +338,19 @@ def select_assets(inputs, objects: str | None = None, id_from: str = "auto",
         raise ValueError("give mesh folders or --objects TABLE, not both")
     if objects:
         t = read_object_table(objects, id_from=id_from, licenses=licenses, up_axis=up_axis)
-        return t.assets, t.summary(), []
+        kept, left = [], []
+        for a in t.assets:
+            why = renderer_problem(a.source, renderer)
+            if why:
+                left.append(LeftOut(a.object_id, "renderer", why))
+            else:
+                kept.append(a)
+        return kept, t.summary(), left
     if not inputs:
         raise ValueError("nothing to render: give mesh folders/files or --objects TABLE")
     if licenses:
         raise ValueError("--license needs --objects TABLE (folders carry no licences)")
     if id_from != "auto":
         raise ValueError("--id-from goes with --objects TABLE")
-    found = discover(list(inputs), up_axis=up_axis)
+    found = discover(list(inputs), up_axis=up_axis, renderer=renderer)
     return found.assets, "", found.left_out

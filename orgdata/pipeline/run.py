@@ -267,7 +267,7 @@ def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, 
     if unknown:
         raise ValueError(f"unknown failure classes {sorted(unknown)} (choose from {', '.join(FAILURE_CLASSES)})")
     if assets is None:
-        found = discover(inputs)
+        found = discover(inputs, renderer=renderer)
         assets, left_out = found.assets, found.left_out
     if limit is not None:
         assets = assets[:limit]
