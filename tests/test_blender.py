@@ -59,9 +59,10 @@ def _procedural(tmp_path: Path, name: str) -> tuple[Path, np.ndarray]:
     return p, e_bl / e_bl.max()
 
 
-def _check_alignment(session, path: Path, views: int, expected_extents=None, options=None, hdri=None):
+def _check_alignment(session, path: Path, views: int, expected_extents=None, options=None, hdri=None,
+                     size: int = SIZE, up_axis: str = "y", lowest_tol: float = 2e-3):
     t0 = time.perf_counter()
-    lo = session.load_object(path)
+    lo = session.load_object(path, up_axis=up_axis)
     t_load = time.perf_counter() - t0
     tris = lo.triangles
     assert tris.ndim == 3 and tris.shape[1:] == (3, 3) and tris.dtype == np.float64
@@ -79,13 +80,13 @@ def _check_alignment(session, path: Path, views: int, expected_extents=None, opt
     settings = dataclasses.replace(SPEC.render, samples=16, **(options or {}))
     rows = []
     for view in range(views):
-        sv = sample_view(SPEC.camera, SIZE, SIZE, 7, path.name, view, center, radius)
+        sv = sample_view(SPEC.camera, size, size, 7, path.name, view, center, radius)
         lights, world = sample_lights(SPEC.lights, 7, path.name, view, center, radius)
         t0 = time.perf_counter()
         out = session.render_view(sv.camera, lights, world, settings, want_depth=True, hdri=hdri)
         t_render = time.perf_counter() - t0
-        assert out.rgba.shape == (SIZE, SIZE, 4) and out.rgba.dtype == np.uint8
-        assert out.depth.shape == (SIZE, SIZE) and out.depth.dtype == np.float32
+        assert out.rgba.shape == (size, size, 4) and out.rgba.dtype == np.uint8
+        assert out.depth.shape == (size, size) and out.depth.dtype == np.float32
         tr = tracer.trace(sv.camera)
         alpha = out.rgba[..., 3] > 127
         iou = (alpha & tr.mask).sum() / (alpha | tr.mask).sum()
@@ -114,7 +115,7 @@ def _check_alignment(session, path: Path, views: int, expected_extents=None, opt
     # 1.03e-3 at 256²). The vertices themselves reach z = 0 exactly (asserted above, 1e-5).
     lowest = min(r[3] for r in rows)
     print(f"{path.name}: lowest traced point over {views} view(s) z = {lowest:.2e}")
-    assert lowest < 2e-3
+    assert lowest < lowest_tol
     return lo, rows
 
 

@@ -49,6 +49,7 @@ def import_object(path: Path, prep, up_axis: str = "y", max_triangles: int | Non
     normalise it. Raises :class:`AssetError` for bad input."""
     _import(prep, up_axis)
     warnings = list(prep.warnings)
+    _drop_images_outside(prep, warnings)
     keep = _select_meshes()
     _check_budget(keep, max_triangles)
     _fix_textures(warnings)
@@ -57,6 +58,40 @@ def import_object(path: Path, prep, up_axis: str = "y", max_triangles: int | Non
     loaded.vertex_colors = vcol
     loaded.untextured = not vcol and not _has_image_texture(keep)
     return loaded
+
+
+def _drop_images_outside(prep, warnings: list[str]) -> None:
+    """A second line behind pre-flight's sanitised copy: an image the importer created from a
+    path outside the import folder (a reference pre-flight did not know of) is removed before
+    anything reads its pixels (Blender loads images lazily), with a ``reference-outside``
+    warning. Packed images (embedded data) and generated ones read no file."""
+    import bpy
+
+    from ..meshes import warning
+
+    root = Path(prep.import_path).parent.resolve()
+    allowed = {Path(prep.source).resolve()} if prep.import_path == prep.source else set()
+    for img in list(bpy.data.images):
+        if img.source not in ("FILE", "SEQUENCE", "MOVIE", "TILED") or img.packed_file is not None:
+            continue
+        raw = img.filepath
+        if not raw.strip():
+            continue  # names no file
+        try:
+            target = Path(bpy.path.abspath(raw)).resolve()
+            target.relative_to(root)
+            continue
+        except ValueError:
+            if target in allowed:
+                continue
+        except (OSError, RuntimeError):
+            pass
+        for mat in bpy.data.materials:
+            nt = mat.node_tree
+            for node in [n for n in nt.nodes if n.bl_idname == "ShaderNodeTexImage" and n.image == img] if nt else []:
+                nt.nodes.remove(node)
+        bpy.data.images.remove(img)
+        warnings.append(warning("reference-outside", f"image {raw} not followed (outside the asset folder)"))
 
 
 def _material_has_image(mat) -> bool:

@@ -216,6 +216,8 @@ def _read_ascii(data: bytes) -> FbxFile:
     while pos < n:
         m = _TOKEN.match(data, pos)
         if m is None:
+            if data[pos:pos + 1] == b'"':
+                raise ValueError(f"truncated (a string at byte {pos} is not closed)")
             raise ValueError(f"unexpected byte {data[pos:pos + 1]!r} at byte {pos}")
         kind = m.lastgroup
         pos = m.end()
