@@ -362,3 +362,13 @@ def test_embree_run_lists_blender_only_files_left_out(tmp_path):
     assert m["objects_done"] == ["hand.obj"]
     (row,) = shard_rows(out).values()
     assert np.isnan(row["meters_per_unit"]) and row["up_axis"] == "y"
+
+
+def test_validate_checks_meters_per_unit():
+    from orgdata.tools.validate import _quality_problems
+
+    def problems(v):
+        return [m for c, m in _quality_problems({"meters_per_unit": v}, None, None) if "meters_per_unit" in m]
+
+    assert problems(float("nan")) == [] and problems(0.01) == []
+    assert problems(-1.0) and problems(0.0) and problems(float("inf"))

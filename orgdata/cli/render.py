@@ -37,8 +37,8 @@ from ._common import (RENDER_EXIT_CODES, SetupFailed, UsageProblem, plan_options
 def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, seed, workers, limit, device,
            renderer, backend, address, slice_index, num_slices, retry_failed, retry_classes, verify,
            break_lock, quiet):
-    """Render every .obj/.glb/.gltf/.ply/.stl under INPUTS (or every row of --objects TABLE)
-    into the dataset at --out.
+    """Render every mesh file of a supported type under INPUTS (.obj .glb .gltf .ply .stl; .fbx
+    .abc with the blender renderer), or every row of --objects TABLE, into the dataset at --out.
 
     Rerunning the same command resumes. A different spec (in any key that changes the rows),
     seed, renderer or object set into the same directory is refused, naming each difference;

@@ -10,7 +10,7 @@ column             meaning
 ``license``        any spelling; normalised (:func:`orgdata.dataset.licenses.normalize_license`)
 ``attribution``    author / title / URL as it must be credited
 ``source_url``     where the object comes from
-``up_axis``        ``y`` or ``z``: the up axis of an OBJ/PLY/STL file
+``up_axis``        ``auto``, ``y`` or ``z``: the file's up axis (``y``/``z`` win over its header)
 ``tags``           a list or a comma-separated string (kept in ``meta_json``)
 anything else      kept, as JSON, in each row's ``meta_json``
 =================  ==========================================================================

@@ -401,6 +401,9 @@ def _quality_problems(rec: dict, rgba, mask) -> list[tuple[str, str]]:
         out.append(("values", "license is empty (folders and unlicensed rows say 'unknown')"))
     if "up_axis" in rec and rec["up_axis"] not in ("y", "z"):
         out.append(("values", f"up_axis {rec['up_axis']!r} is not y or z"))
+    mpu = rec.get("meters_per_unit")
+    if mpu is not None and not np.isnan(mpu) and not (0.0 < mpu < float("inf")):
+        out.append(("values", f"meters_per_unit {mpu} is not a positive length (NaN: unknown)"))
     g = rec.get("ground_contact_fraction")
     if g is not None and not (0.0 <= g <= 1.0):
         out.append(("values", f"ground_contact_fraction {g} outside [0, 1]"))
