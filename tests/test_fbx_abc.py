@@ -63,16 +63,6 @@ BAD_FBX = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(BAD_FBX))
-def test_bad_fbx_is_input_naming_the_reason(tmp_path, name):
-    make, why = BAD_FBX[name]
-    p = tmp_path / name
-    p.write_bytes(make())
-    (tmp_path / "imp").mkdir()
-    with pytest.raises(AssetError, match=re.escape(why)):
-        prepare_input(p, tmp_path / "imp", Limits())
-
-
 def _ogawa_fuzzer_files():
     return sorted((Path(__file__).parent / "assets_invalid" / "abc").glob("*.abc"))
 
@@ -85,13 +75,14 @@ BAD_ABC = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(BAD_ABC))
-def test_bad_alembic_is_input_naming_the_reason(tmp_path, name):
-    make, why = BAD_ABC[name]
+@pytest.mark.parametrize("name", sorted(BAD_FBX) + sorted(BAD_ABC))
+def test_bad_file_is_input_naming_the_reason(tmp_path, name):
+    make, why = {**BAD_FBX, **BAD_ABC}[name]
     p = tmp_path / name
     p.write_bytes(make())
-    with pytest.raises(AssetError, match=why):
-        prepare_input(p, tmp_path, Limits())
+    (tmp_path / "imp").mkdir()
+    with pytest.raises(AssetError, match=re.escape(why)):
+        prepare_input(p, tmp_path / "imp", Limits())
 
 
 def test_alembic_fuzzer_files_that_abort_blender_are_refused_first(tmp_path):
@@ -156,13 +147,8 @@ bpy_needed = pytest.mark.blender
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    pytest.importorskip("bpy")
-    from orgdata.blender import BlenderSession
-
-    s = BlenderSession(device="cpu", log_path=str(tmp_path_factory.mktemp("blog") / "blender.log"))
-    yield s
-    s.close()
+def session(blender_session):
+    return blender_session
 
 
 @bpy_needed
@@ -372,3 +358,22 @@ def test_validate_checks_meters_per_unit():
 
     assert problems(float("nan")) == [] and problems(0.01) == []
     assert problems(-1.0) and problems(0.0) and problems(float("inf"))
+
+
+def test_fbx_embedded_texture_held_to_the_pixel_budget(tmp_path):
+    with pytest.raises(AssetError, match=r"texture embedded image uv_test.png: PNG declares .* over job.max_texture_px = 1000"):
+        prepare_input(EMBEDDED, tmp_path, Limits(max_texture_px=1000))
+    imp = tmp_path / "small"
+    imp.mkdir()
+    prep = prepare_input(EMBEDDED, imp, Limits(texture_max_side_px=16))
+    assert [w.split(":")[0] for w in prep.warnings] == ["texture-downscaled"]
+    copy = read_fbx(prep.import_path)
+    from orgdata.meshes.fbx import _content, _objects, _path_slots
+
+    (video,) = [o for o in _objects(copy) if o.name == "Video"]
+    assert _content(copy, video) is None  # the small copy replaces the packed original
+    names = {t for o in _objects(copy) if o.name in ("Video", "Texture") for _, _, t in _path_slots(o)}
+    (name,) = names
+    from PIL import Image
+
+    assert max(Image.open(imp / name).size) == 16
