@@ -377,3 +377,18 @@ def test_fbx_embedded_texture_held_to_the_pixel_budget(tmp_path):
     from PIL import Image
 
     assert max(Image.open(imp / name).size) == 16
+
+
+def test_object_table_rows_blender_only_are_left_out_with_embree(tmp_path):
+    from orgdata.pipeline.objects import select_assets
+
+    shutil.copy(BOX, tmp_path / "box.fbx")
+    shutil.copy(ASSETS / "spot.obj", tmp_path / "spot.obj")
+    table = tmp_path / "objects.jsonl"
+    table.write_text('{"object_id": "f", "path": "box.fbx", "up_axis": "auto"}\n'
+                     '{"object_id": "o", "path": "spot.obj"}\n')
+    assets, _, left = select_assets([], str(table), renderer="embree")
+    assert [a.object_id for a in assets] == ["o"]
+    assert [(x.path, x.reason) for x in left] == [("f", "FBX needs --renderer blender")]
+    assets, _, left = select_assets([], str(table), renderer="blender")
+    assert [(a.object_id, a.up_axis) for a in assets] == [("f", "y"), ("o", "y")] and left == []
