@@ -403,7 +403,8 @@ def _path_slots(node: FbxNode) -> list[tuple[FbxNode, int, str]]:
             slots.append((c, 0, c.props[0]))
         elif c.name in ("Properties70", "Properties60"):
             for p in c.children:
-                if (len(p.props) >= 5 and isinstance(p.props[0], str) and p.props[0].lower() in _PATH_PROPS
+                # FBX 7: P: name, type, label, flags, value; FBX 6: Property: name, type, flags, value
+                if (len(p.props) >= 4 and isinstance(p.props[0], str) and p.props[0].lower() in _PATH_PROPS
                         and isinstance(p.props[-1], str)):
                     slots.append((p, len(p.props) - 1, p.props[-1]))
     return slots
