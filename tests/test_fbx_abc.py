@@ -392,3 +392,31 @@ def test_object_table_rows_blender_only_are_left_out_with_embree(tmp_path):
     assert [(x.path, x.reason) for x in left] == [("f", "FBX needs --renderer blender")]
     assets, _, left = select_assets([], str(table), renderer="blender")
     assert [(a.object_id, a.up_axis) for a in assets] == [("f", "y"), ("o", "y")] and left == []
+
+
+@bpy_needed
+def test_images_from_paths_outside_the_import_folder_are_dropped(session, tmp_path):
+    """The second line behind the sanitised copy: an image an importer made from a path
+    pre-flight did not rewrite is removed (nodes and image) before its pixels are read."""
+    import bpy
+
+    from orgdata.blender.importing import _drop_images_outside
+    from orgdata.meshes import PreparedInput
+
+    session.load_object(BOX)
+    imp = tmp_path / "imp"
+    imp.mkdir()
+    (imp / "ok.png").write_bytes(b"")
+    outside = bpy.data.images.new("far", 4, 4)
+    outside.source, outside.filepath = "FILE", str(tmp_path / "elsewhere" / "far.png")
+    inside = bpy.data.images.new("near", 4, 4)
+    inside.source, inside.filepath = "FILE", str(imp / "ok.png")
+    mat = bpy.data.materials.new("m")
+    node = mat.node_tree.nodes.new("ShaderNodeTexImage")
+    node.image = outside
+    warnings: list[str] = []
+    _drop_images_outside(PreparedInput(BOX, imp / "box.fbx", "fbx"), warnings)
+    assert [im.name for im in bpy.data.images] == ["near"]
+    assert not any(n.bl_idname == "ShaderNodeTexImage" for n in mat.node_tree.nodes)
+    assert warnings == [f"reference-outside: image {tmp_path / 'elsewhere' / 'far.png'} not followed "
+                        "(outside the asset folder)"]
