@@ -199,7 +199,8 @@ def resolve_objects(inputs, objects, id_from, licenses, up_axis, renderer=None):
     """The assets of `render`/`plan` (one function, so both compute the same plan), a note and
     the files left out (formats ``renderer`` does not read among them); bad arguments or tables
     are a UsageProblem (exit 2)."""
-    from ..meshes import SUPPORTED_SUFFIXES, left_out_lines
+    from ..meshes import left_out_lines
+    from ..meshes.formats import suffixes_read_by
     from ..pipeline.objects import select_assets
 
     wanted = [x.strip() for x in licenses.split(",") if x.strip()] if licenses else None
@@ -214,5 +215,5 @@ def resolve_objects(inputs, objects, id_from, licenses, up_axis, renderer=None):
             raise UsageProblem(f"no objects to render in {where}" + (f" ({note})" if note else "") + held)
         # one line, like every usage error: what the folder holds instead, by suffix
         held = f"; left out: {'; '.join(left_out_lines(left_out))}" if left_out else ""
-        raise UsageProblem(f"no {'/'.join(SUPPORTED_SUFFIXES)} files under {where}{held}")
+        raise UsageProblem(f"no {'/'.join(suffixes_read_by(renderer))} files under {where}{held}")
     return assets, note, left_out

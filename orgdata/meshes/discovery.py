@@ -15,7 +15,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .formats import SIDECAR_SUFFIXES, SUPPORTED_SUFFIXES, format_of
+from .formats import SIDECAR_SUFFIXES, SUPPORTED_SUFFIXES, format_of, suffixes_read_by
 
 __all__ = ["Asset", "ObjectMeta", "LeftOut", "Discovery", "discover", "discover_assets",
            "left_out_lines", "UP_AXES", "UP_AXIS_CHOICES", "resolve_up_axis", "renderer_problem"]
@@ -218,8 +218,8 @@ def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str
                                  f"orgdata renders {', '.join(SUPPORTED_SUFFIXES)} files")
             why = renderer_problem(str(r_abs), renderer)
             if why:
-                reads = [s for s in SUPPORTED_SUFFIXES if not renderer_problem("x" + s, renderer)]
-                raise ValueError(f"{r}: {why} (--renderer {renderer} reads {', '.join(reads)})")
+                raise ValueError(f"{r}: {why} (--renderer {renderer} reads "
+                                 f"{', '.join(suffixes_read_by(renderer))})")
             found, base = [(r_abs.name, r_abs)], r_abs.parent
             others: list = []
 

@@ -21,7 +21,8 @@ from .obj import obj_triangles, prepare_obj
 from .plystl import ply_triangles, prepare_ply, prepare_stl, stl_triangles
 from .refs import ImportDir
 
-__all__ = ["MeshFormat", "ALL_RENDERERS", "FORMATS", "SUPPORTED_SUFFIXES", "format_of", "SIDECAR_SUFFIXES"]
+__all__ = ["MeshFormat", "ALL_RENDERERS", "FORMATS", "SUPPORTED_SUFFIXES", "format_of", "SIDECAR_SUFFIXES",
+           "suffixes_read_by"]
 
 
 def _fixed(value):
@@ -84,3 +85,8 @@ SIDECAR_SUFFIXES = (".mtl", ".bin", ".png", ".jpg", ".jpeg", ".tga", ".bmp", ".t
 def format_of(path: str | Path) -> MeshFormat | None:
     """The registry entry of a file (by its suffix, any case), or None."""
     return FORMATS.get(os.path.splitext(os.fspath(path))[1].lower())
+
+
+def suffixes_read_by(renderer: str | None) -> tuple[str, ...]:
+    """The registry's suffixes whose format ``renderer`` reads (None: every suffix)."""
+    return tuple(s for s in SUPPORTED_SUFFIXES if renderer is None or renderer in FORMATS[s].renderers)
