@@ -60,9 +60,9 @@ def _procedural(tmp_path: Path, name: str) -> tuple[Path, np.ndarray]:
 
 
 def _check_alignment(session, path: Path, views: int, expected_extents=None, options=None, hdri=None,
-                     size: int = SIZE):
+                     size: int = SIZE, up_axis: str = "y", lowest_tol: float = 2e-3):
     t0 = time.perf_counter()
-    lo = session.load_object(path)
+    lo = session.load_object(path, up_axis=up_axis)
     t_load = time.perf_counter() - t0
     tris = lo.triangles
     assert tris.ndim == 3 and tris.shape[1:] == (3, 3) and tris.dtype == np.float64
@@ -115,7 +115,7 @@ def _check_alignment(session, path: Path, views: int, expected_extents=None, opt
     # 1.03e-3 at 256²). The vertices themselves reach z = 0 exactly (asserted above, 1e-5).
     lowest = min(r[3] for r in rows)
     print(f"{path.name}: lowest traced point over {views} view(s) z = {lowest:.2e}")
-    assert lowest < 2e-3 * SIZE / size  # pixel sampling: the bound grows with the pixel size
+    assert lowest < lowest_tol * SIZE / size  # pixel sampling: the bound grows with the pixel size
     return lo, rows
 
 

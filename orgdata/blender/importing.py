@@ -50,6 +50,7 @@ def import_object(path: Path, prep, up_axis: str = "y", max_triangles: int | Non
     normalise it. Raises :class:`AssetError` for bad input."""
     _import(prep, up_axis)
     warnings = list(prep.warnings)
+    _drop_images_outside(prep, warnings)
     keep = _select_meshes()
     _check_budget(keep, max_triangles)
     _fix_textures(warnings)
@@ -58,6 +59,40 @@ def import_object(path: Path, prep, up_axis: str = "y", max_triangles: int | Non
     loaded.vertex_colors = vcol
     loaded.untextured = not vcol and not _has_image_texture(keep)
     return loaded
+
+
+def _drop_images_outside(prep, warnings: list[str]) -> None:
+    """A second line behind pre-flight's sanitised copy: an image the importer created from a
+    path outside the import folder (a reference pre-flight did not know of) is removed before
+    anything reads its pixels (Blender loads images lazily), with a ``reference-outside``
+    warning. Packed images (embedded data) and generated ones read no file."""
+    import bpy
+
+    from ..meshes import warning
+
+    root = Path(prep.import_path).parent.resolve()
+    allowed = {Path(prep.source).resolve()} if prep.import_path == prep.source else set()
+    for img in list(bpy.data.images):
+        if img.source not in ("FILE", "SEQUENCE", "MOVIE", "TILED") or img.packed_file is not None:
+            continue
+        raw = img.filepath
+        if not raw.strip():
+            continue  # names no file
+        try:
+            target = Path(bpy.path.abspath(raw)).resolve()
+            target.relative_to(root)
+            continue
+        except ValueError:
+            if target in allowed:
+                continue
+        except (OSError, RuntimeError):
+            pass
+        for mat in bpy.data.materials:
+            nt = mat.node_tree
+            for node in [n for n in nt.nodes if n.bl_idname == "ShaderNodeTexImage" and n.image == img] if nt else []:
+                nt.nodes.remove(node)
+        bpy.data.images.remove(img)
+        warnings.append(warning("reference-outside", f"image {raw} not followed (outside the asset folder)"))
 
 
 def _material_has_image(mat) -> bool:
@@ -123,6 +158,16 @@ def _import(prep, up_axis: str = "y") -> None:
         elif prep.kind == "blend":
             r = _import_blend(p, prep)
             _realise_instances()
+        elif prep.kind == "fbx":
+            # ufbx (C++): reads binary and ASCII FBX and converts the file's GlobalSettings axes
+            # to Blender's; io_scene_fbx (Python) reads binary only and fails on lights in
+            # Blender 5 (docs/blender.md). Animation off: the bind pose is the object.
+            r = bpy.ops.wm.fbx_import(filepath=p, use_anim=False, import_subdivision=False,
+                                      use_custom_props=False)
+        elif prep.kind == "abc":
+            # no frame range change; the cache stays in the import folder until the next load
+            r = bpy.ops.wm.alembic_import(filepath=p, set_frame_range=False, validate_meshes=True,
+                                          is_sequence=False, as_background_job=False)
         else:
             r = bpy.ops.wm.stl_import(filepath=p, **axes)
     except MemoryError:
@@ -134,6 +179,35 @@ def _import(prep, up_axis: str = "y") -> None:
         raise AssetError(f"import failed: {reason}") from None
     if "FINISHED" not in r:
         raise AssetError(f"import failed: importer returned {sorted(r)}")
+    if prep.kind in ("fbx", "abc"):
+        _reorient(_converted_axis(prep), up_axis)
+
+
+def _converted_axis(prep) -> str:
+    """The up axis the importer converted from: FBX's GlobalSettings (Y when it states none,
+    the FBX default), Alembic's Y convention."""
+    if prep.kind == "fbx":
+        from ..meshes.fbx import fbx_up_axis
+
+        return fbx_up_axis(prep.import_path) or "y"
+    return "y"
+
+
+def _reorient(converted: str, wanted: str) -> None:
+    """Importers that convert axes themselves (FBX, Alembic) took the file as ``converted``-up;
+    an explicit ``--up-axis`` for the other axis is honoured by turning the imported roots
+    ±90° about X (Y-up → Z-up is +90°)."""
+    if converted == wanted:
+        return
+    import bpy
+    from mathutils import Matrix
+
+    R = Matrix.Rotation(np.pi / 2 if wanted == "y" else -np.pi / 2, 4, "X")
+    bpy.context.view_layer.update()
+    for ob in bpy.data.objects:
+        if ob.parent is None:
+            ob.matrix_world = R @ ob.matrix_world
+    bpy.context.view_layer.update()
 
 
 def no_scripts() -> None:
