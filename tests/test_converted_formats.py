@@ -200,26 +200,14 @@ REAL = ["kwxport_test_vcolors.dae", "cube_with_2UVs.DAE", "box.3mf", "production
 
 @pytest.mark.blender
 @pytest.mark.parametrize("name", REAL)
-def test_alignment_real_files(blender_session, name, monkeypatch):
+def test_alignment_real_files(blender_session, name):
     """Blender's alpha and depth agree with the traced labels on each real file (the alignment
     test of tests/test_blender.py, at 128²), and the file's facts are the registry's."""
     import test_blender
 
-    monkeypatch.setattr(test_blender, "SIZE", 128)
     path = ASSETS / name
     asset = discover([path]).assets[0]
-
-    class _AtUpAxis:  # _check_alignment calls load_object(path): give it the file's up axis
-        def __init__(self, s):
-            self.s = s
-
-        def load_object(self, p):
-            return self.s.load_object(p, up_axis=asset.up_axis)
-
-        def __getattr__(self, k):
-            return getattr(self.s, k)
-
-    lo, _ = test_blender._check_alignment(_AtUpAxis(blender_session), path, views=1)
+    lo, _ = test_blender._check_alignment(blender_session, path, views=1, size=128, up_axis=asset.up_axis)
     expected = {"kwxport_test_vcolors.dae": ("z", 0.0254, 12), "cube_with_2UVs.DAE": ("z", 0.0254, 12),
                 "box.3mf": ("z", 1e-3, 12), "production_components.3mf": ("z", 1e-3, 8),
                 "Wuson.off": ("y", None, 3732), "Cube.off": ("y", None, 12)}[name]
