@@ -6,7 +6,7 @@ any failing command fails the test with the block's text and output, and so does
 traceback in any block's output (no command prints one for an expected condition). The sandbox
 holds what the examples name:
 
-- ``path/to/meshes/``: for the README, the licensed test meshes of ``tests/assets`` (a user's own
+- ``path/to/meshes/``: for the README, the licensed OBJ and glTF test meshes of ``tests/assets`` (a user's own
   meshes, not the demo's: the quick start must not depend on the demo's ids or sizes); for the
   other pages, and ``/data/objaverse`` everywhere, a copy of the bundled demo assets; ``.venv``:
   this interpreter's environment;
@@ -99,8 +99,16 @@ def _sandbox(base: Path, quickstart: Path | None, meshes: Path | None = None) ->
     import numpy as np
     from PIL import Image
 
+    from orgdata.meshes import SUPPORTED_SUFFIXES
+
     demo = ROOT / "orgdata" / "assets" / "demo"
-    shutil.copytree(meshes or demo, base / "path" / "to" / "meshes")
+    # the README's own meshes: tests/assets' OBJ and glTF files (the other formats' test files
+    # have their own tests; rendering them all at the preview spec would triple this test)
+    def other_formats(folder, names):
+        return [n for n in names if Path(n).suffix.lower() in SUPPORTED_SUFFIXES
+                and Path(n).suffix.lower() not in (".obj", ".glb", ".gltf") or n in ("fbx", "abc")]
+
+    shutil.copytree(meshes or demo, base / "path" / "to" / "meshes", ignore=other_formats if meshes else None)
     shutil.copytree(demo, base / "data" / "objaverse")
     for d in ("scratch", "shared"):
         (base / d).mkdir()

@@ -164,7 +164,7 @@ def test_bad_usd_files(session, tmp_path):
 
 def test_bad_blend_files(session, tmp_path):
     # a real 2.60 file written on a big-endian machine (assimp's yxa_1.blend)
-    assert "big-endian .blend file" in _reason(session, ASSETS / "yxa_1.blend")
+    assert "big-endian .blend file" in _reason(session, ASSETS.parent / "assets_invalid" / "yxa_1.blend")
     data = gzip.decompress((ASSETS / "BlenderDefault_250_Compressed.blend").read_bytes())
     cut = tmp_path / "cut.blend"
     cut.write_bytes(data[: len(data) // 2])
