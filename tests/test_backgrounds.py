@@ -125,9 +125,9 @@ def test_loader_labels_untouched_object_pixels_equal_render(shadow_shards, augme
             off = torch.from_numpy(v.rgba[..., 3] == 0)
             assert float(a["image"][:, off].abs().max()) == 0.0 and float(b["image"][:, off].mean()) > 0.05
             # independently: the loader's draw for this item, the stored shadow, the formula
-            from orgdata.dataset.format import decode_labels
+            from orgdata.dataset.format import labels_of
             back = draw_background(48, 48, np.random.default_rng([3, i, 1]), cfg)
-            sa = decode_labels(bg.record(i)["labels_exr"])["shadow_alpha"].astype(np.float32)
+            sa = labels_of(bg.record(i), ["shadow_alpha"])["shadow_alpha"].astype(np.float32)
             al = v.rgba[..., 3:4] / 255.0
             want = v.rgba[..., :3] / 255.0 * al + back * np.clip(1 - al - sa[..., None], 0, 1)
             got = b["image"].numpy().transpose(1, 2, 0)

@@ -327,7 +327,7 @@ def files(box, tmp_path_factory):
     with folder.writing([key]):
         folder.add(key, str(img), obj.rgba, labels, pictures=False)
     exr = d / "box_fields.exr"
-    exr.write_bytes(encode_labels(labels))
+    exr.write_bytes(encode_labels(labels, full=True))
     W, H = BG_SIZE
     v, u = np.mgrid[0:H, 0:W]
     photo = np.stack([90 + u // 2, 120 + v // 3, 150 + 0 * u], axis=-1).astype(np.uint8)
@@ -381,8 +381,12 @@ def test_cli_dataset_row_with_debug(files, box, tmp_path):
     ply = trimesh.load(dbg / "slab.ply", process=False)
     from orgdata.shadow import build_slab
 
+    from orgdata.dataset.format import labels_of
+    from orgdata.dataset.reader import Dataset
+
     obj = box[-1]
-    slab = build_slab(obj.camera, obj.ph_front, obj.ph_back, obj.mask)
+    L = labels_of(Dataset(files["ds"]).get_record("box", 0))  # the row as its reader gives it
+    slab = build_slab(obj.camera, L["ph_front"].astype(np.float64), L["ph_back"].astype(np.float64), obj.mask)
     assert len(ply.faces) == summary["slab_triangles"] == len(slab.faces)
     assert np.abs(ply.vertices - apply_transform(slab.vertices, T)).max() < 1e-3
     assert 0 < summary["coverage"] <= 1 and _read(dbg / "object.png").shape[2] == 4
@@ -455,6 +459,8 @@ def test_cli_fault_background_of_another_size(files, tmp_path):
 def test_cli_fault_row_without_back_pixel_heights(files, box, tmp_path):
     import OpenEXR
 
+    from orgdata.dataset.format import encode_labels
+
     *_, labels, obj = box
     chans = {k: np.asarray(v, np.float32) for k, v in labels.items() if k != "ph_back"}
     import io
@@ -463,7 +469,8 @@ def test_cli_fault_row_without_back_pixel_heights(files, box, tmp_path):
                  chans).write(buf)
     nan_back = dict(labels, ph_back=np.full_like(labels["ph_back"], np.nan))
     ds = _write_rows(tmp_path / "noback", [(_row(obj, "nochannel", labels), buf.getvalue()),
-                                           (_row(obj, "allnan", nan_back), None)])
+                                           # the full layout: a format-5 row derives ph_back from its depth
+                                           (_row(obj, "allnan", nan_back), encode_labels(nan_back, full=True))])
     for row, why in (("nochannel:0", "ph_back"), ("allnan:0", "no back pixel heights")):
         r = run_cli(ds, "--row", row, "--background", files["bg"], "--camera", files["cam"],
                     "--at", "80,90", "--out", tmp_path / "out.png", "--debug", tmp_path / "dbg")

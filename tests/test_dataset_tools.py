@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 from orgdata.cli import main
-from orgdata.dataset.format import decode_labels, decode_png
+from orgdata.dataset.format import LABEL_CHANNELS, decode_png, labels_of
 from orgdata.dataset.reader import Dataset
 
 
@@ -78,11 +78,16 @@ def test_export_writes_plain_files(embree_dataset, tmp_path):
     rec = Dataset(embree_dataset).get_record("tower.obj", 1)
     d = tmp_path / "v"
     assert (d / "rgb.png").read_bytes() == rec["rgb_png"]
-    assert (d / "labels.exr").read_bytes() == rec["labels_exr"]
     assert np.array_equal(np.asarray(Image.open(d / "rgb.png")), decode_png(rec["rgb_png"]))
-    with OpenEXR.File(str(d / "labels.exr")) as f:
+    # every channel, the derived ones of a format-5 row included, as the reader gives them
+    L = labels_of(rec)
+    assert set(L) == set(LABEL_CHANNELS)
+    with OpenEXR.File(str(d / "labels.exr"), separate_channels=True) as f:
         assert f.header()["dataWindow"][1].tolist() == [63, 63]
-    L = decode_labels(rec["labels_exr"])
+        got = {k: c.pixels for k, c in f.channels().items()}
+    assert set(got) == set(L)
+    for name in L:
+        assert np.allclose(got[name], L[name], rtol=1e-3, atol=5e-4, equal_nan=True), name
     for name in L:
         vis = np.asarray(Image.open(d / f"{name}.png"))
         assert vis.shape == (64, 64, 4)

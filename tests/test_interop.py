@@ -12,7 +12,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from orgdata.dataset.format import decode_labels
+from orgdata.dataset.format import decode_labels, labels_of
 
 
 def run_reader(code: str) -> dict:
@@ -71,16 +71,16 @@ ch = exr.channels()
 mask = ch["mask"].pixels
 result = {{"n": len(ds), "avg_vfov": float(np.mean(ds["vfov_deg"])), "object": row["object_id"],
           "view": row["view"], "channels": sorted(ch), "mask_sum": float(mask.sum()),
-          "ph_type": str(ch["ph_front"].pixels.dtype), "up_type": str(ch["up_x"].pixels.dtype)}}
+          "depth_type": str(ch["depth_front"].pixels.dtype), "mask_type": str(ch["mask"].pixels.dtype)}}
 """)
     assert r["n"] == expected["n"] and np.isclose(r["avg_vfov"], expected["avg_vfov"])
     t = pq.read_table(embree_dataset / "shards")
     rec = t.slice(0, 1).to_pylist()[0]
     assert (r["object"], r["view"]) == (rec["object_id"], rec["view"])
-    L = decode_labels(rec["labels_exr"])
-    assert r["channels"] == sorted(L)
+    L = decode_labels(rec["labels_exr"])  # format 5: what the row stores (the rest is derived)
+    assert r["channels"] == sorted(L) == ["depth_back", "depth_front", "mask"]
     assert r["mask_sum"] == float(L["mask"].sum())
-    assert (r["ph_type"], r["up_type"]) == ("float32", "float16")
+    assert (r["depth_type"], r["mask_type"]) == ("float32", "float16")
 
 
 def test_openexr_reads_exported_labels(embree_dataset, tmp_path):
@@ -107,4 +107,4 @@ with OpenEXR.File("{tmp_path}/v/labels.exr", separate_channels=True) as f:
                              "up_y": "float16", "mask": "float16"}
     assert r["nan_off_mask"] and r["finite_on_mask"] and r["shape"] == [64, 64]
     rec = pq.read_table(embree_dataset / "shards").slice(0, 1).to_pylist()[0]
-    assert rec["object_id"] == "box.obj" and np.isclose(r["ph_max"], np.nanmax(decode_labels(rec["labels_exr"])["ph_front"]))
+    assert rec["object_id"] == "box.obj" and np.isclose(r["ph_max"], np.nanmax(labels_of(rec)["ph_front"]))

@@ -119,6 +119,6 @@ def test_fields_after_stored_format_round_trip():
         pf = perspective_fields(cam)
         labels = {k: np.zeros((256, 256)) for k in LABEL_CHANNELS}
         labels.update(latitude=pf.latitude, up_x=pf.up_x, up_y=pf.up_y)
-        back = decode_labels(encode_labels(labels))
+        back = decode_labels(encode_labels(labels, full=True))  # the full layout (prediction files)
         fit = recover_camera(back["latitude"], back["up_x"], back["up_y"])
         assert _err(fit, cam).max() <= 0.05

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from orgdata.dataset.format import decode_labels, encode_labels
+from orgdata.dataset.format import encode_labels, labels_of
 from orgdata.geometry.camera import Camera
 from orgdata.geometry.labels import view_labels
 from orgdata.geometry.reproject import foot_pixels, reproject
@@ -73,15 +73,19 @@ def test_reproject_reproduces_traced_points(name, cam_i):
 def test_reproject_after_stored_format_round_trip(cam_i):
     cam, t = _traced("cylinder", CAMERAS[cam_i])
     labels = view_labels(t, cam)
-    back = decode_labels(encode_labels(labels))
+    # a format-5 row: depths stored, pixel heights and fields derived by the reader
+    rec = {"labels_exr": encode_labels(labels, camera=cam), "width": cam.width, "height": cam.height,
+           "K": cam.K, "R": cam.R, "camera_position": cam.position}
+    back = labels_of(rec)
     m = back["mask"] > 0.5
     assert (m == t.mask).all()
     for key, depth in (("ph_front", t.depth_front), ("ph_back", t.depth_back)):
         rp = reproject(cam, back[key].astype(np.float64), m, use_position=True)
         v = rp.valid & m
         assert v.sum() >= 0.999 * m.sum()
-        assert _rel(rp.depth[v], depth[v]).max() < 1e-4
-        # using the stored (float16) up field instead of the closed form stays within 1e-2
+        # format 5 keeps ≥ 12 mantissa bits of depth (≤ 2⁻¹³ ≈ 1.2e-4 relative; docs/format.md §3)
+        assert _rel(rp.depth[v], depth[v]).max() < 2.5e-4
+        # using the reader's up field instead of the closed form stays within 1e-2
         rp2 = reproject(cam, back[key].astype(np.float64), m, use_position=True,
                         up=(back["up_x"], back["up_y"]))
         v2 = rp2.valid & m

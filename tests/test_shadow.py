@@ -206,11 +206,13 @@ def test_depth_sheet_baseline_misses_the_back(scene, box):
 
 
 # --------------------------------------------------------------------------------------------
-def _write_dataset(tmp_path, cam, tr, labels, name="ds"):
+def _write_dataset(tmp_path, cam, tr, labels, name="ds", full=False):
+    """One row; ``full``: every channel stored (a prediction set: its pixel heights are not the
+    depths' own)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from orgdata.dataset.format import SCHEMA, ViewRow, row_to_record
+    from orgdata.dataset.format import SCHEMA, ViewRow, encode_labels, row_to_record
 
     rgba = np.zeros((cam.height, cam.width, 4), np.uint8)
     rgba[tr.mask] = (180, 120, 90, 255)
@@ -219,7 +221,8 @@ def _write_dataset(tmp_path, cam, tr, labels, name="ds"):
                   {k: np.asarray(v, np.float32) for k, v in labels.items()})
     root = tmp_path / name
     (root / "shards").mkdir(parents=True)
-    pq.write_table(pa.Table.from_pylist([row_to_record(row)], schema=SCHEMA),
+    exr = encode_labels(row.labels, full=True) if full else None
+    pq.write_table(pa.Table.from_pylist([row_to_record(row, labels_exr=exr)], schema=SCHEMA),
                    root / "shards" / "shard-00000.parquet")
     return root, row
 
@@ -254,7 +257,7 @@ def test_cli_dataset_row_and_image_fields(scene, tmp_path):
 
     # --predictions: a shard set whose pixel heights are halved gives a shorter shadow
     half = {k: (v * 0.5 if k.startswith("ph_") else v) for k, v in labels.items()}
-    pred, _ = _write_dataset(tmp_path, cam, tr, half, name="pred")
+    pred, _ = _write_dataset(tmp_path, cam, tr, half, name="pred", full=True)
     out3 = tmp_path / "pred.png"
     r = runner.invoke(main, ["shadow", str(root), "--row", "box:0", "--predictions", str(pred),
                              "--light-azimuth-world", "40", "--light-elevation", "40", "--out", str(out3)])
@@ -268,7 +271,7 @@ def test_cli_dataset_row_and_image_fields(scene, tmp_path):
     img = tmp_path / "img.png"
     Image.fromarray(row.rgba).save(img)
     exr = tmp_path / "fields.exr"
-    exr.write_bytes(encode_labels(labels))
+    exr.write_bytes(encode_labels(labels, full=True))
     out2 = tmp_path / "img_out.png"
     r = runner.invoke(main, ["shadow", str(img), "--fields", str(exr), "--light-azimuth",
                              str(40 - cam.yaw_deg), "--light-elevation", "40", "--softness", "4",
@@ -289,7 +292,7 @@ def test_cli_dataset_row_and_image_fields(scene, tmp_path):
                              "--light-elevation", "30", "--out", str(out2)])
     assert r.exit_code != 0 and "nope:3" in r.output
     bad = tmp_path / "bad.exr"
-    bad.write_bytes(encode_labels({**labels}))  # complete file ...
+    bad.write_bytes(encode_labels({**labels}, full=True))  # complete file ...
     import OpenEXR
     OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
                  {"ph_front": np.zeros((8, 8), np.float32)}).write(str(bad))  # ... overwritten

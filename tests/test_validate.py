@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 from click.testing import CliRunner
 
 from orgdata.cli import main
-from orgdata.dataset.format import decode_labels, encode_labels
+from orgdata.dataset.format import camera_of, encode_labels, labels_of
 from orgdata.dataset.store import sha256_file
 from orgdata.tools.validate import validate_dataset
 
@@ -105,15 +105,21 @@ def test_swapped_pitch_roll_columns(embree_dataset_copy):
     assert code == 1 and f"[camera] {SHARD} row 0 (box.obj:0): R differs" in out
 
 
+def full_labels(t, i):
+    """Every label map of row ``i`` of table ``t`` (format 5 derives some from the camera)."""
+    return labels_of(t.slice(i, 1).to_pylist()[0])
+
+
 def test_swapped_ph_front_back_channels(embree_dataset_copy):
+    """Rows in the full layout (formats 3/4: pixel heights stored beside the depths)."""
     ds = embree_dataset_copy
 
     def swap(t):
         payload = []
-        for b in t["labels_exr"].to_pylist():
-            L = decode_labels(b)
+        for i in range(t.num_rows):
+            L = full_labels(t, i)
             L["ph_front"], L["ph_back"] = L["ph_back"], L["ph_front"]
-            payload.append(encode_labels(L))
+            payload.append(encode_labels(L, full=True))
         return set_column(t, "labels_exr", payload)
 
     rewrite_shard(ds, swap)
@@ -130,12 +136,12 @@ def test_bad_values_and_bookkeeping(embree_dataset_copy):
     ds = embree_dataset_copy
 
     def damage(t):
-        L = decode_labels(t["labels_exr"][0].as_py())
+        L = full_labels(t, 0)
         m = L["mask"] > 0.5
         L["ph_front"] = np.where(m, L["ph_front"], 1.0).astype(np.float32)  # values off the mask
         L["up_x"] = (L["up_x"] * 1.1).astype(np.float16)                     # not unit any more
         payload = t["labels_exr"].to_pylist()
-        payload[0] = encode_labels(L)
+        payload[0] = encode_labels(L, full=True)  # a full-layout (format 4) row among format-5 ones
         t = set_column(t, "labels_exr", payload)
         pos = t["camera_position"].to_pylist()
         pos[1] = [pos[1][0], pos[1][1], -0.5]                               # under the ground
@@ -191,20 +197,21 @@ def test_shadow_alpha_channel_checked(embree_dataset_copy):
     def add(bad):
         def fn(t):
             payload = []
-            for i, (b, png) in enumerate(zip(t["labels_exr"].to_pylist(), t["rgb_png"].to_pylist())):
-                L = decode_labels(b)
+            for i, png in enumerate(t["rgb_png"].to_pylist()):
+                L = full_labels(t, i)
                 a = decode_png(png)[..., 3] / 255.0
                 sa = (0.5 * (1 - a)).astype(np.float16)  # a valid shadow: never over the object
                 if bad and i == 0:
                     sa = np.full_like(sa, 0.7)  # also over the opaque object pixels
                 if bad and i == 1:
                     sa[0, 0] = np.float16(1.5)
-                payload.append(encode_labels({**L, "shadow_alpha": sa}))
+                cam = camera_of(t.slice(i, 1).to_pylist()[0])
+                payload.append(encode_labels({**L, "shadow_alpha": sa}, camera=cam))
             return set_column(t, "labels_exr", payload)
         return fn
 
     rewrite_shard(ds, add(False))
-    assert "shadow_alpha" in decode_labels(pq.read_table(ds / SHARD)["labels_exr"][0].as_py())
+    assert "shadow_alpha" in full_labels(pq.read_table(ds / SHARD), 0)
     rep = validate_dataset(ds)
     assert rep.ok, [p.message for p in rep.problems]
     rewrite_shard(ds, add(True))
@@ -216,18 +223,19 @@ def test_shadow_alpha_channel_checked(embree_dataset_copy):
 def test_shadow_alpha_is_stored_as_an_8bit_matte():
     """shadow_alpha is rounded to k/255 on the way in: noise below what an 8-bit composite can
     show is not stored, and 0 ≤ shadow_alpha ≤ 1 − alpha still holds for alpha = j/255."""
-    from orgdata.dataset.format import decode_labels, encode_labels
-
     rng = np.random.default_rng(0)
     H = W = 64
     alpha = rng.integers(0, 256, (H, W)) / 255.0
     noisy = np.clip((1 - alpha) * rng.uniform(0, 1, (H, W)) + rng.normal(0, 1e-3, (H, W)), 0, 1 - alpha)
     lab = {k: np.zeros((H, W), np.float32) for k in ("ph_front", "ph_back", "depth_front", "depth_back",
                                                        "latitude", "up_x", "up_y", "mask")}
-    smooth = len(encode_labels({**lab, "shadow_alpha": np.round(noisy * 255) / 255}))
-    got = decode_labels(encode_labels({**lab, "shadow_alpha": noisy}))["shadow_alpha"].astype(np.float64)
-    k = np.round(got * 255)
-    assert np.abs(got - k / 255).max() < 5e-4  # multiples of 1/255 up to half precision
-    assert np.abs(got - noisy).max() <= 0.5 / 255 + 5e-4
-    assert (got <= 1 - alpha + 1e-3).all() and (got >= 0).all()
-    assert len(encode_labels({**lab, "shadow_alpha": noisy})) == smooth
+    # both layouts: format 5 stores the integer k (HALF) and reads back k/255 in float32
+    for full, exact in ((True, 5e-4), (False, 1e-7)):
+        smooth = len(encode_labels({**lab, "shadow_alpha": np.round(noisy * 255) / 255}, full=full))
+        exr = encode_labels({**lab, "shadow_alpha": noisy}, full=full)
+        got = labels_of({"labels_exr": exr}, ["shadow_alpha"])["shadow_alpha"].astype(np.float64)
+        k = np.round(got * 255)
+        assert np.abs(got - k / 255).max() < exact  # multiples of 1/255 (up to half precision)
+        assert np.abs(got - noisy).max() <= 0.5 / 255 + exact
+        assert (got <= 1 - alpha + 1e-3).all() and (got >= 0).all()
+        assert len(exr) == smooth

@@ -17,17 +17,21 @@ from ..errors import WARNING_KINDS, warning_kind  # noqa: F401 - part of the row
 
 __all__ = [
     "FORMAT_VERSION", "SCHEMA", "REQUIRED_COLUMNS", "LABEL_CHANNELS", "OPTIONAL_CHANNELS", "QUANTIZED_CHANNELS", "ViewRow",
+    "STORED_CHANNELS", "STORED_OPTIONAL", "DERIVED_CHANNELS", "PH_BUDGET_PX", "labels_version",
+    "exr_version", "exr_header",
     "encode_labels", "decode_labels", "labels_of", "rgb_png_of", "encode_png", "decode_png", "row_to_record",
     "record_to_row", "camera_of", "as_stored", "WARNING_KINDS", "warning_kind", "warning_counts",
 ]
 
-#: 4: per-row ``warnings``. Rows of older versions stay readable (a missing column reads as none).
-FORMAT_VERSION = 4
+#: 4: per-row ``warnings``. 5: the label EXR stores only what cannot be derived (depths, mask,
+#: the 8-bit shadow matte); latitude, up and pixel heights are derived on read (:func:`labels_of`).
+#: Rows of older versions stay readable: a row's EXR says which layout it has (:func:`exr_version`).
+FORMAT_VERSION = 5
 
-
-#: EXR channel → pixel type. The file uses PXR24 compression: lossless for HALF channels,
-#: 24-bit floats for FLOAT channels (relative error ≤ 1.6e-5, i.e. ≤ 0.01 px of pixel height
-#: at 512²), ~6× smaller than ZIP on full float32.
+#: Every label channel a reader gets (:func:`labels_of`), with its pixel type in the *full*
+#: layout (format versions 3 and 4, and prediction files, which store every channel). The file
+#: uses PXR24 compression: lossless for HALF channels, 24-bit floats for FLOAT channels (relative
+#: error ≤ 1.6e-5, i.e. ≤ 0.01 px of pixel height at 512²), ~6× smaller than ZIP on full float32.
 LABEL_CHANNELS: dict[str, str] = {
     "ph_front": "FLOAT",     # pixels
     "ph_back": "FLOAT",      # pixels
@@ -50,6 +54,30 @@ OPTIONAL_CHANNELS: dict[str, str] = {
 #: 8-bit images: its render noise below 1/255 only cost bytes (72 KB of a 153 KB 256² label EXR
 #: before, 13 KB after), and rounding keeps ``shadow_alpha ≤ 1 − alpha`` (alpha is k/255).
 QUANTIZED_CHANNELS: dict[str, float] = {"shadow_alpha": 1.0 / 255.0}
+
+#: Format 5: the EXR channels of a row (PXR24, header attribute ``orgdata_format = 5``). The
+#: depths are FLOAT with their float32 mantissa rounded to the fewest bits (12 … 15, PXR24 keeps
+#: 15) that keep every pixel height derived from them within :data:`PH_BUDGET_PX` of the traced
+#: value; mask 0/1 and ``shadow_alpha_255`` (the matte × 255, integers 0–255, exact in HALF) are
+#: HALF: measured the cheapest lossless pair under PXR24 (docs/format.md §3).
+STORED_CHANNELS: dict[str, str] = {
+    "depth_front": "FLOAT",
+    "depth_back": "FLOAT",
+    "mask": "HALF",
+}
+#: Format 5's optional stored channels and the reader channel each one gives.
+STORED_OPTIONAL: dict[str, str] = {"shadow_alpha_255": "shadow_alpha"}
+#: Format 5: channels computed on read from the row's ``K``, ``R``, ``camera_position`` (and the
+#: depths): latitude/up closed form (geometry.md §3), pixel heights from the depths (§4).
+DERIVED_CHANNELS: tuple[str, ...] = ("latitude", "up_x", "up_y", "ph_front", "ph_back")
+#: What each derived channel is computed from (stored channels).
+_DERIVED_FROM = {"latitude": (), "up_x": (), "up_y": (), "ph_front": ("depth_front",),
+                 "ph_back": ("depth_back",)}
+#: Format 5: largest |pixel height from the stored depth − traced pixel height| a writer allows,
+#: pixels (with PXR24 rounding of the version-4 maps, ≤ 0.05 px of their stored values at 512²).
+PH_BUDGET_PX = 0.04
+#: Fewest float32 mantissa bits a format-5 depth is rounded to (PXR24 keeps 15).
+_DEPTH_BITS = (12, 13, 14, 15)
 
 _f64 = pa.float64()
 SCHEMA = pa.schema([
@@ -150,31 +178,97 @@ class ViewRow:
         return self.labels["mask"] > 0.5
 
 
-def encode_labels(labels: dict[str, np.ndarray]) -> bytes:
-    """Encode the label maps (``(H, W)`` each, NaN = no value) as one PXR24 EXR: every
-    :data:`LABEL_CHANNELS` entry, plus the :data:`OPTIONAL_CHANNELS` present in ``labels``."""
+def encode_labels(labels: dict[str, np.ndarray], full: bool = False, camera=None) -> bytes:
+    """Encode the label maps of one view (``(H, W)`` each, NaN = no value) as one PXR24 EXR.
+
+    Default: the format-5 row layout (:data:`STORED_CHANNELS`; ``shadow_alpha`` when present as
+    ``shadow_alpha_255``). ``labels`` needs ``depth_front``, ``depth_back`` and ``mask``; when it
+    has ``ph_front``/``ph_back`` (the traced values) the depths keep just enough mantissa bits for
+    the pixel heights derived from them to stay within :data:`PH_BUDGET_PX` of those, which needs
+    the view's ``camera`` (a :class:`~orgdata.geometry.camera.Camera`); without both, the depths
+    keep PXR24's 15 bits.
+
+    ``full=True``: every :data:`LABEL_CHANNELS` entry stored (the format 3/4 layout, which
+    prediction files use: a network's fields are not those of a camera), plus the
+    :data:`OPTIONAL_CHANNELS` present."""
     import OpenEXR
 
-    missing = set(LABEL_CHANNELS) - set(labels)
-    if missing:
-        raise ValueError(f"labels missing channels {sorted(missing)}")
-    chans = {}
-    for name, kind in {**LABEL_CHANNELS, **OPTIONAL_CHANNELS}.items():
-        if name not in labels:
-            continue
-        a = np.asarray(labels[name])
-        if name in QUANTIZED_CHANNELS:
-            step = QUANTIZED_CHANNELS[name]
-            a = np.round(np.asarray(a, np.float64) / step) * step
-        chans[name] = np.ascontiguousarray(a, dtype=np.float16 if kind == "HALF" else np.float32)
-    header = {"compression": OpenEXR.PXR24_COMPRESSION, "type": OpenEXR.scanlineimage}
+    if full:
+        missing = set(LABEL_CHANNELS) - set(labels)
+        if missing:
+            raise ValueError(f"labels missing channels {sorted(missing)}")
+        chans = {}
+        for name, kind in {**LABEL_CHANNELS, **OPTIONAL_CHANNELS}.items():
+            if name not in labels:
+                continue
+            a = np.asarray(labels[name])
+            if name in QUANTIZED_CHANNELS:
+                a = _quantized(name, a)
+            chans[name] = np.ascontiguousarray(a, dtype=np.float16 if kind == "HALF" else np.float32)
+        header = {"compression": OpenEXR.PXR24_COMPRESSION, "type": OpenEXR.scanlineimage}
+    else:
+        missing = set(STORED_CHANNELS) - set(labels)
+        if missing:
+            raise ValueError(f"labels missing channels {sorted(missing)}")
+        bits = _depth_bits(labels, camera)
+        chans = {name: _round_mantissa(labels[name], bits) for name in ("depth_front", "depth_back")}
+        chans["mask"] = np.ascontiguousarray(np.asarray(labels["mask"]) > 0.5, dtype=np.float16)
+        if "shadow_alpha" in labels:
+            k = _quantized("shadow_alpha", labels["shadow_alpha"]) * 255.0
+            chans["shadow_alpha_255"] = np.ascontiguousarray(np.round(k), dtype=np.float16)
+        header = {"compression": OpenEXR.PXR24_COMPRESSION, "type": OpenEXR.scanlineimage,
+                  "orgdata_format": 5, "orgdata_depth_bits": int(bits)}
     buf = io.BytesIO()
     OpenEXR.File(header, chans).write(buf)
     return buf.getvalue()
 
 
+def _quantized(name: str, a) -> np.ndarray:
+    step = QUANTIZED_CHANNELS[name]
+    return np.round(np.asarray(a, np.float64) / step) * step
+
+
+def _round_mantissa(a, bits: int) -> np.ndarray:
+    """float32 ``a`` rounded (to nearest) to ``bits`` mantissa bits; PXR24 stores such a value
+    exactly (it keeps 15), so what a reader decodes is this array. NaN stays NaN."""
+    a = np.array(a, dtype=np.float32)  # a copy
+    drop = 23 - int(bits)
+    if drop <= 8:  # PXR24 rounds to 15 bits itself
+        return a
+    i = a.view(np.uint32)
+    fin = np.isfinite(a)
+    r = (i + np.uint32(1 << (drop - 1))) & ~np.uint32((1 << drop) - 1)
+    i[fin] = r[fin]
+    return a
+
+
+def _depth_bits(labels: dict, cam) -> int:
+    """The fewest mantissa bits (:data:`_DEPTH_BITS`) with every derived pixel height within
+    :data:`PH_BUDGET_PX` of ``labels``' own (measured here, per view, not assumed)."""
+    if cam is None or "ph_front" not in labels or "ph_back" not in labels:
+        return _DEPTH_BITS[-1]
+    from ..geometry.tracer import heights_from_depth
+
+    sides = []
+    for side in ("front", "back"):
+        d = np.asarray(labels[f"depth_{side}"])
+        ref = np.asarray(labels[f"ph_{side}"], np.float64)
+        vi, ui = np.nonzero(np.isfinite(d) & np.isfinite(ref))
+        sides.append((d[vi, ui], ref[vi, ui], ui, vi))
+    for bits in _DEPTH_BITS[:-1]:
+        if all(np.all(np.abs(heights_from_depth(cam, ui, vi, _round_mantissa(d, bits)) - ref) <= PH_BUDGET_PX)
+               for d, ref, ui, vi in sides):  # NaN (a foot lost) fails too
+            return bits
+    return _DEPTH_BITS[-1]
+
+
 def decode_labels(data: bytes, channels=None) -> dict[str, np.ndarray]:
-    """Decode an EXR payload into ``{channel: (H, W) array}`` in the stored pixel type."""
+    """The channels *stored* in an EXR payload, ``{channel: (H, W) array}`` in their stored pixel
+    type (what a format-5 row stores is not every label: read labels with :func:`labels_of`)."""
+    return _open_exr(data, channels)[0]
+
+
+def _open_exr(data: bytes, channels=None) -> tuple[dict[str, np.ndarray], dict]:
     import OpenEXR
 
     f = OpenEXR.File(io.BytesIO(data), separate_channels=True)
@@ -182,15 +276,77 @@ def decode_labels(data: bytes, channels=None) -> dict[str, np.ndarray]:
     for name, ch in f.channels().items():
         if channels is None or name in channels:
             out[name] = ch.pixels
-    return out
+    return out, f.header()
+
+
+def exr_version(header: dict, names) -> int:
+    """Layout of a label EXR from its header and channel names: 5 (stores what cannot be
+    derived; says so in its ``orgdata_format`` attribute) or 4 (the full layout of versions 3
+    and 4 and of prediction files: every channel stored)."""
+    v = header.get("orgdata_format")
+    if v is not None:
+        return int(v)
+    return 4 if "latitude" in names else 5
+
+
+def exr_header(data: bytes) -> dict:
+    """The header of an EXR payload (attributes only; no pixel is decoded)."""
+    import OpenEXR
+
+    return OpenEXR.File(io.BytesIO(data), header_only=True).header()
+
+
+def labels_version(rec: dict) -> int:
+    """:func:`exr_version` of a row's ``labels_exr``."""
+    h = exr_header(rec["labels_exr"])
+    return exr_version(h, [c.name for c in h["channels"]])
 
 
 def labels_of(rec: dict, channels=None) -> dict[str, np.ndarray]:
-    """The label maps of a row (a record dict with ``labels_exr`` and the camera columns), as
-    ``{channel: (H, W) array}``; ``channels`` limits which. The one reader every consumer goes
-    through: what a format version stores and what it derives from the row's camera is decided
-    here."""
-    return decode_labels(rec["labels_exr"], channels)
+    """The label maps of a row (a record dict with ``labels_exr`` and the camera columns ``width``,
+    ``height``, ``K``, ``R``, ``camera_position``), ``{channel: (H, W) array}`` with every
+    :data:`LABEL_CHANNELS` entry (and the :data:`OPTIONAL_CHANNELS` the row has); ``channels``
+    limits which (and the work: asking for the mask derives nothing).
+
+    The one reader every consumer goes through. A channel stored in the row's EXR is returned
+    as stored (format 3/4: every channel, float16 for HALF ones); a format-5 row's latitude and
+    up are computed from ``K``, ``R`` (geometry.md §3, float64 then float32) and its pixel heights
+    from the stored depths and the camera (§4), float32, NaN where the depth is NaN (no surface);
+    its mask and ``shadow_alpha`` (``k / 255``) come back as float32."""
+    want = None if channels is None else set(channels)
+    need = None
+    if want is not None:
+        need = set(want) | {"shadow_alpha_255"} if "shadow_alpha" in want else set(want)
+        need |= {src for c in want for src in _DERIVED_FROM.get(c, ())}
+    stored, header = _open_exr(rec["labels_exr"], need)
+    if exr_version(header, [c.name for c in header["channels"]]) < 5:
+        return stored if want is None else {k: v for k, v in stored.items() if k in want}
+    out = {k: np.asarray(v, np.float32) for k, v in stored.items()
+           if k in STORED_CHANNELS and (want is None or k in want)}
+    if "shadow_alpha_255" in stored and (want is None or "shadow_alpha" in want):
+        out["shadow_alpha"] = stored["shadow_alpha_255"].astype(np.float32) / np.float32(255.0)
+    todo = [c for c in DERIVED_CHANNELS if (want is None or c in want) and c not in stored]
+    if todo:
+        cam = camera_of(rec)
+        if any(c in todo for c in ("latitude", "up_x", "up_y")):
+            from ..geometry.fields import perspective_fields
+
+            pf = perspective_fields(cam)
+            for c in ("latitude", "up_x", "up_y"):
+                if c in todo:
+                    out[c] = getattr(pf, c).astype(np.float32)
+        sides = [s for s in ("front", "back") if f"ph_{s}" in todo]
+        if sides:
+            from ..geometry.tracer import heights_from_depth
+
+            u = np.arange(cam.width, dtype=np.float32)[None, :]
+            v = np.arange(cam.height, dtype=np.float32)[:, None]
+            # both sides in one call: the per-pixel ray terms are computed once
+            d = stored[f"depth_{sides[0]}"] if len(sides) == 1 else np.stack([stored["depth_front"], stored["depth_back"]])
+            ph = heights_from_depth(cam, u, v, d, dtype=np.float32)
+            for i, s in enumerate(sides):
+                out[f"ph_{s}"] = ph if len(sides) == 1 else ph[i]
+    return out
 
 
 def rgb_png_of(rec: dict) -> bytes:
@@ -201,13 +357,14 @@ def rgb_png_of(rec: dict) -> bytes:
 
 def as_stored(labels: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """``labels`` (any subset of :data:`LABEL_CHANNELS`, ``(H, W)`` each, with ``ph_front``)
-    rounded exactly as a row stores them (HALF channels to float16, FLOAT channels to PXR24's
-    24-bit floats), as float32: a round trip through :func:`encode_labels`. Code that computes
+    rounded exactly as a prediction file stores them (the full layout: HALF channels to float16,
+    FLOAT channels to PXR24's 24-bit floats), as float32: a round trip through
+    ``encode_labels(full=True)``. Code that computes
     from labels it is about to store (``orgdata predict``) computes from these, so every later
     reader of the row starts from the same numbers."""
     shape = np.shape(labels["ph_front"])
     full = {k: labels.get(k, np.full(shape, np.nan)) for k in LABEL_CHANNELS}
-    dec = decode_labels(encode_labels(full))
+    dec = decode_labels(encode_labels(full, full=True))
     return {k: np.asarray(dec[k], np.float32) if k in LABEL_CHANNELS else np.asarray(v)
             for k, v in labels.items()}
 
@@ -246,7 +403,7 @@ def row_to_record(row: ViewRow, labels_exr: bytes | None = None) -> dict:
         "camera_position": np.asarray(row.camera_position, dtype=np.float64).ravel().tolist(),
         "object_to_world": np.asarray(row.object_to_world, dtype=np.float64).ravel().tolist(),
         "rgb_png": encode_png(row.rgba),
-        "labels_exr": encode_labels(row.labels) if labels_exr is None else labels_exr,
+        "labels_exr": encode_labels(row.labels, camera=camera_of(row)) if labels_exr is None else labels_exr,
         "elevation_deg": float(row.elevation_deg), "fill": float(row.fill),
         "attempts": int(row.attempts), "mask_fraction": float(m.mean()),
         "ph_max_px": ph_max, "lights_json": json.dumps(row.lights),

@@ -48,18 +48,21 @@ def latitude_at(K, R, u, v, dtype=np.float64) -> np.ndarray:
     return np.arcsin(np.clip(dot / r, -1.0, 1.0))
 
 
-def up_at(K, R, u, v, dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def up_at(K, R, u, v, dtype=np.float64, components: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit up vectors at ``(u, v)``: returns ``(up_x, up_y, norm_g)`` with ``g = f (a_x, a_y) - a_z (p - c)``.
 
     ``norm_g`` is ``|g|`` in pixels (0 at the vertical vanishing point): callers mask on it or on latitude.
     Where ``|g| == 0`` the returned components are NaN (0/0). ``g_x`` depends on ``u`` only and
-    ``g_y`` on ``v`` only, so a row and a column broadcast to the full field cheaply."""
+    ``g_y`` on ``v`` only, so a row and a column broadcast to the full field cheaply.
+    ``components=False`` returns ``(g_x, g_y, norm_g)`` instead (pixel heights need ``g`` itself)."""
     fx, fy, cx, cy = _unpack_K(K)
     a = world_up_in_camera(R)
     du = np.asarray(u, dtype=dtype) - dtype(cx)
     dv = np.asarray(v, dtype=dtype) - dtype(cy)
     gx = dtype(fx * a[0]) - dtype(a[2]) * du
     gy = dtype(fy * a[1]) - dtype(a[2]) * dv
+    if not components:
+        return gx, gy, np.sqrt(gx * gx + gy * gy)  # hypot is ~8× dearer; |g| is far from overflow
     n = np.hypot(gx, gy)
     with np.errstate(divide="ignore", invalid="ignore"):
         ux = gx / n

@@ -16,7 +16,7 @@ import numpy as np
 
 from .camera import Camera
 
-__all__ = ["Tracer", "TraceResult", "pixel_heights", "bounding_sphere"]
+__all__ = ["Tracer", "TraceResult", "heights_from_depth", "bounding_sphere"]
 
 
 def bounding_sphere(triangles: np.ndarray) -> tuple[np.ndarray, float]:
@@ -90,24 +90,47 @@ class TraceResult:
     prim_front = property(lambda self: self._spread("prim_front"))
 
 
-def pixel_heights(camera: Camera, uv: np.ndarray, points: np.ndarray, points_cam=None):
-    """Pixel heights of world ``points`` (..., 3) seen at image positions ``uv`` (..., 2).
+def heights_from_depth(camera: Camera, u, v, depth, dtype=np.float64, feet: bool = False):
+    """Pixel heights of the surface points at camera z-depth ``depth`` on the rays of the pixels
+    ``(u, v)`` (geometry.md §4), closed form; the one implementation of "pixel height from depth"
+    (the tracer's labels, format 5's reader, ``validate``).
 
-    Returns ``(ph_px, foot_uv, foot_ok)``: ``‖uv - π(x, y, 0)‖``, the projected feet, and whether
-    each foot lies in front of the camera (where not, ``ph_px`` and ``foot_uv`` are NaN).
-    The foot is projected from the camera frame, ``X_cam(F) = X_cam(P) - P_z · a`` with
-    ``a = R (0, 0, 1)``; pass ``points_cam`` when the caller already has ``X_cam(P)``."""
-    P = np.asarray(points, dtype=np.float64)
-    Xc = camera.world_to_camera(P) if points_cam is None else np.asarray(points_cam, dtype=np.float64)
-    Xf = Xc - P[..., 2:3] * camera.up
-    zf = Xf[..., 2]
-    ok = zf > 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        foot = Xf[..., :2] / zf[..., None] * np.diag(camera.K)[:2] + camera.K[:2, 2]
-    foot = np.where(ok[..., None], foot, np.nan)
-    d = np.asarray(uv, dtype=np.float64) - foot
-    ph = np.where(ok, np.hypot(d[..., 0], d[..., 1]), np.nan)
-    return ph, foot, ok
+    With ``a = R (0, 0, 1)``, ``r = K⁻¹ (u, v, 1)`` and ``X = depth · r`` the point's height is
+    ``P_z = C_z + depth (a · r)``; its foot ``F = P - P_z e_z`` sits at ``X_F = X - P_z a`` in the
+    camera frame, ``z_F = depth - P_z a_z``, and projects to ``p - (P_z / z_F) g`` with ``g`` the
+    up-field vector of :func:`orgdata.geometry.fields.up_at`. Hence ``ph = |P_z| ‖g‖ / z_F``.
+
+    ``u``, ``v``, ``depth`` broadcast (a row ``(1, W)``, a column ``(H, 1)`` and an ``(H, W)``
+    depth map give the map; or three ``(n,)`` arrays). NaN where the depth is NaN (no surface)
+    or the foot is not in front of the camera (``z_F ≤ 0``). ``dtype=np.float32``: ~1e-4 px at
+    512², at a fraction of the cost (the training loader). Returns ``ph_px``, or with ``feet``
+    ``(ph_px, foot_uv (..., 2), foot_ok)``."""
+    from .fields import up_at
+
+    K = np.asarray(camera.K, dtype=np.float64)
+    a = camera.up
+    t = dtype
+    u = np.asarray(u, dtype=t)
+    v = np.asarray(v, dtype=t)
+    d = np.asarray(depth, dtype=t)
+    # a · r: separable in u and v (a row and a column broadcast)
+    s = (u - t(K[0, 2])) * t(a[0] / K[0, 0]) + ((v - t(K[1, 2])) * t(a[1] / K[1, 1]) + t(a[2]))
+    gx, gy, n = up_at(K, camera.R, u, v, dtype=t, components=False)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pz = d * s  # in place from here: the loader calls this per item on 512² maps
+        pz += t(camera.position[2])
+        zf = pz * t(-a[2])
+        zf += d
+        k = np.divide(pz, zf, out=pz)
+        behind = zf <= 0
+        if behind.any():
+            k[behind] = np.nan
+        ph = np.abs(k, out=zf)
+        ph *= n
+    if not feet:
+        return ph
+    foot = np.stack(np.broadcast_arrays(u - k * gx, v - k * gy), axis=-1)
+    return ph, foot, ~behind & np.isfinite(k)
 
 
 class Tracer:
@@ -273,11 +296,10 @@ class Tracer:
         depth_f = t_f[hit]
         depth_b = np.where(prim_b >= 0, t_out - t_b_rev, depth_f)
 
-        uvh = np.stack([u[hit], v[hit]], axis=-1)
         out = {}
         for name, depth in (("front", depth_f), ("back", depth_b)):
             P = C + depth[:, None] * dh
-            ph, foot, ok = pixel_heights(camera, uvh, P, points_cam=depth[:, None] * rc[hit])
+            ph, foot, ok = heights_from_depth(camera, u[hit], v[hit], depth, feet=True)
             out[name] = (P, depth, ph, foot, ok)
         invalid = int(np.count_nonzero(~(out["front"][4] & out["back"][4])))
 

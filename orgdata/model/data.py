@@ -232,9 +232,17 @@ class ShardDataset(torch.utils.data.Dataset):
     def decode_record(self, rec: dict, where: str, stored_fields: bool) -> tuple[View, dict]:
         """The :class:`View` of a raw row and its decoded label channels; ``where`` names the
         row's place in errors."""
+        # only the maps this item is made from: a format-5 row derives each asked one on read
+        want = ["ph_front", "ph_back", "mask"]
+        if stored_fields:
+            want += ["latitude", "up_x", "up_y"]
+        if self.targets == "depth":
+            want.append("depth_front")
+        if self.backgrounds is not None:
+            want.append("shadow_alpha")
         try:
             rgba = fmt.decode_png(fmt.rgb_png_of(rec))
-            lab = fmt.labels_of(rec)
+            lab = fmt.labels_of(rec, want)
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"{where}: cannot decode view {rec['object_id']}/{rec['view']}: {e}") from None
         cam = fmt.camera_of(rec)

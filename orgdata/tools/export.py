@@ -1,8 +1,9 @@
 """``orgdata export``: one view as plain files any viewer opens, or the images of many views
 for an external estimator.
 
-One view (``--row``): ``rgb.png`` (the stored RGBA PNG bytes as they are), ``labels.exr`` (the
-stored multi-channel EXR as it is: ``exrheader labels.exr`` lists its channels), one
+One view (``--row``): ``rgb.png`` (the stored RGBA PNG bytes as they are), ``labels.exr`` (every
+label channel in one multi-channel EXR, the derived ones of a format-5 row included; an older
+row's stored EXR as it is: ``exrheader labels.exr`` lists its channels), one
 colour-mapped PNG per label channel for eyeballing (``<channel>.png``; not data: read values from
 the EXR) and ``camera.json`` (K, R, position, angles, object_to_world, and the row's ids).
 
@@ -51,7 +52,7 @@ def export_view(record: dict, out_dir: str | Path) -> list[Path]:
     """Write one row (a ``to_pylist()`` record) into ``out_dir``; returns the paths written."""
     from PIL import Image
 
-    from ..dataset.format import camera_of, labels_of, rgb_png_of
+    from ..dataset.format import camera_of, encode_labels, labels_of, labels_version, rgb_png_of
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -59,10 +60,13 @@ def export_view(record: dict, out_dir: str | Path) -> list[Path]:
     p = out / "rgb.png"
     p.write_bytes(rgb_png_of(record))
     paths.append(p)
+    labels = labels_of(record)
     p = out / "labels.exr"
-    p.write_bytes(record["labels_exr"])
+    # every channel, derived ones included (a format-5 row stores only depths, mask, matte), so
+    # that EXR tools and `orgdata shadow/compose --fields` read it; older rows store them all
+    p.write_bytes(record["labels_exr"] if labels_version(record) < 5 else encode_labels(labels, full=True))
     paths.append(p)
-    for name, a in labels_of(record).items():
+    for name, a in labels.items():
         p = out / f"{name}.png"
         Image.fromarray(channel_image(a, name), mode="RGBA").save(p)
         paths.append(p)

@@ -343,7 +343,9 @@ class PredictionFolder:
                           vfov_deg=vfov, pitch_deg=pitch, roll_deg=roll, yaw_deg=0.0, K=K, R=R,
                           camera_position=pos, object_to_world=np.eye(4), rgba=rgba, labels=lab)
         status = "ok" if geo is not None else "failed"
-        self._buffer.append({**fmt.row_to_record(row), "status": status, "reason": reason, "dir": stem,
+        # a network's fields are not those of a camera: every channel stored (the full layout)
+        exr = fmt.encode_labels(lab, full=True)
+        self._buffer.append({**fmt.row_to_record(row, labels_exr=exr), "status": status, "reason": reason, "dir": stem,
                              "residual_deg": res, "checkpoint_sha256": self.checkpoint["sha256"]})
         if len(self._buffer) >= _ROW_GROUP:
             self._flush()

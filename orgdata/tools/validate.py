@@ -10,14 +10,18 @@ Four layers of checks, each problem reported with its shard, row, object and rea
 - ``values`` / ``camera``: NaN exactly off the mask, ranges, unit up vectors, K vs vfov and size,
   R a rotation that equals ``rotation_from_angles(pitch, roll, yaw)``, camera above the ground;
 - ``physics``: latitude/up recomputed from K and R (:mod:`orgdata.geometry.fields`), pixel
-  heights recomputed from the stored depth (back-project with ``Camera.rays``, drop to z = 0,
-  project: :func:`orgdata.geometry.tracer.pixel_heights`), no reconstructed point under the ground;
+  heights recomputed from the stored depth (:func:`orgdata.geometry.tracer.heights_from_depth`),
+  no reconstructed point under the ground. A format-5 row stores neither (its reader derives
+  them from exactly those): its schema check is that of its own layout, and the values checks
+  run on the derived maps (finite, non-negative pixel heights exactly on the mask: every foot in
+  front of the camera);
 - ``deep`` (optional): re-import the source with the plan's renderer, re-trace every stored
   view and compare mask, depth and pixel heights.
 
 Work is split into (shard, row group) units and run in parallel with joblib; sha256 of each shard
 is its own unit. Tolerances are derived from the stored precision (docs/format.md): FLOAT
-channels are PXR24 (24-bit float, relative error ≤ 2⁻¹⁶), HALF channels float16.
+channels are PXR24 (24-bit float, relative error ≤ 2⁻¹⁶; format-5 depths keep the mantissa
+bits their header's ``orgdata_depth_bits`` says), HALF channels float16.
 """
 from __future__ import annotations
 
@@ -32,7 +36,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..dataset.format import LABEL_CHANNELS, OPTIONAL_CHANNELS, REQUIRED_COLUMNS, SCHEMA
+from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, REQUIRED_COLUMNS, SCHEMA, STORED_CHANNELS,
+                              STORED_OPTIONAL)
 
 __all__ = ["Problem", "ValidationReport", "validate_dataset", "check_record", "Tolerances",
            "CHECKS"]
@@ -142,12 +147,17 @@ class ValidationReport:
 # --- per-row checks ----------------------------------------------------------------------------
 
 def _exr_channels(data: bytes):
-    """``({name: array}, compression name)`` of an EXR payload."""
+    """``({name: array}, header)`` of an EXR payload."""
     import OpenEXR
 
     f = OpenEXR.File(io.BytesIO(data), separate_channels=True)
-    comp = f.header().get("compression")
-    return {n: c.pixels for n, c in f.channels().items()}, str(comp)
+    return {n: c.pixels for n, c in f.channels().items()}, f.header()
+
+
+def _depth_rel(header: dict) -> float:
+    """Relative rounding of a stored depth: format 5 keeps ``orgdata_depth_bits`` mantissa bits,
+    the full layout PXR24's 15."""
+    return 2.0 ** -(int(header.get("orgdata_depth_bits", 15)) + 1)
 
 
 def _check_shadow_alpha(sa: np.ndarray, rgba: np.ndarray) -> list[tuple[str, str]]:
@@ -173,10 +183,10 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
 
     ``ctx`` may carry ``width``, ``height``, ``seed``, ``spec_hash``, ``views`` and ``sources``
     (object_id → source) from the plan. Returns ``[(check, message), ...]``; empty when clean."""
-    from ..dataset.format import decode_png, rgb_png_of
+    from ..dataset.format import decode_png, exr_version, labels_of, rgb_png_of
     from ..geometry.camera import Camera, focal_from_vfov, rotation_from_angles
     from ..geometry.fields import SINGULAR_COS_EPS, latitude_at, up_at
-    from ..geometry.tracer import pixel_heights
+    from ..geometry.tracer import heights_from_depth
 
     out: list[tuple[str, str]] = []
     W, H = rec.get("width"), rec.get("height")
@@ -245,16 +255,24 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
     except Exception as e:
         out.append(("schema", f"rgb_png does not decode as PNG: {type(e).__name__}: {e}"))
     try:
-        chans, comp = _exr_channels(rec["labels_exr"])
+        chans, header = _exr_channels(rec["labels_exr"])
     except Exception as e:
         out.append(("schema", f"labels_exr does not decode as EXR: {type(e).__name__}: {e}"))
         return out
+    comp = str(header.get("compression"))
+    # the EXR says its layout (format.exr_version): 5 stores depths, mask and matte only
+    version = exr_version(header, chans)
+    layout, optional = (STORED_CHANNELS, {k: "HALF" for k in STORED_OPTIONAL}) if version >= 5 \
+        else (LABEL_CHANNELS, OPTIONAL_CHANNELS)
     bad = False
-    missing = sorted(set(LABEL_CHANNELS) - set(chans))
+    missing = sorted(set(layout) - set(chans))
     if missing:
-        out.append(("schema", f"labels_exr lacks channels {missing}"))
+        out.append(("schema", f"labels_exr (format {min(version, 5)} layout) lacks channels {missing}"))
         bad = True
-    for name, kind in LABEL_CHANNELS.items():
+    extra = sorted(set(chans) - set(layout) - set(optional))
+    if extra:
+        out.append(("schema", f"labels_exr (format {min(version, 5)} layout) has undocumented channels {extra}"))
+    for name, kind in layout.items():
         if name not in chans:
             continue
         a = chans[name]
@@ -265,7 +283,7 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
         if a.shape != (H, W):
             out.append(("schema", f"EXR channel {name} is {a.shape[1]}x{a.shape[0]}, row says {W}x{H}"))
             bad = True
-    for name, kind in OPTIONAL_CHANNELS.items():
+    for name, kind in optional.items():
         a = chans.get(name)
         if a is None:
             continue
@@ -277,11 +295,17 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
         out.append(("schema", f"labels_exr compression is {comp}, documented PXR24"))
     if bad:
         return out
-    if "shadow_alpha" in chans and rgba is not None:
-        out += _check_shadow_alpha(chans["shadow_alpha"].astype(np.float32), rgba)
+    if version >= 5 and "shadow_alpha_255" in chans:
+        k = chans["shadow_alpha_255"].astype(np.float32)
+        nonint = ~((k >= 0) & (k <= 255) & (k == np.round(k)))
+        if _count(nonint):
+            out.append(("values", f"shadow_alpha_255: {_count(nonint)} pixels are not integers 0–255"))
+    # every label map, derived ones of a format-5 row included (the one reader), as float32
+    L = {k: np.asarray(a, np.float32) for k, a in labels_of(rec).items()}
+    if "shadow_alpha" in L and rgba is not None:
+        out += _check_shadow_alpha(L["shadow_alpha"], rgba)
 
     # --- values
-    L = {k: chans[k].astype(np.float32, copy=False) for k in LABEL_CHANNELS}  # half → float32
     mraw = L["mask"]
     if _count((mraw != 0) & (mraw != 1)):
         out.append(("values", f"mask has {_count((mraw != 0) & (mraw != 1))} pixels that are neither 0 nor 1"))
@@ -300,7 +324,7 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
         if _count(offm):
             out.append(("values", f"{name}: {_count(offm)} pixels off the mask have a value (must be NaN)"))
     with np.errstate(invalid="ignore"):
-        behind = m & (L["depth_back"] < L["depth_front"] * (1 - 4 * PXR24_REL))
+        behind = m & (L["depth_back"] < L["depth_front"] * (1 - 4 * _depth_rel(header)))
     if _count(behind):
         out.append(("values", f"depth_back < depth_front on {_count(behind)} pixels"))
     lat = L["latitude"]
@@ -327,9 +351,12 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
     if not cam_ok:
         return out
 
-    # --- physics: closed-form fields
     cam = Camera(W, H, K, R, C)
     u, v = cam.pixel_grid()
+    if version >= 5:  # derived by the reader from K and R: the checks below would compare it with itself
+        return out + _ground_problems(cam, u, v, m, L, _depth_rel(header), tol)
+
+    # --- physics: closed-form fields
     lat_exp = latitude_at(K, R, u, v)
     dl = np.abs(lat - lat_exp)
     if not (np.nanmax(dl) <= tol.latitude_rad):
@@ -353,15 +380,9 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
         return out
 
     # --- physics: pixel heights from the stored depth, ground
-    uvm = np.stack([u[m], v[m]], axis=-1)
-    rays = cam.rays(u[m], v[m], world=True)
     ph_tol = tol.ph_abs_px + tol.ph_rel_size * max(W, H)
-    pts = []
     for side in ("front", "back"):
-        d = L[f"depth_{side}"][m]
-        P = C + d[:, None] * rays
-        pts.append((side, d, P))
-        ph, _, ok = pixel_heights(cam, uvm, P)
+        ph, _, ok = heights_from_depth(cam, u[m], v[m], L[f"depth_{side}"][m], feet=True)
         err = np.abs(ph - L[f"ph_{side}"][m])
         with np.errstate(invalid="ignore"):
             ebad = ~(err <= ph_tol)
@@ -370,11 +391,26 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
                                    f"height recomputed from depth_{side} and the camera by up to "
                                    f"{np.nanmax(err):.4g} px (tolerance {ph_tol:.3g} px)"
                                    + (f"; {_count(~ok)} feet behind the camera" if _count(~ok) else "")))
+    return out + _ground_problems(cam, u, v, m, L, PXR24_REL, tol)
+
+
+def _ground_problems(cam, u, v, m, L, depth_rel: float, tol: Tolerances) -> list[tuple[str, str]]:
+    """No point reconstructed from a stored depth lies below the ground (``z = 0``), beyond the
+    depth's own rounding (``depth_rel``, relative) along its ray."""
+    out: list[tuple[str, str]] = []
+    if not m.any():
+        return out
+    rays = cam.rays(u[m], v[m], world=True)
+    C = cam.position
+    pts = []
+    for side in ("front", "back"):
+        d = L[f"depth_{side}"][m]
+        pts.append((side, d, C + d[:, None] * rays))
     allP = np.concatenate([p for _, _, p in pts])
     scale = max(float(np.ptp(allP, axis=0).max()), 1e-9) if len(allP) else 1.0
     for side, d, P in pts:
-        # a z-depth stored to 2⁻¹⁶ relative moves the point by that much along the ray
-        slack = tol.ground_rel * scale + 2 * PXR24_REL * d * np.abs(rays[:, 2])
+        # a z-depth stored to depth_rel relative moves the point by that much along the ray
+        slack = tol.ground_rel * scale + 2 * depth_rel * d * np.abs(rays[:, 2])
         with np.errstate(invalid="ignore"):
             under = P[:, 2] < -slack
         if _count(under):
@@ -436,7 +472,7 @@ _SESSIONS: dict = {}
 def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
     """Re-import ``rec['source']`` (cached per worker) and re-trace the row's camera.
     Returns (problems, note) where a note explains a skip."""
-    from ..dataset.format import camera_of, labels_of
+    from ..dataset.format import PH_BUDGET_PX, camera_of, exr_header, exr_version, labels_of
     from ..geometry.tracer import Tracer
 
     src = rec["source"]
@@ -487,11 +523,15 @@ def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[s
     if diff > tol.deep_mask_frac * m.size:
         out.append(("deep", f"mask differs from the re-traced hit mask on {diff} pixels"))
     both = m & tr.mask
-    ph_tol = tol.ph_abs_px + tol.ph_rel_size * max(cam.width, cam.height)
+    h = exr_header(rec["labels_exr"])
+    v5 = exr_version(h, [c.name for c in h["channels"]]) >= 5
+    # a format-5 row's pixel heights come from its depths, stored to within PH_BUDGET_PX of them
+    ph_tol = tol.ph_abs_px + tol.ph_rel_size * max(cam.width, cam.height) + (PH_BUDGET_PX if v5 else 0.0)
+    drel = _depth_rel(h)
     for name, ref, t_abs in (("ph_front", tr.ph_front_px, ph_tol), ("ph_back", tr.ph_back_px, ph_tol),
                              ("depth_front", tr.depth_front, None), ("depth_back", tr.depth_back, None)):
         e = np.abs(L[name][both] - ref[both])
-        t = t_abs if t_abs is not None else 4 * PXR24_REL * np.abs(ref[both]) + 1e-9
+        t = t_abs if t_abs is not None else 4 * drel * np.abs(ref[both]) + 1e-9
         bad = ~(e <= t)
         # a few grazing rays may pick another triangle; a systematic change may not
         if _count(bad) > tol.deep_mask_frac * m.size:
