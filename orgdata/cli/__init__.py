@@ -29,6 +29,7 @@ COMMANDS = {
     "credits": "credits:credits",
     "repair": "repair:repair",
     "ls": "ls:ls",
+    "migrate": "migrate:migrate",
 }
 
 _HELP = {
@@ -50,6 +51,7 @@ _HELP = {
     "credits": "Write the attribution list of a dataset, by licence.",
     "repair": "Rebuild a lost or damaged manifest.json from the shards.",
     "ls": "List a dataset's views (OBJECT_ID:VIEW, what --row takes) or objects.",
+    "migrate": "Convert a dataset of an older format (3, 4) into the current one, in a new folder.",
 }
 
 

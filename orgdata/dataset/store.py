@@ -36,7 +36,7 @@ import pyarrow.parquet as pq
 from .format import FORMAT_VERSION, SCHEMA
 
 __all__ = ["DatasetStore", "PlanMismatch", "ManifestDamaged", "DatasetLocked", "RunLock",
-           "object_key", "sha256_file", "atomic_write_bytes", "atomic_write_json", "atomic_path",
+           "object_key", "sha256_file", "atomic_write_bytes", "atomic_write_json", "atomic_path", "write_shard",
            "ObjectEntry", "slice_shards", "LOCK_HEARTBEAT_S", "LOCK_STALE_S"]
 
 #: A run's lock file is rewritten this often (seconds): its heartbeat.
@@ -115,6 +115,16 @@ def atomic_write_bytes(path: Path, data: bytes, tmp_dir: Path | None = None) -> 
     with atomic_path(path, tmp_dir) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
+
+
+def write_shard(table: pa.Table, final: Path, tmp_dir: Path | None, row_group_rows: int) -> None:
+    """Write a shard file atomically, the one way every shard is written (render, migrate)."""
+    with atomic_path(final, tmp_dir) as tmp:
+        pq.write_table(table, tmp, row_group_size=row_group_rows, compression="zstd",
+                       write_page_checksum=True,
+                       # payload columns are already compressed (PNG, EXR)
+                       use_dictionary=["object_id", "source", "spec_hash", "render_device",
+                                       "blender_version", "orgdata_version"])
 
 
 def atomic_write_json(path: Path, obj, tmp_dir: Path | None = None) -> None:
@@ -441,12 +451,7 @@ class DatasetStore:
                 table = pa.concat_tables([tables[o] for o in done])
                 name = self.shard_name(index)
                 final = self.shards_dir / name
-                with atomic_path(final, self.tmp_dir) as tmp:
-                    pq.write_table(table, tmp, row_group_size=row_group_rows, compression="zstd",
-                                   write_page_checksum=True,
-                                   # payload columns are already compressed (PNG, EXR)
-                                   use_dictionary=["object_id", "source", "spec_hash", "render_device",
-                                                   "blender_version", "orgdata_version"])
+                write_shard(table, final, self.tmp_dir, row_group_rows)
                 manifest["shards"].append({
                     "index": index, "file": f"shards/{name}", "rows": table.num_rows,
                     "bytes": final.stat().st_size, "sha256": sha256_file(final),
