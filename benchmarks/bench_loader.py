@@ -7,6 +7,7 @@ Writes docs/benchmarks/loader.json (``benchmarks/_report.py``).
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import sys
 import tempfile
@@ -141,6 +142,39 @@ def main():
                ["validation item (decode, centre square, fields, targets)", r_val, 1e3 / r_val],
                ["training item, window sampler (decode, flip/crop/resize/jitter, fields, targets)",
                 rate_of["window"], 1e3 / rate_of["window"]]])
+    # the label layouts side by side: the same objects and views, format 4 (every map stored)
+    # against format 5 (depths, mask; pixel heights derived on read), interleaved repeats
+    full = Path(tempfile.mkdtemp(prefix="bench_loader_full_"))
+    write_shards(full, [f"o{i:03d}" for i in range(a.objects)], views=a.views, size=a.size, spec="paper",
+                 views_per_shard=10**6, row_group_size=a.row_group, full_labels=True)
+    dirs = {"format 4 (full layout)": full, "format 5": work}
+    lay: dict[str, dict[str, list]] = {k: {"decode": [], "item": [], "exr": []} for k in dirs}
+    for _ in range(a.repeat):
+        for k, d in dirs.items():
+            dv = ShardDataset(d, "all", a.size, augment=False)
+            want = ["ph_front", "ph_back", "mask"]  # what a training item reads (ShardDataset)
+            lay[k]["decode"].append(rate(lambda i: (fmt.decode_png(fmt.rgb_png_of(dv.record(i % m))),
+                                                    fmt.labels_of(dv.record(i % m), want)), 2 * m))
+            lay[k]["item"].append(read_epochs(d, a.size, "window", a.epochs, a.batch)[0])
+            lay[k]["exr"] = [len(dv.record(i)["labels_exr"]) for i in range(m)]
+    med = {k: {q: statistics.median(v[q]) for q in ("decode", "item")} for k, v in lay.items()}
+    f4, f5 = med["format 4 (full layout)"], med["format 5"]
+    rep.table("Label layouts side by side (same objects and views; one process, one torch thread)",
+              ["layout", "EXR kB / view", "decode per view: PNG + labels the item reads (views per CPU s)",
+               "CPU ms/view", "training item, window sampler (views per CPU s)", "CPU ms/item"],
+              [[k, float(np.mean(lay[k]["exr"])) / 1e3, med[k]["decode"], 1e3 / med[k]["decode"],
+                med[k]["item"], 1e3 / med[k]["item"]] for k in dirs],
+              note="Format 5 derives ph_front/ph_back from the depths on read (float32, "
+                   "`orgdata.geometry.tracer.heights_from_depth`); the items' latitude/up come from the "
+                   "camera after augmentation in both. Every repeat (decode; item): " + "; ".join(
+                       f"{k}: " + ", ".join(f"{x:.1f}" for x in v["decode"]) + "; "
+                       + ", ".join(f"{x:.1f}" for x in v["item"]) for k, v in lay.items()))
+    rep.summary(f"format 5 decode + derive per view vs format 4 decode ({a.size}²)", "≥ 1.00×",
+                f"{f5['decode'] / f4['decode']:.2f}× ({f5['decode']:.0f} vs {f4['decode']:.0f} views per CPU s)",
+                met=f5["decode"] >= f4["decode"])
+    rep.summary(f"training items per CPU s at {a.size}², format 5", "≥ 50",
+                f"{f5['item']:.1f} (format 4: {f4['item']:.1f})", met=f5["item"] >= 50)
+    shutil.rmtree(full, ignore_errors=True)
     rep.summary("window sampler: distinct objects per batch of 8 (paper-sized index)", "≥ 7",
                 f"{paper['window']:.2f} (grouped {paper['grouped']:.2f}, shuffle {paper['shuffle']:.2f})",
                 met=paper["window"] >= 7)

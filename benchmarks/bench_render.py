@@ -6,9 +6,12 @@ Side by side on the same objects and spec (preview.toml, 256², 16 spp, Cycles C
   work: `blender -b -P render.py -- obj`), doing the same work (import, render, trace, write),
   run 1 and 2 at a time.
 Also bytes per stored view at 256² (preview) and 512² (paper spec, 1 view of 2 objects).
-Writes docs/benchmarks/render.json.
+Writes docs/benchmarks/render.json; then format 4 vs format 5 bytes per 512² paper-spec view on
+the same rendered views (3 objects × 2 views; docs/benchmarks/render_bytes.json, alone with
+``--bytes-only``).
 
     .venv/bin/python benchmarks/bench_render.py [--views N] [--objects N]
+    .venv/bin/python benchmarks/bench_render.py --bytes-only --objects 3 --views 2
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import pyarrow.parquet as pq  # noqa: E402
 from _report import Report  # noqa: E402
 from orgdata.dataset.reader import Dataset  # noqa: E402
 from orgdata.geometry.shapes import write_procedural_assets  # noqa: E402
@@ -113,11 +117,114 @@ def bytes_per_view(root) -> tuple[float, float, float]:
     return png, exr, files
 
 
+def label_bytes(tmp: Path, n_objects: int, views: int) -> None:
+    """Bytes per stored 512² paper-spec view, format 4 and format 5 side by side on the same
+    rendered views: each object is rendered once (in this process, Blender + the tracer, as a
+    worker does) and every row is kept twice, its labels encoded in the format-5 layout (what the
+    renderer writes) and in the full format-4 layout from the same traced float64 labels (and the
+    same shadow matte); RGB PNG and every other column identical. Writes render_bytes.json."""
+    import pyarrow as pa
+
+    import orgdata.pipeline.worker as worker
+    from orgdata.dataset import format as fmt
+    from orgdata.dataset.store import DatasetStore, write_shard
+
+    src = tmp / "bytes-in"
+    shutil.copytree(ROOT / "orgdata" / "assets" / "demo", src)
+    assets = discover_assets([src])[:n_objects]
+    spec = load_spec("paper").with_overrides(views=views, device="cpu")
+    plan = make_plan(assets, spec, 0, "blender")
+    out = tmp / "bytes-ds"
+    store = DatasetStore(out)
+    store.write_or_check_plan(plan)
+    store.ensure_manifest(plan)
+    full: dict = {}
+    build = worker.row_to_record
+
+    def both(row, labels_exr=None):  # the renderer's record, and the same labels in format 4
+        full[(row.object_id, int(row.view))] = fmt.encode_labels(row.labels, full=True)
+        return build(row, labels_exr)
+
+    worker.row_to_record = both
+    t0 = time.perf_counter()
+    try:
+        for a in assets:
+            r = worker.render_object(worker.ObjectTask(str(out), a.object_id, a.source, plan["spec"], 0,
+                                                       "blender", spec_hash=plan["spec_hash"]))
+            if r.status != "done":
+                raise SystemExit(f"{a.object_id}: {r.status} {r.reason}")
+    finally:
+        worker.row_to_record = build
+    for sh in range(plan["num_shards"]):
+        store.finalize_shard(plan, sh, spec.job.row_group_rows)
+    wall = time.perf_counter() - t0
+    t5 = pa.concat_tables([pq.read_table(p) for p in sorted((out / "shards").glob("*.parquet"))])
+    keys = list(zip(t5["object_id"].to_pylist(), t5["view"].to_pylist()))
+    i = t5.schema.get_field_index("labels_exr")
+    t4 = t5.set_column(i, t5.schema.field(i), pa.array([full[k] for k in keys], pa.binary()))
+    t4 = t4.replace_schema_metadata({"orgdata_format": "4"})
+    sizes = {}
+    for name, t in (("format 4 (full layout)", t4), ("format 5", t5)):
+        p = tmp / f"{name.split()[1]}.parquet"
+        write_shard(t, p, tmp, spec.job.row_group_rows)
+        n = t.num_rows
+        png = sum(len(fmt.rgb_png_of({"rgb_png": x})) for x in t["rgb_png"].to_pylist()) / n
+        exr = sum(len(x) for x in t["labels_exr"].to_pylist()) / n
+        sizes[name] = (png, exr, p.stat().st_size / n)
+    chans: dict[str, list] = {}
+    recs5 = t5.to_pylist()
+    for rec in recs5:
+        import io
+
+        import OpenEXR
+
+        for k, c in OpenEXR.File(io.BytesIO(rec["labels_exr"]), separate_channels=True).channels().items():
+            one = {"compression": OpenEXR.PXR24_COMPRESSION, "type": OpenEXR.scanlineimage}
+            b = io.BytesIO()
+            OpenEXR.File(one, {k: c.pixels}).write(b)
+            chans.setdefault(k, []).append(len(b.getvalue()))
+    bits = [int(fmt.exr_header(r["labels_exr"]).get("orgdata_depth_bits", 15)) for r in recs5]
+    (p4, e4, v4), (p5, e5, v5) = sizes["format 4 (full layout)"], sizes["format 5"]
+    ratio = v5 / v4
+    rep = Report("render_bytes", "Bytes per stored view at 512²: format 4 vs format 5 (paper spec)", description=(
+        f"{len(assets)} objects (the bundled demo assets, `orgdata/assets/demo`) × {views} views rendered once at "
+        f"the paper spec (`paper.toml`: 512², {spec.render.samples} spp + OIDN, HDRI + lights, contact shadows, "
+        "Cycles CPU), in this process as a render worker does (`orgdata.pipeline.worker.render_object`). Every "
+        "row is kept twice: as the renderer writes it (format 5: the EXR stores the depths, rounded per view to "
+        "the fewest mantissa bits that keep derived pixel heights within 0.04 px of the traced ones, the mask and "
+        "the 8-bit shadow matte) and with the same traced float64 labels and matte encoded in the full format-4 "
+        "layout (all 9 channels, PXR24). The RGB PNG and every other column are the same bytes; both tables are "
+        "written with the shard writer (`orgdata.dataset.store.write_shard`). Bytes per view = shard file bytes / "
+        f"rows. Render wall time {wall:.0f} s (load average {os.getloadavg()[0]:.1f})."))
+    rep.table("Bytes per stored view (mean over the views)", ["layout", "RGB PNG / view", "label EXR / view",
+                                                              "shard bytes / view", "vs format 4"],
+              [[k, f"{p / 1e3:.1f} KB", f"{e / 1e3:.1f} KB", f"{v / 1e3:.1f} KB", f"{100 * v / v4:.0f} %"]
+               for k, (p, e, v) in sizes.items()])
+    rep.table("Format 5 EXR channels, each alone (PXR24, KB / view)", ["channel", "KB / view"],
+              [[k, f"{sum(v) / len(v) / 1e3:.1f}"] for k, v in sorted(chans.items())],
+              note="Depth mantissa bits chosen per view: " + ", ".join(map(str, bits)) + ".")
+    rep.summary("bytes per 512² paper-spec view, format 5 vs format 4 (same views, RGB unchanged)", "≤ 50 %",
+                f"{100 * ratio:.0f} % ({v5 / 1e3:.0f} KB vs {v4 / 1e3:.0f} KB; label EXR {e5 / 1e3:.0f} KB vs "
+                f"{e4 / 1e3:.0f} KB)", met=ratio <= 0.5)
+    rep.write()
+    print(f"format 5 / format 4 bytes per view: {100 * ratio:.1f} %", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, default=6)
     ap.add_argument("--objects", type=int, default=12)
+    ap.add_argument("--bytes-only", action="store_true",
+                    help="Only the format 4 vs 5 bytes at 512² (render_bytes.json): --objects (≤ the demo "
+                         "assets) × --views, paper spec")
     args = ap.parse_args()
+    if args.bytes_only:
+        tmp = Path(tempfile.mkdtemp(prefix="bench-render-bytes-"))
+        try:
+            label_bytes(tmp, args.objects, args.views)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return
     tmp = Path(tempfile.mkdtemp(prefix="bench-render-"))
     src = _inputs(tmp, args.objects)
     n_obj = len(discover_assets([src]))
@@ -166,7 +273,6 @@ def main():
               [[f"{W}²", "preview", f"{png / 1e3:.1f} KB", f"{exr / 1e3:.1f} KB", f"{per / 1e3:.1f} KB"],
                [f"{P}²", f"paper ({paper.render.samples} spp{' + denoise' if paper.render.denoise else ''})",
                 f"{png5 / 1e3:.1f} KB", f"{exr5 / 1e3:.1f} KB", f"{per5 / 1e3:.1f} KB"]])
-    shutil.rmtree(tmp, ignore_errors=True)
 
     xs = [r["x"] for r in rows]
     warm = max(r["warm"] for r in rows)
@@ -200,6 +306,8 @@ def main():
              f"(goal ≤ {MAX_VIEW_BYTES / 1e3:.0f} KB: {'met' if per <= MAX_VIEW_BYTES else '**not met**'}), "
              f"{100 * exr / (png + exr):.0f} % of it the EXR labels.")
     rep.write()
+    label_bytes(tmp, 3, 2)
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

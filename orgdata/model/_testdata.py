@@ -90,8 +90,10 @@ def make_view(object_id: str, view: int, spec, seed: int = 0, size: int | None =
 
 
 def write_shards(out_dir, object_ids, views: int = 2, spec="test", size: int | None = None,
-                 seed: int = 0, views_per_shard: int = 64, row_group_size: int = 16) -> list[Path]:
-    """Write ``DIR/shards/shard-XXXXX.parquet`` for the given objects; returns the paths."""
+                 seed: int = 0, views_per_shard: int = 64, row_group_size: int = 16,
+                 full_labels: bool = False) -> list[Path]:
+    """Write ``DIR/shards/shard-XXXXX.parquet`` for the given objects; returns the paths.
+    ``full_labels``: every label channel stored (the format 3/4 layout) instead of format 5's."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -113,7 +115,9 @@ def write_shards(out_dir, object_ids, views: int = 2, spec="test", size: int | N
         mesh = procedural_mesh(oid)
         tracer = Tracer(mesh.triangles)
         for v in range(views):
-            records.append(fmt.row_to_record(make_view(oid, v, spec, seed, size, mesh, tracer)))
+            row = make_view(oid, v, spec, seed, size, mesh, tracer)
+            exr = fmt.encode_labels(row.labels, full=True) if full_labels else None
+            records.append(fmt.row_to_record(row, labels_exr=exr))
             if len(records) >= views_per_shard:
                 flush()
     if records:
