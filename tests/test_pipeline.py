@@ -305,7 +305,7 @@ def test_blender_rows_carry_hdri_draw_and_contact_shadow(tmp_path):
     """A Blender run with an environment map and contact shadows: every row records its map,
     rotation and strength in lights_json, carries a valid shadow_alpha channel, and validates."""
     pytest.importorskip("bpy")
-    from orgdata.dataset.format import decode_labels, record_to_row
+    from orgdata.dataset.format import decode_labels, labels_of, record_to_row
     from orgdata.dataset.reader import Dataset
     from orgdata.tools.validate import validate_dataset
 
@@ -321,7 +321,10 @@ def test_blender_rows_carry_hdri_draw_and_contact_shadow(tmp_path):
         assert w["hdri"].startswith("builtin/") and w["hdri"].endswith(".exr")
         assert spec.lights.hdri_strength[0] <= w["world"] <= spec.lights.hdri_strength[1]
         assert 0.0 <= w["hdri_rotation_deg"] <= 360.0
-        sa = decode_labels(rec["labels_exr"])["shadow_alpha"]
-        assert sa.dtype == np.float16 and sa.shape == (spec.image.height, spec.image.width)
+        k = decode_labels(rec["labels_exr"])["shadow_alpha_255"]  # format 5: the matte × 255, HALF
+        assert k.dtype == np.float16 and k.shape == (spec.image.height, spec.image.width)
+        assert np.array_equal(k, np.round(k)) and 0 <= float(k.min()) and float(k.max()) <= 255
+        sa = labels_of(rec, ["shadow_alpha"])["shadow_alpha"]
+        assert sa.dtype == np.float32 and np.array_equal(np.round(sa * 255), k.astype(np.float32))
         assert float(sa.max()) > 0.1  # the object stands on the ground: some shadow
     assert validate_dataset(tmp_path / "o").ok
