@@ -137,8 +137,10 @@ def test_credits_stats_and_validate(corpus, tmp_path):
     from orgdata.tools.validate import validate_dataset
 
     rep = validate_dataset(ds)
-    # the drill's shifted labels are caught by validate too (they disagree with the camera)
-    assert {(p.object_id, p.check) for p in rep.problems} == {("shifted", "physics")}, rep.details()
+    # the drill's shifted labels are caught by validate too (they disagree with the camera; a
+    # format-5 row derives its pixel heights from the shifted depths, so ph_max_px disagrees too)
+    assert {p.object_id for p in rep.problems} == {"shifted"}, rep.details()
+    assert "physics" in {p.check for p in rep.problems} <= {"physics", "values"}, rep.details()
     # a measure column that no longer matches its image is found
     bad = tmp_path / "bad"
     shutil.copytree(ds, bad)

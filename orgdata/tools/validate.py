@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, REQUIRED_COLUMNS, SCHEMA, STORED_CHANNELS,
-                              STORED_OPTIONAL)
+from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
+                              STORED_CHANNELS, STORED_OPTIONAL)
 
 __all__ = ["Problem", "ValidationReport", "validate_dataset", "check_record", "Tolerances",
            "CHECKS"]
@@ -345,7 +345,8 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
     if phm is not None and nm:
         with np.errstate(invalid="ignore"):
             real = float(np.nanmax(np.where(m, np.fmax(L["ph_front"], L["ph_back"]), np.nan)))
-        if abs(phm - real) > 1e-3 * max(1.0, real):
+        # the column holds the traced maximum; a format-5 row's maps are derived within PH_BUDGET_PX of it
+        if abs(phm - real) > 1e-3 * max(1.0, real) + (PH_BUDGET_PX if version >= 5 else 0.0):
             out.append(("values", f"ph_max_px column {phm:.6g} differs from the maps' {real:.6g}"))
     out += _quality_problems(rec, rgba, m)
     if not cam_ok:
