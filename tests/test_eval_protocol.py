@@ -50,10 +50,12 @@ def _write(rows, root):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from orgdata.dataset.format import SCHEMA, row_to_record
+    from orgdata.dataset.format import SCHEMA, encode_labels, row_to_record
 
     (root / "shards").mkdir(parents=True)
-    pq.write_table(pa.Table.from_pylist([row_to_record(r) for r in rows], schema=SCHEMA),
+    # every channel stored, as `orgdata predict` stores a network's labels (not derivable from a camera)
+    recs = [row_to_record(r, labels_exr=encode_labels(r.labels, full=True)) for r in rows]
+    pq.write_table(pa.Table.from_pylist(recs, schema=SCHEMA),
                    root / "shards" / "s.parquet", row_group_size=4)
     return root
 

@@ -259,3 +259,19 @@ def test_migrate_refuses_to_overwrite(v4_dataset, tmp_path):
     r = subprocess.run([sys.executable, "-m", "orgdata", "migrate", str(tmp_path), "--out", str(tmp_path / "x")],
                        capture_output=True, text=True, env=ENV, timeout=120)
     assert_usage_error(r, "no plan.json")
+
+
+def test_labels_that_are_not_the_cameras_are_stored_whole():
+    """row_to_record with a network's (or edited) labels must not swap them for the camera's:
+    such a row keeps the full layout and reads back as given."""
+    from orgdata.geometry.shapes import box
+
+    cam = Camera.look_at(64, 64, 50.0, (2.0, -2.0, 1.5), (0, 0, 0.3), roll_deg=7)
+    traced = view_labels(Tracer(box((1, 0.6, 0.4)).triangles).trace(cam), cam)
+    for name, edit in (("ph_front", lambda a: a * 0.5), ("latitude", lambda a: a + 0.01)):
+        lab = {**traced, name: edit(traced[name])}
+        exr = fmt.encode_labels(lab, camera=cam)
+        assert fmt.labels_version(_rec(cam, exr)) == 4, name
+        got = fmt.labels_of(_rec(cam, exr))
+        assert np.allclose(got[name], lab[name], atol=1e-3, equal_nan=True), name
+    assert fmt.labels_version(_rec(cam, fmt.encode_labels(traced, camera=cam))) == 5

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from scipy.spatial import cKDTree
 
 from orgdata.cli import main
-from orgdata.dataset.format import SCHEMA, ViewRow, row_to_record
+from orgdata.dataset.format import SCHEMA, ViewRow, encode_labels, row_to_record
 from orgdata.dataset.reader import Dataset
 from orgdata.dataset.viewfiles import view_stem, write_map
 from orgdata.geometry.camera import Camera
@@ -54,8 +54,11 @@ def _rows():
 
 
 def _write(rows, root):
+    """Rows with every channel stored, as `orgdata predict` stores a network's labels (a perturbed
+    set's fields and pixel heights are not derivable from its camera and depths)."""
     (root / "shards").mkdir(parents=True)
-    table = pa.Table.from_pylist([row_to_record(r) for r in rows], schema=SCHEMA)
+    table = pa.Table.from_pylist([row_to_record(r, labels_exr=encode_labels(r.labels, full=True)) for r in rows],
+                                 schema=SCHEMA)
     pq.write_table(table, root / "shards" / "x.parquet", row_group_size=4)
     return root
 

@@ -186,7 +186,9 @@ def encode_labels(labels: dict[str, np.ndarray], full: bool = False, camera=None
     has ``ph_front``/``ph_back`` (the traced values) the depths keep just enough mantissa bits for
     the pixel heights derived from them to stay within :data:`PH_BUDGET_PX` of those, which needs
     the view's ``camera`` (a :class:`~orgdata.geometry.camera.Camera`); without both, the depths
-    keep PXR24's 15 bits.
+    keep PXR24's 15 bits. Labels that are not derivable from that camera and their depths (a
+    network's, edited ones: no precision gives their pixel heights back, or their fields are not
+    the camera's) are stored in the full layout instead, never silently replaced.
 
     ``full=True``: every :data:`LABEL_CHANNELS` entry stored (the format 3/4 layout, which
     prediction files use: a network's fields are not those of a camera), plus the
@@ -211,6 +213,11 @@ def encode_labels(labels: dict[str, np.ndarray], full: bool = False, camera=None
         if missing:
             raise ValueError(f"labels missing channels {sorted(missing)}")
         bits = _depth_bits(labels, camera)
+        if bits is None:  # not derivable from the camera and depths: keep every channel
+            if set(LABEL_CHANNELS) - set(labels):
+                raise ValueError("labels: the pixel heights or fields are not those of the camera and depths, "
+                                 "and not every channel is given to store them all")
+            return encode_labels(labels, full=True)
         chans = {name: _round_mantissa(labels[name], bits) for name in ("depth_front", "depth_back")}
         chans["mask"] = np.ascontiguousarray(np.asarray(labels["mask"]) > 0.5, dtype=np.float16)
         if "shadow_alpha" in labels:
@@ -242,24 +249,50 @@ def _round_mantissa(a, bits: int) -> np.ndarray:
     return a
 
 
-def _depth_bits(labels: dict, cam) -> int:
+def _depth_bits(labels: dict, cam) -> int | None:
     """The fewest mantissa bits (:data:`_DEPTH_BITS`) with every derived pixel height within
-    :data:`PH_BUDGET_PX` of ``labels``' own (measured here, per view, not assumed)."""
+    :data:`PH_BUDGET_PX` of ``labels``' own (measured here, per view, not assumed); None when no
+    precision gives them back, or the given fields are not the camera's (the labels are not
+    derivable: a network's, edited ones), so that the caller stores every channel instead."""
     if cam is None or "ph_front" not in labels or "ph_back" not in labels:
         return _DEPTH_BITS[-1]
     from ..geometry.tracer import heights_from_depth
 
+    if "latitude" in labels and not _fields_are_the_cameras(labels, cam):
+        return None
     sides = []
     for side in ("front", "back"):
         d = np.asarray(labels[f"depth_{side}"])
         ref = np.asarray(labels[f"ph_{side}"], np.float64)
-        vi, ui = np.nonzero(np.isfinite(d) & np.isfinite(ref))
+        if not np.array_equal(np.isfinite(d), np.isfinite(ref)):
+            return None
+        vi, ui = np.nonzero(np.isfinite(d))
         sides.append((d[vi, ui], ref[vi, ui], ui, vi))
-    for bits in _DEPTH_BITS[:-1]:
+    for bits in _DEPTH_BITS:
         if all(np.all(np.abs(heights_from_depth(cam, ui, vi, _round_mantissa(d, bits)) - ref) <= PH_BUDGET_PX)
                for d, ref, ui, vi in sides):  # NaN (a foot lost) fails too
             return bits
-    return _DEPTH_BITS[-1]
+    return None
+
+
+def _fields_are_the_cameras(labels: dict, cam) -> bool:
+    """``labels``' latitude/up equal the closed form of ``cam`` within a stored HALF's rounding
+    (format 4 kept them so; a migrated row must stay derivable)."""
+    from ..geometry.fields import perspective_fields
+
+    if not (np.isfinite(cam.K).all() and np.isfinite(cam.R).all() and np.isfinite(cam.position).all()):
+        return False
+    pf = perspective_fields(cam)
+    for name, tol in (("latitude", 1e-3), ("up_x", 2e-3), ("up_y", 2e-3)):
+        if name not in labels:
+            continue
+        a, b = np.asarray(labels[name], np.float64), getattr(pf, name)
+        both = np.isfinite(a) & np.isfinite(b)
+        if np.count_nonzero(np.isfinite(a) != np.isfinite(b)) > 1e-3 * a.size:  # beyond the singular rim
+            return False
+        if both.any() and np.abs(a[both] - b[both]).max() > tol:
+            return False
+    return True
 
 
 def decode_labels(data: bytes, channels=None) -> dict[str, np.ndarray]:
