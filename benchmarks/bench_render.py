@@ -184,7 +184,7 @@ def label_bytes(tmp: Path, n_objects: int, views: int) -> None:
             OpenEXR.File(one, {k: c.pixels}).write(b)
             chans.setdefault(k, []).append(len(b.getvalue()))
     bits = [int(fmt.exr_header(r["labels_exr"]).get("orgdata_depth_bits", 15)) for r in recs5]
-    (p4, e4, v4), (p5, e5, v5) = sizes["format 4 (full layout)"], sizes["format 5"]
+    (_, e4, v4), (_, e5, v5) = sizes["format 4 (full layout)"], sizes["format 5"]
     ratio = v5 / v4
     rep = Report("render_bytes", "Bytes per stored view at 512²: format 4 vs format 5 (paper spec)", description=(
         f"{len(assets)} objects (the bundled demo assets, `orgdata/assets/demo`) × {views} views rendered once at "
