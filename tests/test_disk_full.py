@@ -107,7 +107,7 @@ def test_full_output_disk_stops_with_exit_2_and_resumes_identically(work, refere
 def test_file_size_limit_is_the_environment_not_the_object(work, reference, tmp_path):
     out = tmp_path / "ds"
     r = subprocess.run(_cmd(work, out), capture_output=True, text=True, timeout=300,
-                       preexec_fn=_file_limit(100_000))
+                       preexec_fn=_file_limit(40_000))  # below the shard (~75 KB), above the rest
     _assert_setup_stop(r, out, ("File too large",))
     assert "ulimit -f" in r.stderr
     again = subprocess.run(_cmd(work, out), capture_output=True, text=True, timeout=300)
