@@ -64,8 +64,9 @@ def test_arrays_copy_holds_every_map_and_datasets_reads_images_and_arrays(embree
             for c in channels:
                 assert _same(rec[c], labels[c]), c
             assert fmt.rgb_png_of(rec) == fmt.rgb_png_of(want)
-            assert {k: v for k, v in rec.items() if k not in channels and k != "rgb_png"} == \
-                   {k: v for k, v in want.items() if k not in ("labels_exr", "rgb_png")}
+            nan_free = lambda v: "NaN" if isinstance(v, float) and v != v else v  # noqa: E731 - NaN == NaN here
+            assert {k: nan_free(v) for k, v in rec.items() if k not in channels and k != "rgb_png"} == \
+                   {k: nan_free(v) for k, v in want.items() if k not in ("labels_exr", "rgb_png")}
 
     datasets.disable_progress_bars()
     ds = datasets.load_dataset("parquet", data_files=str(out / "shards" / "*.parquet"), split="train",
