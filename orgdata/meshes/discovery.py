@@ -220,13 +220,13 @@ def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str
             if why:
                 raise ValueError(f"{r}: {why} (--renderer {renderer} reads "
                                  f"{', '.join(suffixes_read_by(renderer))})")
-            found, base = [(r_abs.name, r_abs)], r_abs.parent
+            found = [(r_abs.name, r_abs)]
             others: list = []
 
             def show(rel):
                 return rel
         else:
-            found, others, base = [], [], r_abs
+            found, others = [], []
 
             def show(rel, _name=r_abs.name):
                 return f"{_name}/{rel}" if prefix else rel
