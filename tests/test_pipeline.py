@@ -100,12 +100,15 @@ def test_bad_inputs_are_recorded_and_do_not_stop_the_run(assets, tmp_path):
     (src / "nan.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
     (src / "faceless.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     (src / "notglb.glb").write_text("this is not a binary glTF file")
+    # glTF 1.0 (assimp's test/models/glTF): objects keyed by name where 2.0 has lists
+    (src / "v1.gltf").write_text('{"asset": {"version": "1.0"}, "buffers": {"b": {"byteLength": 4, "uri": "b.bin"}}}')
     out = tmp_path / "ds"
     s = render_dataset([src], out, SPEC, seed=0, workers=2, renderer="embree", progress=False)
-    assert (s.done, s.failed) == (2, 4)
+    assert (s.done, s.failed) == (2, 5)
     m = json.loads((out / "manifest.json").read_text())
     reasons = {f["object_id"]: f["reason"] for f in m["failures"]}
-    assert set(reasons) == {"empty.obj", "nan.obj", "faceless.obj", "notglb.glb"}
+    assert set(reasons) == {"empty.obj", "nan.obj", "faceless.obj", "notglb.glb", "v1.gltf"}
+    assert reasons["v1.gltf"] == "unsupported glTF version 1.0 (need 2)"
     assert reasons["nan.obj"] == "NaN/inf vertex coordinates (line 2)"
     assert reasons["notglb.glb"] == "not a valid glTF file (bad magic)"
     assert all(len(r.splitlines()) == 1 and r for r in reasons.values())
@@ -256,9 +259,11 @@ def test_cli_render_refuses_inputs_without_meshes(tmp_path):
     (tmp_path / "in" / "notes.txt").write_text("no meshes here")
     r = CliRunner().invoke(main, ["render", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
                                   "--renderer", "embree"])
-    from orgdata.meshes import SUPPORTED_SUFFIXES
+    from orgdata.meshes.formats import suffixes_read_by
 
-    assert r.exit_code == 2 and f"no {'/'.join(SUPPORTED_SUFFIXES)} files under" in r.output  # usage error
+    # a usage error naming what this run's renderer reads (embree: no FBX, USD, .blend, Alembic)
+    assert r.exit_code == 2 and f"no {'/'.join(suffixes_read_by('embree'))} files under" in r.output
+    assert ".fbx" not in r.output.split("files under")[0]
     assert not (tmp_path / "o").exists()
 
 

@@ -86,6 +86,9 @@ def _load_json(path: Path, data: bytes) -> tuple[dict, bytes | None]:
         bin_chunk = None
     if not isinstance(gj, dict) or "asset" not in gj:
         raise AssetError("not a valid glTF file (no 'asset' object)", path)
+    version = gj["asset"].get("version") if isinstance(gj["asset"], dict) else None
+    if isinstance(version, str) and version.split(".")[0] != "2":  # glTF 1.0 keys objects by name
+        raise AssetError(f"unsupported glTF version {version} (need 2)", path)
     return gj, bin_chunk
 
 
