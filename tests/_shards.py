@@ -18,3 +18,20 @@ def shard_rows(root: str | Path, columns: list[str] | None = None) -> dict[tuple
             assert key not in out, f"{key} is in two shards"
             out[key] = r
     return out
+
+
+def as_version(table, version: int):
+    """``table`` (this version's shard rows) as a writer of format ``version`` stored it: before 5,
+    ``rgb_png`` the PNG bytes themselves and no ``datasets`` features; ``orgdata_format`` says
+    ``version``. The label EXRs are left as they are (each row's EXR names its own layout)."""
+    import pyarrow as pa
+
+    from orgdata.dataset import format as fmt
+
+    meta = dict(table.schema.metadata or {})
+    if version < fmt.RGB_STRUCT_VERSION:
+        i = table.schema.get_field_index("rgb_png")
+        png = pa.array([fmt.rgb_png_of(r) for r in table.select(["rgb_png"]).to_pylist()], pa.binary())
+        table = table.set_column(i, pa.field("rgb_png", pa.binary()), png)
+        meta.pop(b"huggingface", None)
+    return table.replace_schema_metadata({**meta, b"orgdata_format": str(version).encode()})

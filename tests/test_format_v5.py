@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from _shards import as_version
 
 from orgdata.dataset import format as fmt
 from orgdata.geometry.camera import Camera
@@ -110,13 +111,7 @@ def _write_like(ds: Path, fn, version: int):
     for sh in m["shards"]:
         p = ds / sh["file"]
         t = fn(pq.read_table(p))
-        if version < fmt.RGB_STRUCT_VERSION:  # that writer's rgb_png: the PNG bytes themselves
-            i = t.schema.get_field_index("rgb_png")
-            t = t.set_column(i, pa.field("rgb_png", pa.binary()),
-                             pa.array([fmt.rgb_png_of(r) for r in t.select(["rgb_png"]).to_pylist()], pa.binary()))
-        meta = {k: v for k, v in (t.schema.metadata or {}).items()
-                if version >= fmt.RGB_STRUCT_VERSION or k != b"huggingface"}  # the features came with 5
-        t = t.replace_schema_metadata({**meta, b"orgdata_format": str(version).encode()})
+        t = as_version(t, version)
         pq.write_table(t, p, row_group_size=16, compression="zstd")
         sh.update(rows=t.num_rows, bytes=p.stat().st_size, sha256=hashlib.sha256(p.read_bytes()).hexdigest())
     m["format_version"] = version

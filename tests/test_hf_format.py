@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from _shards import as_version
 
 from orgdata.dataset import format as fmt
 from orgdata.dataset.store import DatasetStore, sha256_file
@@ -47,10 +48,7 @@ def test_datasets_yields_the_rgb_column_as_pil_images(embree_dataset, tmp_path):
 
 def _as_version_4(path):
     """Rewrite shard ``path`` as format 4 wrote it: ``rgb_png`` binary, no `datasets` metadata."""
-    t = pq.read_table(path)
-    png = pa.array([v["bytes"] for v in t.column("rgb_png").to_pylist()], pa.binary())
-    t = t.set_column(t.schema.get_field_index("rgb_png"), pa.field("rgb_png", pa.binary()), png)
-    t = t.replace_schema_metadata({"orgdata_format": "4"})
+    t = as_version(pq.read_table(path), 4)
     pq.write_table(t, path, compression="zstd", row_group_size=16)
     return t
 

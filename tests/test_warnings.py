@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from _shards import as_version
 
 from orgdata.dataset.format import WARNING_KINDS, warning_counts, warning_kind
 from orgdata.spec import load_spec
@@ -196,7 +197,7 @@ def test_datasets_without_the_warnings_column_stay_valid(embree_dataset_copy):
     for sh in m["shards"]:
         p = root / sh["file"]
         t = pq.read_table(p)
-        t = t.drop_columns(["warnings"]).replace_schema_metadata({"orgdata_format": "3"})
+        t = as_version(t.drop_columns(["warnings"]), 3)
         pq.write_table(t, p, row_group_size=16, compression="zstd")
         sh["bytes"], sh["sha256"] = p.stat().st_size, sha256_file(p)
         assert "warnings" not in pq.ParquetFile(p).schema_arrow.names
