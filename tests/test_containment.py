@@ -179,34 +179,42 @@ def hostile(tmp_path):
     return src, outside
 
 
-def _check_run(out: Path, src: Path, events: list[str]) -> dict:
+def check_canary_run(out: Path, events: list[str], expected: dict[str, str], input_reason) -> tuple[dict, dict]:
+    """The outcome of a render of hostile inputs: nothing in the canary folder was opened
+    (``events``), each object of ``expected`` ended as it says (``input``: an input failure whose
+    reason ``input_reason(reason)`` accepts; ``warn``: rendered untextured with a
+    ``reference-outside:`` warning; ``ok``: rendered textured, no warning), and no canary byte is
+    in any row value. Returns (manifest, rows)."""
     assert events == [], f"files in the canary folder were opened: {events}"
     m = json.loads((out / "manifest.json").read_text())
     failures = {f["object_id"]: f for f in m["failures"]}
     rows = shard_rows(out)
     warns = {oid: list(r["warnings"] or []) for (oid, _), r in rows.items()}
-    assert set(failures) | set(m["objects_done"]) == set(EXPECTED), (failures, m["objects_done"])
-    for oid, want in EXPECTED.items():
+    assert set(failures) | set(m["objects_done"]) == set(expected), (failures, m["objects_done"])
+    for oid, want in expected.items():
         if want == "input":
             assert failures[oid]["class"] == "input", failures[oid]
-            assert "outside the asset folder" in failures[oid]["reason"], failures[oid]
-        elif want == "warn":
+            assert input_reason(failures[oid]["reason"]), failures[oid]
+            continue
+        if want == "warn":
             assert oid in m["objects_done"], failures.get(oid)
             assert any(w.startswith("reference-outside: ") for w in warns.get(oid, [])), (oid, warns.get(oid))
         else:
             assert oid in m["objects_done"] and not warns.get(oid), (oid, failures.get(oid), warns.get(oid))
-    # the symlinks out of the input root were not followed, and the manifest says so
-    left = {x["path"]: x["reason"] for x in m["left_out"]}
-    assert left["link_mesh.obj"] == left["link_dir"] == "symlink to outside the input folder"
-    # no canary byte in any row value (images, labels, strings)
-    # followed references texture the object; refused ones leave it untextured (never magenta)
-    for oid, want in EXPECTED.items():
-        if want != "input":
-            assert rows[(oid, 0)]["untextured"] is (want == "warn"), oid
+        # followed references texture the object; refused ones leave it untextured (never magenta)
+        assert rows[(oid, 0)]["untextured"] is (want == "warn"), oid
     for r in rows.values():
         for v in r.values():
             if isinstance(v, (bytes, str)):
                 assert MARKER not in (v if isinstance(v, bytes) else v.encode())
+    return m, rows
+
+
+def _check_run(out: Path, src: Path, events: list[str]) -> dict:
+    m, rows = check_canary_run(out, events, EXPECTED, lambda reason: "outside the asset folder" in reason)
+    # the symlinks out of the input root were not followed, and the manifest says so
+    left = {x["path"]: x["reason"] for x in m["left_out"]}
+    assert left["link_mesh.obj"] == left["link_dir"] == "symlink to outside the input folder"
     for p in out.rglob("*"):
         if p.is_file():
             assert MARKER not in p.read_bytes(), p

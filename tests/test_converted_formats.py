@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from _shards import shard_rows
 
 from orgdata.meshes import AssetError, Limits, discover, prepare_input, triangle_lower_bound
 from orgdata.meshes.archive import MAX_MEMBERS, MAX_RATIO
@@ -619,7 +618,7 @@ def _hostile(tmp_path: Path):
 
 @pytest.mark.parametrize("renderer", ["embree", pytest.param("blender", marks=pytest.mark.blender)])
 def test_canary_never_read(tmp_path, renderer):
-    from test_containment import MARKER, _OpenWatch
+    from test_containment import _OpenWatch, check_canary_run
 
     src, outside, expected = _hostile(tmp_path)
     spec = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32))
@@ -630,25 +629,6 @@ def test_canary_never_read(tmp_path, renderer):
         events = watch.events()
     finally:
         watch.close()
-    assert events == [], f"files in the canary folder were opened: {events}"
-    m = json.loads((out / "manifest.json").read_text())
-    fails = {f["object_id"]: f for f in m["failures"]}
-    rows = shard_rows(out)
-    warns = {oid: list(r["warnings"] or []) for (oid, _), r in rows.items()}
-    assert set(fails) | set(m["objects_done"]) == set(expected), (fails, m["objects_done"])
-    for oid, want in expected.items():
-        if want == "input":
-            assert fails[oid]["class"] == "input", fails[oid]
-            assert "refused" in fails[oid]["reason"] or "not a relative path" in fails[oid]["reason"], fails[oid]
-        elif want == "warn":
-            assert oid in m["objects_done"], fails.get(oid)
-            assert any(w.startswith("reference-outside: ") for w in warns[oid]), (oid, warns[oid])
-            assert rows[(oid, 0)]["untextured"] is True, oid
-        else:
-            assert oid in m["objects_done"] and not warns.get(oid), (oid, fails.get(oid), warns.get(oid))
-            assert rows[(oid, 0)]["untextured"] is False, oid
-    for r in rows.values():
-        for v in r.values():
-            if isinstance(v, (bytes, str)):
-                assert MARKER not in (v if isinstance(v, bytes) else v.encode())
+    check_canary_run(out, events, expected,
+                     lambda reason: "refused" in reason or "not a relative path" in reason)
     assert s.exit_code == 0
