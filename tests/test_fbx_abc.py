@@ -400,8 +400,8 @@ def test_images_from_paths_outside_the_import_folder_are_dropped(session, tmp_pa
     pre-flight did not rewrite is removed (nodes and image) before its pixels are read."""
     import bpy
 
-    from orgdata.blender.importing import _drop_images_outside
-    from orgdata.meshes import PreparedInput
+    from orgdata.blender.evaluated import _judge_images, allowed_roots
+    from orgdata.meshes import Limits, PreparedInput
 
     session.load_object(BOX)
     imp = tmp_path / "imp"
@@ -415,7 +415,7 @@ def test_images_from_paths_outside_the_import_folder_are_dropped(session, tmp_pa
     node = mat.node_tree.nodes.new("ShaderNodeTexImage")
     node.image = outside
     warnings: list[str] = []
-    _drop_images_outside(PreparedInput(BOX, imp / "box.fbx", "fbx"), warnings)
+    _judge_images(allowed_roots(PreparedInput(BOX, imp / "box.fbx", "fbx")), Limits(), warnings)
     assert [im.name for im in bpy.data.images] == ["near"]
     assert not any(n.bl_idname == "ShaderNodeTexImage" for n in mat.node_tree.nodes)
     assert warnings == [f"reference-outside: image {tmp_path / 'elsewhere' / 'far.png'} not followed "

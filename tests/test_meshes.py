@@ -563,3 +563,87 @@ def test_ply_float_colours_nan_dropped_out_of_range_clamped(tmp_path, encoding):
                                "(range -0.25 to 1.5): clamped"]
     assert len(bright.triangles) == 12 and not bright.untextured
     assert np.isfinite(r._colors).all() and r._colors.max() <= 1.0
+
+
+def test_meshes_package_has_no_import_cycle():
+    """Each format module exports its registry entries and the registry imports them, never the
+    other way round: the import graph of orgdata.meshes (module-level and in-function imports,
+    read with ast) has no cycle."""
+    import ast
+
+    pkg = REPO / "orgdata" / "meshes"
+    mods = {p.stem for p in pkg.glob("*.py")}
+    graph = {}
+    for p in pkg.glob("*.py"):
+        deps = set()
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                if node.module:
+                    deps.add(node.module.split(".")[0])
+                else:
+                    deps |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("orgdata.meshes."):
+                deps.add(node.module.split(".")[2])
+        graph[p.stem] = {d for d in deps if d in mods and d != p.stem}
+    assert graph["formats"] >= {"archive", "obj", "gltf", "threemf"}  # the registry collects the entries
+    state: dict[str, int] = {}
+
+    def visit(m, path):
+        state[m] = 1
+        for d in sorted(graph[m]):
+            assert state.get(d) != 1, f"import cycle: {' -> '.join(path + [m, d])}"
+            if d not in state:
+                visit(d, path + [m])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state and m != "__init__":
+            visit(m, [])
+
+
+def test_every_registry_kind_has_its_importer_and_no_other_guess():
+    """The Blender importer table covers every kind the registry gives the blender renderer (a
+    converted format's is glTF; a container's is its member's); a kind it lacks is an explicit
+    error, never the STL importer."""
+    pytest.importorskip("bpy")
+    from orgdata.blender import importing
+    from orgdata.meshes import FORMATS, AssetError, PreparedInput
+
+    kinds = {f.kind for f in FORMATS.values() if "blender" in f.renderers and f.container is None}
+    assert kinds == set(importing.IMPORTERS)
+    with pytest.raises(AssetError, match=r"no Blender importer for '\.xyz' files \(registry kind 'xyz'\)"):
+        importing._import(PreparedInput(Path("a.xyz"), Path("a.xyz"), "xyz"))
+
+
+def test_a_reader_bug_is_not_an_unknown_count(monkeypatch, tmp_path):
+    """triangle_lower_bound answers None for a file its reader cannot parse, but a bug in the
+    reader (AttributeError, TypeError) surfaces: swallowed, it would turn the triangle budget off."""
+    import dataclasses
+
+    from orgdata.meshes import formats, preflight
+
+    p = tmp_path / "a.stl"
+    p.write_bytes(b"solid x\nendsolid x\n")
+    assert preflight.triangle_lower_bound(p) == 0
+    (tmp_path / "b.glb").write_bytes(b"glTF junk")
+    assert preflight.triangle_lower_bound(tmp_path / "b.glb") is None  # a parse error: unknown
+
+    def buggy(path):
+        return None.count  # a reader bug
+
+    monkeypatch.setitem(formats.FORMATS, ".stl", dataclasses.replace(formats.FORMATS[".stl"], triangles=buggy))
+    with pytest.raises(AttributeError):
+        preflight.triangle_lower_bound(p)
+    with pytest.raises(AttributeError):
+        preflight.prepare_input(p, tmp_path / "imp", Limits(max_triangles=10))
+
+
+def test_gltf_triangle_count_of_odd_shapes_is_a_number(tmp_path):
+    """A hostile glTF's odd JSON shapes (meshes that are not objects, a string count) read as
+    no triangles, not as a reader error."""
+    from orgdata.meshes.gltf import gltf_triangles
+
+    p = tmp_path / "x.gltf"
+    p.write_text(json.dumps({"asset": {"version": "2.0"}, "meshes": [1, {"primitives": [2, {"attributes": 3}]},
+                             {"primitives": [{"indices": 0}]}], "accessors": [{"count": "9"}]}))
+    assert gltf_triangles(p) == 0

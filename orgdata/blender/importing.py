@@ -16,12 +16,10 @@ import numpy as np
 
 from ..errors import warning
 from ..meshes import AssetError, check_triangle_budget, prepare_input
+from .evaluated import (RENDERABLE, EvaluatedScene, allowed_roots, check_file_readers, image_files, judge_scene,
+                        render_visible)
 
-__all__ = ["AssetError", "LoadedObject", "import_object", "prepare_input", "check_triangle_budget"]
-
-#: Object types that Cycles can render; anything of these types we do not keep is deleted.
-_RENDERABLE = {"MESH", "CURVE", "CURVES", "SURFACE", "META", "FONT", "POINTCLOUD", "VOLUME",
-               "GREASEPENCIL", "GPENCIL", "LIGHT", "CAMERA", "LIGHT_PROBE"}
+__all__ = ["AssetError", "LoadedObject", "import_object", "prepare_input", "check_triangle_budget", "IMPORTERS"]
 
 
 @dataclass
@@ -42,57 +40,28 @@ class LoadedObject:
     #: No image texture on any material and no vertex colours rendered.
     untextured: bool = False
     vertex_colors: bool = False  # a colour attribute drives the material (ours or the file's)
+    #: Metres per file unit where the file states it (pre-flight read it), else None.
+    meters_per_unit: float | None = None
 
 
 def import_object(path: Path, prep, up_axis: str = "y", max_triangles: int | None = None) -> LoadedObject:
-    """Import ``prep`` (pre-flight's PreparedInput of ``path``) into the empty scene, keep its
-    visible meshes, check the triangle budget, make its textures and colours render and
+    """Import ``prep`` (pre-flight's PreparedInput of ``path``) into the empty scene through the
+    registry kind's importer (:data:`IMPORTERS`), judge what Blender evaluated
+    (:func:`orgdata.blender.evaluated.judge_scene`: the meshes the render shows, instances made
+    real, images and file-reading nodes, budgets), make its textures and colours render and
     normalise it. Raises :class:`AssetError` for bad input."""
     _import(prep, up_axis)
     warnings = list(prep.warnings)
-    _drop_images_outside(prep, warnings)
-    keep = _select_meshes()
-    _check_budget(keep, max_triangles)
+    if max_triangles is None and prep.limits is not None:
+        max_triangles = prep.limits.max_triangles
+    scene = judge_scene(prep, warnings, max_triangles)
     _fix_textures(warnings)
-    vcol = _use_vertex_colors(keep)
-    loaded = _normalise(path, keep, warnings)
+    vcol = _use_vertex_colors(scene.objects)
+    loaded = _normalise(path, scene, warnings)
     loaded.vertex_colors = vcol
-    loaded.untextured = not vcol and not _has_image_texture(keep)
+    loaded.untextured = not vcol and not _has_image_texture(scene.objects)
+    loaded.meters_per_unit = prep.meters_per_unit
     return loaded
-
-
-def _drop_images_outside(prep, warnings: list[str]) -> None:
-    """A second line behind pre-flight's sanitised copy: an image the importer created from a
-    path outside the import folder (a reference pre-flight did not know of) is removed before
-    anything reads its pixels (Blender loads images lazily), with a ``reference-outside``
-    warning. Packed images (embedded data) and generated ones read no file."""
-    import bpy
-
-    from ..meshes import warning
-
-    root = Path(prep.import_path).parent.resolve()
-    allowed = {Path(prep.source).resolve()} if prep.import_path == prep.source else set()
-    for img in list(bpy.data.images):
-        if img.source not in ("FILE", "SEQUENCE", "MOVIE", "TILED") or img.packed_file is not None:
-            continue
-        raw = img.filepath
-        if not raw.strip():
-            continue  # names no file
-        try:
-            target = Path(bpy.path.abspath(raw)).resolve()
-            target.relative_to(root)
-            continue
-        except ValueError:
-            if target in allowed:
-                continue
-        except (OSError, RuntimeError):
-            pass
-        for mat in bpy.data.materials:
-            nt = mat.node_tree
-            for node in [n for n in nt.nodes if n.bl_idname == "ShaderNodeTexImage" and n.image == img] if nt else []:
-                nt.nodes.remove(node)
-        bpy.data.images.remove(img)
-        warnings.append(warning("reference-outside", f"image {raw} not followed (outside the asset folder)"))
 
 
 def _material_has_image(mat) -> bool:
@@ -124,14 +93,6 @@ def _wire_vertex_color(mat, attribute: str) -> None:
     nt.links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
 
 
-def _check_budget(keep, max_triangles: int | None) -> None:
-    """Count triangles from the imported polygons (``loops - 2·polygons``), before anything is
-    evaluated, and fail a mesh over the budget."""
-    if max_triangles is None:
-        return
-    check_triangle_budget(sum(len(ob.data.loops) - 2 * len(ob.data.polygons) for ob in keep), max_triangles)
-
-
 def _used_vertices(n: int, tris: np.ndarray) -> np.ndarray:
     """Boolean mask of the ``n`` vertices referenced by ``tris`` (O(n), unlike np.unique)."""
     used = np.zeros(n, dtype=bool)
@@ -139,39 +100,83 @@ def _used_vertices(n: int, tris: np.ndarray) -> np.ndarray:
     return used
 
 
-def _import(prep, up_axis: str = "y") -> None:
-    import bpy
-    p = str(prep.import_path)
-    # Y-up files: world (x, y, z) = file (x, -z, y); Z-up files are taken as they are.
-    axes = {"y": dict(forward_axis="NEGATIVE_Z", up_axis="Y"),
+def _axes(up_axis: str) -> dict:
+    """Axis arguments of the importers that take the run's up axis (OBJ, PLY, STL): Y-up files
+    give world (x, y, z) = file (x, -z, y); Z-up files are taken as they are."""
+    return {"y": dict(forward_axis="NEGATIVE_Z", up_axis="Y"),
             "z": dict(forward_axis="Y", up_axis="Z")}[up_axis]
+
+
+def _import_obj(p: str, prep, up_axis: str):
+    import bpy
+
+    return bpy.ops.wm.obj_import(filepath=p, **_axes(up_axis))
+
+
+def _import_gltf(p: str, prep, up_axis: str):
+    import bpy
+
+    return bpy.ops.import_scene.gltf(filepath=p)
+
+
+def _import_ply(p: str, prep, up_axis: str):
+    import bpy
+
+    return bpy.ops.wm.ply_import(filepath=p, **_axes(up_axis))
+
+
+def _import_stl(p: str, prep, up_axis: str):
+    import bpy
+
+    return bpy.ops.wm.stl_import(filepath=p, **_axes(up_axis))
+
+
+def _import_fbx(p: str, prep, up_axis: str):
+    """ufbx (C++): reads binary and ASCII FBX and converts the file's GlobalSettings axes to
+    Blender's; io_scene_fbx (Python) reads binary only and fails on lights in Blender 5
+    (docs/blender.md). Animation off: the bind pose is the object."""
+    import bpy
+
+    return bpy.ops.wm.fbx_import(filepath=p, use_anim=False, import_subdivision=False, use_custom_props=False)
+
+
+def _import_abc(p: str, prep, up_axis: str):
+    """No frame range change; the cache stays in the import folder until the next load."""
+    import bpy
+
+    return bpy.ops.wm.alembic_import(filepath=p, set_frame_range=False, validate_meshes=True,
+                                     is_sequence=False, as_background_job=False)
+
+
+def _import_usd_kind(p: str, prep, up_axis: str):
+    return _import_usd(p)
+
+
+def _import_blend_kind(p: str, prep, up_axis: str):
+    return _import_blend(p, prep)
+
+
+#: The Blender importer of each registry ``kind`` (:class:`orgdata.meshes.MeshFormat`):
+#: ``(path, prep, up_axis) -> operator result``. tests/test_meshes.py checks that every kind the
+#: registry names for the blender renderer has one here.
+IMPORTERS = {"obj": _import_obj, "gltf": _import_gltf, "ply": _import_ply, "stl": _import_stl,
+             "usd": _import_usd_kind, "blend": _import_blend_kind, "fbx": _import_fbx, "abc": _import_abc}
+
+
+def _import(prep, up_axis: str = "y") -> None:
+    """Import ``prep.import_path`` with the importer its registry kind names."""
+    from ..meshes import format_of
+
+    importer = IMPORTERS.get(prep.kind)
+    if importer is None:  # a registry entry without a Blender importer: never guessed
+        raise AssetError(f"no Blender importer for {Path(prep.import_path).suffix.lower() or prep.kind!r} "
+                         f"files (registry kind {prep.kind!r})")
     try:
-        if prep.kind == "obj":
-            r = bpy.ops.wm.obj_import(filepath=p, **axes)
-        elif prep.kind == "gltf":
-            r = bpy.ops.import_scene.gltf(filepath=p)
-        elif prep.kind == "ply":
-            r = bpy.ops.wm.ply_import(filepath=p, **axes)
-        elif prep.kind == "usd":
-            r = _import_usd(p)
-            _realise_instances()
-        elif prep.kind == "blend":
-            r = _import_blend(p, prep)
-            _realise_instances()
-        elif prep.kind == "fbx":
-            # ufbx (C++): reads binary and ASCII FBX and converts the file's GlobalSettings axes
-            # to Blender's; io_scene_fbx (Python) reads binary only and fails on lights in
-            # Blender 5 (docs/blender.md). Animation off: the bind pose is the object.
-            r = bpy.ops.wm.fbx_import(filepath=p, use_anim=False, import_subdivision=False,
-                                      use_custom_props=False)
-        elif prep.kind == "abc":
-            # no frame range change; the cache stays in the import folder until the next load
-            r = bpy.ops.wm.alembic_import(filepath=p, set_frame_range=False, validate_meshes=True,
-                                          is_sequence=False, as_background_job=False)
-        else:
-            r = bpy.ops.wm.stl_import(filepath=p, **axes)
+        r = importer(str(prep.import_path), prep, up_axis)
     except MemoryError:
         raise  # the worker's memory cap: said with its number (orgdata.pipeline.worker)
+    except AssetError:
+        raise
     except Exception as e:  # the importers raise RuntimeError with Blender's report
         reason = importer_reason(e)
         if memory_error_line(reason):  # a Python importer ran into the worker's memory cap
@@ -179,18 +184,9 @@ def _import(prep, up_axis: str = "y") -> None:
         raise AssetError(f"import failed: {reason}") from None
     if "FINISHED" not in r:
         raise AssetError(f"import failed: importer returned {sorted(r)}")
-    if prep.kind in ("fbx", "abc"):
-        _reorient(_converted_axis(prep), up_axis)
-
-
-def _converted_axis(prep) -> str:
-    """The up axis the importer converted from: FBX's GlobalSettings (Y when it states none,
-    the FBX default), Alembic's Y convention."""
-    if prep.kind == "fbx":
-        from ..meshes.fbx import fbx_up_axis
-
-        return fbx_up_axis(prep.import_path) or "y"
-    return "y"
+    fmt = format_of(prep.import_path)
+    if fmt is not None and fmt.importer_up_axis is not None:
+        _reorient(fmt.importer_up_axis(Path(prep.import_path)), up_axis)
 
 
 def _reorient(converted: str, wanted: str) -> None:
@@ -235,80 +231,6 @@ def _import_usd(p: str):
         import_visible_only=True, import_render=True, import_proxy=False, import_guide=False,
         import_usd_preview=True, import_textures_mode="IMPORT_PACK", validate_meshes=True,
         relative_path=False)
-
-
-#: Instances one file may make real (each becomes an object; the triangle budget is checked
-#: on the result).
-MAX_INSTANCES = 100_000
-
-
-def _realise_instances() -> None:
-    """Make every remaining instance real (a USD PointInstancer, a geometry-nodes scatter,
-    particles or dupli-verts in a .blend): Cycles renders instances, but the labels are traced
-    from the evaluated meshes, which do not hold them. Each instance becomes a mesh object at
-    its world matrix; the instancer keeps only its own geometry."""
-    import bpy
-
-    dg = bpy.context.evaluated_depsgraph_get()
-    dg.update()
-    made, instancers, meshes = [], set(), {}
-    for inst in dg.object_instances:
-        if not inst.is_instance or inst.object.type != "MESH":
-            continue
-        if len(made) >= MAX_INSTANCES:
-            raise AssetError(f"more than {MAX_INSTANCES} instances")
-        instancers.add(inst.parent.original.name_full)
-        key = inst.object.data.as_pointer()  # the evaluated geometry the instance shows
-        if key not in meshes:  # one mesh per geometry, shared by its copies
-            meshes[key] = bpy.data.meshes.new_from_object(inst.object, preserve_all_data_layers=True, depsgraph=dg)
-        made.append((f"{inst.object.original.name}_instance", meshes[key], inst.matrix_world.copy()))
-    if not made:
-        return
-    coll = bpy.context.scene.collection
-    for name, me, mw in made:
-        ob = bpy.data.objects.new(name, me)
-        coll.objects.link(ob)
-        ob.matrix_world = mw
-    for name in instancers:
-        ob = bpy.data.objects.get(name)
-        if ob is None:
-            continue
-        if ob.instance_type in ("VERTS", "FACES"):  # its children render only as the copies
-            for child in list(ob.children):
-                bpy.data.objects.remove(child, do_unlink=True)
-        ob.instance_type = "NONE"
-        if not ob.show_instancer_for_render:  # the file renders the copies, not the instancer
-            bpy.data.objects.remove(ob, do_unlink=True)
-        elif ob.type == "MESH":  # its own evaluated mesh, without the instances
-            ev = ob.evaluated_get(dg)
-            own = bpy.data.meshes.new_from_object(ev, preserve_all_data_layers=True, depsgraph=dg)
-            ob.modifiers.clear()
-            ob.data = own
-            if not len(own.polygons):  # bare points that only placed the copies
-                bpy.data.objects.remove(ob, do_unlink=True)
-        else:  # a point cloud or empty that only carried instances: the copies replace it
-            bpy.data.objects.remove(ob, do_unlink=True)
-    bpy.context.view_layer.update()
-
-
-def _render_visible(scene, view_layer) -> list:
-    """Objects of ``scene`` that its render shows: in a collection the view layer does not
-    exclude, with no collection on the way hidden for render, and not hidden for render."""
-    seen, out = set(), []
-
-    def walk(lc, hidden: bool):
-        hidden = hidden or lc.exclude or lc.collection.hide_render
-        if lc.exclude:
-            return
-        for ob in lc.collection.objects:
-            if not hidden and not ob.hide_render and ob.name_full not in seen:
-                seen.add(ob.name_full)
-                out.append(ob)
-        for child in lc.children:
-            walk(child, hidden)
-
-    walk(view_layer.layer_collection, False)
-    return out
 
 
 def _drop_python_drivers() -> list[str]:
@@ -368,14 +290,15 @@ def _import_blend(p: str, prep):
     prep.warnings.extend(_drop_python_drivers())
     for t in list(bpy.data.texts):  # never run; not part of the object
         bpy.data.texts.remove(t)
+    check_file_readers(allowed_roots(prep))  # before anything is evaluated (and reads a file)
     layers = [v for v in sc.view_layers if v.use] or list(sc.view_layers)
     target = bpy.context.scene
     target.frame_current = sc.frame_current
-    shown = _render_visible(sc, layers[0])
+    shown = render_visible(sc, layers[0])
     ids = {ob.name_full for ob in shown}
     for ob in shown:
         p = ob.parent
-        if p is not None and p.name_full not in ids and p.type in _RENDERABLE:
+        if p is not None and p.name_full not in ids and p.type in RENDERABLE:
             # a hidden renderable parent is deleted with the rest: keep the child where it is
             mw = _world_matrix(ob)
             ob.parent = None
@@ -424,24 +347,6 @@ def memory_error_line(reason: str) -> bool:
     return re.match(r"^(?:[\w.]*\.)?\w*MemoryError\b", reason) is not None
 
 
-def _select_meshes():
-    """Keep visible, renderable mesh objects; delete helpers (e.g. glTF's hidden bone-shape
-    ``Icosphere`` in ``glTF_not_exported``), imported lights and cameras."""
-    import bpy
-    keep, drop = [], []
-    for ob in bpy.data.objects:
-        helper = any(c.name.startswith("glTF_not_exported") for c in ob.users_collection)
-        if ob.type == "MESH" and not helper and not ob.hide_render and ob.visible_get():
-            keep.append(ob)
-        elif ob.type in _RENDERABLE or helper:
-            drop.append(ob)
-    for ob in drop:
-        bpy.data.objects.remove(ob, do_unlink=True)
-    if not keep:
-        raise AssetError("imports no mesh")
-    return keep
-
-
 #: A texture Blender could not load whose header declares at least this many pixels (16K²,
 #: 1 GiB as 8-bit RGBA) is reported as too large rather than undecodable.
 _LARGE_TEXTURE_PX = 1 << 28
@@ -475,6 +380,11 @@ def _image_problem(img) -> str | None:
         return "texture-missing"
     if img.source not in ("FILE", "SEQUENCE", "MOVIE", "TILED"):
         return None  # generated or a render result: nothing to read
+    if img.source == "TILED":  # a UDIM tile set renders while any of its tiles loads
+        if any(tuple(t.size) != (0, 0) for t in img.tiles):
+            return None
+        files = image_files(img)
+        return "texture-missing" if not any(os.path.isfile(f) for f in files) else "texture-undecodable"
     if tuple(img.size) != (0, 0):
         return None
     if img.packed_file is None and not os.path.isfile(img.filepath_from_user()):
@@ -561,47 +471,25 @@ def _use_vertex_colors(keep) -> bool:
     return used
 
 
-def _evaluated_vertices(objects) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """World vertex coordinates (float64) and triangle vertex indices of each evaluated mesh."""
+def _normalise(path: Path, scene: EvaluatedScene, warnings: list[str]) -> LoadedObject:
+    """Put the evaluated scene on the ground with the one normalisation of the package
+    (:func:`orgdata.geometry.normalize.ground_normalisation`, over the vertices the triangles
+    use), applied in Blender to an empty that parents every root object."""
     import bpy
-    dg = bpy.context.evaluated_depsgraph_get()
-    dg.update()
-    verts, tris = [], []
-    for ob in objects:
-        ev = ob.evaluated_get(dg)
-        me = ev.to_mesh()
-        try:
-            n = len(me.vertices)
-            co = np.empty(n * 3, dtype=np.float32)
-            me.vertices.foreach_get("co", co)
-            me.calc_loop_triangles()
-            t = np.empty(len(me.loop_triangles) * 3, dtype=np.int32)
-            me.loop_triangles.foreach_get("vertices", t)
-            M = np.array(ev.matrix_world, dtype=np.float64)
-        finally:
-            ev.to_mesh_clear()
-        co = co.reshape(-1, 3).astype(np.float64)
-        verts.append(co @ M[:3, :3].T + M[:3, 3])
-        tris.append(t.reshape(-1, 3))
-    return verts, tris
+    from mathutils import Matrix
 
+    from ..geometry.normalize import apply_transform, ground_normalisation
 
-def _normalise(path: Path, keep, warnings: list[str]) -> LoadedObject:
-    import bpy
-    verts, tris = _evaluated_vertices(keep)
-    n_tri = sum(len(t) for t in tris)
-    if n_tri == 0:
+    verts, tris = scene.vertices, scene.triangles
+    if scene.n_triangles == 0:
         raise AssetError("zero triangles (no faces)")
     used = np.concatenate([v[_used_vertices(len(v), t)] for v, t in zip(verts, tris) if len(t)])
     if not np.isfinite(used).all():
         raise AssetError("NaN/inf vertex coordinates")
-    lo, hi = used.min(axis=0), used.max(axis=0)
-    extent = float((hi - lo).max())
-    if not extent > 0:
-        raise AssetError("degenerate geometry (zero size)")
-    s = 1.0 / extent
-    N = np.diag([s, s, s, 1.0])
-    N[:3, 3] = [-s * (lo[0] + hi[0]) / 2, -s * (lo[1] + hi[1]) / 2, -s * lo[2]]
+    try:
+        N = ground_normalisation(used)
+    except ValueError:
+        raise AssetError("degenerate geometry (zero size)") from None
     # Parent every root object to one empty carrying N: armatures, skinned children and
     # node hierarchies follow, and the depsgraph gives exactly what Cycles renders.
     root = bpy.data.objects.new("orgdata_normalise", None)
@@ -610,14 +498,12 @@ def _normalise(path: Path, keep, warnings: list[str]) -> LoadedObject:
         if ob is not root and ob.parent is None:
             ob.parent = root
             ob.matrix_parent_inverse.identity()
-    from mathutils import Matrix
     root.matrix_world = Matrix(N.tolist())
     bpy.context.view_layer.update()
     N_used = np.array(root.matrix_world, dtype=np.float64)
     # Parenting moves every object by N_used and changes nothing else, so the evaluated
     # vertices are the ones read above, transformed (a second depsgraph read costs seconds
     # on a 1M-triangle mesh and agrees to float32 rounding).
-    triangles = np.concatenate([v[t] for v, t in zip(verts, tris) if len(t)])
-    triangles = triangles @ N_used[:3, :3].T + N_used[:3, 3]
+    triangles = apply_transform(np.concatenate([v[t] for v, t in zip(verts, tris) if len(t)]), N_used)
     return LoadedObject(source=str(path), triangles=triangles, object_to_world=N_used,
-                        warnings=warnings, n_meshes=len(keep))
+                        warnings=warnings, n_meshes=len(scene.objects))

@@ -20,7 +20,7 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
-from .base import AssetError, Limits, PreparedInput
+from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact
 from .refs import ImportDir
 
 __all__ = ["prepare_abc", "check_ogawa", "OGAWA_MAGIC", "HDF5_MAGIC"]
@@ -90,3 +90,9 @@ def check_ogawa(path: Path) -> None:
 def prepare_abc(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     check_ogawa(path)
     return PreparedInput(path, path, "abc", [])
+
+
+#: The registry entry (orgdata.meshes.formats): Alembic states neither counts nor units; Y up
+#: by convention, which Blender's importer converts.
+ENTRIES = (MeshFormat("Alembic", (".abc",), "abc", prepare_abc, fixed_fact(None), fixed_fact(None),
+                      renderers=frozenset({"blender"}), importer_up_axis=fixed_fact("y")),)

@@ -28,11 +28,10 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
-from .base import AssetError, Limits, PreparedInput
-from .refs import ImportDir
+from .base import AssetError, Container, MeshFormat, fixed_fact
 
 __all__ = ["MAX_MEMBERS", "MAX_UNCOMPRESSED_BYTES", "MAX_RATIO", "Member", "open_zip", "safe_members",
-           "extract_members", "archive_mesh", "prepare_zip", "zip_up_axis", "zip_meters_per_unit"]
+           "extract_members", "archive_mesh", "extract_zip", "extract_zip_mesh", "zip_mesh_name", "ENTRIES"]
 
 #: Members an archive may hold (an Objaverse-XL archive holds a mesh and its textures).
 MAX_MEMBERS = 10_000
@@ -150,87 +149,65 @@ def extract_members(path: Path, dest: Path, *, what: str = "zip archive") -> lis
     return members
 
 
-def archive_mesh(members: list[Member], path: Path) -> Member:
-    """The archive's object: its one member of a supported format (rule: module docstring)."""
-    from .formats import SUPPORTED_SUFFIXES, format_of
-
-    meshes = [m for m in members if not m.hidden and format_of(m.name) is not None
-              and format_of(m.name).suffixes != (".zip",)]
+def archive_mesh(members: list[Member], path: Path, is_mesh, supported: tuple = ()) -> Member:
+    """The archive's object: its one member whose name ``is_mesh`` (rule: module docstring);
+    ``supported``: the suffixes the message lists."""
+    meshes = [m for m in members if not m.hidden and is_mesh(m.name)]
     if len(meshes) == 1:
         return meshes[0]
     if not meshes:
         held = sorted({os.path.splitext(m.name)[1].lower() or "(no suffix)" for m in members if not m.hidden})
         raise AssetError(f"archive holds no mesh file of a supported type (it holds {', '.join(held) or 'nothing'}; "
-                         f"supported: {', '.join(s for s in SUPPORTED_SUFFIXES if s != '.zip')})", path)
+                         f"supported: {', '.join(supported)})", path)
     names = ", ".join(m.name for m in meshes[:6]) + (", ..." if len(meshes) > 6 else "")
     raise AssetError(f"archive holds {len(meshes)} mesh files ({names}): one object per archive, "
                      "unpack it to render each", path)
 
 
-def _mesh_member(path: Path) -> tuple[zipfile.ZipFile, Member]:
+def _mesh_member(path: Path, is_mesh, supported: tuple) -> tuple[zipfile.ZipFile, Member]:
     zf = open_zip(path)
     try:
-        return zf, archive_mesh(safe_members(zf, path), path)
+        return zf, archive_mesh(safe_members(zf, path), path, is_mesh, supported)
     except BaseException:
         zf.close()
         raise
 
 
-def _member_fact(path: Path, fact: str):
-    """The registry fact (``up_axis`` / ``meters_per_unit``) of the archive's mesh; None when
-    unknown. A fact the member's format fixes (glTF: +Y) is read without extracting anything;
-    one the file states (Collada ``<up_axis>``) from a temporary extraction of that member
-    alone (bounded by the checks)."""
-    import tempfile
-
-    from .formats import format_of
-
+def zip_mesh_name(path: Path, is_mesh, supported: tuple) -> str | None:
+    """The name of the archive's mesh member (read from the central directory, after the
+    checks), or None when the archive breaks a rule or has no single mesh."""
     try:
-        zf, m = _mesh_member(path)
+        zf, m = _mesh_member(path, is_mesh, supported)
     except AssetError:
         return None
-    with zf, tempfile.TemporaryDirectory(prefix="orgdata_zipfact_") as tmp:
-        fmt = format_of(m.name)
-        reader = getattr(fmt, fact)
-        try:  # a fact fixed by the format answers for a file that is not there
-            return reader(Path(tmp) / f"absent{os.path.splitext(m.name)[1].lower()}")
-        except (OSError, ValueError, AssetError):
-            pass
+    with zf:
+        return m.name
+
+
+def extract_zip_mesh(path: Path, dest: Path, is_mesh, supported: tuple) -> Path | None:
+    """The archive's mesh member alone, extracted under ``dest`` (bounded by the checks), to read
+    a fact its file states; None when the archive breaks a rule or has no single mesh."""
+    try:
+        zf, m = _mesh_member(path, is_mesh, supported)
+    except AssetError:
+        return None
+    with zf:
         try:
-            return reader(_extract_one(zf, m, Path(tmp), path, "zip archive"))
-        except (AssetError, OSError, ValueError):
+            return _extract_one(zf, m, dest, path, "zip archive")
+        except AssetError:
             return None
 
 
-def zip_up_axis(path: Path) -> str | None:
-    """The up axis the archive's mesh fixes (a glTF member: ``y``; a Collada member: its
-    ``<up_axis>``), else None."""
-    return _member_fact(path, "up_axis")
+def extract_zip(path: Path, dest: Path, is_mesh, supported: tuple) -> tuple[Path, str]:
+    """Extract ``path`` into ``dest`` (checks: module docstring) and return its mesh member's
+    path and name; pre-flight then checks that member like a plain file (its own triangle
+    budget, references and textures)."""
+    members = extract_members(path, dest)
+    mesh = archive_mesh(members, path, is_mesh, supported)
+    return dest.joinpath(*mesh.name.split("/")), mesh.name
 
 
-def zip_meters_per_unit(path: Path) -> float | None:
-    """Metres per unit of the archive's mesh where it states them, else None."""
-    return _member_fact(path, "meters_per_unit")
-
-
-def prepare_zip(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
-    """Extract ``path`` into ``out.root/archive`` (checks: module docstring) and pre-flight its
-    mesh member like a plain file (its own triangle budget, references and textures)."""
-    from .preflight import prepare_input
-
-    members = extract_members(path, out.root / "archive")
-    mesh = archive_mesh(members, path)
-    member_path = (out.root / "archive").joinpath(*mesh.name.split("/"))
-    member_out = out.root / "member"
-    member_out.mkdir()
-    try:
-        prep = prepare_input(member_path, member_out, limits, up_axis=out.up_axis)
-    except AssetError as e:
-        raise AssetError(f"member {mesh.name}: {e.reason}", path) from None
-    prep.warnings = [_in_member(w, mesh.name) for w in prep.warnings]
-    return prep
-
-
-def _in_member(line: str, name: str) -> str:
-    kind, sep, detail = line.partition(": ")
-    return f"{kind}: member {name}: {detail}" if sep else line
+#: The registry entry (orgdata.meshes.formats): one mesh member per archive; its own entry does
+#: the rest (the registry reads the member's up axis and units).
+ENTRIES = (MeshFormat("zip archive", (".zip",), "archive", None, fixed_fact(None), fixed_fact(None),
+                      container=Container(extract_zip, extract_zip_mesh, zip_mesh_name)),)

@@ -4,10 +4,12 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from ..errors import InputError
 
-__all__ = ["AssetError", "PreparedInput", "Limits", "check_triangle_budget", "vertex_color_verdict"]
+__all__ = ["AssetError", "PreparedInput", "Limits", "check_triangle_budget", "vertex_color_verdict",
+           "MeshFormat", "Container", "ALL_RENDERERS", "fixed_fact"]
 
 
 class AssetError(InputError):
@@ -92,3 +94,74 @@ class PreparedInput:
     warnings: list[str] = field(default_factory=list)
     #: What the importer needs to know that the file says (``.blend``: the ``scene`` to append).
     importer_options: dict = field(default_factory=dict)
+    #: The budgets pre-flight held the file to; the post-import judge holds what the importer
+    #: built to the same ones (None: the spec's defaults).
+    limits: Limits | None = None
+    #: Metres per file unit where the file states it (the registry's ``meters_per_unit``, read
+    #: once here so no later stage opens the file again), else None.
+    meters_per_unit: float | None = None
+
+
+def fixed_fact(value):
+    """A file fact that the format fixes for every file (or None: the file does not say)."""
+    return lambda path: value
+
+
+#: Every renderer (``orgdata.pipeline.renderers``) reads the format.
+ALL_RENDERERS = frozenset({"blender", "embree"})
+
+
+@dataclass(frozen=True)
+class Container:
+    """How a container format (a ``.zip`` of one mesh) gives up its object; no format is
+    named here, the registry passes ``is_mesh`` (whether a member name is a mesh of a
+    non-container format) and ``supported`` (those suffixes, for messages).
+
+    ``extract(path, dest, is_mesh, supported)``: check and extract every member under ``dest``,
+    return the mesh member's path and its name in the archive. ``extract_mesh(path, dest,
+    is_mesh, supported)``: the mesh member alone (to read a fact the member's file states), or
+    None when the archive has no single mesh member. ``mesh_name(path, is_mesh, supported)``:
+    the member's name without extracting anything (None: none)."""
+
+    extract: Callable[[Path, Path, Callable[[str], bool], tuple], tuple[Path, str]]
+    extract_mesh: Callable[[Path, Path, Callable[[str], bool], tuple], Path | None]
+    mesh_name: Callable[[Path, Callable[[str], bool], tuple], str | None]
+
+
+@dataclass(frozen=True)
+class MeshFormat:
+    """One file type's entry in the registry (:mod:`orgdata.meshes.formats`), exported by the
+    module that reads the type and collected there; nothing here names another format."""
+
+    name: str
+    suffixes: tuple[str, ...]
+    #: The importer (``obj``, ``gltf``, ``ply``, ``stl``, ``usd``, ``blend``, ``fbx``, ``abc``): the
+    #: key of each renderer's importer table (``orgdata.blender.importing.IMPORTERS``); a converted
+    #: format names the importer of what it is converted to; ``archive``: its member's).
+    kind: str
+    #: The file's check and sanitised copy (None for a container: its member's pre-flight runs).
+    preflight: Callable[[Path, "object", Limits], PreparedInput] | None
+    #: A lower bound on the triangles, read from the file without importing it (None: unknown).
+    #: It raises only :class:`AssetError`, ``OSError``, ``ValueError``, ``struct.error`` or
+    #: ``UnicodeDecodeError`` for a file it cannot read: anything else is a reader bug.
+    triangles: Callable[[Path], int | None]
+    #: The up axis the file states (``y``/``z``: an FBX GlobalSettings, a USD ``upAxis``), or
+    #: None when it states none: ``--up-axis auto`` uses it, an explicit ``--up-axis`` wins over
+    #: it unless ``up_axis_by_spec`` (:func:`orgdata.meshes.discovery.resolve_up_axis`).
+    up_axis: Callable[[Path], str | None]
+    #: Empty files are valid (an empty OBJ fails later, as "imports no mesh").
+    empty_ok: bool = False
+    #: The renderers whose importer reads it (embree reads through trimesh).
+    renderers: frozenset = ALL_RENDERERS
+    #: Metres per file unit where the file states it (USD ``metersPerUnit``, FBX
+    #: ``UnitScaleFactor`` / 100, Collada ``<unit meter>``), else None.
+    meters_per_unit: Callable[[Path], float | None] = fixed_fact(None)
+    #: The stated up axis is always applied, so no ``--up-axis`` overrides it: the format's
+    #: specification fixes it (glTF +Y, 3MF +Z, .blend is Blender's Z-up world) or the
+    #: importer/converter applies the file's own header whatever is asked (USD, Collada).
+    up_axis_by_spec: bool = False
+    #: The importer converts the file's axes itself (FBX GlobalSettings, Alembic's Y): the up
+    #: axis it converted from; an explicit other ``--up-axis`` then turns the imported roots.
+    importer_up_axis: Callable[[Path], str] | None = None
+    #: A container of one mesh member (:class:`Container`), else None.
+    container: Container | None = None

@@ -24,8 +24,8 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from .base import AssetError, Limits, PreparedInput
-from .refs import ImportDir, resolve_reference
+from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact
+from .refs import TILE_TOKENS, ImportDir, resolve_reference, resolve_tile_set
 from ..errors import warning
 
 __all__ = ["BlendFile", "PATH_FIELDS", "blend_triangles", "blend_meters_per_unit", "prepare_blend",
@@ -433,8 +433,12 @@ def _sanitise(src: Path, out: ImportDir, boundary: Path, warnings: list[str], se
                     # "//" is the file's folder; anything else (absolute, a drive, a bare name
                     # Blender resolves against its working folder) is judged against the folder
                     # too and, when followed, rewritten to a "//" copy
-                    ref = resolve_reference(folder, text[2:] if text.startswith("//") else text,
-                                            uri=False, boundary=boundary)
+                    rel = text[2:] if text.startswith("//") else text
+                    tiles = None
+                    if st == "Image" and any(t in rel for t in TILE_TOKENS):  # a UDIM tile set
+                        tiles, ref = resolve_tile_set(folder, rel, boundary=boundary)
+                    else:
+                        ref = resolve_reference(folder, rel, uri=False, boundary=boundary)
                     if ref.target is None:
                         kind = "reference-outside" if ref.problem == "outside" else (
                             "texture-missing" if st == "Image" else "reference-outside")
@@ -446,6 +450,8 @@ def _sanitise(src: Path, out: ImportDir, boundary: Path, warnings: list[str], se
                             raise AssetError(f"linked libraries nested deeper than 16 ({text})", src)
                         sub = seen.get(ref.target) or _sanitise(ref.target, out, boundary, warnings, seen, depth + 1)
                         new = b"//" + sub.encode()
+                    elif tiles:
+                        new = b"//" + out.tile_set(tiles, rel.replace("\\", "/").rpartition("/")[2]).encode()
                     else:
                         new = b"//" + out.name_for(ref.target).encode()
                 if len(new) >= f.size:
@@ -483,3 +489,10 @@ def _prepare_blend(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     prep = PreparedInput(path, out.root / name, "blend", list(dict.fromkeys(warnings)))
     prep.importer_options["scene"] = scene
     return prep
+
+
+#: The registry entry (orgdata.meshes.formats): Blender's own file, Z up, metres × the
+#: scene's unit scale.
+ENTRIES = (MeshFormat("Blender", (".blend",), "blend", prepare_blend, blend_triangles, fixed_fact("z"),
+                      renderers=frozenset({"blender"}), meters_per_unit=blend_meters_per_unit,
+                      up_axis_by_spec=True),)

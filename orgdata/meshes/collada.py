@@ -15,7 +15,7 @@ import io
 import re
 from pathlib import Path
 
-from .base import AssetError, Limits, PreparedInput, vertex_color_verdict
+from .base import AssetError, Limits, MeshFormat, PreparedInput, vertex_color_verdict
 from .convert import ContainedResolver, write_glb
 from .images import follow_texture
 from .refs import ImportDir, warning
@@ -214,3 +214,9 @@ def prepare_dae(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
         raise AssetError(f"Collada import failed: {type(e).__name__}: {msg}", path) from None
     # the file fixes its axis (as resolve_up_axis rules): the run's --up-axis does not apply
     return write_glb(scene, out, path, _declared_up(_asset_head(path)), limits, list(dict.fromkeys(warnings)))
+
+
+#: The registry entry (orgdata.meshes.formats): Blender 5 reads no Collada, pre-flight converts
+#: it to a +Y-up GLB that both renderers import as glTF.
+ENTRIES = (MeshFormat("Collada", (".dae",), "gltf", prepare_dae, dae_triangles, dae_up_axis,
+                      meters_per_unit=dae_meters_per_unit, up_axis_by_spec=True),)

@@ -23,7 +23,7 @@ import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .base import AssetError, Limits, PreparedInput
+from .base import AssetError, Limits, MeshFormat, PreparedInput
 from .images import follow_texture, use_texture_bytes
 from .refs import ImportDir, resolve_reference
 
@@ -545,3 +545,15 @@ def _rewrite(f: FbxFile, edits: dict[tuple[int, int], str], drop_content: set[in
     out.append(f.data[last:])
     return b"".join(out)
 
+
+def _fbx_importer_up_axis(path: Path) -> str:
+    """The up axis Blender's FBX importer converts from: the GlobalSettings' (FBX's default Y
+    when it states none)."""
+    return fbx_up_axis(path) or "y"
+
+
+#: The registry entry (orgdata.meshes.formats): Blender's FBX importer (ufbx) converts the
+#: file's GlobalSettings axes itself.
+ENTRIES = (MeshFormat("FBX", (".fbx",), "fbx", prepare_fbx, fbx_triangles, fbx_up_axis,
+                      renderers=frozenset({"blender"}), meters_per_unit=fbx_meters_per_unit,
+                      importer_up_axis=_fbx_importer_up_axis),)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import AssetError, Limits, PreparedInput
+from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact
 from .images import follow_texture, use_texture_bytes
 from .refs import ImportDir, resolve_reference, warning
 
@@ -311,10 +311,20 @@ def _check_primitives(gj: dict, acc: _Accessors, path: Path, warnings: list[str]
                 if spec.get("componentType") == 5126 and not np.isfinite(acc.array(pi)).all():
                     raise AssetError("NaN/inf vertex coordinates", path)
             n_vert = spec["count"]
+            triangles = prim.get("mode", 4) == 4
+            if triangles and "indices" not in prim and n_vert % 3:
+                # the renderers' importers disagree on a ragged list (one drops the rest, one
+                # fails): the verdict is made here, for both
+                raise AssetError(f"mesh {m}: a TRIANGLES primitive has {n_vert} vertices and no indices, "
+                                 "not a multiple of 3", path)
             if "indices" in prim:
                 ii = _accessor_index(prim, "indices", len(acc.specs), "indices", path)
                 if acc.specs[ii].get("componentType") not in (5121, 5123, 5125):
                     raise AssetError(f"mesh {m}: indices accessor {ii} is not of an unsigned integer type", path)
+                n_idx = _int(acc.specs[ii], "count", lo=1)
+                if triangles and n_idx % 3:
+                    raise AssetError(f"mesh {m}: a TRIANGLES primitive has {n_idx} indices (accessor {ii}), "
+                                     "not a multiple of 3", path)
                 idx = acc.array(ii) if _has_data(acc.specs[ii], acc) else np.zeros(0)
                 if idx.size and int(idx.max()) >= n_vert:
                     raise AssetError(f"mesh {m}: index {int(idx.max())} out of range (accessor {ii}; "
@@ -326,6 +336,45 @@ def _check_primitives(gj: dict, acc: _Accessors, path: Path, warnings: list[str]
                     changed = True
                     warnings.append(warning("vertex-colors", f"mesh {m}: {key} holds NaN/inf: vertex colours dropped"))
     return changed
+
+
+#: Deepest node hierarchy a glTF may have: Blender's importer recurses per level (and fails
+#: near 1000), trimesh does not; the verdict is made here, the same for both renderers.
+MAX_NODE_DEPTH = 256
+
+
+def _check_nodes(gj: dict, path: Path) -> None:
+    """The node hierarchy is a forest no deeper than :data:`MAX_NODE_DEPTH` (a cycle, or a
+    node that is the child of two parents, is refused: importers loop or disagree)."""
+    nodes = gj.get("nodes", [])
+    if not isinstance(nodes, list):
+        raise AssetError("not a valid glTF file ('nodes' is not a list)", path)
+    parent: dict[int, int] = {}
+    for i, n in enumerate(nodes):
+        children = n.get("children", []) if isinstance(n, dict) else []
+        if not isinstance(children, list):
+            raise AssetError(f"node {i}: 'children' is not a list", path)
+        for c in children:
+            if not isinstance(c, int) or not 0 <= c < len(nodes):
+                raise AssetError(f"node {i}: child {c!r} is not a node index", path)
+            if c in parent or c == i:
+                raise AssetError(f"node {c} has two parents or is its own child: not a tree", path)
+            parent[c] = i
+    depth: dict[int, int] = {}
+    for i in range(len(nodes)):
+        chain, j = [], i
+        while j not in depth and j in parent:
+            chain.append(j)
+            if len(chain) > len(nodes):
+                raise AssetError(f"node {i} is inside a cycle of children", path)
+            j = parent[j]
+        d = depth.get(j, 1)
+        depth.setdefault(j, d)
+        for k in reversed(chain):
+            d += 1
+            depth[k] = d
+        if d > MAX_NODE_DEPTH:
+            raise AssetError(f"node hierarchy {d}+ levels deep, deeper than {MAX_NODE_DEPTH}", path)
 
 
 def _texture_sources(tex: dict) -> set:
@@ -441,6 +490,7 @@ def prepare_gltf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     try:
         buffers = _Buffers(gj, path, bin_chunk, out)
         acc = _Accessors(gj, path, buffers, limits)
+        _check_nodes(gj, path)
         changed = _check_primitives(gj, acc, path, warnings)
         changed |= _check_images(gj, path, buffers, acc, out, limits, warnings)
         rest = {k: v for k, v in gj.items() if k not in ("buffers", "images")}
@@ -465,13 +515,24 @@ def gltf_triangles(path: Path) -> int:
     triangle-list primitives."""
     data = path.read_bytes()
     gj = _load_json(path, data)[0]
-    acc = gj.get("accessors", [])
+    def items(v):  # a list of objects; anything else in a hostile file counts as none
+        return [x for x in v if isinstance(x, dict)] if isinstance(v, list) else []
+
+    acc = gj.get("accessors")
+    acc = acc if isinstance(acc, list) else []
     n = 0
-    for mesh in gj.get("meshes", []):
-        for prim in mesh.get("primitives", []):
+    for mesh in items(gj.get("meshes")):
+        for prim in items(mesh.get("primitives")):
             if prim.get("mode", 4) != 4:
                 continue
-            i = prim.get("indices", prim.get("attributes", {}).get("POSITION"))
-            if isinstance(i, int) and 0 <= i < len(acc):
-                n += int(acc[i].get("count", 0)) // 3
+            attrs = prim.get("attributes")
+            i = prim.get("indices", attrs.get("POSITION") if isinstance(attrs, dict) else None)
+            if isinstance(i, int) and 0 <= i < len(acc) and isinstance(acc[i], dict):
+                count = acc[i].get("count", 0)
+                n += count // 3 if isinstance(count, int) and count > 0 else 0
     return n
+
+
+#: The registry entry (orgdata.meshes.formats): glTF 2.0 defines +Y up.
+ENTRIES = (MeshFormat("glTF 2.0", (".glb", ".gltf"), "gltf", prepare_gltf, gltf_triangles, fixed_fact("y"),
+                      up_axis_by_spec=True),)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import AssetError, Limits, PreparedInput, vertex_color_verdict
+from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact, vertex_color_verdict
 from .images import follow_texture
 from .refs import ImportDir, resolve_reference, warning
 
@@ -150,3 +150,7 @@ def obj_triangles(path: Path) -> int:
     """A lower bound on the triangles of an OBJ: its ``f`` lines."""
     data = path.read_bytes()
     return data.count(b"\nf ") + data.count(b"\nf\t") + int(data.startswith((b"f ", b"f\t")))
+
+
+#: The registry entry (orgdata.meshes.formats).
+ENTRIES = (MeshFormat("Wavefront OBJ", (".obj",), "obj", prepare_obj, obj_triangles, fixed_fact(None), empty_ok=True),)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import AssetError, Limits, PreparedInput, check_triangle_budget, vertex_color_verdict
+from .base import AssetError, Limits, MeshFormat, PreparedInput, check_triangle_budget, fixed_fact, vertex_color_verdict
 from .convert import write_glb
 from .refs import ImportDir, warning
 
@@ -223,3 +223,7 @@ def prepare_off(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
                                vertex_colors=np.repeat(c, 3, axis=0), process=False)
     up = out.up_axis or "y"
     return write_glb(trimesh.Scene(mesh), out, path, up, limits, warnings)
+
+
+#: The registry entry (orgdata.meshes.formats): converted to a GLB in pre-flight.
+ENTRIES = (MeshFormat("OFF", (".off",), "gltf", prepare_off, off_triangles, fixed_fact(None)),)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import AssetError, Limits, PreparedInput, vertex_color_verdict
+from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact, vertex_color_verdict
 from .images import follow_texture
 from .refs import ImportDir, warning
 
@@ -156,3 +156,8 @@ def ply_triangles(path: Path) -> int | None:
         header = f.read(65536).split(b"end_header", 1)[0]
     m = re.search(rb"^element\s+face\s+(\d+)", header, re.M)
     return int(m.group(1)) if m else None
+
+
+#: The registry entries (orgdata.meshes.formats).
+ENTRIES = (MeshFormat("PLY", (".ply",), "ply", prepare_ply, ply_triangles, fixed_fact(None)),
+           MeshFormat("STL", (".stl",), "stl", prepare_stl, stl_triangles, fixed_fact(None)))

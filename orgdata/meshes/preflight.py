@@ -15,10 +15,15 @@ import struct
 from pathlib import Path
 
 from .base import AssetError, Limits, PreparedInput, check_triangle_budget
-from .formats import SUPPORTED_SUFFIXES, format_of
+from .formats import SUPPORTED_SUFFIXES, format_of, is_mesh_name, mesh_suffixes
 from .refs import ImportDir
 
-__all__ = ["prepare_input", "triangle_lower_bound", "file_meters_per_unit"]
+__all__ = ["prepare_input", "triangle_lower_bound", "file_meters_per_unit", "FACT_ERRORS"]
+
+#: What a registry fact reader (``triangles``, ``meters_per_unit``) raises for a file it cannot
+#: read: the fact is then unknown. Anything else (an ``AttributeError``, a ``TypeError``) is a bug
+#: in the reader and propagates: swallowed, it would silently switch the triangle budget off.
+FACT_ERRORS = (OSError, ValueError, AssetError, struct.error, UnicodeDecodeError)
 
 
 def triangle_lower_bound(path: str | os.PathLike) -> int | None:
@@ -31,7 +36,7 @@ def triangle_lower_bound(path: str | os.PathLike) -> int | None:
         return None
     try:
         return fmt.triangles(path)
-    except (OSError, ValueError, AssetError, struct.error, UnicodeDecodeError, AttributeError, TypeError):
+    except FACT_ERRORS:
         return None
 
 
@@ -44,7 +49,7 @@ def file_meters_per_unit(path: str | os.PathLike) -> float | None:
         return None
     try:
         v = fmt.meters_per_unit(path)
-    except (OSError, ValueError, AssetError, struct.error, UnicodeDecodeError, AttributeError, TypeError):
+    except FACT_ERRORS:
         return None
     return float(v) if v is not None and v > 0 and v == v and v != float("inf") else None
 
@@ -80,7 +85,13 @@ def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = No
     # A symlinked mesh is read where it lies: its references resolve against its own folder.
     real = path.resolve()
     out = ImportDir(Path(tmp), suffix=path.suffix.lower(), up_axis=up_axis)
+    if fmt.container is not None:
+        prep = _prepare_member(real, fmt, out, limits)
+        prep.source = path
+        return prep
     prep = fmt.preflight(real, out, limits)
+    prep.limits = limits
+    prep.meters_per_unit = file_meters_per_unit(real)
     if prep.import_path == real and real.suffix.lower() != path.suffix.lower():
         # imported in place from a name without the suffix (a content-addressed blob): give the
         # importer the name it knows the format by
@@ -89,3 +100,23 @@ def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = No
         prep.import_path = named
     prep.source = path
     return prep
+
+
+def _prepare_member(path: Path, fmt, out: ImportDir, limits: Limits) -> PreparedInput:
+    """A container (``fmt.container``): extract it into ``out.root/archive`` under its checks and
+    pre-flight its one mesh member like a plain file (its own triangle budget, references and
+    textures); the member's errors and warnings name it."""
+    member_path, name = fmt.container.extract(path, out.root / "archive", is_mesh_name, mesh_suffixes())
+    member_out = out.root / "member"
+    member_out.mkdir()
+    try:
+        prep = prepare_input(member_path, member_out, limits, up_axis=out.up_axis)
+    except AssetError as e:
+        raise AssetError(f"member {name}: {e.reason}", path) from None
+    prep.warnings = [_in_member(w, name) for w in prep.warnings]
+    return prep
+
+
+def _in_member(line: str, name: str) -> str:
+    kind, sep, detail = line.partition(": ")
+    return f"{kind}: member {name}: {detail}" if sep else line

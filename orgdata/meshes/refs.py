@@ -21,7 +21,12 @@ from pathlib import Path
 
 from ..errors import WARNING_KINDS, warning, warning_kind
 
-__all__ = ["WARNING_KINDS", "warning", "warning_kind", "resolve_reference", "Reference", "ImportDir"]
+__all__ = ["WARNING_KINDS", "warning", "warning_kind", "resolve_reference", "Reference", "ImportDir",
+           "TILE_TOKENS", "resolve_tile_set"]
+
+#: Tokens of a UDIM tile-set path (``tex.<UDIM>.png`` → ``tex.1001.png``, ``tex.1002.png``, ...):
+#: what each stands for in a tile's file name.
+TILE_TOKENS = {"<UDIM>": r"1\d{3}", "<UVTILE>": r"u\d+_v\d+"}
 
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
 _DRIVE = re.compile(r"^[A-Za-z]:([\\/]|$)")
@@ -76,6 +81,39 @@ def resolve_reference(folder: Path, ref: str, *, uri: bool, boundary: Path | Non
     return Reference(raw, target)
 
 
+def resolve_tile_set(folder: Path, ref: str, *, boundary: Path | None = None) -> tuple[list[tuple[str, Path]], Reference]:
+    """The tiles of a tile-set reference (a file name holding a :data:`TILE_TOKENS` token, as
+    Blender's UDIM images name theirs): ``([(tile, target)], Reference)`` with every existing
+    tile file that :func:`resolve_reference` lets be followed, in tile order; no tiles: the
+    Reference says why (``missing`` / ``outside``)."""
+    norm = ref.strip().replace("\\", "/")
+    head_dir, _, name = norm.rpartition("/")
+    token = next((t for t in TILE_TOKENS if t in name), None)
+    if token is None:
+        return [], Reference(ref, None, "missing", "not a tile-set path")
+    before, _, after = name.partition(token)
+    pattern = re.compile(re.escape(before) + f"({TILE_TOKENS[token]})" + re.escape(after) + "$")
+    probe = resolve_reference(folder, f"{head_dir}/{before}x{after}" if head_dir else f"{before}x{after}",
+                              uri=False, boundary=boundary)
+    if probe.problem == "outside":
+        return [], Reference(ref, None, "outside", probe.why)
+    try:
+        entries = sorted(os.listdir((folder / head_dir) if head_dir else folder))
+    except OSError:
+        return [], Reference(ref, None, "missing", "no such folder")
+    tiles = []
+    for entry in entries:
+        m = pattern.match(entry)
+        if not m:
+            continue
+        r = resolve_reference(folder, f"{head_dir}/{entry}" if head_dir else entry, uri=False, boundary=boundary)
+        if r.target is not None:
+            tiles.append((m.group(1), r.target))
+    if not tiles:
+        return [], Reference(ref, None, "missing", "no tile files")
+    return tiles, Reference(ref, tiles[0][1])
+
+
 @dataclass
 class ImportDir:
     """The folder an importer reads: the sanitised main file plus copies (hard links where the
@@ -104,6 +142,23 @@ class ImportDir:
                 shutil.copyfile(target, self.root / name)
             self._names[target] = name
         return self._names[target]
+
+    def tile_set(self, tiles: list[tuple[str, Path]], name: str) -> str:
+        """Copy a tile set (:func:`resolve_tile_set`'s tiles of the tile-set file ``name``,
+        e.g. ``tex.<UDIM>.png``) under one generated prefix; returns the copy's tile-set name
+        (``t000_tex.<UDIM>.png``, its tiles ``t000_tex.1001.png`` ...)."""
+        token = next(t for t in TILE_TOKENS if t in name)
+        before, _, after = name.partition(token)
+        clean = lambda x: re.sub(r"[^A-Za-z0-9._-]", "_", x)[-60:]  # noqa: E731
+        prefix = f"t{len(self._names):03d}_"
+        for tile, target in tiles:
+            copy = f"{prefix}{clean(before)}{tile}{clean(after)}"
+            try:
+                os.link(target, self.root / copy)
+            except OSError:
+                shutil.copyfile(target, self.root / copy)
+            self._names.setdefault(target, copy)
+        return f"{prefix}{clean(before)}{token}{clean(after)}"
 
     def add_bytes(self, hint: str, data: bytes) -> str:
         """Write ``data`` (a sanitised sidecar, e.g. an MTL) under a generated name; returns it."""

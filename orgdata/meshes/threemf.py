@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .archive import open_zip, safe_members
-from .base import AssetError, Limits, PreparedInput, check_triangle_budget
+from .base import AssetError, Limits, MeshFormat, PreparedInput, check_triangle_budget, fixed_fact
 from .convert import write_glb
 from .refs import ImportDir
 from .xmlsafe import parse_xml
@@ -260,3 +260,9 @@ def prepare_3mf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
             parts[low] = _Part(root, path)
     scene = _scene(parts, _root_part(rels, set(parts)), path)
     return write_glb(scene, out, path, "z", limits, [])  # +Z by the specification, whatever --up-axis says
+
+
+#: The registry entry (orgdata.meshes.formats): +Z up by its specification, millimetres unless
+#: its ``unit`` says otherwise; converted to a +Y-up GLB in pre-flight.
+ENTRIES = (MeshFormat("3MF", (".3mf",), "gltf", prepare_3mf, threemf_triangles, fixed_fact("z"),
+                      meters_per_unit=threemf_meters_per_unit, up_axis_by_spec=True),)

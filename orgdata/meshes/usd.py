@@ -20,7 +20,7 @@ import re
 import zipfile
 from pathlib import Path
 
-from .base import AssetError, Limits, PreparedInput
+from .base import AssetError, Limits, MeshFormat, PreparedInput
 from .refs import ImportDir, resolve_reference
 from ..errors import warning
 
@@ -361,3 +361,10 @@ def prepare_usd(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
         s = _Sanitiser(out, path.parent.resolve(), warnings)
         name = s.layer(path.resolve(), suffix)
     return PreparedInput(path, out.root / name, "usd", list(dict.fromkeys(warnings)))
+
+
+#: The registry entry (orgdata.meshes.formats): the stage's upAxis / metersPerUnit (USD's
+#: fallbacks: Y, 0.01), which Blender's importer applies.
+ENTRIES = (MeshFormat("USD", (".usd", ".usda", ".usdc", ".usdz"), "usd", prepare_usd, usd_triangles, usd_up_axis,
+                      renderers=frozenset({"blender"}), meters_per_unit=usd_meters_per_unit,
+                      up_axis_by_spec=True),)

@@ -35,6 +35,8 @@ class LoadedMesh:
     object_to_world: np.ndarray
     warnings: list[str] = field(default_factory=list)
     untextured: bool = False  # no image texture and no vertex colours
+    #: Metres per file unit where the file states it (read once, in pre-flight), else None.
+    meters_per_unit: float | None = None
 
 
 @dataclass

@@ -62,6 +62,7 @@ class EmbreeRenderer(Renderer):
 
         from ..geometry.normalize import YUP_TO_ZUP, apply_transform, ground_normalisation
         from ..meshes import check_triangle_budget, prepare_input
+        from ..meshes.formats import import_up_axis
 
         # The same checks and reference sanitising as the Blender session: import the
         # sanitised copy, so references outside the asset's folder are not followed here either.
@@ -88,15 +89,17 @@ class EmbreeRenderer(Renderer):
         if not np.isfinite(tris).all():
             raise InputError("NaN/inf vertex coordinates")
         # the same convention as the Blender importers: Y-up → Z-up unless the file is Z-up;
-        # what is imported as glTF is +Y up (a converted Collada/3MF/OFF file was made so)
-        up = YUP_TO_ZUP if up_axis == "y" or prep.kind == "gltf" else np.eye(4)
+        # a format that fixes its axis by specification wins (glTF is +Y up, a converted
+        # Collada/3MF/OFF file was made so): the registry says
+        up = YUP_TO_ZUP if import_up_axis(prep.import_path, up_axis) == "y" else np.eye(4)
         tris = apply_transform(tris, up)
         T = ground_normalisation(tris)
         self._tris = apply_transform(tris, T)
         self._colors = colors
         self.objects_loaded += 1
         return LoadedMesh(self._tris, T @ up, list(prep.warnings),
-                          untextured=not textured and self._colors is None)
+                          untextured=not textured and self._colors is None,
+                          meters_per_unit=prep.meters_per_unit)
 
     def render(self, camera, lights, world_strength, settings, trace=None, hdri=None,
                exposure=None) -> "Rendered":
@@ -182,7 +185,7 @@ class BlenderRenderer(Renderer):
         self.objects_loaded += 1
         return LoadedMesh(np.asarray(obj.triangles, dtype=np.float64),
                           np.asarray(obj.object_to_world, dtype=np.float64), list(obj.warnings),
-                          untextured=obj.untextured)
+                          untextured=obj.untextured, meters_per_unit=obj.meters_per_unit)
 
     def render(self, camera, lights, world_strength, settings, trace=None, hdri=None,
                exposure=None) -> Rendered:

@@ -443,10 +443,9 @@ def _object_facts(task: ObjectTask, mesh, tracer) -> dict:
     """The ViewRow fields that are the same for every view of the object: its metadata from
     the object table and its per-object quality facts."""
     from ..dataset.quality import ground_contact_fraction, object_bodies
-    from ..meshes import file_meters_per_unit
 
     meta = task.meta or {}
-    mpu = file_meters_per_unit(task.source)
+    mpu = mesh.meters_per_unit  # pre-flight read it: the file is not opened again
     return {"license": meta.get("license") or "unknown", "attribution": meta.get("attribution") or "",
             "source_url": meta.get("source_url") or "", "meta_json": meta.get("meta_json") or "{}",
             "up_axis": task.up_axis, "meters_per_unit": float("nan") if mpu is None else mpu,

@@ -479,9 +479,28 @@ _LOADED: dict = {}
 _SESSIONS: dict = {}
 
 
+def _deep_renderer(name: str):
+    """This worker's :class:`~orgdata.pipeline.renderer.Renderer` of ``name`` on the CPU,
+    created once and reused; a string saying why when it cannot be made here (an unknown name,
+    a missing bpy)."""
+    from ..errors import SetupError
+    from ..pipeline.renderers import RENDERERS, get_renderer
+
+    if name not in RENDERERS:
+        return f"unknown renderer {name!r} in plan.json"
+    if name not in _SESSIONS:
+        try:
+            _SESSIONS[name] = get_renderer(name, "cpu")
+        except (SetupError, ImportError) as e:
+            _SESSIONS[name] = f"the {name} renderer is not available here ({type(e).__name__}: {e})"
+    return _SESSIONS[name]
+
+
 def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
     """Re-import ``rec['source']`` (cached per worker) and re-trace the row's camera.
     Returns (problems, note) where a note explains a skip."""
+    import tempfile
+
     from ..dataset.format import PH_BUDGET_PX, camera_of, exr_header, exr_version, labels_of
     from ..geometry.tracer import Tracer
 
@@ -492,26 +511,14 @@ def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[s
     if key not in _LOADED:
         _LOADED.clear()
         try:
-            if renderer == "embree":
-                from ..pipeline.renderers import EmbreeRenderer
-                mesh = EmbreeRenderer().load(src)
-                tris, M = mesh.triangles, mesh.object_to_world
-            elif renderer == "blender":
-                try:
-                    from ..blender import BlenderSession
-                except Exception as e:  # bpy or the session module missing
-                    _LOADED[key] = ("skip", f"deep check skipped for {rec['object_id']}: orgdata.blender "
-                                            f"is not importable ({type(e).__name__}: {e})")
-                    return [], _LOADED[key][1]
-                if "blender" not in _SESSIONS:  # one Blender per worker process, reused
-                    import tempfile
-
-                    log = Path(tempfile.gettempdir()) / "orgdata-validate-deep-blender.log"
-                    _SESSIONS["blender"] = BlenderSession(device="cpu", log_path=str(log))
-                obj = _SESSIONS["blender"].load_object(src)
-                tris, M = np.asarray(obj.triangles), np.asarray(obj.object_to_world)
-            else:
-                return [], f"deep check skipped: unknown renderer {renderer!r} in plan.json"
+            r = _deep_renderer(renderer)
+            if isinstance(r, str):
+                _LOADED[key] = ("skip", f"deep check skipped for {rec['object_id']}: {r}")
+                return [], _LOADED[key][1]
+            log = Path(tempfile.gettempdir()) / f"orgdata-validate-deep-{renderer}.log"
+            mesh = r.load(src, log_path=str(log), up_axis=rec.get("up_axis") or "y")
+            r.end_object()
+            tris, M = np.asarray(mesh.triangles), np.asarray(mesh.object_to_world)
             _LOADED[key] = ("ok", Tracer(tris), np.asarray(M, dtype=np.float64))
         except Exception as e:
             _LOADED[key] = ("err", f"re-import of {src} failed: {type(e).__name__}: {e}")
