@@ -17,9 +17,9 @@ pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
 from test_blender import SPEC, session  # noqa: E402,F401 - session: a fixture
+from test_usd_blend import _view  # noqa: E402
 
 from orgdata.blender import AssetError  # noqa: E402
-from orgdata.geometry.sampler import sample_lights, sample_view  # noqa: E402
 from orgdata.geometry.tracer import Tracer  # noqa: E402
 
 SIZE = 48
@@ -59,6 +59,12 @@ def image_material(name, img):
 def reset():
     bpy.ops.wm.read_factory_settings(use_empty=True)
 
+def geometry_nodes(name):
+    ng = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    return ng, ng.nodes.new("NodeGroupInput"), ng.nodes.new("NodeGroupOutput")
+
 # 1. FBX: a renderable mesh hidden only in the viewport
 reset()
 ob = cube("hidden_cube")
@@ -78,10 +84,7 @@ bm.free()
 for o in (proto, plane):
     bpy.context.scene.collection.objects.link(o)
 proto.hide_render = True
-ng = bpy.data.node_groups.new("scatter", "GeometryNodeTree")
-ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
-ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
-gi, go = ng.nodes.new("NodeGroupInput"), ng.nodes.new("NodeGroupOutput")
+ng, gi, go = geometry_nodes("scatter")
 iop = ng.nodes.new("GeometryNodeInstanceOnPoints")
 info = ng.nodes.new("GeometryNodeObjectInfo")
 info.inputs["Object"].default_value = proto
@@ -134,10 +137,7 @@ for name, path, via in (("literal", str(out / "outside" / "far.obj"), "literal")
     reset()
     ob = cube("base")
     bpy.context.scene.collection.objects.link(ob)
-    ng = bpy.data.node_groups.new("reader", "GeometryNodeTree")
-    ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
-    ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
-    gi, go = ng.nodes.new("NodeGroupInput"), ng.nodes.new("NodeGroupOutput")
+    ng, gi, go = geometry_nodes("reader")
     imp = ng.nodes.new("GeometryNodeImportOBJ")
     join = ng.nodes.new("GeometryNodeJoinGeometry")
     ng.links.new(gi.outputs[0], join.inputs[0])
@@ -173,13 +173,10 @@ def built(tmp_path_factory):
 
 
 def _render(session, lo, samples: int = 4):
-    P = lo.triangles.reshape(-1, 3)
-    c = (P.min(0) + P.max(0)) / 2
-    r = float(np.linalg.norm(P - c, axis=1).max())
-    sv = sample_view(SPEC.camera, SIZE, SIZE, 3, "evaluated", 0, c, r)
-    lights, world = sample_lights(SPEC.lights, 3, "evaluated", 0, c, r)
-    out = session.render_view(sv.camera, lights, world, dataclasses.replace(SPEC.render, samples=samples))
-    return out, Tracer(lo.triangles).trace(sv.camera)
+    """One view of ``lo`` and the labels traced for it."""
+    camera, lights, world = _view(lo, SIZE, seed=3)
+    out = session.render_view(camera, lights, world, dataclasses.replace(SPEC.render, samples=samples))
+    return out, Tracer(lo.triangles).trace(camera)
 
 
 def _iou(out, tr) -> float:

@@ -106,7 +106,10 @@ def test_budget_before_import(session, tmp_path, name):
         assert n == len(lo.triangles)
     with pytest.raises(AssetError, match=f"{n} triangles exceed the triangle budget"):
         prepare_input(path, tmp_path / "imp", Limits(max_triangles=n - 1))
-    session.load_object(path, limits=Limits(max_triangles=n))
+    if name == "HUMAN.blend":  # the budget holds what renders: the evaluated subdivision
+        with pytest.raises(AssetError, match=f"{len(lo.triangles)} triangles exceed the triangle budget"):
+            session.load_object(path, limits=Limits(max_triangles=n))
+    session.load_object(path, limits=Limits(max_triangles=len(lo.triangles)))
 
 
 def test_usda_counts_and_up_axis_honoured(session, tmp_path):
@@ -267,13 +270,19 @@ def test_usd_importer_has_no_hooks(session):
     assert bpy.types.USDHook.__subclasses__() == []
 
 
-def _render(session, lo, size: int = 32):
+def _view(lo, size: int = 32, seed: int = 1):
+    """A sampled camera, lights and world strength framing the loaded object ``lo``."""
     P = lo.triangles.reshape(-1, 3)
     c = (P.min(0) + P.max(0)) / 2
     r = float(np.linalg.norm(P - c, axis=1).max())
-    sv = sample_view(SPEC.camera, size, size, 1, "x", 0, c, r)
-    lights, world = sample_lights(SPEC.lights, 1, "x", 0, c, r)
-    return session.render_view(sv.camera, lights, world, dataclasses.replace(SPEC.render, samples=1))
+    sv = sample_view(SPEC.camera, size, size, seed, "x", 0, c, r)
+    lights, world = sample_lights(SPEC.lights, seed, "x", 0, c, r)
+    return sv.camera, lights, world
+
+
+def _render(session, lo, size: int = 32):
+    camera, lights, world = _view(lo, size)
+    return session.render_view(camera, lights, world, dataclasses.replace(SPEC.render, samples=1))
 
 
 # --- containment: nothing outside the asset's folder is opened ------------------------------
