@@ -239,3 +239,23 @@ def test_shadow_alpha_is_stored_as_an_8bit_matte():
         assert np.abs(got - noisy).max() <= 0.5 / 255 + exact
         assert (got <= 1 - alpha + 1e-3).all() and (got >= 0).all()
         assert len(exr) == smooth
+
+
+def test_deep_reimports_with_the_rows_up_axis(tmp_path):
+    """``validate --deep`` re-imports each source through the Renderer interface with the row's
+    own up axis: a Z-up render validates clean (re-imported Y-up, its normalisation differed)."""
+    import trimesh
+
+    from orgdata.meshes import Asset
+    from orgdata.pipeline.run import render_dataset
+    from orgdata.spec import load_spec
+
+    assets = tmp_path / "assets"
+    assets.mkdir()
+    trimesh.creation.box(extents=(1.0, 0.6, 0.3)).export(assets / "slab.obj")
+    out = tmp_path / "ds"
+    summary = render_dataset([assets], out, load_spec("test"), seed=0, workers=1, renderer="embree",
+                             progress=False, assets=[Asset("slab.obj", str(assets / "slab.obj"), "z")])
+    assert summary.failed == 0
+    rep = validate_dataset(out, deep=True)
+    assert rep.ok, [p.message for p in rep.problems]
