@@ -245,9 +245,9 @@ def test_node_reading_a_computed_path_is_refused(session, built):
         session.load_object(built / "reader" / "joined.blend")
 
 
-def _gltf(path: Path, indices: list[int], depth: int = 1) -> Path:
+def _gltf(path: Path, indices: list[int], depth: int = 1, cycle: bool = False) -> Path:
     """A square pyramid (5 vertices) as a .gltf with embedded buffers, its mesh on the leaf of
-    a chain of ``depth`` nodes."""
+    a chain of ``depth`` nodes (``cycle``: the leaf's child is the chain's second node)."""
     import base64
     import json
     import struct
@@ -257,6 +257,8 @@ def _gltf(path: Path, indices: list[int], depth: int = 1) -> Path:
     ib = b"".join(struct.pack("<H", i) for i in indices)
     buf = pb + ib + b"\0" * (-len(ib) % 4)
     nodes = [{"children": [i + 1]} for i in range(depth - 1)] + [{"mesh": 0}]
+    if cycle:
+        nodes[-1]["children"] = [1]
     path.write_text(json.dumps({
         "asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": nodes,
         "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
@@ -273,7 +275,7 @@ def _gltf(path: Path, indices: list[int], depth: int = 1) -> Path:
 _SIDES = [0, 1, 4, 1, 2, 4, 2, 3, 4, 3, 0, 4]
 
 
-@pytest.mark.parametrize("case", ["ragged", "deep", "sound"])
+@pytest.mark.parametrize("case", ["ragged", "deep", "cycle", "sound"])
 def test_both_renderers_give_the_same_verdict(session, tmp_path, case):
     """The verdict on a bad file is pre-flight's, shared by both renderers: an index count that
     is not a multiple of 3 (Blender's importer drew what it could, trimesh failed) and a
@@ -282,6 +284,7 @@ def test_both_renderers_give_the_same_verdict(session, tmp_path, case):
     from orgdata.pipeline.renderers import EmbreeRenderer
 
     path = {"ragged": lambda p: _gltf(p, _SIDES + [0, 1]), "deep": lambda p: _gltf(p, _SIDES, depth=10_000),
+            "cycle": lambda p: _gltf(p, _SIDES, depth=3, cycle=True),
             "sound": lambda p: _gltf(p, _SIDES, depth=3)}[case](tmp_path / f"{case}.gltf")
     verdicts = []
     for load in (EmbreeRenderer().load, session.load_object):
@@ -292,7 +295,8 @@ def test_both_renderers_give_the_same_verdict(session, tmp_path, case):
         except AssetError as e:
             verdicts.append(("input", str(e)))
     assert verdicts[0] == verdicts[1], verdicts
-    expect = {"ragged": "14 indices (accessor 1), not a multiple of 3", "deep": "deeper than 256"}
+    expect = {"ragged": "14 indices (accessor 1), not a multiple of 3", "deep": "deeper than 256",
+              "cycle": "two parents or is its own child: not a tree"}
     if case in expect:
         assert verdicts[0][0] == "input" and expect[case] in verdicts[0][1]
     else:

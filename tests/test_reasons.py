@@ -57,8 +57,8 @@ def session(blender_session):
 
 @pytest.mark.blender
 @pytest.mark.parametrize("name, change, exc", [
-    # a node that is its own grandchild: the importer recurses until Python stops it
-    ("cycle", {"nodes": [{"mesh": 0, "children": [1]}, {"children": [0]}]}, "RecursionError"),
+    # (a node that is its own grandchild made the importer recurse until Python stopped it:
+    # pre-flight refuses it now, for both renderers, tests/test_evaluated_scene.py)
     # a primitive naming a material that does not exist
     ("badmat", {"meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "material": 5}]}]},
      "TypeError"),
@@ -74,19 +74,19 @@ def test_importer_errors_are_input_with_the_exception_line(session, tmp_path, na
 
 
 @pytest.mark.blender
-def test_a_recursing_importer_is_an_input_failure_of_the_run(tmp_path):
+def test_a_failing_importer_is_an_input_failure_of_the_run(tmp_path):
     """Through real worker processes: the bad file is `input` with its reason, the good one renders."""
     pytest.importorskip("bpy")
     from orgdata.pipeline.run import render_dataset
 
     src = tmp_path / "in"
     src.mkdir()
-    _gltf(src / "cycle.gltf", nodes=[{"mesh": 0, "children": [1]}, {"children": [0]}])
+    _gltf(src / "badmat.gltf", meshes=[{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "material": 5}]}])
     _gltf(src / "ok.gltf")
     s = render_dataset([src], tmp_path / "ds", load_spec("test").with_overrides(views=1),
                        renderer="blender", device="cpu", progress=False)
     assert s.done == 1 and len(s.failures) == 1, s.failures
     f = s.failures[0]
-    assert f["object_id"] == "cycle.gltf" and f["class"] == "input", f
-    assert re.match(r"^import failed: RecursionError: .+" + WHERE, f["reason"]), f["reason"]
+    assert f["object_id"] == "badmat.gltf" and f["class"] == "input", f
+    assert re.match(r"^import failed: TypeError: .+" + WHERE, f["reason"]), f["reason"]
     assert s.exit_code == 0

@@ -142,8 +142,8 @@ class MeshFormat:
     #: The file's check and sanitised copy (None for a container: its member's pre-flight runs).
     preflight: Callable[[Path, "object", Limits], PreparedInput] | None
     #: A lower bound on the triangles, read from the file without importing it (None: unknown).
-    #: It raises only :class:`AssetError`, ``OSError``, ``ValueError``, ``struct.error`` or
-    #: ``UnicodeDecodeError`` for a file it cannot read: anything else is a reader bug.
+    #: For a file it cannot read it raises only a parse error
+    #: (:data:`orgdata.meshes.preflight.FACT_ERRORS`): anything else is a reader bug.
     triangles: Callable[[Path], int | None]
     #: The up axis the file states (``y``/``z``: an FBX GlobalSettings, a USD ``upAxis``), or
     #: None when it states none: ``--up-axis auto`` uses it, an explicit ``--up-axis`` wins over

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import os
 import struct
+import zipfile
+import zlib
 from pathlib import Path
 
 from .base import AssetError, Limits, PreparedInput, check_triangle_budget
@@ -23,7 +25,8 @@ __all__ = ["prepare_input", "triangle_lower_bound", "file_meters_per_unit", "FAC
 #: What a registry fact reader (``triangles``, ``meters_per_unit``) raises for a file it cannot
 #: read: the fact is then unknown. Anything else (an ``AttributeError``, a ``TypeError``) is a bug
 #: in the reader and propagates: swallowed, it would silently switch the triangle budget off.
-FACT_ERRORS = (OSError, ValueError, AssetError, struct.error, UnicodeDecodeError)
+FACT_ERRORS = (OSError, EOFError, ValueError, AssetError, struct.error, UnicodeDecodeError, zlib.error,
+               zipfile.BadZipFile)
 
 
 def triangle_lower_bound(path: str | os.PathLike) -> int | None:
