@@ -131,8 +131,11 @@ bpy.ops.wm.save_as_mainfile(filepath=str(out / "udim" / "tiles.blend"), relative
 #    inside it given by the modifier, one whose path is computed
 (out / "outside").mkdir()
 (out / "outside" / "far.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+(out / "reader").mkdir()
+(out / "reader" / "part.obj").write_text("v 0 0 2\nv 1 0 2\nv 0 1 2\nf 1 2 3\n")
 for name, path, via in (("literal", str(out / "outside" / "far.obj"), "literal"),
                         ("modifier", str(out / "outside" / "far.obj"), "modifier"),
+                        ("beside", "//part.obj", "literal"),
                         ("joined", "x", "join")):
     reset()
     ob = cube("base")
@@ -157,7 +160,6 @@ for name, path, via in (("literal", str(out / "outside" / "far.obj"), "literal")
         j = ng.nodes.new("GeometryNodeStringJoin")
         ng.links.new(s.outputs[0], j.inputs["Strings"])
         ng.links.new(j.outputs[0], imp.inputs["Path"])
-    (out / "reader").mkdir(exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(out / "reader" / f"{name}.blend"), relative_remap=False)
 print("built")
 '''
@@ -238,6 +240,15 @@ def test_node_reading_a_file_outside_the_asset_fails_naming_it(session, built, n
     with pytest.raises(AssetError, match="outside the asset folder") as e:
         session.load_object(built / "reader" / f"{name}.blend")
     assert far in str(e.value) and "GeometryNodeImportOBJ" in str(e.value)
+
+
+def test_node_reading_a_file_beside_the_blend_reads_it(session, built):
+    """An Import OBJ node's ``//part.obj`` is the file beside the .blend, inside the asset: the
+    node reads it (not a missing file beside pre-flight's sanitised copy), and its triangle is
+    part of the object."""
+    lo = session.load_object(built / "reader" / "beside.blend")
+    assert len(lo.triangles) == 13
+    assert np.ptp(lo.triangles.reshape(-1, 3)[:, 2]) == pytest.approx(1.0)
 
 
 def test_node_reading_a_computed_path_is_refused(session, built):

@@ -73,7 +73,7 @@ def judge_scene(prep, warnings: list[str], max_triangles: int | None = None) -> 
     is judged. Appends warnings to ``warnings``; raises :class:`AssetError` for bad input."""
     limits = prep.limits or Limits()
     allowed = allowed_roots(prep)
-    check_file_readers(allowed)
+    check_file_readers(allowed, Path(prep.source).resolve().parent)
     _judge_images(allowed, limits, warnings)
     _viewport_as_render()
     _check_original_budget(max_triangles)
@@ -134,20 +134,38 @@ def image_files(img) -> list[str]:
     return [base]
 
 
-def check_file_readers(allowed: list[Path]) -> None:
+def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> None:
     """Fail (:class:`AssetError`, ``input``) when a node or datablock would read a file outside
     ``allowed``: Geometry-Nodes import nodes (their ``Path``: a literal value, or a group input
     given by the object's modifier; any other computed path is refused, since what it names
     cannot be judged), IES/OSL nodes with an external file, and the datablocks of
-    :data:`_FILE_DATABLOCKS`. Run right after import, before anything is evaluated."""
+    :data:`_FILE_DATABLOCKS`. Run right after import, before anything is evaluated.
+
+    An import node's ``//`` path names a file beside the *original* main file, which pre-flight's
+    sanitised copy (in the import folder ``allowed[0]``; appending rebases the path onto it) does
+    not hold: where that file is inside ``asset_dir`` (the asset's folder), the node's path is set
+    to it, so the node reads what the file means."""
     import bpy
 
-    def judge(raw: str, owner, what: str) -> None:
+    def judge(raw: str, owner, what: str, redirect: bool = True) -> str | None:
+        """None: fine as it is; a path: what to read instead; raises when outside."""
         if not raw or not raw.strip() or raw.startswith("<builtin>"):
-            return
+            return None
         path = _abspath(raw, owner)
+        if _inside(path, allowed) and (not redirect or os.path.isfile(path)):
+            return None
+        if redirect and asset_dir is not None and getattr(owner, "library", None) is None:
+            # appending rebased the main file's "//x" onto the sanitised copy's folder
+            alt = None
+            if raw.startswith("//"):
+                alt = Path(asset_dir) / raw[2:]
+            elif _inside(path, allowed[:1]):
+                alt = Path(asset_dir) / Path(path).resolve().relative_to(allowed[0])
+            if alt is not None and _inside(str(alt), [Path(asset_dir).resolve()]) and alt.is_file():
+                return os.path.normpath(alt)
         if not _inside(path, allowed):
             raise AssetError(f"{what} reads {raw!r} ({path}), outside the asset folder: refused")
+        return None
 
     trees = list(bpy.data.node_groups)
     for coll in (bpy.data.materials, bpy.data.worlds, bpy.data.lights):
@@ -161,28 +179,32 @@ def check_file_readers(allowed: list[Path]) -> None:
                 if sock is None:
                     continue
                 if not sock.is_linked:
-                    judge(sock.default_value, nt, what)
+                    alt = judge(sock.default_value, nt, what)
+                    if alt is not None:
+                        sock.default_value = alt
                     continue
                 src = sock.links[0].from_node
                 if src.bl_idname == "NodeGroupInput":
                     ident = sock.links[0].from_socket.identifier
-                    for raw, owner in given.get((nt.name_full, ident), []):
-                        judge(raw, owner, what)
+                    for raw, owner, put in given.get((nt.name_full, ident), []):
+                        alt = judge(raw, owner, what)
+                        if alt is not None and put is not None:
+                            put(alt)
                     continue
                 raise AssetError(f"{what} reads a file whose path is computed by {src.bl_idname}: "
                                  "what it reads cannot be judged, refused")
             elif node.bl_idname in ("ShaderNodeTexIES", "ShaderNodeScript") and getattr(node, "mode", "") == "EXTERNAL":
-                judge(node.filepath, nt, what)
+                judge(node.filepath, nt, what, redirect=False)
     for attr, what in _FILE_DATABLOCKS:
         for d in getattr(bpy.data, attr, ()):
             if getattr(d, "packed_file", None) is not None:
                 continue
-            judge(getattr(d, "filepath", ""), d, f"{what} {d.name!r}")
+            judge(getattr(d, "filepath", ""), d, f"{what} {d.name!r}", redirect=False)
 
 
 def _modifier_paths() -> dict:
-    """(node tree, group input identifier) → [(string value, owner)] given by Geometry-Nodes
-    modifiers: the path a group input hands to an import node."""
+    """(node tree, group input identifier) → [(string value, owner, setter or None)] given by
+    Geometry-Nodes modifiers (and group defaults): the path a group input hands to an import node."""
     import bpy
 
     out: dict = {}
@@ -198,11 +220,12 @@ def _modifier_paths() -> dict:
                 except KeyError:
                     v = getattr(item, "default_value", "")
                 if isinstance(v, str):
-                    out.setdefault((mod.node_group.name_full, item.identifier), []).append((v, ob))
+                    put = (lambda value, m=mod, k=item.identifier: m.__setitem__(k, value))
+                    out.setdefault((mod.node_group.name_full, item.identifier), []).append((v, ob, put))
     for ng in bpy.data.node_groups:  # a group input's default, where no modifier sets it
         for item in ng.interface.items_tree:
             if getattr(item, "in_out", "") == "INPUT" and isinstance(getattr(item, "default_value", None), str):
-                out.setdefault((ng.name_full, item.identifier), []).append((item.default_value, ng))
+                out.setdefault((ng.name_full, item.identifier), []).append((item.default_value, ng, None))
     return out
 
 

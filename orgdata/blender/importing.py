@@ -290,7 +290,8 @@ def _import_blend(p: str, prep):
     prep.warnings.extend(_drop_python_drivers())
     for t in list(bpy.data.texts):  # never run; not part of the object
         bpy.data.texts.remove(t)
-    check_file_readers(allowed_roots(prep))  # before anything is evaluated (and reads a file)
+    # before anything is evaluated (and reads a file)
+    check_file_readers(allowed_roots(prep), Path(prep.source).resolve().parent)
     layers = [v for v in sc.view_layers if v.use] or list(sc.view_layers)
     target = bpy.context.scene
     target.frame_current = sc.frame_current
