@@ -280,26 +280,37 @@ def _viewport_as_render() -> None:
     """Make the viewport show what the render shows, so the depsgraph the labels come from is
     the render's: renderable objects and collections un-hidden in the viewport (an FBX node
     hidden only in the viewport still renders), modifiers enabled as for render, subdivision at
-    its render level."""
+    its render level. Only what differs is set (each assignment re-tags the depsgraph)."""
     import bpy
+
+    changed = False
+
+    def put(owner, name: str, value) -> None:
+        nonlocal changed
+        if getattr(owner, name) != value:
+            setattr(owner, name, value)
+            changed = True
 
     for coll in bpy.data.collections:
         if not coll.hide_render:
-            coll.hide_viewport = False
+            put(coll, "hide_viewport", False)
     for lc in _layer_collections(bpy.context.view_layer.layer_collection):
         if not lc.exclude and not lc.collection.hide_render:
-            lc.hide_viewport = False
+            put(lc, "hide_viewport", False)
+    in_layer = bpy.context.view_layer.objects
     for ob in bpy.data.objects:
         if ob.hide_render:
             continue
-        ob.hide_viewport = False
-        if ob.name in bpy.context.view_layer.objects:
+        put(ob, "hide_viewport", False)
+        if ob.name in in_layer and ob.hide_get():
             ob.hide_set(False)
+            changed = True
         for mod in ob.modifiers:
-            mod.show_viewport = mod.show_render
+            put(mod, "show_viewport", mod.show_render)
             if mod.type in ("SUBSURF", "MULTIRES"):
-                mod.levels = mod.render_levels
-    bpy.context.view_layer.update()
+                put(mod, "levels", mod.render_levels)
+    if changed:
+        bpy.context.view_layer.update()
 
 
 def _layer_collections(lc):
