@@ -127,7 +127,19 @@ for name, at, shift in (("red", (-0.8, 0, 0), 0.0), ("blue", (0.8, 0, 0), 1.0)):
     bpy.context.scene.collection.objects.link(o)
 bpy.ops.wm.save_as_mainfile(filepath=str(out / "udim" / "tiles.blend"), relative_remap=True)
 
-# 5. Geometry-Nodes Import OBJ nodes: one reading a mesh outside the asset's folder, one a mesh
+# 5. a packed 8 x 8 image
+reset()
+(out / "packed").mkdir()
+Image.new("RGB", (8, 8), (240, 20, 20)).save(out / "packed" / "red.png")
+img = bpy.data.images.load(str(out / "packed" / "red.png"))
+img.pack()
+ob = cube("packed")
+ob.data.materials.append(image_material("packed", img))
+bpy.context.scene.collection.objects.link(ob)
+bpy.ops.wm.save_as_mainfile(filepath=str(out / "packed" / "packed.blend"))
+(out / "packed" / "red.png").unlink()
+
+# 6. Geometry-Nodes Import OBJ nodes: one reading a mesh outside the asset's folder, one a mesh
 #    inside it given by the modifier, one whose path is computed
 (out / "outside").mkdir()
 (out / "outside" / "far.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
@@ -229,6 +241,17 @@ def test_udim_tile_set_renders_every_tile(session, built):
         px = rgb[seen & side]  # the traced hits on one cube: its tile's colour
         assert len(px) > 10 and (px[:, a] > px[:, b] + 30).mean() > 0.8
     assert _iou(out, tr) > 0.9
+
+
+def test_loaded_images_are_held_to_the_pixel_budget(session, built):
+    """Every image Blender loaded, packed ones included, is held to ``job.max_texture_px`` from
+    its header, as in every format: over it is an ``input`` failure naming the image."""
+    from orgdata.meshes import Limits
+
+    with pytest.raises(AssetError, match=r"texture red\.png declares 64 px, over job.max_texture_px = 63"):
+        session.load_object(built / "packed" / "packed.blend", limits=Limits(max_texture_px=63))
+    lo = session.load_object(built / "packed" / "packed.blend", limits=Limits(max_texture_px=64))
+    assert not lo.untextured
 
 
 @pytest.mark.parametrize("name", ["literal", "modifier"])

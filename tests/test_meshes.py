@@ -647,3 +647,25 @@ def test_gltf_triangle_count_of_odd_shapes_is_a_number(tmp_path):
     p.write_text(json.dumps({"asset": {"version": "2.0"}, "meshes": [1, {"primitives": [2, {"attributes": 3}]},
                              {"primitives": [{"indices": 0}]}], "accessors": [{"count": "9"}]}))
     assert gltf_triangles(p) == 0
+
+
+def test_udim_tile_sets_are_followed_tile_by_tile(tmp_path):
+    """A tile-set path (``tex.<UDIM>.png``) names every tile file beside it inside the folder;
+    the import folder gets them under one prefix, and its pattern names the copies."""
+    from orgdata.meshes.refs import ImportDir, resolve_tile_set
+
+    asset = tmp_path / "asset"
+    (asset / "t").mkdir(parents=True)
+    for n in (1001, 1002, 1011):
+        (asset / "t" / f"tex.{n}.png").write_bytes(b"png")
+    (asset / "t" / "tex.9999.png").write_bytes(b"not a UDIM tile")
+    (tmp_path / "tex.1003.png").write_bytes(b"outside")
+    tiles, ref = resolve_tile_set(asset, "t/tex.<UDIM>.png")
+    assert [t for t, _ in tiles] == ["1001", "1002", "1011"] and ref.target is not None
+    imp = ImportDir(tmp_path / "imp")
+    imp.root.mkdir()
+    name = imp.tile_set(tiles, "tex.<UDIM>.png")
+    assert name.endswith("tex.<UDIM>.png")
+    assert sorted(p.name for p in imp.root.iterdir()) == [name.replace("<UDIM>", str(n)) for n in (1001, 1002, 1011)]
+    assert resolve_tile_set(asset, "../tex.<UDIM>.png")[1].problem == "outside"
+    assert resolve_tile_set(asset, "t/none.<UDIM>.png")[1].problem == "missing"
