@@ -30,6 +30,7 @@ COMMANDS = {
     "repair": "repair:repair",
     "ls": "ls:ls",
     "migrate": "migrate:migrate",
+    "view": "view:view",
 }
 
 _HELP = {
@@ -52,6 +53,7 @@ _HELP = {
     "repair": "Rebuild a lost or damaged manifest.json from the shards.",
     "ls": "List a dataset's views (OBJECT_ID:VIEW, what --row takes) or objects.",
     "migrate": "Convert a dataset of an older format (3, 4) into the current one, in a new folder.",
+    "view": "Browse a dataset (or predictions against it) in a web browser, read-only.",
 }
 
 

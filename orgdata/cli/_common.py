@@ -19,7 +19,7 @@ Exit status (every command):
 
 #: top-level module of an optional dependency → the extra that installs it
 EXTRAS = {"torch": "train", "transformers": "train", "safetensors": "train", "bpy": "render",
-          "dask": "cluster", "distributed": "cluster", "ray": "cluster", "submitit": "cluster",
+          "dask": "cluster", "flask": "view", "werkzeug": "view", "jinja2": "view", "distributed": "cluster", "ray": "cluster", "submitit": "cluster",
           "embreex": None, "OpenEXR": None, "pyarrow": None, "trimesh": None, "rembg": None}
 
 
