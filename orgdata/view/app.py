@@ -176,7 +176,11 @@ class _Pages:
         both = [np.where(m, L[f"{what}_{s}"], np.nan) for s in ("front", "back")]
         fin = [x[np.isfinite(x)] for x in both]
         hi = max([float(x.max()) for x in fin if len(x)] + [1e-6])
-        lo = 0.0 if what == "ph" else min([float(x.min()) for x in fin if len(x)] + [hi])
+        if what == "depth":  # each side its own scale: a shared one flattens the front
+            x = fin[0 if side == "front" else 1]
+            lo, hi = (float(x.min()), float(x.max())) if len(x) else (0.0, 1.0)
+        else:
+            lo = 0.0
         title = {"ph": "pixel height", "depth": "depth"}[what] + f", {side}"
         return P.heatmap(both[0 if side == "front" else 1], title, "px" if what == "ph" else "units",
                          cmap="viridis" if what == "ph" else "plasma", vmin=lo, vmax=hi)
@@ -290,7 +294,7 @@ def create_app(source: Source, truth: Source | None = None):
 
         def make():
             def draw():
-                rec = source.record(i, labels=False)
+                rec = source.image_record(i)
                 try:
                     return thumbnail(rec)
                 except Exception as e:  # an undecodable image: the row's, said on its card

@@ -113,8 +113,8 @@ def heatmap(values: np.ndarray, title: str, unit: str, cmap: str = "viridis", vm
 
 def surface_feet(mask: np.ndarray, ph_px: np.ndarray, up_x: np.ndarray, up_y: np.ndarray,
                  count: int = 6) -> list[tuple[float, float, float, float]]:
-    """Up to ``count`` object pixels spread over the mask (the mask's pixels with a finite pixel
-    height, taken at evenly spaced ranks of (v, u) order) and the feet the pixel heights put
+    """Up to ``count`` object pixels spread over the mask (those with a finite pixel height
+    nearest to the centre of its bounding box and to points on an ellipse inside it) and the feet the pixel heights put
     them on: ``[(u, v, u_foot, v_foot)]`` with ``foot = p − ph · U(p)`` (geometry.md §4, the up
     field ``U`` of the row, image axes y down)."""
     from ..geometry.reproject import foot_pixels
@@ -123,8 +123,14 @@ def surface_feet(mask: np.ndarray, ph_px: np.ndarray, up_x: np.ndarray, up_y: np
     vs, us = np.nonzero(ok)
     if not len(us):
         return []
-    pick = np.unique(np.linspace(0, len(us) - 1, min(count, len(us)) + 2).round().astype(int)[1:-1]) \
-        if len(us) > 2 else np.arange(len(us))
+    # the object pixels nearest to points spread over its bounding box (a ring and the centre)
+    cu, cv = (us.min() + us.max()) / 2, (vs.min() + vs.max()) / 2
+    ru, rv = (us.max() - us.min()) / 2 * 0.7, (vs.max() - vs.min()) / 2 * 0.7
+    ang = np.linspace(0, 2 * np.pi, max(count - 1, 1), endpoint=False) + np.pi / 2
+    tu = np.concatenate([[cu], cu + ru * np.cos(ang)])[:count]
+    tv = np.concatenate([[cv], cv + rv * np.sin(ang)])[:count]
+    d = (us[None, :] - tu[:, None]) ** 2 + (vs[None, :] - tv[:, None]) ** 2
+    pick = np.unique(np.argmin(d, axis=1))
     u, v = us[pick].astype(np.float64), vs[pick].astype(np.float64)
     foot, good = foot_pixels(None, ph_px[vs[pick], us[pick]], u, v, up=(up_x[vs[pick], us[pick]], up_y[vs[pick], us[pick]]))
     return [(float(a), float(b), float(f[0]), float(f[1])) for a, b, f, g in zip(u, v, foot, good) if g]

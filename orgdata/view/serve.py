@@ -37,8 +37,11 @@ def is_loopback(host: str) -> bool:
 def make_server(app, host: str, port: int):
     """A threaded werkzeug server bound to ``host:port`` (0: a free port); :class:`PortUnavailable`
     naming the address when it cannot bind."""
+    import logging
+
     from werkzeug.serving import make_server as _make
 
+    logging.getLogger("werkzeug").setLevel(logging.WARNING)  # no line per request
     try:
         return _make(host, port, app, threaded=True)
     except (OSError, SystemExit) as e:  # werkzeug exits on an address in use

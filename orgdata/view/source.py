@@ -47,8 +47,8 @@ SORTS = ("id", *RANGES)
 MAX_REF_CHARS = 4096
 NONE_VALUE = "(none)"
 _SMALL = ("object_id", "view", "source", "license", "warnings", "status", "reason", *RANGES)
-_INDEX_VERSION = 1
-_ROW_GROUPS_KEPT = 8
+_INDEX_VERSION = 2
+_ROW_GROUPS_KEPT = 32
 
 
 class RowError(RuntimeError):
@@ -63,8 +63,17 @@ class ShardError:
 
 def _source_format(src: str | None) -> str:
     """``.glb`` → ``glb``; ``model.tar.zip`` → ``zip``; no suffix → ``(none)``."""
-    suf = PurePosixPath(str(src or "").replace("\\", "/")).suffix.lower().lstrip(".")
-    return suf or NONE_VALUE
+    name = str(src or "").replace("\\", "/").rsplit("/", 1)[-1]
+    stem, dot, suf = name.rpartition(".")
+    return suf.lower() if dot and stem.strip(".") and suf else NONE_VALUE
+
+
+def _formats(sources: pa.ChunkedArray | pa.Array) -> pa.Array:
+    """:func:`_source_format` of each value, computed once per distinct value."""
+    d = pc.dictionary_encode(pc.fill_null(sources.cast(pa.string()), ""))
+    d = d.combine_chunks() if isinstance(d, pa.ChunkedArray) else d
+    values = pa.array([_source_format(x) for x in d.dictionary.to_pylist()], pa.string())
+    return values.take(d.indices)
 
 
 def _kind(warning: str) -> str:
@@ -80,25 +89,35 @@ class _Facet:
 
     @classmethod
     def single(cls, labels) -> "_Facet":
-        labels = np.asarray(labels, dtype=object)
-        values = sorted(set(labels.tolist()))
-        code = {v: i for i, v in enumerate(values)}
-        idx = np.fromiter((code[x] for x in labels), dtype=np.int64, count=len(labels))
-        has = np.zeros((len(labels), len(values)), dtype=bool)
-        has[np.arange(len(labels)), idx] = True
-        return cls(values, has)
+        """From one string per view (an Arrow array or a list)."""
+        arr = labels if isinstance(labels, (pa.Array, pa.ChunkedArray)) else pa.array(list(labels), pa.string())
+        d = pc.dictionary_encode(arr)
+        d = d.combine_chunks() if isinstance(d, pa.ChunkedArray) else d
+        values = d.dictionary.to_pylist()
+        order = sorted(range(len(values)), key=lambda k: values[k])
+        rank = np.empty(len(values), dtype=np.int64)
+        rank[order] = np.arange(len(values))
+        idx = rank[d.indices.to_numpy(zero_copy_only=False)] if len(values) else np.zeros(0, np.int64)
+        has = np.zeros((len(arr), len(values)), dtype=bool)
+        has[np.arange(len(arr)), idx] = True
+        return cls([values[k] for k in order], has)
 
     @classmethod
     def multi(cls, lists) -> "_Facet":
-        lists = [list(x or ()) for x in lists]
-        values = sorted({v for x in lists for v in x}) + [NONE_VALUE]
+        """From a list of strings per view (an Arrow list array); views with none: ``(none)``."""
+        arr = lists if isinstance(lists, (pa.Array, pa.ChunkedArray)) else pa.array(list(lists), pa.list_(pa.string()))
+        arr = arr.combine_chunks() if isinstance(arr, pa.ChunkedArray) else arr
+        n = len(arr)
+        flat = pc.list_flatten(arr)
+        parents = pc.list_parent_indices(arr).to_numpy(zero_copy_only=False)
+        values = sorted(set(flat.to_pylist())) + [NONE_VALUE]
         code = {v: i for i, v in enumerate(values)}
-        has = np.zeros((len(lists), len(values)), dtype=bool)
-        for i, x in enumerate(lists):
-            if x:
-                has[i, [code[v] for v in x]] = True
-            else:
-                has[i, -1] = True
+        has = np.zeros((n, len(values)), dtype=bool)
+        if len(flat):
+            d = pc.dictionary_encode(flat)
+            remap = np.array([code[v] for v in d.dictionary.to_pylist()], dtype=np.int64)
+            has[parents, remap[d.indices.to_numpy(zero_copy_only=False)]] = True
+        has[:, -1] = ~has[:, :-1].any(axis=1)
         return cls(values, has)
 
 
@@ -242,10 +261,10 @@ class Source:
             cols[c] = t.column(c).cast(pa.float64()) if c in names else pa.nulls(n, pa.float64())
         for c in ("license", "status", "reason"):
             cols[c] = t.column(c).cast(pa.string()) if c in names else pa.nulls(n, pa.string())
-        src = t.column("source").to_pylist() if "source" in names else [None] * n
-        cols["format"] = pa.array([_source_format(s) for s in src], pa.string())
+        cols["format"] = _formats(t.column("source")) if "source" in names else pa.array([NONE_VALUE] * n)
         ws = t.column("warnings").to_pylist() if "warnings" in names else [None] * n
-        cols["warning_kinds"] = pa.array([sorted({_kind(w) for w in (x or ())}) for x in ws], pa.list_(pa.string()))
+        cols["warning_kinds"] = pa.array([sorted({_kind(w) for w in x}) if x else [] for x in ws],
+                                         pa.list_(pa.string()))
         out = pa.table(cols)
         if cache is not None:
             with contextlib.suppress(OSError):
@@ -282,21 +301,22 @@ class Source:
         self.group = t.column("group").to_numpy()
         self.row = t.column("row").to_numpy()
         self.numbers = {c: t.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in RANGES}
-        self.key = {(o, int(v)): i for i, (o, v) in enumerate(zip(self.ids, self.views.tolist()))}
+        self.key = dict(zip(zip(self.ids, self.views.tolist()), range(self.n)))
         self.longest_ref = max((len(o) for o in set(self.ids)), default=0) + 12
         self.facets: dict[str, _Facet] = {}
-        lic = [x or "unknown" for x in t.column("license").to_pylist()]
-        self.facets["license"] = _Facet.single(lic)
-        self.facets["format"] = _Facet.single(t.column("format").to_pylist())
-        self.facets["warning"] = _Facet.multi(t.column("warning_kinds").to_pylist())
-        status = t.column("status").to_pylist()
-        if any(s is not None for s in status):
-            self.facets["status"] = _Facet.single([s or NONE_VALUE for s in status])
+        self.facets["license"] = _Facet.single(pc.fill_null(t.column("license"), "unknown"))
+        self.facets["format"] = _Facet.single(t.column("format"))
+        self.facets["warning"] = _Facet.multi(t.column("warning_kinds"))
+        status = t.column("status")
+        if status.null_count < len(status):
+            self.facets["status"] = _Facet.single(pc.fill_null(status, NONE_VALUE))
         self.reasons = t.column("reason").to_pylist()
         from ..dataset.splits import object_splits
 
-        split = object_splits(sorted(set(self.ids)))
-        self.facets["split"] = _Facet.single([split[o] for o in self.ids])
+        d = pc.dictionary_encode(self.object_ids)
+        split = object_splits(d.dictionary.to_pylist())
+        self.facets["split"] = _Facet.single(
+            pa.array([split[o] for o in d.dictionary.to_pylist()], pa.string()).take(d.indices))
 
     def _apply_qc(self, path) -> None:
         """The facets of an ``orgdata qc`` index: its split, keep (kept / dropped / not in the
@@ -390,10 +410,16 @@ class Source:
 
     def record(self, i: int, labels: bool = True) -> dict:
         """The row at index position ``i`` as a record dict (payloads encoded); ``labels=False``
-        leaves ``labels_exr`` out (a thumbnail needs the image only). :class:`RowError` when its
-        row group does not read."""
+        leaves ``labels_exr`` out. :class:`RowError` when its row group does not read."""
+        return self._read(i, "full" if labels else "light")
+
+    def image_record(self, i: int) -> dict:
+        """Only the ``rgb_png`` of row ``i`` (what a thumbnail needs), as ``{"rgb_png": ...}``."""
+        return self._read(i, "rgb")
+
+    def _read(self, i: int, part: str) -> dict:
         si, g, r = int(self.shard[i]), int(self.group[i]), int(self.row[i])
-        key = (si, g, labels)
+        key = (si, g, part)
         with self._lock:
             t = self._groups.get(key)
             if t is not None:
@@ -402,7 +428,9 @@ class Source:
             try:
                 with self._shard_locks[si]:
                     pf = self._parquet(si)
-                    cols = None if labels else [c for c in pf.schema_arrow.names if c != "labels_exr"]
+                    names = pf.schema_arrow.names
+                    cols = {"full": None, "rgb": ["rgb_png"],
+                            "light": [c for c in names if c != "labels_exr"]}[part]
                     t = pf.read_row_group(g, columns=cols)
             except Exception as e:
                 raise RowError(f"{self.shard_name(si)} row group {g}: cannot read it "
