@@ -1,6 +1,6 @@
 """`orgdata view` on a dataset of >= 100k views: opening it, the first grid page, a filtered page.
 
-The dataset is built cheaply from real rows: 4 procedural objects × 2 views rendered with the
+The dataset is built cheaply from real rows: 4 procedural primitives (`orgdata.geometry.shapes.simple_shape`) × 2 views rendered with the
 Embree renderer at the `test` spec (64²), repeated under new object ids (`copyNNNNNN/<id>`) into
 shards of 2048 rows in row groups of 16 (the render default), with a manifest listing them and a
 few failures. Parquet's dictionary encoding stores the repeated payloads once per shard, so the
@@ -48,19 +48,18 @@ ROWS_PER_SHARD = 2048
 
 def build(base: Path, views: int) -> tuple[Path, int, int]:
     """A rendered 8-view dataset repeated into >= ``views`` rows; (folder, rows, shards)."""
+    import numpy as np
     import pyarrow as pa
     import pyarrow.parquet as pq
-    import trimesh
 
+    from orgdata.geometry.shapes import simple_shape, write_obj
     from orgdata.pipeline.run import render_dataset
     from orgdata.spec import load_spec
 
     assets = base / "assets"
-    assets.mkdir()
-    trimesh.creation.box(extents=(1.0, 0.6, 0.4)).export(assets / "box.obj")
-    trimesh.creation.cylinder(radius=0.3, height=1.0, sections=32).export(assets / "cylinder.obj")
-    trimesh.creation.box(extents=(0.3, 0.3, 1.0)).export(assets / "tower.obj")
-    trimesh.creation.icosphere(subdivisions=2, radius=0.5).export(assets / "sphere.obj")
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        write_obj(simple_shape(rng), assets / f"shape{i}.obj")
     small = base / "small"
     render_dataset([assets], small, load_spec("test"), seed=0, workers=1, renderer="embree", progress=False)
     t = pq.read_table(small / "shards")

@@ -116,6 +116,7 @@ def test_grid_shows_every_view_and_a_filter_narrows_it(embree_dataset, tmp_path)
         split = object_splits(sorted({o for o, _ in keys}))
         want = sorted(f"{o}:{v}" for o, v in keys if split[o] == "train")
         assert re.search(rf'<option value="train" data-count="{len(want)}"', dom)
+        assert f'data-count="{len(keys)}">all ({len(keys)})</option>' in dom
         assert sorted(cards(dump_dom(base + "?split=train", tmp_path))) == want
         # a range over the index's numbers, against the shard's own column
         t = pq.read_table(embree_dataset / "shards", columns=["object_id", "view", "pitch_deg"])

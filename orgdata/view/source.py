@@ -168,6 +168,7 @@ class Result:
     total: int  #: views that match the query
     rows: np.ndarray  #: index positions of this page's views, in order
     counts: dict[str, list[tuple[str, int]]]  #: facet → [(value, views matching the other filters)]
+    totals: dict[str, int]  #: facet → views matching the other filters (its "all")
     spans: dict[str, tuple[float, float, int]]  #: range column → (min, max, views) matching the others
 
 
@@ -375,10 +376,12 @@ class Source:
             return m
 
         sel = others("")
-        counts = {}
+        counts, totals = {}, {}
         for name, f in self.facets.items():
-            c = f.has[others(f"facet:{name}")].sum(axis=0)
+            m = others(f"facet:{name}")
+            c = f.has[m].sum(axis=0)
             counts[name] = [(v, int(k)) for v, k in zip(f.values, c)]
+            totals[name] = int(m.sum())
         spans = {}
         for c in RANGES:
             x = self.numbers[c][others(f"range:{c}")]
@@ -392,7 +395,7 @@ class Source:
         elif q.descending:
             idx = idx[::-1]
         start = q.page * q.per_page
-        return Result(int(len(idx)), idx[start:start + q.per_page], counts, spans)
+        return Result(int(len(idx)), idx[start:start + q.per_page], counts, totals, spans)
 
     # rows --------------------------------------------------------------------------------
 
