@@ -272,6 +272,7 @@ def test_damaged_shard_and_row_show_error_cards_the_rest_works(embree_dataset, t
     first = pq.read_table(ds / "shards" / "shard-00000.parquet")
     recs = first.to_pylist()
     recs[1]["labels_exr"] = b"this is not an EXR file"
+    recs[2]["rgb_png"] = {"bytes": b"this is not a PNG file", "path": None}
     pq.write_table(pa.Table.from_pylist(recs, schema=first.schema), ds / "shards" / "shard-00000.parquet",
                    row_group_size=2)
     good_ref = f"{recs[0]['object_id']}:{recs[0]['view']}"
@@ -282,6 +283,12 @@ def test_damaged_shard_and_row_show_error_cards_the_rest_works(embree_dataset, t
         shard_card = re.search(r'<div class="card error shard-error"><b>([^<]+)</b><p>([^<]+)</p>', dom)
         assert shard_card and shard_card.group(1) == "shards/shard-00001.parquet"
         assert "cannot read it" in shard_card.group(2)
+        # a row whose image does not decode: its card turns into an error card with the reason
+        bad_img = f"{recs[2]['object_id']}:{recs[2]['view']}"
+        card = re.search(rf'<a class="card view[^"]*"[^>]*data-ref="{re.escape(bad_img)}">(.*?)</a>', dom, re.S)
+        assert card and 'data-state="error"' in card.group(1) and "image does not decode" in card.group(1)
+        assert re.search(r'class="card view error"', dom)
+        assert dom.count('data-state="ok"') == 3
         page = dump_dom(base + "view/" + quote(bad_ref, safe=""), tmp_path)
         assert re.search(r'class="card error row-error".*labels do not decode', page, re.S)
         assert get(base, "/img/ph_front/" + quote(bad_ref, safe=""))[0] == 500
@@ -379,3 +386,14 @@ def test_an_s3_dataset_is_browsed_in_place(s3, embree_dataset, tmp_path):
         r = c.get(f"/img/{kind}/{ref}")
         assert r.status_code == 200 and r.mimetype == "image/png", kind
     assert c.get("/thumb/" + ref).status_code == 200
+
+
+def test_without_the_view_extra_it_says_which_extra(embree_dataset, tmp_path):
+    hide = tmp_path / "hide"
+    hide.mkdir()
+    (hide / "flask.py").write_text("raise ModuleNotFoundError(\"No module named 'flask'\", name='flask')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hide), *sys.path])}
+    r = subprocess.run([*ORGDATA, "view", str(embree_dataset), "--port", "0", "--cache-dir", str(tmp_path / "c")],
+                       capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 2 and "orgdata[view]" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "c").exists()  # said before the index was built

@@ -11,7 +11,8 @@ from ._common import SetupFailed, UsageProblem
 @click.option("--against", "against", default=None, metavar="DATASET",
               help="DATASET is an `orgdata predict` folder: show it against this ground truth.")
 @click.option("--index", "qc_index", default=None, type=click.Path(exists=True, dir_okay=False),
-              help="An `orgdata qc` index: its split, verdict and failed rules become filters.")
+              help="An `orgdata qc` index: its split, verdict and failed rules become filters (of the "
+                   "predictions' views, with --against).")
 @click.option("--host", default="127.0.0.1", show_default=True,
               help="Address to listen on. Anything but loopback shows the dataset to the network.")
 @click.option("--port", type=click.IntRange(0, 65535), default=8765, show_default=True,
@@ -24,14 +25,16 @@ def view(dataset, against, qc_index, host, port, cache_dir):
     stops it (exit 130 / 143). Exit status 2 if DATASET is not there or the port is taken."""
     import time
 
+    import flask  # noqa: F401  (a missing extra is said before the index is built)
+
     from ..view.app import create_app
     from ..view.serve import PortUnavailable, is_loopback, make_server, serve_until_stopped
     from ..view.source import open_source
 
     t0 = time.perf_counter()
     try:
-        source = open_source(dataset, cache_dir=cache_dir, qc_index=qc_index if not against else None)
-        truth = open_source(against, cache_dir=cache_dir, qc_index=qc_index) if against else None
+        source = open_source(dataset, cache_dir=cache_dir, qc_index=qc_index)
+        truth = open_source(against, cache_dir=cache_dir) if against else None
     except (FileNotFoundError, ValueError) as e:
         raise UsageProblem(str(e)) from None
     except OSError as e:
