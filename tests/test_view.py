@@ -52,12 +52,15 @@ def served(*args, cache_dir: Path, extra_env=None):
                 p.wait()
 
 
-def get(base: str, raw_path: str) -> tuple[int, bytes, str]:
-    """GET ``raw_path`` exactly as written (no client-side normalisation of `..` or `%`)."""
+def get(base: str, raw_path: str, host: str | None = None) -> tuple[int, bytes, str]:
+    """GET ``raw_path`` exactly as written (no client-side normalisation of `..` or `%`);
+    ``host``: the Host header to send instead of the URL's."""
     u = urlparse(base)
     c = http.client.HTTPConnection(u.hostname, u.port, timeout=60)
     try:
-        c.putrequest("GET", raw_path, skip_accept_encoding=True)
+        c.putrequest("GET", raw_path, skip_accept_encoding=True, skip_host=host is not None)
+        if host is not None:
+            c.putheader("Host", host)
         c.endheaders()
         r = c.getresponse()
         return r.status, r.read(), r.getheader("Content-Type") or ""
@@ -236,6 +239,13 @@ def test_only_rows_by_id_and_its_own_static_files_are_served(embree_dataset, tmp
             status, body, _ = get(base, path)
             assert status == 404, (path, status)
             assert b"SECRET-CONTENT" not in body and b"root:" not in body, path
+        # on loopback it answers to loopback names only: a page that rebinds its own name to
+        # 127.0.0.1 (DNS rebinding) gets nothing
+        port = urlparse(base).port
+        assert get(base, "/", host=f"localhost:{port}")[0] == 200
+        status, body, _ = get(base, "/", host=f"evil.example:{port}")
+        assert status == 421 and b"card" not in body
+        assert get(base, "/log/0", host="evil.example")[0] == 421
 
 
 def test_loud_warning_when_not_on_loopback(embree_dataset, tmp_path):
@@ -397,3 +407,22 @@ def test_without_the_view_extra_it_says_which_extra(embree_dataset, tmp_path):
                        capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 2 and "orgdata[view]" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "c").exists()  # said before the index was built
+
+
+def test_the_feet_drawn_are_the_surface_points_projected_to_the_ground(embree_dataset):
+    """The view page's feet (from the pixel-height label and the up field) against the 3D
+    answer: the surface point from its depth and the camera, dropped to z = 0, projected."""
+    from orgdata.view.pictures import surface_feet
+
+    for rec in pq.read_table(embree_dataset / "shards").to_pylist():
+        L = fmt.labels_of(rec)
+        feet = surface_feet(L["mask"], L["ph_front"].astype(np.float64), L["up_x"].astype(np.float64),
+                            L["up_y"].astype(np.float64))
+        assert len(feet) >= 4
+        cam = fmt.camera_of(rec)
+        for u, v, fu, fv in feet:
+            assert L["mask"][int(v), int(u)] > 0.5
+            d = float(L["depth_front"][int(v), int(u)])
+            X = cam.R.T @ (d * np.linalg.solve(cam.K, [u, v, 1.0])) + cam.position
+            F = cam.K @ (cam.R @ (np.array([X[0], X[1], 0.0]) - cam.position))
+            assert np.hypot(F[0] / F[2] - fu, F[1] / F[2] - fv) < 0.1, (rec["object_id"], u, v)

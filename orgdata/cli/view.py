@@ -28,7 +28,7 @@ def view(dataset, against, qc_index, host, port, cache_dir):
     import flask  # noqa: F401  (a missing extra is said before the index is built)
 
     from ..view.app import create_app
-    from ..view.serve import PortUnavailable, is_loopback, make_server, serve_until_stopped
+    from ..view.serve import LOOPBACK_NAMES, PortUnavailable, is_loopback, make_server, serve_until_stopped
     from ..view.source import open_source
 
     t0 = time.perf_counter()
@@ -42,11 +42,13 @@ def view(dataset, against, qc_index, host, port, cache_dir):
     if against and "status" not in source.facets and not source.predictions:
         raise UsageProblem(f"{dataset}: not an `orgdata predict` folder (no predictions.json or index); "
                            "--against compares one with its dataset")
-    if not is_loopback(host):
+    loopback = is_loopback(host)
+    if not loopback:
         click.echo(f"WARNING: listening on {host}, not loopback: anyone who can reach this machine "
                    "can browse this dataset (the page has no login)", err=True)
     try:
-        server = make_server(create_app(source, truth), host, port)
+        server = make_server(create_app(source, truth, hosts=set(LOOPBACK_NAMES | {host.lower()}) if loopback else None),
+                             host, port)
     except PortUnavailable as e:
         raise SetupFailed(str(e)) from None
     bad = f", {len(source.errors)} shard(s) unreadable" if source.errors else ""

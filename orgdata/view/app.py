@@ -186,8 +186,11 @@ class _Pages:
                          cmap="viridis" if what == "ph" else "plasma", vmin=lo, vmax=hi)
 
 
-def create_app(source: Source, truth: Source | None = None):
-    """The WSGI application over ``source`` (with ``truth``: a prediction folder against it)."""
+def create_app(source: Source, truth: Source | None = None, hosts: set[str] | None = None):
+    """The WSGI application over ``source`` (with ``truth``: a prediction folder against it).
+    ``hosts``: the only host names a request's ``Host`` header may name (any port), else 421;
+    for a server on loopback, the loopback names, so that a web page that rebinds its own
+    domain name to 127.0.0.1 (DNS rebinding) cannot read this one. None: any."""
     from flask import Flask, Response, abort, render_template, request, url_for
 
     pkg = resources.files("orgdata.view")
@@ -330,6 +333,17 @@ def create_app(source: Source, truth: Source | None = None):
         if name not in static:
             abort(404)
         return Response(static[name], mimetype=STATIC_FILES[name])
+
+    @app.before_request
+    def known_host():
+        if hosts is None:
+            return None
+        name = request.host.rsplit("]", 1)[0].lstrip("[") if request.host.startswith("[") \
+            else request.host.rsplit(":", 1)[0]
+        if name.lower() not in hosts:
+            return Response(f"{request.host}: not this server's name (it answers to "
+                            f"{', '.join(sorted(hosts))})", status=421, mimetype="text/plain")
+        return None
 
     @app.after_request
     def headers(resp):

@@ -14,7 +14,10 @@ from typing import Callable
 
 from .. import signals
 
-__all__ = ["is_loopback", "make_server", "serve_until_stopped", "PortUnavailable"]
+__all__ = ["is_loopback", "LOOPBACK_NAMES", "make_server", "serve_until_stopped", "PortUnavailable"]
+
+#: the Host names a server on loopback answers to (any port)
+LOOPBACK_NAMES = frozenset({"127.0.0.1", "localhost", "::1"})
 
 
 class PortUnavailable(OSError):
