@@ -426,3 +426,39 @@ def test_the_feet_drawn_are_the_surface_points_projected_to_the_ground(embree_da
             X = cam.R.T @ (d * np.linalg.solve(cam.K, [u, v, 1.0])) + cam.position
             F = cam.K @ (cam.R @ (np.array([X[0], X[1], 0.0]) - cam.position))
             assert np.hypot(F[0] / F[2] - fu, F[1] / F[2] - fv) < 0.1, (rec["object_id"], u, v)
+
+
+def test_opening_reads_no_payload(embree_dataset, tmp_path):
+    """The index and the grid never touch label bytes: with the `labels_exr` bytes of one row
+    group overwritten, every view is indexed and listed, its thumbnails draw, and only that
+    row group's view pages say they cannot be read."""
+    from orgdata.view.app import create_app
+    from orgdata.view.source import open_source
+
+    ds = tmp_path / "ds"
+    (ds / "shards").mkdir(parents=True)
+    shard = ds / "shards" / "shard-00000.parquet"
+    pq.write_table(pq.read_table(embree_dataset / "shards"), shard, row_group_size=2)
+    md = pq.ParquetFile(shard).metadata
+    assert md.num_row_groups >= 2
+    (cc,) = [md.row_group(0).column(j) for j in range(md.num_columns)
+             if md.row_group(0).column(j).path_in_schema == "labels_exr"]
+    start = cc.dictionary_page_offset or cc.data_page_offset
+    data = bytearray(shard.read_bytes())
+    data[start:start + cc.total_compressed_size] = b"\xff" * cc.total_compressed_size
+    shard.write_bytes(bytes(data))
+    src = open_source(ds, cache_dir=tmp_path / "cache")
+    assert src.n == md.num_rows and not src.errors
+    c = create_app(src).test_client()
+    assert len(cards(c.get("/").get_data(as_text=True))) == md.num_rows
+    in_first = [i for i in range(src.n) if src.group[i] == 0]
+    others = [i for i in range(src.n) if src.group[i] != 0]
+    for i in in_first:
+        ref = quote(src.ref(i), safe="")
+        assert c.get("/thumb/" + ref).status_code == 200
+        page = c.get("/view/" + ref).get_data(as_text=True)
+        assert "row-error" in page and "cannot" in page
+        assert c.get("/img/ph_front/" + ref).status_code == 500
+    page = c.get("/view/" + quote(src.ref(others[0]), safe="")).get_data(as_text=True)
+    assert "row-error" not in page
+    assert c.get("/img/ph_front/" + quote(src.ref(others[0]), safe="")).status_code == 200
