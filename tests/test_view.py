@@ -462,3 +462,24 @@ def test_opening_reads_no_payload(embree_dataset, tmp_path):
     page = c.get("/view/" + quote(src.ref(others[0]), safe="")).get_data(as_text=True)
     assert "row-error" not in page
     assert c.get("/img/ph_front/" + quote(src.ref(others[0]), safe="")).status_code == 200
+
+
+def test_odd_ids_link_to_their_own_pages(embree_dataset, tmp_path):
+    """Ids with `..` segments, `?`, `#`, `%`, `:`, spaces and non-ASCII letters: each card links to
+    its own view, in the browser too (which would resolve an unescaped `..`)."""
+    ds = tmp_path / "ds"
+    (ds / "shards").mkdir(parents=True)
+    t = pq.read_table(embree_dataset / "shards")
+    ids = ["a/../b.obj", "we ird?#%.obj", "./x.obj", "é/ü.obj", "c.obj", "d.obj", "e.obj", "f:1.obj"][: t.num_rows]
+    t = t.set_column(t.schema.get_field_index("object_id"), "object_id", pa.array(ids))
+    pq.write_table(t, ds / "shards" / "shard-00000.parquet")
+    with served(ds, cache_dir=tmp_path / "cache") as (base, _):
+        dom = dump_dom(base, tmp_path)
+        links = dict(re.findall(r'<a class="card view[^"]*" href="(/view/[^"]+)" data-ref="([^"]+)"', dom))
+        assert len(links) == t.num_rows
+        for href, ref in links.items():
+            page = dump_dom(base.rstrip("/") + href, tmp_path) if ".." in ref else get(base, href)[1].decode()
+            h1 = re.search(r"<h1>(.*?)</h1>", page, re.S).group(1)
+            assert h1.replace("&amp;", "&").replace("&#39;", "'") == ref.replace("&amp;", "&"), (href, h1)
+            if ".." in ref:
+                assert picture_states(page).get("ph_front") == "ok"

@@ -24,6 +24,7 @@ import contextlib
 import math
 import threading
 from importlib import resources
+from urllib.parse import quote
 
 import numpy as np
 
@@ -199,6 +200,8 @@ def create_app(source: Source, truth: Source | None = None, hosts: set[str] | No
     app.url_map.merge_slashes = False  # `//etc/passwd` is a 404, not a redirect to `/etc/passwd`
     app.url_map.strict_slashes = True
     app.jinja_env.filters["fmt"] = _fmt
+    # every character of an id escaped, `/` too: a browser would resolve `..` segments of an id
+    app.jinja_env.filters["q"] = lambda ref: quote(str(ref), safe="")
     pages = _Pages(source, truth)
 
     def find(ref: str) -> int:
