@@ -483,3 +483,44 @@ def test_odd_ids_link_to_their_own_pages(embree_dataset, tmp_path):
             assert h1.replace("&amp;", "&").replace("&#39;", "'") == ref.replace("&amp;", "&"), (href, h1)
             if ".." in ref:
                 assert picture_states(page).get("ph_front") == "ok"
+
+
+def test_choosing_a_filter_in_the_browser_narrows_the_grid(embree_dataset, tmp_path):
+    """Selenium driving Debian's chromium through its chromedriver: typing an id text and
+    choosing a facet value (view.js submits the form on change) narrows the grid."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select, WebDriverWait
+
+    from orgdata.dataset.splits import object_splits
+
+    keys = _keys(embree_dataset)
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--disable-dev-shm-usage", f"--user-data-dir={tmp_path / 'selenium-profile'}"):
+        opts.add_argument(flag)
+    driver_path = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+    with served(embree_dataset, cache_dir=tmp_path / "cache") as (base, _):
+        drv = webdriver.Chrome(service=Service(executable_path=driver_path), options=opts)
+        try:
+            drv.get(base)
+            shown = lambda: sorted(e.get_attribute("data-ref") for e in drv.find_elements(By.CSS_SELECTOR, "a.card.view"))
+            assert shown() == sorted(f"{o}:{v}" for o, v in keys)
+            split = object_splits(sorted({o for o, _ in keys}))
+            want = sorted(f"{o}:{v}" for o, v in keys if split[o] == "train")
+            old = drv.find_element(By.ID, "total")
+            Select(drv.find_element(By.NAME, "split")).select_by_value("train")
+            WebDriverWait(drv, 30).until(lambda d: d.find_element(By.ID, "total") != old)
+            assert shown() == want and 0 < len(want) < len(keys)
+            old = drv.find_element(By.ID, "total")
+            box = drv.find_element(By.NAME, "q")
+            box.send_keys("o")  # e.g. box, tower, cylinder: any id with an 'o' among the train views
+            box.submit()
+            WebDriverWait(drv, 30).until(lambda d: d.find_element(By.ID, "total") != old)
+            assert shown() == [r for r in want if "o" in r.rsplit(":", 1)[0].lower()]
+            assert "split=train" in drv.current_url and "q=o" in drv.current_url
+        finally:
+            drv.quit()
