@@ -336,13 +336,17 @@ def hostile_usd_blend(tmp_path):
         '            asset[] assetPaths = [@../../outside/canary.usda@]\n'
         '            string primPath = "/canary"\n            double2[] active = [(0, 0)]\n'
         '            double2[] times = [(0, 0)]\n        }\n    }\n)\n{\n}\n'))
-    # inside a package: a member named outside it, and a layer reference out of it
+    # inside a package: a layer reference out of it; a member named outside it (the archive
+    # rule: the package is refused, nothing of it written)
     pkg = src / "usdz_escape"
     pkg.mkdir(parents=True)
     with zipfile.ZipFile(pkg / "escape.usdz", "w", zipfile.ZIP_STORED) as z:
         z.writestr("root.usda", _usda_box("Z") + 'def "r" (\n    references = @../../outside/canary.usda@\n)\n{\n}\n')
-        z.writestr("../../outside/planted.usda", "#usda 1.0\n")
     cases["usdz_escape"] = pkg / "escape.usdz"
+    with zipfile.ZipFile(pkg / "planted.usdz", "w", zipfile.ZIP_STORED) as z:
+        z.writestr("root.usda", _usda_box("Z"))
+        z.writestr("../../outside/planted.usda", "#usda 1.0\n")
+    cases["usdz_member_outside"] = pkg / "planted.usdz"
     # .blend: an object linked from an outside library, an image by absolute and // paths
     _write_blend(outside / "canary.blend", name="Linked")
     (src / "blend_library").mkdir(parents=True)
@@ -394,6 +398,9 @@ def test_usd_and_blend_canary_never_read(session, hostile_usd_blend):
     assert events == [], f"files in the canary folder were opened: {events}"
     assert not (outside / "planted.usda").exists() and not (outside.parent / "planted.usda").exists()
     for name, r in results.items():
+        if name == "usdz_member_outside":
+            assert isinstance(r, AssetError) and "is not a relative path inside the archive" in str(r), r
+            continue
         assert not isinstance(r, AssetError), (name, r)
         outside_warn = [w for w in r.warnings if w.startswith("reference-outside: ")]
         if name == "blend_library_inside":  # its cube and the library's, the library's image refused

@@ -12,10 +12,17 @@ several ids (and across the train/test split). An archive with none names what i
 **Containment** (the rules of :mod:`orgdata.meshes.refs`, applied to member names): a member
 whose name is absolute (``/x``, ``C:\\x``), climbs out (``..``), holds a NUL byte, or is a
 symlink fails the archive; names are normalised (``\\`` → ``/``, Unicode NFC) before the
-check. Against zip bombs: at most :data:`MAX_MEMBERS` members, :data:`MAX_UNCOMPRESSED_BYTES`
-in all, and no member over :data:`MAX_RATIO` × its compressed size (sizes are checked from the
-central directory before anything is written, then again while each member is decompressed,
-since a directory can lie). The mesh member then goes through its own format's pre-flight:
+check.
+
+**One bomb policy for every container** (a ``.zip``, a ``.usdz`` package, a 3MF package:
+:func:`safe_members` is the only place that judges a zip's sizes): at most
+:data:`MAX_MEMBERS` members, :data:`MAX_UNCOMPRESSED_BYTES` in all, no member over
+:data:`MAX_RATIO` × its compressed size, and the whole archive not over :data:`MAX_RATIO` × its
+size on disk (so a thousand 1 MiB members of zeros are one bomb, not a thousand small files;
+an archive that unpacks to under :data:`RATIO_FLOOR` bytes is not held to a ratio). The sizes
+are checked from the central directory before anything is written, then again while each
+member is decompressed (:func:`extract_member`: no more than it declared), since a directory
+can lie. The mesh member then goes through its own format's pre-flight:
 its triangle budget, its references (inside its own folder of the extracted tree), its
 textures.
 """
@@ -31,17 +38,18 @@ from pathlib import Path, PurePosixPath
 from .base import AssetError, Limits, PreparedInput
 from .refs import ImportDir
 
-__all__ = ["MAX_MEMBERS", "MAX_UNCOMPRESSED_BYTES", "MAX_RATIO", "Member", "open_zip", "safe_members",
-           "extract_members", "archive_mesh", "prepare_zip", "zip_up_axis", "zip_meters_per_unit"]
+__all__ = ["MAX_MEMBERS", "MAX_UNCOMPRESSED_BYTES", "MAX_RATIO", "RATIO_FLOOR", "Member", "open_zip",
+           "safe_members", "extract_member", "extract_members", "archive_mesh", "prepare_zip", "zip_up_axis", "zip_meters_per_unit"]
 
 #: Members an archive may hold (an Objaverse-XL archive holds a mesh and its textures).
 MAX_MEMBERS = 10_000
 #: Uncompressed bytes of all members together.
 MAX_UNCOMPRESSED_BYTES = 4 << 30
-#: Uncompressed / compressed size of one member above which it is a zip bomb (deflate's own
-#: limit is ~1032; text meshes compress 3-20×; a member under 1 MiB is not held to it).
+#: Uncompressed / compressed size above which a member, or the whole archive against its size
+#: on disk, is a zip bomb (deflate's own limit is ~1032; text meshes compress 3-20×).
 MAX_RATIO = 200
-_RATIO_FLOOR = 1 << 20
+#: Uncompressed bytes (of a member, or of the whole archive) up to which no ratio is checked.
+RATIO_FLOOR = 1 << 20
 _CHUNK = 1 << 20
 
 
@@ -84,7 +92,8 @@ def open_zip(path: Path, what: str = "zip archive") -> zipfile.ZipFile:
 
 def safe_members(zf: zipfile.ZipFile, path: Path, what: str = "archive") -> list[Member]:
     """The file members of ``zf`` after the containment and bomb checks of the module docstring
-    (folders dropped); :class:`AssetError` naming the first member that breaks a rule."""
+    (folders dropped); :class:`AssetError` naming the first member that breaks a rule. Nothing
+    is decompressed: the central directory and the archive's size on disk are all it reads."""
     infos = zf.infolist()
     if len(infos) > MAX_MEMBERS:
         raise AssetError(f"{what} holds {len(infos)} members, more than {MAX_MEMBERS} (zip bomb guard)", path)
@@ -109,21 +118,41 @@ def safe_members(zf: zipfile.ZipFile, path: Path, what: str = "archive") -> list
         if total > MAX_UNCOMPRESSED_BYTES:
             raise AssetError(f"{what} members exceed {MAX_UNCOMPRESSED_BYTES:,} bytes uncompressed "
                              "(zip bomb guard)", path)
-        if info.file_size > _RATIO_FLOOR and info.file_size > MAX_RATIO * max(info.compress_size, 1):
+        if info.file_size > RATIO_FLOOR and info.file_size > MAX_RATIO * max(info.compress_size, 1):
             raise AssetError(f"{what} member {name!r} expands {info.file_size / max(info.compress_size, 1):.0f}× "
                              f"({info.compress_size} → {info.file_size} bytes), over {MAX_RATIO}× (zip bomb guard)", path)
         members.append(Member(name, info))
+    on_disk = _archive_bytes(zf, path)
+    if total > RATIO_FLOOR and total > MAX_RATIO * max(on_disk, 1):
+        raise AssetError(f"{what} expands {total / max(on_disk, 1):.0f}× as a whole ({on_disk:,} → {total:,} "
+                         f"bytes in {len(members)} members), over {MAX_RATIO}× (zip bomb guard)", path)
     return members
 
 
-def _extract_one(zf: zipfile.ZipFile, m: Member, dest: Path, path: Path, what: str) -> Path:
+def _archive_bytes(zf: zipfile.ZipFile, path: Path) -> int:
+    """The archive's size on disk (what its members were compressed into)."""
+    fp = getattr(zf, "fp", None)
+    try:
+        if fp is not None and hasattr(fp, "seek"):
+            pos = fp.tell()
+            end = fp.seek(0, os.SEEK_END)
+            fp.seek(pos)
+            return end
+        return os.path.getsize(path)
+    except (OSError, ValueError):
+        return sum(i.compress_size for i in zf.infolist())
+
+
+def extract_member(zf: zipfile.ZipFile, m: Member, dest: Path, path: Path, what: str) -> Path:
+    """Write member ``m`` (one of :func:`safe_members`) under ``dest`` at its normalised name;
+    :class:`AssetError` when it decompresses past its declared size or does not extract."""
     target = dest.joinpath(*m.name.split("/"))
-    target.parent.mkdir(parents=True, exist_ok=True)
     limit = m.info.file_size
-    if limit > _RATIO_FLOOR:
+    if limit > RATIO_FLOOR:
         limit = min(limit, MAX_RATIO * max(m.info.compress_size, 1))
     n = 0
     try:
+        target.parent.mkdir(parents=True, exist_ok=True)  # a name another member made a file: OSError
         with zf.open(m.info) as src, open(target, "xb") as dst:
             while True:
                 chunk = src.read(_CHUNK)
@@ -146,7 +175,7 @@ def extract_members(path: Path, dest: Path, *, what: str = "zip archive") -> lis
         members = [m for m in safe_members(zf, path, what) if not m.hidden]
         dest.mkdir(parents=True, exist_ok=True)
         for m in members:
-            _extract_one(zf, m, dest, path, what)
+            extract_member(zf, m, dest, path, what)
     return members
 
 
@@ -197,7 +226,7 @@ def _member_fact(path: Path, fact: str):
         except (OSError, ValueError, AssetError):
             pass
         try:
-            return reader(_extract_one(zf, m, Path(tmp), path, "zip archive"))
+            return reader(extract_member(zf, m, Path(tmp), path, "zip archive"))
         except (AssetError, OSError, ValueError):
             return None
 

@@ -11,7 +11,8 @@ folder: a layer is sanitised in turn and written into the import folder, any oth
 copied there, and the path rewritten to the copy (``./r000_name``); everything else is removed
 from the copy with a ``reference-outside:`` warning (a missing texture: ``texture-missing:``).
 Path expressions (```${VAR}```) and URI schemes are never followed. A ``.usdz`` package is
-unpacked (its member names checked the same way) and its root layer sanitised like a file.
+unpacked under the one archive policy (:mod:`orgdata.meshes.archive`: member names, sizes,
+ratios, checked before anything is written) and its root layer sanitised like a file.
 No USD file can hold code: the importer's hooks are Blender add-ons, not file content.
 """
 from __future__ import annotations
@@ -30,8 +31,6 @@ __all__ = ["usd_triangles", "usd_up_axis", "usd_meters_per_unit", "prepare_usd"]
 _LAYER_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 #: Layers one asset may pull in (references of references ...).
 _MAX_LAYERS = 512
-#: Unpacked bytes of a .usdz package past which it is refused (a zip bomb).
-MAX_UNPACKED = 4 << 30
 
 
 def _sdf():
@@ -89,44 +88,25 @@ class _package:
 
 
 def _unpack(path: Path, into: Path) -> tuple[Path, list[str]]:
-    """Unpack a .usdz into ``into``; returns its root layer (the first member, by the USDZ
-    spec) and the member names. Members whose names leave the package are not unpacked."""
-    try:
-        zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError) as e:
-        raise AssetError(f"not a USDZ package ({e})", path) from None
-    with zf:
-        infos = [i for i in zf.infolist() if not i.is_dir()]
-        if not infos:
+    """Unpack a .usdz into ``into`` under the one archive policy (member names and bomb caps:
+    :func:`orgdata.meshes.archive.safe_members`, judged before anything is written); returns
+    its root layer (the first member, by the USDZ spec) and the member names."""
+    from .archive import extract_member, open_zip, safe_members
+
+    if not zipfile.is_zipfile(path):
+        raise AssetError("not a USDZ package (not a zip archive)", path)
+    with open_zip(path, "USDZ package") as zf:
+        members = safe_members(zf, path, "USDZ package")
+        if not members:
             raise AssetError("empty USDZ package", path)
-        if sum(i.file_size for i in infos) > MAX_UNPACKED:
-            raise AssetError(f"USDZ package unpacks to more than {MAX_UNPACKED >> 30} GiB", path)
-        names = []
-        root = None
-        for i in infos:
-            ref = resolve_reference(into, i.filename, uri=False) if not _bad_member(i.filename) else None
-            if ref is None or ref.problem == "outside":
-                continue  # a member named outside the package: never written
-            target = (into / i.filename.replace("\\", "/")).resolve()
-            try:  # a member under a name that another member made a file: OSError
-                target.parent.mkdir(parents=True, exist_ok=True)
-                with zf.open(i) as src, open(target, "wb") as dst:
-                    while chunk := src.read(1 << 20):
-                        dst.write(chunk)
-            except (zipfile.BadZipFile, OSError, EOFError) as e:
-                raise AssetError(f"corrupt USDZ package member {i.filename!r} ({e})", path) from None
-            names.append(i.filename)
-            if root is None:
-                root = target
-        if root is None or root.suffix.lower() not in (".usd", ".usda", ".usdc"):
+        if members[0].name.rsplit(".", 1)[-1].lower() not in ("usd", "usda", "usdc"):
             raise AssetError("USDZ package does not start with a USD layer", path)
-    return root, names
-
-
-def _bad_member(name: str) -> bool:
-    n = name.replace("\\", "/")
-    return not n or n.startswith("/") or "\x00" in n or re.match(r"^[A-Za-z]:", n) is not None or \
-        any(part == ".." for part in n.split("/"))
+        root = None
+        for m in members:
+            target = extract_member(zf, m, into, path, "USDZ package")
+            if root is None:
+                root = target.resolve()
+    return root, [m.name for m in members]
 
 
 #: How much of a USDA file is read for its layer metadata before parsing it all.

@@ -1,0 +1,142 @@
+"""One bomb rule for every container and one pixel budget for every format.
+
+A ``.zip``, a ``.usdz`` package and a 3MF package are judged by the same archive policy
+(:func:`orgdata.meshes.archive.safe_members`) before a byte is written: member count, total
+bytes, each member's ratio and the whole archive's ratio against its size on disk. The bombs
+here are built from one deflated MiB of zeros repeated (a valid deflate stream, written
+without ever holding the expanded bytes), so each test file stays around 1 MB.
+"""
+from __future__ import annotations
+
+import os
+import struct
+import tempfile
+import zlib
+from pathlib import Path
+
+import pytest
+
+from orgdata.meshes import AssetError, Limits, prepare_input, triangle_lower_bound
+from orgdata.meshes.archive import MAX_RATIO
+
+MiB = 1 << 20
+
+
+def _deflated_zeros(mib: int) -> tuple[bytes, int]:
+    """A raw deflate stream of ``mib`` MiB of zeros (~1 KiB per MiB) and its CRC-32: one MiB
+    compressed after a full flush is the same bytes every time, so it is compressed once."""
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    piece = c.compress(bytes(MiB)) + c.flush(zlib.Z_FULL_FLUSH)
+    crc, one = 0, bytes(MiB)
+    for _ in range(mib):
+        crc = zlib.crc32(one, crc)
+    return piece * mib + c.flush(zlib.Z_FINISH), crc
+
+
+def _raw_zip(path: Path, members: list[tuple[str, bytes, int, int, int]]) -> Path:
+    """A zip of ``(name, data, crc, uncompressed size, method)`` members (8: deflated, 0:
+    stored) whose data is written as given (the zip format, without zipfile's compressor)."""
+    local, central = bytearray(), bytearray()
+    for name, data, crc, size, method in members:
+        n = name.encode()
+        off = len(local)
+        local += struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0, crc, len(data), size,
+                             len(n), 0) + n + data
+        central += struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0, crc, len(data),
+                               size, len(n), 0, 0, 0, 0, 0, off) + n
+    eocd = struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(members), len(members), len(central), len(local), 0)
+    path.write_bytes(bytes(local + central + eocd))
+    return path
+
+
+def _stored(name: str, data: bytes) -> tuple[str, bytes, int, int, int]:
+    return name, data, zlib.crc32(data), len(data), 0
+
+
+_BOX_USDA = b"""#usda 1.0
+(
+    upAxis = "Z"
+)
+def Mesh "box"
+{
+    int[] faceVertexCounts = [3]
+    int[] faceVertexIndices = [0, 1, 2]
+    point3f[] points = [(0, 0, 0), (1, 0, 0), (0, 1, 0)]
+}
+"""
+
+
+def _written(folder: Path) -> int:
+    return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+
+
+def _refused(path: Path, tmp: Path, words: str) -> None:
+    imp = tmp / f"imp_{path.name}"
+    imp.mkdir()
+    with pytest.raises(AssetError) as e:
+        prepare_input(path, imp)
+    assert words in str(e.value), str(e.value)
+    assert _written(imp) == 0, f"{_written(imp):,} bytes written before the bomb was refused"
+
+
+def test_usdz_with_a_1_gib_member_is_refused_like_the_same_zip(tmp_path):
+    """The member that a .zip refuses at 200× is refused in a .usdz too, before the package is
+    unpacked anywhere (pre-flight's import folder, or TMPDIR for the triangle count)."""
+    zeros, crc = _deflated_zeros(1024)
+    member = ("pad.bin", zeros, crc, 1024 * MiB, 8)
+    usdz = _raw_zip(tmp_path / "bomb.usdz", [_stored("root.usda", _BOX_USDA), member])
+    z = _raw_zip(tmp_path / "bomb.zip", [_stored("root.usda", _BOX_USDA), member])
+    assert usdz.stat().st_size < 1.1e6
+    want = f"member 'pad.bin' expands {1024 * MiB / len(zeros):.0f}× ({len(zeros)} → {1024 * MiB} bytes), over {MAX_RATIO}× (zip bomb guard)"
+    _refused(z, tmp_path, want)
+    _refused(usdz, tmp_path, want.replace("member", "USDZ package member", 1))
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    old = tempfile.tempdir
+    tempfile.tempdir = str(scratch)
+    try:
+        assert triangle_lower_bound(usdz) is None  # the bound is unknown: the package is not unpacked
+    finally:
+        tempfile.tempdir = old
+    assert _written(scratch) == 0
+
+
+def test_many_small_members_are_one_bomb(tmp_path):
+    """1024 members of 1 MiB of zeros each: no member is over the per-member floor, the
+    archive as a whole expands ~1000× and is refused before writing its 1 GiB."""
+    zeros, crc = _deflated_zeros(1)
+    members = [(f"pad/{i:04d}.bin", zeros, crc, MiB, 8) for i in range(1024)]
+    obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+    z = _raw_zip(tmp_path / "many.zip", [_stored("m.obj", obj)] + members)
+    assert z.stat().st_size < 1.5e6
+    with pytest.raises(AssetError) as e:
+        imp = tmp_path / "imp"
+        imp.mkdir()
+        prepare_input(z, imp)
+    r = str(e.value)
+    assert f"as a whole ({z.stat().st_size:,} → {1024 * MiB + len(obj):,} bytes in 1025 members), " \
+           f"over {MAX_RATIO}× (zip bomb guard)" in r, r
+    assert _written(imp) == 0
+    # the same rule holds for a 3MF package (its thumbnails and textures are members too)
+    tmf = _raw_zip(tmp_path / "many.3mf", [_stored("3D/3dmodel.model", b"<model/>")] + members)
+    _refused(tmf, tmp_path, "3MF package expands")
+    # and for a USDZ package
+    usdz = _raw_zip(tmp_path / "many.usdz", [_stored("root.usda", _BOX_USDA)] + members)
+    _refused(usdz, tmp_path, "USDZ package expands")
+
+
+def test_an_ordinary_compressed_archive_is_not_a_bomb(tmp_path):
+    """A text mesh compresses ~5×: far from the ratio; a small archive of zeros (under the
+    1 MiB floor) is not held to a ratio at all."""
+    import zipfile
+
+    rows = "".join(f"v {i * 0.001:.6f} {(i * 7919) % 1000 * 0.001:.6f} {(i * 104729) % 997 * 0.001:.6f}\n"
+                   for i in range(60000))
+    obj = (rows + "f 1 2 3\n").encode()
+    with zipfile.ZipFile(tmp_path / "ok.zip", "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("m.obj", obj)
+        zf.writestr("pad.txt", bytes(512 << 10))
+    imp = tmp_path / "imp"
+    imp.mkdir()
+    prep = prepare_input(tmp_path / "ok.zip", imp, Limits())
+    assert prep.kind == "obj" and prep.import_path.is_file()
