@@ -140,3 +140,43 @@ def test_an_ordinary_compressed_archive_is_not_a_bomb(tmp_path):
     imp.mkdir()
     prep = prepare_input(tmp_path / "ok.zip", imp, Limits())
     assert prep.kind == "obj" and prep.import_path.is_file()
+
+
+def _blend_with_packed_png(path: Path, declare: tuple[int, int] | None) -> Path:
+    """A .blend holding one packed 4×4 PNG, its header then made to declare ``declare``
+    (width, height) px: the bytes of a 60000² image's header without its 14 GB."""
+    bpy = pytest.importorskip("bpy")
+    img = bpy.data.images.new("bomb", 4, 4)
+    img.pixels = [1.0, 0.0, 0.0, 1.0] * 16
+    img.pack()
+    me = bpy.data.meshes.new("tri")
+    me.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
+    ob = bpy.data.objects.new("tri", me)
+    mat = bpy.data.materials.new("m")
+    node = mat.node_tree.nodes.new("ShaderNodeTexImage")
+    node.image = img
+    me.materials.append(mat)
+    sc = bpy.data.scenes.new("Packed")
+    sc.collection.objects.link(ob)
+    made = {img, me, ob, mat, sc}
+    bpy.data.libraries.write(str(path), made, compress=False)
+    bpy.data.batch_remove(list(made))
+    if declare is not None:
+        data = bytearray(path.read_bytes())
+        at = data.index(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR") + 16
+        data[at:at + 8] = struct.pack(">II", *declare)
+        path.write_bytes(bytes(data))
+    return path
+
+
+@pytest.mark.blender
+def test_a_packed_image_in_a_blend_is_held_to_the_pixel_budget(tmp_path):
+    """The 60000² PNG that fails an OBJ/glTF/FBX as ``input`` fails a .blend that packs it,
+    in pre-flight, from its header; a small packed image passes."""
+    bomb = _blend_with_packed_png(tmp_path / "bomb.blend", (60000, 60000))
+    ok = _blend_with_packed_png(tmp_path / "ok.blend", None)
+    _refused(bomb, tmp_path, "texture bomb (packed in the .blend): PNG declares 60000×60000 = 3600000000 px, "
+                             "over job.max_texture_px")
+    imp = tmp_path / "imp_ok"
+    imp.mkdir()
+    assert prepare_input(ok, imp).kind == "blend"

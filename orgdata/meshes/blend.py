@@ -13,7 +13,9 @@ point caches and fluid caches (:data:`PATH_FIELDS`). :func:`prepare_blend` decid
 :func:`~orgdata.meshes.refs.resolve_reference` (``//`` is the file's folder), copies what is
 inside the asset's folder into the import folder (linked libraries as sanitised copies, in
 turn) and rewrites the field to the copy's ``//name``; every other path is zeroed in the
-copy, with a warning. Packed files are used from the file and need no path.
+copy, with a warning. Packed files are used from the file and need no path; packed images are
+held to the pixel budget of every format's textures (``job.max_texture_px``, from their
+headers): over it, the object is an ``input`` failure.
 """
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ from .refs import ImportDir, resolve_reference
 from ..errors import warning
 
 __all__ = ["BlendFile", "PATH_FIELDS", "blend_triangles", "blend_meters_per_unit", "prepare_blend",
-           "blend_scene_name"]
+           "blend_scene_name", "packed_images"]
 
 _GZIP = b"\x1f\x8b"
 _ZSTD = b"\x28\xb5\x2f\xfd"
@@ -403,13 +405,66 @@ def _is_packed(bf: BlendFile, st: str, at: int) -> bool:
     return False
 
 
+def _packed_data(bf: BlendFile, pf_old: int) -> bytes | None:
+    """The bytes of the ``PackedFile`` at old address ``pf_old`` (its ``data`` block, cut to
+    its ``size``), or None when the file does not hold them."""
+    blk = bf.by_old.get(pf_old)
+    fs, fd = bf.field("PackedFile", "size"), bf.field("PackedFile", "data")
+    if blk is None or fs is None or fd is None or blk.length < bf.struct_size("PackedFile"):
+        return None
+    size = bf.read_int(blk.offset + fs.offset, fs)
+    data = bf.by_old.get(bf.read_int(blk.offset + fd.offset, fd))
+    if data is None or size <= 0:
+        return None
+    return bytes(bf.data[data.offset:data.offset + min(size, data.length)])
+
+
+def packed_images(bf: BlendFile):
+    """``(image name, bytes)`` of every image packed into the file: ``Image.packedfile``
+    (older files) and each of ``Image.packedfiles`` (views, UDIM tiles)."""
+    f_one, f_list = bf.field("Image", "packedfile"), bf.field("Image", "packedfiles")
+    first, nxt = bf.field("ListBase", "first"), bf.field("ImagePackedFile", "next")
+    f_pf = bf.field("ImagePackedFile", "packedfile")
+    for blk, at in bf.elements("Image"):
+        label = (bf.id_name(blk) or "IM?")[2:]
+        olds = []
+        if f_one is not None and f_one.pointer:
+            olds.append(bf.read_int(at + f_one.offset, f_one))
+        if f_list is not None and first is not None and nxt is not None and f_pf is not None:
+            item, hops = bf.read_int(at + f_list.offset + first.offset, first), 0
+            while item and hops < 4096:  # a list that loops is cut, never followed forever
+                b = bf.by_old.get(item)
+                if b is None:
+                    break
+                olds.append(bf.read_int(b.offset + f_pf.offset, f_pf))
+                item, hops = bf.read_int(b.offset + nxt.offset, nxt), hops + 1
+        for old in olds:
+            data = _packed_data(bf, old) if old else None
+            if data is not None:
+                yield label, data
+
+
+def _check_packed_images(bf: BlendFile, src: Path, limits: Limits) -> None:
+    """Packed images under the pixel budget every format's textures are held to
+    (``job.max_texture_px``, read from the image's header): over it, :class:`AssetError`, as
+    the same image in an OBJ, glTF or FBX."""
+    from .images import check_image
+
+    for label, data in packed_images(bf):
+        chk = check_image(data[:1 << 16], limits.texture_px)  # the header is all it needs here
+        if chk.problem == "too-large":
+            raise AssetError(f"texture {label} (packed in the .blend): {chk.why}", src)
+
+
 def _sanitise(src: Path, out: ImportDir, boundary: Path, warnings: list[str], seen: dict[Path, str],
-              depth: int = 0, bf: BlendFile | None = None) -> str:
+              depth: int = 0, bf: BlendFile | None = None, limits: Limits | None = None) -> str:
     """Write the sanitised copy of ``src`` (a .blend inside ``boundary``) into ``out``; returns
-    its name. Linked libraries are sanitised in turn (``seen``: cycles and repeats)."""
+    its name. Linked libraries are sanitised in turn (``seen``: cycles and repeats); packed
+    images over ``limits``' pixel budget fail it."""
     name = f"b{len(seen):03d}_{re.sub(r'[^A-Za-z0-9._-]', '_', src.stem)[-60:] or 'lib'}.blend"
     seen[src] = name
     bf = bf or open_blend(src)
+    _check_packed_images(bf, src, limits or Limits())
     data = bytearray(bf.data)
     bf.data = data
     folder = src.parent
@@ -444,7 +499,8 @@ def _sanitise(src: Path, out: ImportDir, boundary: Path, warnings: list[str], se
                     elif st == _LIBRARY:
                         if depth >= 16:
                             raise AssetError(f"linked libraries nested deeper than 16 ({text})", src)
-                        sub = seen.get(ref.target) or _sanitise(ref.target, out, boundary, warnings, seen, depth + 1)
+                        sub = seen.get(ref.target) or _sanitise(ref.target, out, boundary, warnings, seen, depth + 1,
+                                                                 limits=limits)
                         new = b"//" + sub.encode()
                     else:
                         new = b"//" + out.name_for(ref.target).encode()
@@ -478,7 +534,7 @@ def _prepare_blend(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     scene = blend_scene_name(bf)
     if scene is None:
         raise AssetError(".blend file has no scene", path)
-    name = _sanitise(path, out, path.parent, warnings, {}, bf=bf)
+    name = _sanitise(path, out, path.parent, warnings, {}, bf=bf, limits=limits)
     # duplicates: a library shared by several users is warned about once per reference
     prep = PreparedInput(path, out.root / name, "blend", list(dict.fromkeys(warnings)))
     prep.importer_options["scene"] = scene
