@@ -37,6 +37,8 @@ WARNING_KINDS = {
     "texture-too-large": "a texture above the pixel budget (job.max_texture_px): base colour instead",
     # not a failure: the spec asked for it, the texture renders (qc's texture_failed ignores it)
     "texture-downscaled": "a texture imported downscaled to job.texture_max_side_px, as the spec asks",
+    "texture-unmapped": "a texture the file names but gives no texture coordinates for: not rendered",
+    "colors-unread": "colours the file carries that no importer renders (a colour set of a type Blender drops)",
     "reference-outside": "a reference outside the asset's folder, not followed",
     "vertex-colors": "vertex colours dropped or clamped (NaN or out of range)",
     "script-blocked": "Python in the file (a driver expression) removed, never run: the stored value shows",

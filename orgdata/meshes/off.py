@@ -3,7 +3,9 @@
 Our own reader, since trimesh 5.2.5's drops colours and knows only ``OFF``/``COFF``: the
 header keyword (optional) is ``[ST][C][N]OFF``; then ``nv nf ne``; ``nv`` vertex lines
 ``x y z [nx ny nz] [r g b [a]] [u v]``; ``nf`` face lines ``n i0 … i(n-1) [r g b [a]]``
-(polygons are fan-triangulated; colours as floats in [0, 1] or integers 0..255). Vertex and
+(polygons are fan-triangulated; colours as floats in [0, 1] or integers 0..255; a plain ``OFF``
+header whose rows carry 3 or 4 columns more than ``x y z`` has them read as colours when they
+can be, else a ``colors-unread:`` warning says they were ignored). Vertex and
 face colours are kept (a NaN/inf colour drops them, out-of-range ones are clamped, with a
 ``vertex-colors:`` warning); normals and texture coordinates are not needed and dropped
 (OFF names no texture). Binary OFF, 4-D (``4OFF``) and ``nOFF`` are refused by name. OFF
@@ -85,9 +87,11 @@ def _colour(vals: np.ndarray) -> np.ndarray:
     return vals
 
 
-def read_off(data: bytes, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, int]:
+def read_off(data: bytes, path: Path, notes: list[str] | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, int]:
     """``(vertices (n, 3), triangles (m, 3) int, vertex RGBA (n, 4) | None, face RGBA (m, 4) |
-    None, faces)`` of an ASCII OFF file; :class:`AssetError` naming what is wrong."""
+    None, faces)`` of an ASCII OFF file; :class:`AssetError` naming what is wrong. Columns
+    that are not read as colours are said in ``notes`` (warning lines)."""
     if b"\x00" in data[:_HEAD]:
         raise AssetError("not a valid OFF file (binary data)", path)
     try:
@@ -133,6 +137,17 @@ def read_off(data: bytes, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
     ncol = V.shape[1] - col0 - (2 if flags["st"] else 0) if nv else 0
     if flags["c"] and ncol in (3, 4):
         vcol = _colour(V[:, col0:col0 + ncol])
+    elif not any(flags.values()) and ncol in (3, 4) and min(width) == max(width):
+        # "OFF" whose rows carry r g b [a] anyway (exporters that omit the C): colours when
+        # they can be (integers 0..255 or values in [0, 1]); anything else is said, not guessed
+        extra = V[:, 3:3 + ncol]
+        ints = np.all(extra == np.round(extra)) and extra.min() >= 0 and extra.max() <= 255
+        if np.isfinite(extra).all() and (ints or (extra.min() >= 0 and extra.max() <= 1)):
+            vcol = _colour(extra)
+        elif notes is not None:
+            notes.append(warning("colors-unread", f"vertex rows carry {ncol} more columns than x y z under a "
+                                                  f"plain OFF header and they are not colours (values "
+                                                  f"{np.nanmin(extra):g} to {np.nanmax(extra):g}): ignored"))
     ftok = [ln.split() for ln in flines]
     fast = _uniform_faces(ftok)
     if fast is not None:
@@ -198,11 +213,11 @@ def _ragged_faces(ftok: list[list[str]], path: Path):
 def prepare_off(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     import trimesh
 
-    V, T, vcol, fcol, _ = read_off(path.read_bytes(), path)
+    warnings: list[str] = []
+    V, T, vcol, fcol, _ = read_off(path.read_bytes(), path, warnings)
     if len(T) == 0:
         raise AssetError("zero triangles (no faces)", path)
     check_triangle_budget(len(T), limits.max_triangles, path)
-    warnings: list[str] = []
     colours = None
     for which, c in (("vertex", vcol), ("face", fcol)):
         if c is None or colours is not None:

@@ -1,5 +1,17 @@
 """PLY and STL pre-flight: magic, size, PLY's float vertex colours and its ``comment
-TextureFile`` reference."""
+TextureFile`` reference.
+
+Every colour a PLY carries reaches the image. Blender's PLY importer reads vertex colours
+(``red``/``green``/``blue`` on ``vertex``) and UVs, but neither face colours nor the
+``TextureFile`` image: a PLY whose colour is in those (face colours and no vertex colours; a
+``TextureFile`` inside the asset's folder with per-vertex ``s``/``t``, ``u``/``v``,
+``texture_u``/``texture_v`` or a face ``texcoord`` list) is converted to a GLB in pre-flight
+(:mod:`orgdata.meshes.convert`: face colours become per-corner vertex colours, the texture a
+glTF base-colour texture) and imported as glTF by both renderers. A ``TextureFile`` without
+texture coordinates cannot be mapped: ``texture-unmapped`` warning. ASCII data with blank or
+``comment`` lines between its rows (which Blender's reader fails on with "unknown error") is
+read without them.
+"""
 from __future__ import annotations
 
 import re
@@ -26,27 +38,108 @@ def prepare_ply(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
         raise AssetError("not a valid PLY file (no end_header)", path)
     header, body = data[:end], data[end:]
     warnings: list[str] = []
+    elements = _elements(header)
+    clean = _ascii_rows_only(header, body)
+    changed = clean is not None
+    if changed:
+        body = clean
     fixed = _fix_ply_colors(header, body, warnings)
     if fixed is not None:
         header, body = fixed
-    if not _TEXTURE_FILE.search(header):
-        if fixed is None:
-            return PreparedInput(path, path, "ply", [])
-        dst = out.main_path(path)
-        dst.write_bytes(header + body)
-        return PreparedInput(path, dst, "ply", warnings)
+        changed = True
+    followed: list[str] = []
 
     def texture(m: re.Match) -> bytes:
         ref = m.group(2).decode("utf-8", errors="replace")
         name = follow_texture(path.parent, ref, "TextureFile", out, limits, warnings, path)
         if name is not None:
+            followed.append(ref)
             return m.group(1) + b" TextureFile " + name.encode() + m.group(3)
         return b"comment" + m.group(3)
 
-    header = _TEXTURE_FILE.sub(texture, header)
+    if _TEXTURE_FILE.search(header):
+        header = _TEXTURE_FILE.sub(texture, header)
+        changed = True
+    uv = _has_uv(elements)
+    if followed and not uv:
+        warnings.append(warning("texture-unmapped", f"TextureFile {followed[0]}: the PLY has no texture "
+                                                    "coordinates to map it with: not rendered"))
+    glb = (followed and uv) or _has_face_colours(elements)
+    if not changed and not glb:
+        return PreparedInput(path, path, "ply", [])
     dst = out.main_path(path)
     dst.write_bytes(header + body)
+    if glb:
+        return _ply_as_glb(dst, path, out, limits, warnings)
     return PreparedInput(path, dst, "ply", warnings)
+
+
+def _elements(header: bytes) -> list[tuple[str, list[str]]]:
+    """``[(element name, [property names])]`` in header order (a list property by its name)."""
+    elems: list[tuple[str, list[str]]] = []
+    for line in header.decode("ascii", errors="replace").splitlines():
+        t = line.split()
+        if len(t) >= 3 and t[0] == "element":
+            elems.append((t[1], []))
+        elif len(t) >= 3 and t[0] == "property" and elems:
+            elems[-1][1].append(t[-1].lower())
+    return elems
+
+
+def _props(elements, name: str) -> set[str]:
+    return next((set(p) for e, p in elements if e == name), set())
+
+
+def _has_face_colours(elements) -> bool:
+    """Colours on ``face`` and none on ``vertex`` (vertex colours are Blender's own and win)."""
+    return bool(_props(elements, "face") & _COLOR_NAMES) and not (_props(elements, "vertex") & _COLOR_NAMES)
+
+
+_UV_PAIRS = (("s", "t"), ("u", "v"), ("texture_u", "texture_v"), ("texture_s", "texture_t"))
+
+
+def _has_uv(elements) -> bool:
+    v = _props(elements, "vertex")
+    return any(a in v and b in v for a, b in _UV_PAIRS) or "texcoord" in _props(elements, "face")
+
+
+def _ascii_rows_only(header: bytes, body: bytes) -> bytes | None:
+    """An ASCII body (``body`` starts at ``end_header``) without the blank and ``comment``
+    lines among its data rows, or None when it has none (or is binary)."""
+    if not re.search(rb"^format\s+ascii\b", header, re.M):
+        return None
+    nl = body.find(b"\n")
+    start, payload = body[:nl + 1], body[nl + 1:].rstrip(b"\r\n")
+    if b"comment" not in payload and not re.search(rb"(^|\n)[ \t\r]*(\n|$)", payload):
+        return None
+    rows = payload.split(b"\n")
+    keep = [r for r in rows if r.strip() and not r.lstrip().startswith(b"comment")]
+    if len(keep) == len(rows):
+        return None
+    return start + b"\n".join(keep) + b"\n"
+
+
+def _ply_as_glb(ply: Path, source: Path, out: ImportDir, limits: Limits, warnings: list[str]) -> PreparedInput:
+    """The sanitised PLY ``ply`` (in the import folder; its ``TextureFile`` a checked copy
+    there) as a GLB whose colours are the PLY's: its texture, else its face colours as
+    per-corner vertex colours."""
+    import trimesh
+
+    from .convert import ContainedResolver, write_glb
+
+    try:
+        mesh = trimesh.load(str(ply), file_type="ply", resolver=ContainedResolver(out.root), process=False)
+    except Exception as e:  # noqa: BLE001 - trimesh's reader on a file Blender's would have read
+        raise AssetError(f"PLY conversion failed: {type(e).__name__}: {' '.join(str(e).split())[:160]}",
+                         source) from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise AssetError("zero triangles (no faces)", source)
+    if mesh.visual.kind == "face":
+        fc = np.asarray(mesh.visual.face_colors, dtype=np.uint8)
+        T = np.asarray(mesh.faces)
+        mesh = trimesh.Trimesh(np.asarray(mesh.vertices)[T.ravel()], np.arange(3 * len(T)).reshape(-1, 3),
+                               vertex_colors=np.repeat(fc, 3, axis=0), process=False)
+    return write_glb(trimesh.Scene(mesh), out, source, out.up_axis or "y", limits, warnings)
 
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",

@@ -1,0 +1,134 @@
+"""Every colour a file carries reaches the image, or a warning says why not: PLY face colours
+and its ``TextureFile``, colour columns in a plain ``OFF`` header, and PLY data with blank or
+``comment`` lines among its rows. Each file is rendered by Blender at 32² and its object's
+pixels measured against the colour the file states."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from orgdata.meshes import AssetError, prepare_input
+
+pytestmark = pytest.mark.blender
+bpy = pytest.importorskip("bpy")
+
+from test_blender import SPEC, session  # noqa: E402,F401 - session: a fixture
+
+from orgdata.geometry.sampler import sample_view  # noqa: E402
+
+RED, GREEN = (230, 20, 20), (20, 200, 20)
+
+
+def _box() -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=(1.0, 0.8, 0.6))
+
+
+def _ascii_ply(mesh: trimesh.Trimesh, face_rgb=None, uv: bool = False, texture: str | None = None,
+               junk_rows: bool = False) -> bytes:
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    head = ["ply", "format ascii 1.0"] + ([f"comment TextureFile {texture}"] if texture else [])
+    head += [f"element vertex {len(V)}", "property float x", "property float y", "property float z"]
+    head += ["property float s", "property float t"] if uv else []
+    head += [f"element face {len(F)}", "property list uchar int vertex_indices"]
+    head += ["property uchar red", "property uchar green", "property uchar blue"] if face_rgb is not None else []
+    rows = [" ".join(f"{x:.6f}" for x in v) + (f" {v[0] + 0.5:.6f} {v[1] + 0.5:.6f}" if uv else "") for v in V]
+    for i, f in enumerate(F):
+        rows.append("3 " + " ".join(map(str, f)) + ("" if face_rgb is None else " " + " ".join(map(str, face_rgb[i]))))
+    if junk_rows:  # what hand-edited and some exporters' files hold between rows
+        rows.insert(3, "")
+        rows.insert(len(V) + 1, "comment faces follow")
+        rows.insert(len(V) + 2, "   ")
+    return ("\n".join(head + ["end_header"] + rows) + "\n").encode()
+
+
+def _object_rgb(session, path: Path) -> tuple[np.ndarray, object]:
+    """The object's pixels (alpha > 0.9) of a 32² front view under a uniform white world."""
+    lo = session.load_object(path)
+    P = lo.triangles.reshape(-1, 3)
+    c = (P.min(0) + P.max(0)) / 2
+    r = float(np.linalg.norm(P - c, axis=1).max())
+    sv = sample_view(SPEC.camera, 32, 32, 0, "c", 0, c, r)
+    out = session.render_view(sv.camera, [], 1.0, dataclasses.replace(SPEC.render, samples=4))
+    rgba = out.rgba.astype(np.float64)
+    px = rgba[rgba[..., 3] > 230][:, :3]
+    assert len(px) > 50, "the object covers too few pixels to judge its colour"
+    return px, lo
+
+
+def _is(px: np.ndarray, rgb) -> bool:
+    """Most pixels have the hue of ``rgb``: its strongest channel ≥ 2× each other channel."""
+    k = int(np.argmax(rgb))
+    others = [j for j in range(3) if j != k]
+    return float(np.mean(np.all(px[:, [k]] >= 2 * px[:, others] + 1, axis=1))) > 0.8
+
+
+def test_ply_face_colours_render(session, tmp_path):
+    m = _box()
+    p = tmp_path / "faces.ply"
+    p.write_bytes(_ascii_ply(m, face_rgb=np.tile(RED, (len(m.faces), 1))))
+    px, lo = _object_rgb(session, p)
+    assert _is(px, RED), px.mean(0)
+    assert lo.vertex_colors and lo.warnings == []
+    # per face, not averaged over shared vertices: two colours stay two colours
+    two = np.array([RED if i % 2 else GREEN for i in range(len(m.faces))])
+    (tmp_path / "two.ply").write_bytes(_ascii_ply(m, face_rgb=two))
+    (tmp_path / "imp_two").mkdir()
+    prep = prepare_input(tmp_path / "two.ply", tmp_path / "imp_two")
+    g = next(iter(trimesh.load(prep.import_path, force="scene").geometry.values()))
+    assert {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]} == {RED, GREEN}
+
+
+def test_ply_texture_file_renders(session, tmp_path):
+    from PIL import Image
+
+    Image.new("RGB", (8, 8), RED).save(tmp_path / "red.png")
+    p = tmp_path / "textured.ply"
+    p.write_bytes(_ascii_ply(_box(), uv=True, texture="red.png"))
+    px, lo = _object_rgb(session, p)
+    assert _is(px, RED), px.mean(0)
+    assert not lo.untextured and lo.warnings == []
+    # a TextureFile with no texture coordinates cannot be mapped: said, not silently grey
+    (tmp_path / "nouv.ply").write_bytes(_ascii_ply(_box(), texture="red.png"))
+    lo = session.load_object(tmp_path / "nouv.ply")
+    assert lo.warnings == ["texture-unmapped: TextureFile red.png: the PLY has no texture coordinates to map "
+                           "it with: not rendered"]
+
+
+def test_ascii_ply_with_blank_and_comment_rows_loads(session, tmp_path):
+    p = tmp_path / "junk.ply"
+    p.write_bytes(_ascii_ply(_box(), junk_rows=True))
+    lo = session.load_object(p)
+    assert len(lo.triangles) == 12
+
+
+def test_plain_off_header_with_colour_columns(session, tmp_path):
+    """``OFF`` (no ``C``) whose vertex rows carry ``r g b``: read as colours (values 0..255 or
+    in [0, 1]); three columns with negative values cannot be colours: said."""
+    m = _box()
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    rows = [" ".join(f"{x:.6f}" for x in v) + " 230 20 20" for v in V]
+    text = "OFF\n" + f"{len(V)} {len(F)} 0\n" + "\n".join(rows) + "\n" + "\n".join("3 " + " ".join(map(str, f)) for f in F)
+    (tmp_path / "plain.off").write_text(text + "\n")
+    px, lo = _object_rgb(session, tmp_path / "plain.off")
+    assert _is(px, RED), px.mean(0)
+    assert lo.vertex_colors and lo.warnings == []
+    rows = [" ".join(f"{x:.6f}" for x in v) + " 0 -1 0" for v in V]
+    text = "OFF\n" + f"{len(V)} {len(F)} 0\n" + "\n".join(rows) + "\n" + "\n".join("3 " + " ".join(map(str, f)) for f in F)
+    (tmp_path / "normals.off").write_text(text + "\n")
+    imp = tmp_path / "imp_n"
+    imp.mkdir()
+    assert prepare_input(tmp_path / "normals.off", imp).warnings == [
+        "colors-unread: vertex rows carry 3 more columns than x y z under a plain OFF header and they "
+        "are not colours (values -1 to 0): ignored"]
+
+
+def test_bad_ply_still_fails_with_its_reason(tmp_path):
+    p = tmp_path / "x.ply"
+    p.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n")
+    (tmp_path / "imp").mkdir()
+    with pytest.raises(AssetError, match="no end_header"):
+        prepare_input(p, tmp_path / "imp")
