@@ -38,7 +38,7 @@ WARNING_KINDS = {
     # not a failure: the spec asked for it, the texture renders (qc's texture_failed ignores it)
     "texture-downscaled": "a texture imported downscaled to job.texture_max_side_px, as the spec asks",
     "texture-unmapped": "a texture the file names but gives no texture coordinates for: not rendered",
-    "colors-unread": "colours the file carries that no importer renders (a colour set of a type Blender drops)",
+    "colors-unread": "columns or sets the file may hold colours in that are not rendered (not colours after all)",
     "reference-outside": "a reference outside the asset's folder, not followed",
     "vertex-colors": "vertex colours dropped or clamped (NaN or out of range)",
     "script-blocked": "Python in the file (a driver expression) removed, never run: the stored value shows",

@@ -132,3 +132,45 @@ def test_bad_ply_still_fails_with_its_reason(tmp_path):
     (tmp_path / "imp").mkdir()
     with pytest.raises(AssetError, match="no end_header"):
         prepare_input(p, tmp_path / "imp")
+
+
+def _textured_3mf(path: Path, png: bytes | None) -> Path:
+    """A 3MF box whose every triangle is mapped by a ``texture2dgroup`` onto ``/3D/Texture/t.png``
+    (``png``: its bytes; None: the package lacks it), one more triangle coloured green."""
+    import zipfile
+
+    m = _box()
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    verts = "".join(f'<vertex x="{x:.6f}" y="{y:.6f}" z="{z:.6f}"/>' for x, y, z in V)
+    tris = "".join(f'<triangle v1="{a}" v2="{b}" v3="{c}" pid="2" p1="0" p2="1" p3="2"/>' for a, b, c in F)
+    model = f"""<?xml version="1.0" encoding="UTF-8"?>
+<model unit="millimeter" xmlns="http://schemas.microsoft.com/3dmanufacturing/core/2015/02"
+ xmlns:m="http://schemas.microsoft.com/3dmanufacturing/material/2015/02">
+ <resources>
+  <m:texture2d id="1" path="/3D/Texture/t.png" contenttype="image/png"/>
+  <m:texture2dgroup id="2" texid="1"><m:tex2coord u="0.1" v="0.1"/><m:tex2coord u="0.9" v="0.1"/><m:tex2coord u="0.5" v="0.9"/></m:texture2dgroup>
+  <object id="3" type="model"><mesh><vertices>{verts}</vertices><triangles>{tris}</triangles></mesh></object>
+ </resources>
+ <build><item objectid="3"/></build>
+</model>"""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("3D/3dmodel.model", model)
+        if png is not None:
+            z.writestr("3D/Texture/t.png", png)
+    return path
+
+
+def test_3mf_texture_renders(session, tmp_path):
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (8, 8), RED).save(buf, format="PNG")
+    px, lo = _object_rgb(session, _textured_3mf(tmp_path / "tex.3mf", buf.getvalue()))
+    assert _is(px, RED), px.mean(0)
+    assert not lo.untextured and lo.warnings == []
+    (tmp_path / "imp").mkdir()
+    prep = prepare_input(_textured_3mf(tmp_path / "lacks.3mf", None), tmp_path / "imp")
+    assert prep.warnings == ["texture-missing: 3MF texture /3D/Texture/t.png is not in the package: "
+                             "its triangles show their colour"]

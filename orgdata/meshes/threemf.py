@@ -8,8 +8,10 @@ reader keeps no colour and drops build items whose ``p:path`` names another part
 part's build items, their objects' meshes and components (support structures left out) (across parts, Production extension),
 transforms composed, and the colours of ``<basematerials>`` and ``<m:colorgroup>`` (per
 triangle, or per corner through ``p2``/``p3``) as vertex colours; trimesh writes the GLB. No
-member but the model parts and ``_rels/.rels`` is read; textures (``m:texture2d``) are not
-carried (a flat or coloured material). 3MF is +Z up by its specification (the build platform)
+member but the model parts, ``_rels/.rels`` and the ``m:texture2d`` images that a
+``m:texture2dgroup`` maps is read; textured triangles become a geometry of their own with that
+image as base-colour texture and the group's ``tex2coord`` UVs (each image held to the pixel
+budget and decoded first, a missing or undecodable one said with a warning). 3MF is +Z up by its specification (the build platform)
 in the model's ``unit`` (``millimeter`` by default); the GLB is written +Y up
 (:mod:`orgdata.meshes.convert`).
 """
@@ -130,11 +132,23 @@ class _Part:
             self.colours[el.get("id")] = [_colour(b.get("displaycolor")) for b in el.iter("{*}base")]
         for el in root.iter("{*}colorgroup"):
             self.colours[el.get("id")] = [_colour(c.get("color")) for c in el.iter("{*}color")]
+        #: texture2d id → its package path; texture2dgroup id → (texture2d id, (k, 2) UVs)
+        self.textures = {el.get("id"): (el.get("path") or "").strip().lstrip("/") for el in root.iter("{*}texture2d")}
+        self.uv_groups = {}
+        for el in root.iter("{*}texture2dgroup"):
+            try:
+                uv = np.array([(c.get("u"), c.get("v")) for c in el.iter("{*}tex2coord")], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise AssetError(f"not a valid 3MF file (texture2dgroup {el.get('id')}: a tex2coord "
+                                 "lacks a number)", path) from None
+            self.uv_groups[el.get("id")] = (el.get("texid"), uv.reshape(-1, 2))
         self.build = root.find("{*}build")
 
 
 def _mesh(obj, part: _Part, path: Path):
-    """(vertices (n, 3), triangles (m, 3), corner RGBA (m, 3, 4) or None) of an object's mesh."""
+    """(vertices (n, 3), triangles (m, 3), corner RGBA (m, 3, 4) or None, textures) of an
+    object's mesh; ``textures``: texture2d id → (triangle indices, corner UVs (k, 3, 2)) of
+    the triangles whose property group is a ``texture2dgroup``."""
     mesh = obj.find("{*}mesh")
     try:
         V = np.array([(v.get("x"), v.get("y"), v.get("z")) for v in mesh.iter("{*}vertex")], dtype=np.float64)
@@ -150,14 +164,23 @@ def _mesh(obj, part: _Part, path: Path):
         raise AssetError(f"3MF object {obj.get('id')}: triangle index out of range "
                          f"(vertices 0..{len(V) - 1})", path)
     default_pid, default_p = obj.get("pid"), obj.get("pindex")
-    if not part.colours or not len(F):
-        return V, F, None
+    if not (part.colours or part.uv_groups) or not len(F):
+        return V, F, None, {}
     grey = (0.8, 0.8, 0.8, 1.0)
     rgba = np.empty((len(F), 3, 4))
     any_colour = False
+    textured: dict[str, tuple[list[int], list]] = {}
     for k, t in enumerate(tris):
-        group = part.colours.get(t.get("pid", default_pid))
+        pid = t.get("pid", default_pid)
         p1 = t.get("p1", default_p if t.get("pid") is None else None)
+        if pid in part.uv_groups:
+            texid, uv = part.uv_groups[pid]
+            idx = [p1, t.get("p2", p1), t.get("p3", p1)]
+            if all(i is not None and i.isdigit() and int(i) < len(uv) for i in idx):
+                ks, uvs = textured.setdefault(texid, ([], []))
+                ks.append(k)
+                uvs.append(uv[[int(i) for i in idx]])
+        group = part.colours.get(pid)
         corner = []
         for idx in (p1, t.get("p2", p1), t.get("p3", p1)):
             c = None
@@ -166,29 +189,41 @@ def _mesh(obj, part: _Part, path: Path):
             corner.append(c)
         any_colour |= any(c is not None for c in corner)
         rgba[k] = [c if c is not None else grey for c in corner]
-    return V, F, rgba if any_colour else None
+    return V, F, rgba if any_colour else None, {t: (ks, np.array(uvs)) for t, (ks, uvs) in textured.items()}
 
 
-def _scene(parts: dict[str, _Part], root_name: str, path: Path):
+def _scene(parts: dict[str, _Part], root_name: str, path: Path, images: dict | None = None):
     """The build of the root part as a trimesh Scene: every item's object, components expanded
-    (across parts by ``p:path``), transforms composed; colours as per-corner vertex colours."""
+    (across parts by ``p:path``), transforms composed; colours as per-corner vertex colours;
+    triangles mapped by a ``texture2dgroup`` whose image is in ``images`` (package path → PIL
+    image) as a geometry of their own with that texture."""
     import trimesh
 
     scene = trimesh.Scene()
-    cache: dict[tuple[str, str], trimesh.Trimesh | None] = {}
+    cache: dict[tuple[str, str], list] = {}
+    images = images or {}
+
+    def corners(V, F, **kw):  # glTF attributes are per vertex: one vertex per corner
+        return trimesh.Trimesh(V[F.ravel()], np.arange(3 * len(F)).reshape(-1, 3), process=False, **kw)
 
     def geometry(pname: str, oid: str, obj):
         key = (pname, oid)
         if key not in cache:
-            V, F, rgba = _mesh(obj, parts[pname], path)
-            if not len(F):
-                cache[key] = None
-            elif rgba is None:
-                cache[key] = trimesh.Trimesh(V, F, process=False)
-            else:  # glTF colours are per vertex: one vertex per corner
-                cache[key] = trimesh.Trimesh(V[F.ravel()], np.arange(3 * len(F)).reshape(-1, 3),
-                                             vertex_colors=np.round(rgba.reshape(-1, 4) * 255).astype(np.uint8),
-                                             process=False)
+            V, F, rgba, textures = _mesh(obj, parts[pname], path)
+            out, rest = [], np.ones(len(F), dtype=bool)
+            for texid, (ks, uv) in textures.items():
+                img = images.get(parts[pname].textures.get(texid, "").lower())
+                if img is None:
+                    continue  # not in the package, or dropped with a warning: its colour or grey
+                rest[ks] = False
+                mat = trimesh.visual.material.PBRMaterial(baseColorTexture=img, metallicFactor=0.0)
+                out.append(corners(V, F[ks], visual=trimesh.visual.TextureVisuals(uv=uv.reshape(-1, 2), material=mat)))
+            if rest.any():
+                if rgba is None:
+                    out.append(trimesh.Trimesh(V, F[rest], process=False) if rest.all() else corners(V, F[rest]))
+                else:
+                    out.append(corners(V, F[rest], vertex_colors=np.round(rgba[rest].reshape(-1, 4) * 255).astype(np.uint8)))
+            cache[key] = [g for g in out if len(g.faces)]
         return cache[key]
 
     def emit(pname: str, oid: str, M: np.ndarray, depth: int):
@@ -202,9 +237,8 @@ def _scene(parts: dict[str, _Part], root_name: str, path: Path):
         if obj.get("type") in _NOT_THE_OBJECT:
             return
         if obj.find("{*}mesh") is not None:
-            g = geometry(pname, oid, obj)
-            if g is not None:
-                scene.add_geometry(g, geom_name=f"{pname}#{oid}", transform=M)
+            for i, g in enumerate(geometry(pname, oid, obj)):
+                scene.add_geometry(g, geom_name=f"{pname}#{oid}" + (f"#{i}" if i else ""), transform=M)
         comps = obj.find("{*}components")
         for c in (comps.iter("{*}component") if comps is not None else ()):
             sub = _part_name(c.get(_PROD_PATH)) if c.get(_PROD_PATH) else pname
@@ -258,5 +292,44 @@ def prepare_3mf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
             n += sum(1 for _ in root.iter("{*}triangle"))
             check_triangle_budget(n, limits.max_triangles, path)
             parts[low] = _Part(root, path)
-    scene = _scene(parts, _root_part(rels, set(parts)), path)
-    return write_glb(scene, out, path, "z", limits, [])  # +Z by the specification, whatever --up-axis says
+        warnings: list[str] = []
+        images = _texture_images(zf, {m.name.lower(): m for m in members}, parts, out, limits, warnings, path)
+    scene = _scene(parts, _root_part(rels, set(parts)), path, images)
+    return write_glb(scene, out, path, "z", limits, warnings)  # +Z by the specification, whatever --up-axis says
+
+
+def _texture_images(zf: zipfile.ZipFile, members: dict, parts: dict[str, _Part], out: ImportDir,
+                    limits: Limits, warnings: list[str], path: Path) -> dict:
+    """Package path → PIL image of every ``texture2d`` some ``texture2dgroup`` uses, each held
+    to the pixel budget and decoded (:func:`orgdata.meshes.images.use_texture_bytes`); one
+    not in the package or undecodable is left out with a warning (its triangles keep their
+    colour, else grey)."""
+    import io
+
+    from PIL import Image
+
+    from .images import use_texture_bytes
+    from .refs import warning
+
+    used = {p.textures.get(texid) for p in parts.values() for texid, _ in p.uv_groups.values()}
+    images = {}
+    for name in sorted(n for n in used if n is not None):
+        m = members.get(name.lower())
+        if m is None:
+            warnings.append(warning("texture-missing", f"3MF texture /{name} is not in the package: "
+                                                       "its triangles show their colour"))
+            continue
+        try:
+            data = zf.read(m.info)
+        except (zipfile.BadZipFile, EOFError, OSError, NotImplementedError) as e:
+            raise AssetError(f"3MF part {m.name!r} does not extract ({e})", path) from None
+        ok, small = use_texture_bytes(data, f"/{m.name} (3MF texture2d)", out, limits, warnings, path,
+                                      m.name.rsplit("/", 1)[-1])
+        if not ok:
+            continue
+        if small is not None:
+            data = (out.root / small).read_bytes()
+        img = Image.open(io.BytesIO(data))
+        img.load()
+        images[name.lower()] = img
+    return images
