@@ -41,6 +41,7 @@ WARNING_KINDS = {
     "colors-unread": "columns or sets the file may hold colours in that are not rendered (not colours after all)",
     "reference-outside": "a reference outside the asset's folder, not followed",
     "vertex-colors": "vertex colours dropped or clamped (NaN or out of range)",
+    "animation-dropped": "a malformed animation removed before import (its meshes render as without it)",
     "script-blocked": "Python in the file (a driver expression) removed, never run: the stored value shows",
 }
 

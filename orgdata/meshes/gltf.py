@@ -432,6 +432,70 @@ def _other_uris(node, where: str, warnings: list[str]) -> bool:
     return changed
 
 
+_INTERPOLATIONS = {"LINEAR", "STEP", "CUBICSPLINE"}
+_TARGET_PATHS = {"translation", "rotation", "scale", "weights", "pointer"}
+
+
+def _animation_problem(an, n_acc: int, n_nodes: int) -> str | None:
+    """Why animation ``an`` is malformed (a sampler's interpolation, accessor or a channel's
+    sampler or target out of the specification), or None."""
+    if not isinstance(an, dict):
+        return "not an object"
+    samplers, channels = an.get("samplers"), an.get("channels")
+    if not isinstance(samplers, list) or not isinstance(channels, list):
+        return "no samplers or channels list"
+    for j, sm in enumerate(samplers):
+        if not isinstance(sm, dict):
+            return f"sampler {j} is not an object"
+        if sm.get("interpolation", "LINEAR") not in _INTERPOLATIONS:
+            return f"sampler {j} interpolation {sm.get('interpolation')!r}"
+        for key in ("input", "output"):
+            v = sm.get(key)
+            if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < n_acc:
+                return f"sampler {j} {key} {v!r}"
+    for j, ch in enumerate(channels):
+        tgt = ch.get("target") if isinstance(ch, dict) else None
+        smp = ch.get("sampler") if isinstance(ch, dict) else None
+        if not isinstance(smp, int) or isinstance(smp, bool) or not 0 <= smp < len(samplers):
+            return f"channel {j} sampler {smp!r}"
+        if not isinstance(tgt, dict) or tgt.get("path") not in _TARGET_PATHS:
+            return f"channel {j} target path {tgt.get('path') if isinstance(tgt, dict) else tgt!r}"
+        node = tgt.get("node")
+        if node is not None and (not isinstance(node, int) or isinstance(node, bool) or not 0 <= node < n_nodes):
+            return f"channel {j} target node {node!r}"
+    return None
+
+
+def _check_animations(gj: dict, warnings: list[str]) -> bool:
+    """Remove the malformed animations (an importer fails the whole file on one; the object is
+    its meshes, rendered without animation): ``animation-dropped`` warning each. Returns
+    whether one was removed."""
+    anims = gj.get("animations")
+    if anims is None:
+        return False
+    if not isinstance(anims, list):
+        warnings.append(warning("animation-dropped", "glTF animations is not a list: removed"))
+        del gj["animations"]
+        return True
+    n_acc, n_nodes = len(_list(gj, "accessors")), len(_list(gj, "nodes"))
+    keep = []
+    for i, an in enumerate(anims):
+        why = _animation_problem(an, n_acc, n_nodes)
+        if why is None:
+            keep.append(an)
+            continue
+        name = an.get("name") if isinstance(an, dict) and isinstance(an.get("name"), str) else None
+        warnings.append(warning("animation-dropped", f"glTF animation {i}{f' ({name})' if name else ''}: "
+                                                     f"{why} is malformed: animation removed, meshes kept"))
+    if len(keep) == len(anims):
+        return False
+    if keep:
+        gj["animations"] = keep
+    else:
+        del gj["animations"]
+    return True
+
+
 def prepare_gltf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     data = path.read_bytes()
     gj, bin_chunk = _load_json(path, data)
@@ -443,6 +507,7 @@ def prepare_gltf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
         acc = _Accessors(gj, path, buffers, limits)
         changed = _check_primitives(gj, acc, path, warnings)
         changed |= _check_images(gj, path, buffers, acc, out, limits, warnings)
+        changed |= _check_animations(gj, warnings)
         rest = {k: v for k, v in gj.items() if k not in ("buffers", "images")}
         changed |= _other_uris(rest, "glTF", warnings)
     except (KeyError, TypeError, ValueError, IndexError, OverflowError, RecursionError, struct.error) as e:

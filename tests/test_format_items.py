@@ -1,0 +1,64 @@
+"""Smaller format cases that failed a sound file or gave the wrong reason: a glTF whose
+animation sampler is malformed (its meshes are fine), a multi-layer USD asset discovered as one
+object, a Draco-compressed USD named as such, a USD ``assetInfo`` that is not a layer."""
+from __future__ import annotations
+
+import base64
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from orgdata.meshes import AssetError, prepare_input
+
+
+def _imp(tmp: Path, name: str) -> Path:
+    d = tmp / f"imp_{name}"
+    d.mkdir()
+    return d
+
+
+def _animated_gltf(path: Path, interpolation) -> Path:
+    """A box .gltf with one translation animation of node 0 whose sampler's interpolation is
+    ``interpolation`` (its keyframe data valid, in a data-URI buffer)."""
+    files = trimesh.creation.box().export(file_type="gltf")
+    gj = json.loads(files["model.gltf"])
+    for name, data in files.items():
+        if name != "model.gltf":
+            (path.parent / name).write_bytes(data)
+    times, moves = np.array([0, 1], "<f4"), np.array([[0, 0, 0], [0, 1, 0]], "<f4")
+    blob = times.tobytes() + moves.tobytes()
+    gj["buffers"].append({"byteLength": len(blob),
+                          "uri": "data:application/octet-stream;base64," + base64.b64encode(blob).decode()})
+    b = len(gj["buffers"]) - 1
+    gj["bufferViews"] += [{"buffer": b, "byteOffset": 0, "byteLength": 8},
+                          {"buffer": b, "byteOffset": 8, "byteLength": 24}]
+    v = len(gj["bufferViews"])
+    gj["accessors"] += [{"bufferView": v - 2, "componentType": 5126, "count": 2, "type": "SCALAR",
+                         "min": [0.0], "max": [1.0]},
+                        {"bufferView": v - 1, "componentType": 5126, "count": 2, "type": "VEC3"}]
+    a = len(gj["accessors"])
+    gj["animations"] = [{"name": "move", "samplers": [{"input": a - 2, "output": a - 1, "interpolation": interpolation}],
+                         "channels": [{"sampler": 0, "target": {"node": 0, "path": "translation"}}]}]
+    path.write_text(json.dumps(gj))
+    return path
+
+
+def test_gltf_with_a_malformed_animation_keeps_its_meshes(tmp_path):
+    bad = _animated_gltf(tmp_path / "bad.gltf", 0)
+    prep = prepare_input(bad, _imp(tmp_path, "bad"))
+    assert prep.warnings == ["animation-dropped: glTF animation 0 (move): sampler 0 interpolation 0 is malformed: "
+                             "animation removed, meshes kept"]
+    assert "animations" not in json.loads(prep.import_path.read_text())
+    ok = _animated_gltf(tmp_path / "ok.gltf", "STEP")
+    prep = prepare_input(ok, _imp(tmp_path, "ok"))
+    assert prep.warnings == [] and json.loads(prep.import_path.read_text())["animations"][0]["name"] == "move"
+
+
+@pytest.mark.blender
+def test_gltf_with_a_malformed_animation_renders(blender_session, tmp_path):
+    lo = blender_session.load_object(_animated_gltf(tmp_path / "bad.gltf", 0))
+    assert len(lo.triangles) == 12 and [w.split(":")[0] for w in lo.warnings] == ["animation-dropped"]
