@@ -190,6 +190,46 @@ def _sidecar_of(rel: str, by_dir: dict[str, dict[str, list[str]]]) -> str | None
     return None
 
 
+_USD_LAYERS = (".usd", ".usda", ".usdc")
+
+
+def _without_usd_parts(found: list, root: Path, show, left_out: list) -> list:
+    """``found`` without the USD layers that another USD file found composes (a sublayer,
+    reference or payload of a root layer is part of that asset, not an object of its own),
+    each left out as its root's ``sidecar``. Layers that only compose each other (a cycle, no
+    root) stay objects. Only read where a walk found two USD layers or more."""
+    usd = [(rel, f) for rel, f in found if os.path.splitext(rel)[1].lower() in _USD_LAYERS]
+    if len(usd) < 2:
+        return found
+    try:
+        from .usd import usd_layer_dependencies
+    except ImportError:  # pragma: no cover - usd-core is part of the render extra
+        return found
+    from ..errors import SetupError
+
+    rel_of = {Path(f).resolve(): rel for rel, f in usd}
+    deps: dict[str, list[str]] = {}
+    for rel, f in usd:
+        try:
+            named = usd_layer_dependencies(Path(f), root)
+        except SetupError:
+            return found
+        deps[rel] = [rel_of[d] for d in named if d in rel_of and rel_of[d] != rel]
+    named_by = {d: rel for rel in sorted(deps) for d in deps[rel]}
+    roots = [rel for rel in sorted(deps) if rel not in named_by]
+    part_of: dict[str, str] = {}
+    for top in roots:
+        todo = list(deps[top])
+        while todo:
+            d = todo.pop()
+            if d not in part_of and d not in roots:
+                part_of[d] = top
+                todo.extend(deps.get(d, ()))
+    for rel, top in sorted(part_of.items()):
+        left_out.append(LeftOut(show(rel), "sidecar", f"USD layer composed by {show(top)}"))
+    return [(rel, f) for rel, f in found if rel not in part_of]
+
+
 def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str | None = None) -> Discovery:
     """Every mesh file of a registered format (:data:`~orgdata.meshes.formats.FORMATS`) under
     ``inputs`` (recursively), sorted by id, and every other file, each with its reason.
@@ -232,6 +272,7 @@ def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str
                 return f"{_name}/{rel}" if prefix else rel
 
             _walk(r_abs, show, left_out, found, others)
+            found = _without_usd_parts(found, r_abs, show, left_out)
         by_dir: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
         for rel, f in found:
             oid = show(rel)

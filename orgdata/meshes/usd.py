@@ -10,7 +10,10 @@ attributes and metadata such as texture ``inputs:file``) goes through
 folder: a layer is sanitised in turn and written into the import folder, any other file is
 copied there, and the path rewritten to the copy (``./r000_name``); everything else is removed
 from the copy with a ``reference-outside:`` warning (a missing texture: ``texture-missing:``).
-Path expressions (```${VAR}```) and URI schemes are never followed. A ``.usdz`` package is
+Path expressions (```${VAR}```) and URI schemes are never followed. A layer named as data
+rather than as an arc (``assetInfo``'s ``identifier``) is never opened by composition: when it
+is not there it is removed without a warning. Meshes referenced as Draco files (``.drc``, the
+USD Draco plugin's layers) fail the object naming Draco (Blender's importer cannot decode them). A ``.usdz`` package is
 unpacked under the one archive policy (:mod:`orgdata.meshes.archive`: member names, sizes,
 ratios, checked before anything is written) and its root layer sanitised like a file.
 No USD file can hold code: the importer's hooks are Blender add-ons, not file content.
@@ -25,7 +28,7 @@ from .base import AssetError, Limits, PreparedInput
 from .refs import ImportDir, resolve_reference
 from ..errors import warning
 
-__all__ = ["usd_triangles", "usd_up_axis", "usd_meters_per_unit", "prepare_usd"]
+__all__ = ["usd_triangles", "usd_up_axis", "usd_meters_per_unit", "prepare_usd", "usd_layer_dependencies"]
 
 #: Suffixes of layers (sanitised recursively); any other asset path is a plain file.
 _LAYER_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
@@ -246,6 +249,25 @@ def _triangles_tree(path: Path, boundary: Path) -> int:
     return total
 
 
+def usd_layer_dependencies(path: Path, boundary: Path) -> list[Path]:
+    """The USD layers (``.usd``/``.usda``/``.usdc``/``.usdz``, resolved) that the layer ``path``
+    names by composition arcs (sublayers, references, payloads) inside ``boundary``: the parts
+    of one asset that discovery must not list as objects of their own. [] when it does not
+    read."""
+    try:
+        layer = _open_layer(Path(path))
+    except AssetError:
+        return []
+    out = []
+    for dep in layer.GetCompositionAssetDependencies():
+        if _expression(dep):
+            continue
+        ref = resolve_reference(Path(path).parent, dep, uri=True, boundary=boundary)
+        if ref.target is not None and ref.target.suffix.lower() in _LAYER_SUFFIXES:
+            out.append(ref.target)
+    return out
+
+
 def _expression(p: str) -> bool:
     """An asset path expression (```${VAR}/x.usd```): evaluated by composition, never followed."""
     return p.strip().startswith("`")
@@ -255,6 +277,8 @@ class _Sanitiser:
     def __init__(self, out: ImportDir, boundary: Path, warnings: list[str]):
         self.out, self.boundary, self.warnings = out, boundary, warnings
         self.layers: dict[Path, str] = {}
+        #: composition arcs to Draco-compressed meshes (``.drc``): no importer here decodes them
+        self.draco: list[str] = []
 
     def layer(self, src: Path, suffix: str | None = None) -> str:
         """Write the sanitised copy of layer ``src`` (read as a ``suffix`` file; default its
@@ -271,6 +295,7 @@ class _Sanitiser:
             root, _ = _unpack(src, into)
             inner = _Sanitiser(self.out, into, self.warnings)
             inner.layers = self.layers
+            inner.draco = self.draco
             name = inner.layer(root.resolve())
             self.layers[src] = name
             return name
@@ -297,6 +322,9 @@ class _Sanitiser:
             if "<UDIM>" in asset or "<udim>" in asset:
                 self.warnings.append(warning("texture-missing", f"UDIM texture {asset} not followed"))
                 return ""
+            if asset in arcs and asset.lower().split("?")[0].endswith(".drc"):
+                self.draco.append(asset)
+                return ""
             if asset in arcs and not asset.lower().split("?")[0].endswith(_LAYER_SUFFIXES):
                 self.warnings.append(warning("reference-outside", f"layer {asset} not followed "
                                                                   f"(not a USD layer)"))
@@ -305,6 +333,8 @@ class _Sanitiser:
             if ref.target is None:
                 if ref.problem == "outside":
                     self.warnings.append(warning("reference-outside", f"{asset} not followed (outside the asset folder)"))
+                elif asset not in arcs and asset.lower().split("?")[0].endswith(_LAYER_SUFFIXES):
+                    return ""  # a layer named as data (assetInfo's identifier): nothing opens it
                 else:
                     kind = "reference-outside" if asset.lower().endswith(_LAYER_SUFFIXES) else "texture-missing"
                     what = "layer" if kind == "reference-outside" else "texture"
@@ -340,4 +370,8 @@ def prepare_usd(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     else:
         s = _Sanitiser(out, path.parent.resolve(), warnings)
         name = s.layer(path.resolve(), suffix)
+    if s.draco:
+        names = ", ".join(dict.fromkeys(s.draco))
+        raise AssetError(f"USD meshes are Draco-compressed ({names}): Blender's USD importer has no Draco "
+                         "decoder, so they would be missing from the render", path)
     return PreparedInput(path, out.root / name, "usd", list(dict.fromkeys(warnings)))
