@@ -174,3 +174,28 @@ def test_3mf_texture_renders(session, tmp_path):
     prep = prepare_input(_textured_3mf(tmp_path / "lacks.3mf", None), tmp_path / "imp")
     assert prep.warnings == ["texture-missing: 3MF texture /3D/Texture/t.png is not in the package: "
                              "its triangles show their colour"]
+
+
+def test_alembic_colour_set_renders(session, tmp_path):
+    """A face-corner colour set (what Blender's and Maya's exporters write: a C4f
+    ``arbGeomParam`` of face-varying scope) reaches the image."""
+    me = bpy.data.meshes.new("abc_box")
+    m = _box()
+    me.from_pydata(np.asarray(m.vertices).tolist(), [], np.asarray(m.faces).tolist())
+    col = me.color_attributes.new("Col", "BYTE_COLOR", "CORNER")
+    for d in col.data:
+        d.color = (*(c / 255 for c in RED), 1.0)
+    ob = bpy.data.objects.new("abc_box", me)
+    sc = bpy.data.scenes.new("abc_export")  # a scene of its own: nothing the session loaded
+    sc.collection.objects.link(ob)
+    try:
+        with bpy.context.temp_override(scene=sc, view_layer=sc.view_layers[0]):
+            bpy.ops.wm.alembic_export(filepath=str(tmp_path / "c.abc"), selected=False, vcolors=True,
+                                      start=1, end=1)
+    finally:
+        bpy.data.objects.remove(ob)
+        bpy.data.meshes.remove(me)
+        bpy.data.scenes.remove(sc)
+    px, lo = _object_rgb(session, tmp_path / "c.abc")
+    assert _is(px, RED), px.mean(0)
+    assert lo.vertex_colors and len(lo.triangles) == 12
