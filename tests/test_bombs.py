@@ -142,13 +142,18 @@ def test_an_ordinary_compressed_archive_is_not_a_bomb(tmp_path):
     assert prep.kind == "obj" and prep.import_path.is_file()
 
 
-def _blend_with_packed_png(path: Path, declare: tuple[int, int] | None) -> Path:
-    """A .blend holding one packed 4×4 PNG, its header then made to declare ``declare``
-    (width, height) px: the bytes of a 60000² image's header without its 14 GB."""
+def _blend_with_packed_png(path: Path, declare: tuple[int, int] | None, filepath: str | None = None) -> Path:
+    """A .blend of one textured triangle whose image is a packed 4×4 PNG, its header then made
+    to declare ``declare`` (width, height) px: the bytes of a 60000² image's header without
+    its 14 GB. ``filepath``: the image is that file instead (not packed)."""
     bpy = pytest.importorskip("bpy")
     img = bpy.data.images.new("bomb", 4, 4)
-    img.pixels = [1.0, 0.0, 0.0, 1.0] * 16
-    img.pack()
+    if filepath is None:
+        img.pixels = [1.0, 0.0, 0.0, 1.0] * 16
+        img.pack()
+    else:
+        img.source = "FILE"
+        img.filepath = filepath
     me = bpy.data.meshes.new("tri")
     me.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
     ob = bpy.data.objects.new("tri", me)
@@ -180,3 +185,41 @@ def test_a_packed_image_in_a_blend_is_held_to_the_pixel_budget(tmp_path):
     imp = tmp_path / "imp_ok"
     imp.mkdir()
     assert prepare_input(ok, imp).kind == "blend"
+
+
+def _png_header(w: int, h: int) -> bytes:
+    """The first bytes of a PNG that declares ``w``×``h`` px (no pixel data behind them)."""
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+
+
+def test_a_usd_texture_is_held_to_the_pixel_budget(tmp_path):
+    """Blender's USD importer loads ``inputs:file`` as it is: a 60000² PNG beside a USD, or in a
+    .usdz, fails in pre-flight as it does beside an OBJ."""
+    pytest.importorskip("pxr")
+    usda = _BOX_USDA + b'''def Material "m"
+{
+    def Shader "tex"
+    {
+        uniform token info:id = "UsdUVTexture"
+        asset inputs:file = @./big.png@
+    }
+}
+'''
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "m.usda").write_bytes(usda)
+    (tmp_path / "a" / "big.png").write_bytes(_png_header(60000, 60000))
+    want = "texture ./big.png: PNG declares 60000×60000 = 3600000000 px, over job.max_texture_px"
+    _refused(tmp_path / "a" / "m.usda", tmp_path, want)
+    usdz = _raw_zip(tmp_path / "m.usdz", [_stored("m.usda", usda), _stored("big.png", _png_header(60000, 60000))])
+    imp = tmp_path / "imp_z"
+    imp.mkdir()
+    with pytest.raises(AssetError, match="texture ./big.png: PNG declares 60000×60000"):
+        prepare_input(usdz, imp)
+
+
+@pytest.mark.blender
+def test_a_blend_image_file_is_held_to_the_pixel_budget(tmp_path):
+    (tmp_path / "big.png").write_bytes(_png_header(60000, 60000))
+    _blend_with_packed_png(tmp_path / "img.blend", None, filepath="//big.png")
+    _refused(tmp_path / "img.blend", tmp_path, "texture //big.png: PNG declares 60000×60000")

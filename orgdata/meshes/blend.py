@@ -503,6 +503,10 @@ def _sanitise(src: Path, out: ImportDir, boundary: Path, warnings: list[str], se
                                                                  limits=limits)
                         new = b"//" + sub.encode()
                     else:
+                        if st == "Image":  # Blender loads it as it is: the budget of every format
+                            from .images import check_texture_budget
+
+                            check_texture_budget(ref.target, text, limits or Limits(), src)
                         new = b"//" + out.name_for(ref.target).encode()
                 if len(new) >= f.size:
                     new = b""

@@ -23,7 +23,7 @@ from .base import AssetError, Limits
 from .refs import ImportDir, resolve_reference, warning
 
 __all__ = ["ImageCheck", "check_image", "declared_size", "follow_texture", "downscale_image",
-           "use_texture_bytes", "DECODE_CHECK_PX"]
+           "use_texture_bytes", "check_texture_budget", "DECODE_CHECK_PX"]
 
 #: Images up to this many pixels are fully decoded in pre-flight; larger ones only verified.
 DECODE_CHECK_PX = 2048 * 2048
@@ -212,6 +212,27 @@ def downscale_image(data: bytes, max_side_px: int) -> tuple[bytes, str, tuple[in
             small = small.convert("RGB")
         small.save(out, format="PNG", compress_level=1)
         return out.getvalue(), "PNG", (W, H), (w, h)
+
+
+#: Header bytes enough for :func:`declared_size` of every format it reads.
+_HEADER_BYTES = 1 << 16
+
+
+def check_texture_budget(target: Path, label: str, limits: Limits, source: Path) -> None:
+    """Hold an image file that an importer will load as it is (a USD ``inputs:file``, a
+    .blend ``Image.filepath``) to ``limits.max_texture_px`` from its header alone:
+    :class:`AssetError` naming ``label`` when it declares more, as for every other format.
+    A file that is no image or states no size is the importer's to judge."""
+    try:
+        with open(target, "rb") as f:
+            head = f.read(_HEADER_BYTES)
+    except OSError:
+        return
+    fmt, size = declared_size(head)
+    if fmt and size is not None and size[0] > 0 and size[1] > 0 and size[0] * size[1] > limits.texture_px:
+        w, h = size
+        raise AssetError(f"texture {label}: {fmt} declares {w}×{h} = {w * h} px, over "
+                         f"job.max_texture_px = {limits.texture_px}", source)
 
 
 def use_texture_bytes(data: bytes, label: str, out: ImportDir, limits: Limits, warnings: list[str],

@@ -274,8 +274,9 @@ def _expression(p: str) -> bool:
 
 
 class _Sanitiser:
-    def __init__(self, out: ImportDir, boundary: Path, warnings: list[str]):
+    def __init__(self, out: ImportDir, boundary: Path, warnings: list[str], limits: Limits | None = None):
         self.out, self.boundary, self.warnings = out, boundary, warnings
+        self.limits = limits or Limits()
         self.layers: dict[Path, str] = {}
         #: composition arcs to Draco-compressed meshes (``.drc``): no importer here decodes them
         self.draco: list[str] = []
@@ -293,7 +294,7 @@ class _Sanitiser:
             into = self.out.root / f"p{len(self.layers):03d}_{stem}"
             self.layers[src] = ""  # cycle guard
             root, _ = _unpack(src, into)
-            inner = _Sanitiser(self.out, into, self.warnings)
+            inner = _Sanitiser(self.out, into, self.warnings, self.limits)
             inner.layers = self.layers
             inner.draco = self.draco
             name = inner.layer(root.resolve())
@@ -343,6 +344,9 @@ class _Sanitiser:
             if ref.target.suffix.lower() in _LAYER_SUFFIXES:
                 new = self.layer(ref.target)
                 return f"./{new}" if new else ""
+            from .images import check_texture_budget
+
+            check_texture_budget(ref.target, asset, self.limits, src)  # Blender loads it as it is
             return f"./{self.out.name_for(ref.target)}"
 
         from pxr import Tf
@@ -365,10 +369,10 @@ def prepare_usd(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     if suffix == ".usdz":
         into = out.root / "package"
         root, _ = _unpack(path, into)
-        s = _Sanitiser(out, into.resolve(), warnings)
+        s = _Sanitiser(out, into.resolve(), warnings, limits)
         name = s.layer(root.resolve())
     else:
-        s = _Sanitiser(out, path.parent.resolve(), warnings)
+        s = _Sanitiser(out, path.parent.resolve(), warnings, limits)
         name = s.layer(path.resolve(), suffix)
     if s.draco:
         names = ", ".join(dict.fromkeys(s.draco))
