@@ -128,7 +128,11 @@ def test_ply_texture_file_is_downscaled(tmp_path):
     prep = _prep(d / "m.ply", tmp_path / "t", Limits(texture_max_side_px=128))
     assert [warning_kind(w) for w in prep.warnings] == ["texture-downscaled"]
     [(name, im)] = _images(tmp_path / "t").items()
-    assert im.size == (128, 128) and f"TextureFile {name}".encode() in prep.import_path.read_bytes()
+    assert im.size == (128, 128) and prep.kind == "gltf"  # a mapped TextureFile renders through a GLB
+    import trimesh
+
+    g = next(iter(trimesh.load(prep.import_path, force="scene").geometry.values()))
+    assert g.visual.material.baseColorTexture.size == (128, 128)
 
 
 def _gltf(image: dict, bin_image: bytes | None = None) -> tuple[dict, bytes]:
