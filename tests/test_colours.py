@@ -16,9 +16,15 @@ from orgdata.meshes import AssetError, prepare_input
 pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
-from test_blender import SPEC, session  # noqa: E402,F401 - session: a fixture
-
 from orgdata.geometry.sampler import sample_view  # noqa: E402
+from orgdata.spec import load_spec  # noqa: E402
+
+SPEC = load_spec("test")
+
+
+@pytest.fixture
+def session(blender_session):
+    return blender_session
 
 RED, GREEN = (230, 20, 20), (20, 200, 20)
 
@@ -78,6 +84,15 @@ def test_ply_face_colours_render(session, tmp_path):
     (tmp_path / "two.ply").write_bytes(_ascii_ply(m, face_rgb=two))
     (tmp_path / "imp_two").mkdir()
     prep = prepare_input(tmp_path / "two.ply", tmp_path / "imp_two")
+    g = next(iter(trimesh.load(prep.import_path, force="scene").geometry.values()))
+    assert {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]} == {RED, GREEN}
+    # binary PLY face colours (trimesh's own writer) the same
+    b = m.copy()
+    b.visual.face_colors = np.c_[two, np.full(len(two), 255)].astype(np.uint8)
+    (tmp_path / "two_bin.ply").write_bytes(b.export(file_type="ply", encoding="binary"))
+    (tmp_path / "imp_bin").mkdir()
+    prep = prepare_input(tmp_path / "two_bin.ply", tmp_path / "imp_bin")
+    assert prep.kind == "gltf"
     g = next(iter(trimesh.load(prep.import_path, force="scene").geometry.values()))
     assert {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]} == {RED, GREEN}
 
