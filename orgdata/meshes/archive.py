@@ -19,10 +19,9 @@ check.
 :data:`MAX_MEMBERS` members, :data:`MAX_UNCOMPRESSED_BYTES` in all, no member over
 :data:`MAX_RATIO` × its compressed size, and the whole archive not over :data:`MAX_RATIO` × its
 size on disk (so a thousand 1 MiB members of zeros are one bomb, not a thousand small files;
-an archive that unpacks to under :data:`RATIO_FLOOR` bytes is not held to a ratio). The sizes
-are checked from the central directory before anything is written, then again while each
-member is decompressed (:func:`extract_member`: no more than it declared), since a directory
-can lie. The mesh member then goes through its own format's pre-flight:
+an archive that unpacks to under 1 MiB is not held to a ratio). The sizes are checked from
+the central directory before anything is written, then again while each member is
+decompressed (no member past what it declared), since a directory can lie. The mesh member then goes through its own format's pre-flight:
 its triangle budget, its references (inside its own folder of the extracted tree), its
 textures.
 """
@@ -38,8 +37,8 @@ from pathlib import Path, PurePosixPath
 from .base import AssetError, Limits, PreparedInput
 from .refs import ImportDir
 
-__all__ = ["MAX_MEMBERS", "MAX_UNCOMPRESSED_BYTES", "MAX_RATIO", "RATIO_FLOOR", "Member", "open_zip",
-           "safe_members", "extract_member", "extract_members", "archive_mesh", "prepare_zip", "zip_up_axis", "zip_meters_per_unit"]
+__all__ = ["MAX_MEMBERS", "MAX_UNCOMPRESSED_BYTES", "MAX_RATIO", "Member", "open_zip", "safe_members",
+           "extract_members", "archive_mesh", "prepare_zip", "zip_up_axis", "zip_meters_per_unit"]
 
 #: Members an archive may hold (an Objaverse-XL archive holds a mesh and its textures).
 MAX_MEMBERS = 10_000
@@ -49,7 +48,7 @@ MAX_UNCOMPRESSED_BYTES = 4 << 30
 #: on disk, is a zip bomb (deflate's own limit is ~1032; text meshes compress 3-20×).
 MAX_RATIO = 200
 #: Uncompressed bytes (of a member, or of the whole archive) up to which no ratio is checked.
-RATIO_FLOOR = 1 << 20
+_RATIO_FLOOR = 1 << 20
 _CHUNK = 1 << 20
 
 
@@ -118,12 +117,12 @@ def safe_members(zf: zipfile.ZipFile, path: Path, what: str = "archive") -> list
         if total > MAX_UNCOMPRESSED_BYTES:
             raise AssetError(f"{what} members exceed {MAX_UNCOMPRESSED_BYTES:,} bytes uncompressed "
                              "(zip bomb guard)", path)
-        if info.file_size > RATIO_FLOOR and info.file_size > MAX_RATIO * max(info.compress_size, 1):
+        if info.file_size > _RATIO_FLOOR and info.file_size > MAX_RATIO * max(info.compress_size, 1):
             raise AssetError(f"{what} member {name!r} expands {info.file_size / max(info.compress_size, 1):.0f}× "
                              f"({info.compress_size} → {info.file_size} bytes), over {MAX_RATIO}× (zip bomb guard)", path)
         members.append(Member(name, info))
     on_disk = _archive_bytes(zf, path)
-    if total > RATIO_FLOOR and total > MAX_RATIO * max(on_disk, 1):
+    if total > _RATIO_FLOOR and total > MAX_RATIO * max(on_disk, 1):
         raise AssetError(f"{what} expands {total / max(on_disk, 1):.0f}× as a whole ({on_disk:,} → {total:,} "
                          f"bytes in {len(members)} members), over {MAX_RATIO}× (zip bomb guard)", path)
     return members
@@ -143,12 +142,12 @@ def _archive_bytes(zf: zipfile.ZipFile, path: Path) -> int:
         return sum(i.compress_size for i in zf.infolist())
 
 
-def extract_member(zf: zipfile.ZipFile, m: Member, dest: Path, path: Path, what: str) -> Path:
+def _extract_one(zf: zipfile.ZipFile, m: Member, dest: Path, path: Path, what: str) -> Path:
     """Write member ``m`` (one of :func:`safe_members`) under ``dest`` at its normalised name;
     :class:`AssetError` when it decompresses past its declared size or does not extract."""
     target = dest.joinpath(*m.name.split("/"))
     limit = m.info.file_size
-    if limit > RATIO_FLOOR:
+    if limit > _RATIO_FLOOR:
         limit = min(limit, MAX_RATIO * max(m.info.compress_size, 1))
     n = 0
     try:
@@ -175,7 +174,7 @@ def extract_members(path: Path, dest: Path, *, what: str = "zip archive") -> lis
         members = [m for m in safe_members(zf, path, what) if not m.hidden]
         dest.mkdir(parents=True, exist_ok=True)
         for m in members:
-            extract_member(zf, m, dest, path, what)
+            _extract_one(zf, m, dest, path, what)
     return members
 
 
@@ -226,7 +225,7 @@ def _member_fact(path: Path, fact: str):
         except (OSError, ValueError, AssetError):
             pass
         try:
-            return reader(extract_member(zf, m, Path(tmp), path, "zip archive"))
+            return reader(_extract_one(zf, m, Path(tmp), path, "zip archive"))
         except (AssetError, OSError, ValueError):
             return None
 

@@ -94,7 +94,7 @@ def _unpack(path: Path, into: Path) -> tuple[Path, list[str]]:
     """Unpack a .usdz into ``into`` under the one archive policy (member names and bomb caps:
     :func:`orgdata.meshes.archive.safe_members`, judged before anything is written); returns
     its root layer (the first member, by the USDZ spec) and the member names."""
-    from .archive import extract_member, open_zip, safe_members
+    from .archive import _extract_one, open_zip, safe_members
 
     if not zipfile.is_zipfile(path):
         raise AssetError("not a USDZ package (not a zip archive)", path)
@@ -106,7 +106,7 @@ def _unpack(path: Path, into: Path) -> tuple[Path, list[str]]:
             raise AssetError("USDZ package does not start with a USD layer", path)
         root = None
         for m in members:
-            target = extract_member(zf, m, into, path, "USDZ package")
+            target = _extract_one(zf, m, into, path, "USDZ package")
             if root is None:
                 root = target.resolve()
     return root, [m.name for m in members]
