@@ -37,8 +37,11 @@ WARNING_KINDS = {
     "texture-too-large": "a texture above the pixel budget (job.max_texture_px): base colour instead",
     # not a failure: the spec asked for it, the texture renders (qc's texture_failed ignores it)
     "texture-downscaled": "a texture imported downscaled to job.texture_max_side_px, as the spec asks",
+    "texture-unmapped": "a texture the file names but gives no texture coordinates for: not rendered",
+    "colors-unread": "columns or sets the file may hold colours in that are not rendered (not colours after all)",
     "reference-outside": "a reference outside the asset's folder, not followed",
     "vertex-colors": "vertex colours dropped or clamped (NaN or out of range)",
+    "animation-dropped": "a malformed animation removed before import (its meshes render as without it)",
     "script-blocked": "Python in the file (a driver expression) removed, never run: the stored value shows",
 }
 

@@ -10,8 +10,12 @@ attributes and metadata such as texture ``inputs:file``) goes through
 folder: a layer is sanitised in turn and written into the import folder, any other file is
 copied there, and the path rewritten to the copy (``./r000_name``); everything else is removed
 from the copy with a ``reference-outside:`` warning (a missing texture: ``texture-missing:``).
-Path expressions (```${VAR}```) and URI schemes are never followed. A ``.usdz`` package is
-unpacked (its member names checked the same way) and its root layer sanitised like a file.
+Path expressions (```${VAR}```) and URI schemes are never followed. A layer named as data
+rather than as an arc (``assetInfo``'s ``identifier``) is never opened by composition: when it
+is not there it is removed without a warning. Meshes referenced as Draco files (``.drc``, the
+USD Draco plugin's layers) fail the object naming Draco (Blender's importer cannot decode them). A ``.usdz`` package is
+unpacked under the one archive policy (:mod:`orgdata.meshes.archive`: member names, sizes,
+ratios, checked before anything is written) and its root layer sanitised like a file.
 No USD file can hold code: the importer's hooks are Blender add-ons, not file content.
 """
 from __future__ import annotations
@@ -24,14 +28,12 @@ from .base import AssetError, Limits, MeshFormat, PreparedInput
 from .refs import ImportDir, resolve_reference
 from ..errors import warning
 
-__all__ = ["usd_triangles", "usd_up_axis", "usd_meters_per_unit", "prepare_usd"]
+__all__ = ["usd_triangles", "usd_up_axis", "usd_meters_per_unit", "prepare_usd", "usd_layer_dependencies"]
 
 #: Suffixes of layers (sanitised recursively); any other asset path is a plain file.
 _LAYER_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 #: Layers one asset may pull in (references of references ...).
 _MAX_LAYERS = 512
-#: Unpacked bytes of a .usdz package past which it is refused (a zip bomb).
-MAX_UNPACKED = 4 << 30
 
 
 def _sdf():
@@ -89,44 +91,25 @@ class _package:
 
 
 def _unpack(path: Path, into: Path) -> tuple[Path, list[str]]:
-    """Unpack a .usdz into ``into``; returns its root layer (the first member, by the USDZ
-    spec) and the member names. Members whose names leave the package are not unpacked."""
-    try:
-        zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError) as e:
-        raise AssetError(f"not a USDZ package ({e})", path) from None
-    with zf:
-        infos = [i for i in zf.infolist() if not i.is_dir()]
-        if not infos:
+    """Unpack a .usdz into ``into`` under the one archive policy (member names and bomb caps:
+    :func:`orgdata.meshes.archive.safe_members`, judged before anything is written); returns
+    its root layer (the first member, by the USDZ spec) and the member names."""
+    from .archive import _extract_one, open_zip, safe_members
+
+    if not zipfile.is_zipfile(path):
+        raise AssetError("not a USDZ package (not a zip archive)", path)
+    with open_zip(path, "USDZ package") as zf:
+        members = safe_members(zf, path, "USDZ package")
+        if not members:
             raise AssetError("empty USDZ package", path)
-        if sum(i.file_size for i in infos) > MAX_UNPACKED:
-            raise AssetError(f"USDZ package unpacks to more than {MAX_UNPACKED >> 30} GiB", path)
-        names = []
-        root = None
-        for i in infos:
-            ref = resolve_reference(into, i.filename, uri=False) if not _bad_member(i.filename) else None
-            if ref is None or ref.problem == "outside":
-                continue  # a member named outside the package: never written
-            target = (into / i.filename.replace("\\", "/")).resolve()
-            try:  # a member under a name that another member made a file: OSError
-                target.parent.mkdir(parents=True, exist_ok=True)
-                with zf.open(i) as src, open(target, "wb") as dst:
-                    while chunk := src.read(1 << 20):
-                        dst.write(chunk)
-            except (zipfile.BadZipFile, OSError, EOFError) as e:
-                raise AssetError(f"corrupt USDZ package member {i.filename!r} ({e})", path) from None
-            names.append(i.filename)
-            if root is None:
-                root = target
-        if root is None or root.suffix.lower() not in (".usd", ".usda", ".usdc"):
+        if members[0].name.rsplit(".", 1)[-1].lower() not in ("usd", "usda", "usdc"):
             raise AssetError("USDZ package does not start with a USD layer", path)
-    return root, names
-
-
-def _bad_member(name: str) -> bool:
-    n = name.replace("\\", "/")
-    return not n or n.startswith("/") or "\x00" in n or re.match(r"^[A-Za-z]:", n) is not None or \
-        any(part == ".." for part in n.split("/"))
+        root = None
+        for m in members:
+            target = _extract_one(zf, m, into, path, "USDZ package")
+            if root is None:
+                root = target.resolve()
+    return root, [m.name for m in members]
 
 
 #: How much of a USDA file is read for its layer metadata before parsing it all.
@@ -266,15 +249,37 @@ def _triangles_tree(path: Path, boundary: Path) -> int:
     return total
 
 
+def usd_layer_dependencies(path: Path, boundary: Path) -> list[Path]:
+    """The USD layers (``.usd``/``.usda``/``.usdc``/``.usdz``, resolved) that the layer ``path``
+    names by composition arcs (sublayers, references, payloads) inside ``boundary``: the parts
+    of one asset that discovery must not list as objects of their own. [] when it does not
+    read."""
+    try:
+        layer = _open_layer(Path(path))
+    except AssetError:
+        return []
+    out = []
+    for dep in layer.GetCompositionAssetDependencies():
+        if _expression(dep):
+            continue
+        ref = resolve_reference(Path(path).parent, dep, uri=True, boundary=boundary)
+        if ref.target is not None and ref.target.suffix.lower() in _LAYER_SUFFIXES:
+            out.append(ref.target)
+    return out
+
+
 def _expression(p: str) -> bool:
     """An asset path expression (```${VAR}/x.usd```): evaluated by composition, never followed."""
     return p.strip().startswith("`")
 
 
 class _Sanitiser:
-    def __init__(self, out: ImportDir, boundary: Path, warnings: list[str]):
+    def __init__(self, out: ImportDir, boundary: Path, warnings: list[str], limits: Limits | None = None):
         self.out, self.boundary, self.warnings = out, boundary, warnings
+        self.limits = limits or Limits()
         self.layers: dict[Path, str] = {}
+        #: composition arcs to Draco-compressed meshes (``.drc``): no importer here decodes them
+        self.draco: list[str] = []
 
     def layer(self, src: Path, suffix: str | None = None) -> str:
         """Write the sanitised copy of layer ``src`` (read as a ``suffix`` file; default its
@@ -289,8 +294,9 @@ class _Sanitiser:
             into = self.out.root / f"p{len(self.layers):03d}_{stem}"
             self.layers[src] = ""  # cycle guard
             root, _ = _unpack(src, into)
-            inner = _Sanitiser(self.out, into, self.warnings)
+            inner = _Sanitiser(self.out, into, self.warnings, self.limits)
             inner.layers = self.layers
+            inner.draco = self.draco
             name = inner.layer(root.resolve())
             self.layers[src] = name
             return name
@@ -317,6 +323,9 @@ class _Sanitiser:
             if "<UDIM>" in asset or "<udim>" in asset:
                 self.warnings.append(warning("texture-missing", f"UDIM texture {asset} not followed"))
                 return ""
+            if asset in arcs and asset.lower().split("?")[0].endswith(".drc"):
+                self.draco.append(asset)
+                return ""
             if asset in arcs and not asset.lower().split("?")[0].endswith(_LAYER_SUFFIXES):
                 self.warnings.append(warning("reference-outside", f"layer {asset} not followed "
                                                                   f"(not a USD layer)"))
@@ -325,6 +334,8 @@ class _Sanitiser:
             if ref.target is None:
                 if ref.problem == "outside":
                     self.warnings.append(warning("reference-outside", f"{asset} not followed (outside the asset folder)"))
+                elif asset not in arcs and asset.lower().split("?")[0].endswith(_LAYER_SUFFIXES):
+                    return ""  # a layer named as data (assetInfo's identifier): nothing opens it
                 else:
                     kind = "reference-outside" if asset.lower().endswith(_LAYER_SUFFIXES) else "texture-missing"
                     what = "layer" if kind == "reference-outside" else "texture"
@@ -333,6 +344,9 @@ class _Sanitiser:
             if ref.target.suffix.lower() in _LAYER_SUFFIXES:
                 new = self.layer(ref.target)
                 return f"./{new}" if new else ""
+            from .images import check_texture_budget
+
+            check_texture_budget(ref.target, asset, self.limits, src)  # Blender loads it as it is
             return f"./{self.out.name_for(ref.target)}"
 
         from pxr import Tf
@@ -355,11 +369,15 @@ def prepare_usd(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     if suffix == ".usdz":
         into = out.root / "package"
         root, _ = _unpack(path, into)
-        s = _Sanitiser(out, into.resolve(), warnings)
+        s = _Sanitiser(out, into.resolve(), warnings, limits)
         name = s.layer(root.resolve())
     else:
-        s = _Sanitiser(out, path.parent.resolve(), warnings)
+        s = _Sanitiser(out, path.parent.resolve(), warnings, limits)
         name = s.layer(path.resolve(), suffix)
+    if s.draco:
+        names = ", ".join(dict.fromkeys(s.draco))
+        raise AssetError(f"USD meshes are Draco-compressed ({names}): Blender's USD importer has no Draco "
+                         "decoder, so they would be missing from the render", path)
     return PreparedInput(path, out.root / name, "usd", list(dict.fromkeys(warnings)))
 
 
