@@ -89,8 +89,8 @@ def meshes(tmp: Path, n_procedural: int) -> list[Path]:
 
 def run(args):
     from orgdata.blender import BlenderSession
-    from orgdata.blender.shadow_catcher import (render_lit, render_shadow_catcher,
-                                                shadow_mask_from_alpha)
+    from _cycles_truth import (render_lit, render_shadow_catcher,
+                               shadow_mask_from_alpha)
     from orgdata.compose import compose
     from orgdata.geometry.camera import Camera
     from orgdata.geometry.labels import view_labels

@@ -5,7 +5,7 @@ imports and normalises it (BlenderSession.load_object); the view's ground-truth 
 from Blender's own triangles (Tracer + view_labels, as the render pipeline does); a sun is drawn
 at random; then hard-shadow masks on the ground, all excluding the object's pixels:
 
-- truth:    Cycles, shadow-catcher plane at z = 0, alpha > 0.5 (orgdata.blender.shadow_catcher);
+- truth:    Cycles, shadow-catcher plane at z = 0, alpha > 0.5 (benchmarks/_cycles_truth.py);
 - ours:     slab from GT ph_front/ph_back with the row's camera (orgdata.shadow);
 - fields:   the same from GT fields only: camera recovered from latitude/up (scale-free, yaw 0,
             light azimuth turned into that frame);
@@ -135,8 +135,8 @@ def pick_light(tris, cam, rng, min_fraction=0.005, tries=12):
 
 def run_iou(args):
     from orgdata.blender import BlenderSession
-    from orgdata.blender.shadow_catcher import (render_lit, render_shadow_catcher,
-                                                shadow_mask_from_alpha)
+    from _cycles_truth import (render_lit, render_shadow_catcher,
+                               shadow_mask_from_alpha)
     from orgdata.geometry.sampler import sample_view
     from orgdata.shadow import light_direction
     from orgdata.spec import CameraSpec, load_spec
@@ -194,7 +194,7 @@ def mirror_view(session, settings, tris, cam, mask, labels) -> dict:
     both (Cycles' antialiased object edge is bright there)."""
     from scipy.ndimage import binary_dilation
 
-    from orgdata.blender.shadow_catcher import reflection_mask_from_rgb, render_mirror_truth
+    from _cycles_truth import reflection_mask_from_rgb, render_mirror_truth
     from orgdata.geometry.tracer import Tracer
     from orgdata.shadow import build_slab, reflection
 
@@ -211,7 +211,7 @@ def mirror_view(session, settings, tris, cam, mask, labels) -> dict:
 
 def soft_view(session, settings, tris, cam, az, el, mask, labels, name, args):
     """Soft sun of ``args.soft_angle`` degrees: Cycles catcher density vs our sampled shadow."""
-    from orgdata.blender.shadow_catcher import render_shadow_catcher
+    from _cycles_truth import render_shadow_catcher
     from orgdata.geometry.tracer import Tracer
     from orgdata.shadow import Light, build_slab, light_direction, soft_shadow
 

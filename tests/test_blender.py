@@ -520,8 +520,12 @@ def test_contact_shadow_matches_traced_hard_shadow(session, tmp_path):
     """A sun in a black world: shadow_alpha > 0.5 lies where issue 8's caster traces the hard
     shadow (IoU ≥ 0.85), it is zero where the object covers the pixel and never above 1 − alpha;
     the RGBA is the render without the shadow pass."""
-    from orgdata.blender.shadow_catcher import _sun
+    from orgdata.geometry.sampler import LightSample
     from orgdata.shadow.casting import Light, hard_shadow
+
+    def _sun(to_light, strength):  # a sun 5 m out toward the light, pointing back at the origin
+        L = np.asarray(to_light, dtype=np.float64) / np.linalg.norm(to_light)
+        return LightSample("SUN", tuple((5.0 * L).tolist()), tuple((-L).tolist()), float(strength), 0.0)
     p = tmp_path / "table.obj"
     import trimesh
     parts = [trimesh.creation.box((0.9, 0.06, 0.6), trimesh.transformations.translation_matrix((0, 0.57, 0)))]
