@@ -7,12 +7,21 @@
   command exits with status 2.
 - Anything else raised while rendering an object is our bug: an ``internal`` failure.
 
+Messages name the parameters of the call that went wrong, never a command-line option: a
+message written with ``$name`` (``"$vfov_deg must be in (0, 180) degrees, got 200"``, on any
+:class:`NamesParameters` error) reads ``vfov_deg must be ...`` to a Python caller (``str(e)``) and
+``--vfov must be ...`` to a user of ``orgdata`` (the CLI's one table of option names,
+:func:`orgdata.cli._common.say`). :class:`ParameterError` is the error of one bad argument.
+
 Failure classes in the manifest (:data:`FAILURE_CLASSES`): ``input``, ``timeout`` (the object
 ran past ``job.timeout_s``), ``crash`` (its worker process died, twice), ``internal``.
 """
 from __future__ import annotations
 
-__all__ = ["InputError", "SetupError", "FAILURE_CLASSES", "RETRY_DEFAULT_CLASSES", "WARNING_KINDS",
+import re
+from typing import Callable
+
+__all__ = ["NamesParameters", "ParameterError", "InputError", "SetupError", "FAILURE_CLASSES", "RETRY_DEFAULT_CLASSES", "WARNING_KINDS",
            "warning", "warning_kind"]
 
 FAILURE_CLASSES = ("input", "timeout", "crash", "internal")
@@ -20,11 +29,55 @@ FAILURE_CLASSES = ("input", "timeout", "crash", "internal")
 RETRY_DEFAULT_CLASSES = ("timeout", "crash", "internal")
 
 
+#: ``$name`` at the start of a word (a ``$`` inside a path, ``/data/$x``, is left as it is)
+_PARAMETER = re.compile(r"(?<![\w/\\.$~-])\$([a-z_][a-z0-9_]*)")
+
+
+class NamesParameters:
+    """Mixin of an error whose message (``args[0]``) names parameters as ``$name``: ``str(e)``
+    shows each as the Python name, :meth:`say` as whatever ``name_of`` makes of it (the CLI: its
+    option). Pickles like any exception (the message keeps its ``$names``)."""
+
+    @property
+    def parameters(self) -> tuple[str, ...]:
+        """The parameters the message names, in order of first mention."""
+        return tuple(dict.fromkeys(_PARAMETER.findall(self._text())))
+
+    def _text(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+    @property
+    def template(self) -> str:
+        """The message with its ``$names`` kept: what a worker sends back, so that the error raised
+        again from it in the parent still names its parameters to the CLI."""
+        return self._text()
+
+    def say(self, name_of: Callable[[str], str]) -> str:
+        """The message with every ``$name`` replaced by ``name_of(name)``."""
+        return _PARAMETER.sub(lambda m: name_of(m.group(1)), self._text())
+
+    def __str__(self) -> str:
+        return self.say(lambda name: name)
+
+
+class ParameterError(NamesParameters, ValueError):
+    """An argument the function refuses: out of range, or a combination that does not go
+    together. The message names the parameters (``$name``), the value and what is allowed;
+    ``value`` (None when several parameters are at fault) is the refused value."""
+
+    def __init__(self, message: str, value=None):
+        super().__init__(message)
+        self.value = value
+
+    def __reduce__(self):
+        return type(self), (self._text(), self.value)
+
+
 class InputError(Exception):
     """One object's input is bad; ``str(e)`` is a one-line reason."""
 
 
-class SetupError(RuntimeError):
+class SetupError(NamesParameters, RuntimeError):
     """The run cannot start or go on (missing package, device, a spec the renderer refuses).
     ``str(e)`` says what failed and what to change."""
 

@@ -67,7 +67,7 @@ class BlenderSession:
             where = ("pip install 'orgdata[render]'" if here == "3.11" else
                      f"bpy 5.0.1 exists for Python 3.11 only and this is Python {here}: render in "
                      "a Python 3.11 environment with pip install 'orgdata[render]'")
-            raise SetupError(f"cannot import bpy ({e}): {where}; or use --renderer embree "
+            raise SetupError(f"cannot import bpy ({e}): {where}; or use $renderer embree "
                              "for label-only datasets") from None
         self.blender_version = bpy.app.version_string
         self.gpu_backend: str | None = None  # "OPTIX" | "CUDA" | "HIP" | "ONEAPI" | "METAL"
@@ -79,11 +79,11 @@ class BlenderSession:
             if device == "gpu" and self.gpu_backend is None:
                 said = self._probe_log.strip().splitlines()[-3:] if self._probe_log else []
                 self.close()
-                raise SetupError("--device gpu, but Cycles finds no GPU (probed "
+                raise SetupError("$device gpu, but Cycles finds no GPU (probed "
                                  f"{', '.join(self.probed) or 'no GPU backends'})"
                                  + (f"; Cycles said: {' | '.join(' '.join(x.split()) for x in said)}" if said else "")
                                  + ". Check the driver (nvidia-smi) and that this node has a GPU, or "
-                                 "render with --device cpu / auto")
+                                 "render with $device cpu / auto")
 
     # ---------------------------------------------------------------------------------------
     @property

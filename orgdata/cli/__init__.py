@@ -7,7 +7,7 @@ import sys
 
 import click
 
-from ._common import EXIT_STATUS, SetupFailed, missing_extra_message
+from ._common import EXIT_STATUS, SetupFailed, missing_extra_message, say
 
 #: command name → "module:function" (a click.Command) inside orgdata.cli
 COMMANDS = {
@@ -85,7 +85,7 @@ class LazyGroup(click.Group):
             sys.stderr.close()
             sys.exit(1)
         except OSError as e:  # a file system that refuses (permissions, a full disk): no traceback
-            click.echo(f"Error: {e}", err=True)
+            click.echo(f"Error: {say(e)}", err=True)
             sys.exit(1)
         sys.exit(rv if isinstance(rv, int) else 0)
 

@@ -3,12 +3,17 @@
 One rule for every command's exit status (:data:`EXIT_STATUS`): 0 success; 1 the command ran and
 found problems, or some items failed; 2 a usage or setup error, found before any expensive work.
 Raise :class:`UsageProblem` / :class:`SetupFailed` (or click's own ``UsageError``) for 2, and
-:class:`Problems` for 1."""
+:class:`Problems` for 1.
+
+The library's errors name Python parameters (``$vfov_deg``, :mod:`orgdata.errors`); the CLI says
+them as its options through one table, :data:`OPTIONS` (:func:`say`)."""
 from __future__ import annotations
 
 import contextlib
 
 import click
+
+from ..errors import NamesParameters
 
 #: Shown in `orgdata --help` and docs; every command follows it.
 EXIT_STATUS = """\b
@@ -21,6 +26,30 @@ Exit status (every command):
 EXTRAS = {"torch": "train", "transformers": "train", "safetensors": "train", "bpy": "render",
           "dask": "cluster", "distributed": "cluster", "ray": "cluster", "submitit": "cluster",
           "embreex": None, "OpenEXR": None, "pyarrow": None, "trimesh": None, "rembg": None}
+
+
+#: The option of each library parameter a message names, where it is not ``--`` + the parameter
+#: with dashes (``height_px`` → ``--height-px``): :func:`say` reads a library error with these.
+#: (No library message names ``stats --out-dir``: ``out_dir`` is the ``--out`` of predict.)
+OPTIONS = {
+    "vfov_deg": "--vfov", "camera_json": "--camera", "at_uv": "--at", "row_ref": "--row",
+    "cameras": "--camera", "licenses": "--license", "mask_path": "--mask", "masks": "--mask",
+    "masker": "--mask-model", "dst": "--out", "out_dir": "--out",
+}
+
+
+def option_of(parameter: str) -> str:
+    """The command-line option that sets the library parameter ``parameter``."""
+    return OPTIONS.get(parameter, "--" + parameter.replace("_", "-"))
+
+
+def say(e: BaseException) -> str:
+    """The one-line message of a library error in the CLI's words: the parameters a
+    :class:`~orgdata.errors.NamesParameters` error names become options (:data:`OPTIONS`)."""
+    if isinstance(e, NamesParameters):
+        return e.say(option_of).strip()
+    # KeyError's str() quotes its message
+    return str(e.args[0] if isinstance(e, KeyError) and e.args else e).strip()
 
 
 def json_text(obj, indent: int | None = 1) -> str:
@@ -94,7 +123,7 @@ class DatasetLocation(click.ParamType):
         try:
             view = local_view(str(value))
         except (FileNotFoundError, ValueError) as e:
-            raise UsageProblem(str(e)) from None
+            raise UsageProblem(say(e)) from None
         except OSError as e:  # object storage refused or unreachable: the setup, not the data
             raise SetupFailed(f"{value}: cannot read it ({e})".replace("\n", " ")) from None
         if ctx is not None:
@@ -136,11 +165,6 @@ class Problems(click.ClickException):
     exit_code = 1
 
 
-def _message(e: BaseException) -> str:
-    # KeyError's str() quotes its message
-    return str(e.args[0] if isinstance(e, KeyError) and e.args else e).strip()
-
-
 @contextlib.contextmanager
 def usage_errors(*types: type[BaseException]):
     """Turn the expected errors of reading what the user named (``ValueError``, ``KeyError``,
@@ -148,7 +172,7 @@ def usage_errors(*types: type[BaseException]):
     try:
         yield
     except (types or (ValueError, KeyError, FileNotFoundError)) as e:
-        raise UsageProblem(_message(e)) from None
+        raise UsageProblem(say(e)) from None
 
 
 @contextlib.contextmanager
@@ -157,7 +181,7 @@ def problems(*types: type[BaseException]):
     try:
         yield
     except (types or (ValueError, KeyError, FileNotFoundError)) as e:
-        raise Problems(_message(e)) from None
+        raise Problems(say(e)) from None
 
 
 def _check_row_ref(ctx, param, value):
@@ -264,7 +288,7 @@ def resolve_objects(inputs, objects, id_from, licenses, up_axis, renderer=None):
     try:
         assets, note, left_out = select_assets(list(inputs), objects, id_from, wanted, up_axis, renderer)
     except (FileNotFoundError, ValueError) as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     if not assets:
         where = objects or ", ".join(inputs)
         if objects:

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import DatasetLocation, SetupFailed, UsageProblem, remote_origin, plan_options, resolve_objects
+from ._common import say, DatasetLocation, SetupFailed, UsageProblem, remote_origin, plan_options, resolve_objects
 
 
 @click.command(name="plan")
@@ -28,7 +28,7 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
     try:
         spec = load_spec(spec_path).with_overrides(views=views)
     except (SpecError, FileNotFoundError, ValueError) as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     assets, note, left_out = resolve_objects(inputs, objects, id_from, licenses, up_axis, renderer)
     if note:
         click.echo(f"objects: {note}")
@@ -39,9 +39,9 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
         p = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
         store.ensure_manifest({**p, "left_out": [x.record() for x in left_out]})
     except (PlanMismatch, ManifestDamaged) as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     except RemoteUnavailable as e:
-        raise SetupFailed(str(e)) from None
+        raise SetupFailed(say(e)) from None
     n = p["num_shards"]
     click.echo(f"plan written to {join(store.location, 'plan.json')}")
     click.echo(f"  objects {len(p['objects'])}, views/object {p['views']}, "
@@ -87,7 +87,7 @@ def merge(dataset_dir, verify_sha256):
     try:
         rep = merge_dataset(dataset_dir, verify_sha256=verify_sha256)
     except (FileNotFoundError, ManifestDamaged) as e:  # not a planned dataset, or its manifest is damaged
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     click.echo(f"merge of {remote_origin(dataset_dir) or dataset_dir}:")
     click.echo(rep.text())
     sys.exit(0 if rep.complete else 1)

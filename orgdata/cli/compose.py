@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from ._common import row_option, usage_errors
+from ._common import say, row_option, usage_errors
 
 
 def _numbers(option: str, text: str, n: int) -> list[str]:
@@ -128,7 +128,7 @@ def compose(source, row_ref, predictions, fields, background, at, out, camera_js
     try:
         check_camera_sources(camera_json, horizon, vfov, checkpoint)
     except ValueError as e:
-        raise click.UsageError(str(e)) from None
+        raise click.UsageError(say(e)) from None
     height = _height(height_px)
     if height is not None and scale is not None:
         raise click.UsageError("give --height-px or --scale, not both")

@@ -5,7 +5,7 @@ import sys
 
 import click
 
-from ._common import DatasetLocation, UsageProblem
+from ._common import say, DatasetLocation, UsageProblem
 
 
 @click.command(name="credits")
@@ -34,7 +34,7 @@ def credits(dataset_dir, out, fmt, index, objects, title):
         require_dataset(dataset_dir)
         c = collect_credits(dataset_dir, index=index, objects_table=objects)
     except (ValueError, FileNotFoundError) as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     from pathlib import Path
 
     if fmt is None:

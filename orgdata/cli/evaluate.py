@@ -45,7 +45,7 @@ def evaluate(paths, depth, depth_kinds, cameras, split, checkpoint, include_trai
     a 95 % bootstrap interval over objects, beside the flat-depth and mean-predictor references.
     Exit status 2 on a usage problem or a refused split."""
     from ..tools.evaluate import SplitRefused, evaluate as run, format_table
-    from ._common import UsageProblem, json_text
+    from ._common import UsageProblem, json_text, say
 
     if len(paths) > 2:
         raise click.UsageError(f"expected [PREDICTIONS] GROUND_TRUTH, got {len(paths)} paths")
@@ -60,5 +60,5 @@ def evaluate(paths, depth, depth_kinds, cameras, split, checkpoint, include_trai
                      cameras=cameras, split=split, index=index, limit=limit, progress=not quiet,
                      split_seed=split_seed, checkpoint=checkpoint, include_train=include_train)
     except (SplitRefused, KeyError, ValueError, FileNotFoundError) as e:  # inputs that do not fit: before scoring
-        raise UsageProblem(str(e.args[0] if e.args else e)) from None
+        raise UsageProblem(say(e)) from None
     click.echo(json_text(result, indent=2) if as_json else format_table(result))

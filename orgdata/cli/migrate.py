@@ -5,7 +5,7 @@ import sys
 
 import click
 
-from ._common import UsageProblem
+from ._common import say, UsageProblem
 
 
 @click.command(name="migrate")
@@ -23,7 +23,7 @@ def migrate(dataset_dir, out, no_progress):
     try:
         rep = migrate_dataset(dataset_dir, out, progress=not no_progress)
     except MigrateRefused as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     click.echo(f"migrate {dataset_dir} → {out}:")
     click.echo(rep.text())
     sys.exit(1 if rep.problems else 0)

@@ -5,7 +5,7 @@ import sys
 
 import click
 
-from ._common import DatasetLocation, SetupFailed, UsageProblem
+from ._common import say, DatasetLocation, SetupFailed, UsageProblem
 
 
 @click.command(name="predict")
@@ -98,7 +98,7 @@ def predict(checkpoint, images, dataset, split, index, limit, masks, mask_model,
             summary = predict_images(predictor, images, out, list(masks) or None, masker, pictures, not quiet,
                                      redo=redo)
     except (FolderRefused, ValueError, FileNotFoundError) as e:  # a refused --out or checkpoint: before any view
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     if summary.get("split"):
         click.echo(f"views: {summary['split']}")
     if summary["skipped"]:

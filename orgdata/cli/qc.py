@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import DatasetLocation, UsageProblem
+from ._common import say, DatasetLocation, UsageProblem
 
 
 def _show_rules(ctx, _param, value):
@@ -40,5 +40,5 @@ def qc(dataset_dir, out, rules, no_default_rules, licenses, quiet):
         cfg = load_rules(rules, use_defaults=not no_default_rules)
         rep = run_qc(dataset_dir, out, cfg, licenses=wanted, progress=not quiet)
     except (QCError, FileNotFoundError) as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     click.echo(rep.table())

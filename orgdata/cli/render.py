@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import (RENDER_EXIT_CODES, SetupFailed, UsageProblem, plan_options, rerun_command,
+from ._common import (RENDER_EXIT_CODES, say, SetupFailed, UsageProblem, plan_options, rerun_command,
                       resolve_objects, slice_options)
 
 
@@ -70,7 +70,7 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
     try:
         spec = load_spec(spec_path).with_overrides(views=views, device=device)
     except SpecError as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     from ..pipeline.interrupt import StopRequest
     from ..signals import catch
 
@@ -101,16 +101,16 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
             os._exit(exit_code(e.signum))
         sys.exit(exit_code(e.signum))
     except (DatasetLocked, ManifestDamaged, RemoteUnavailable) as e:
-        raise SetupFailed(str(e)) from None
+        raise SetupFailed(say(e)) from None
     except SetupError as e:
-        raise SetupFailed(f"{e}\nThis is a setup error: nothing was recorded against any object; fix "
+        raise SetupFailed(f"{say(e)}\nThis is a setup error: nothing was recorded against any object; fix "
                           "the setup and rerun the same command.") from None
     except BackendUnavailable as e:
-        raise SetupFailed(str(e)) from None
+        raise SetupFailed(say(e)) from None
     except PlanMismatch as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     except ValueError as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     click.echo(f"render summary for {out}:")
     click.echo(summary.table())
     sys.exit(summary.exit_code)

@@ -5,7 +5,7 @@ import sys
 
 import click
 
-from ._common import SetupFailed, UsageProblem
+from ._common import say, SetupFailed, UsageProblem
 
 
 @click.command(name="repair", epilog="""\b
@@ -26,9 +26,9 @@ def repair(dataset_dir, verify):
     try:
         rep = repair_dataset(dataset_dir, verify=verify)
     except FileNotFoundError as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     except DatasetLocked as e:
-        raise SetupFailed(str(e)) from None
+        raise SetupFailed(say(e)) from None
     click.echo(f"repair of {dataset_dir}:")
     click.echo(rep.text())
     sys.exit(0)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import click
 
+from ._common import say
+
 
 @click.command(name="spec")
 @click.argument("name", required=False)
@@ -27,4 +29,4 @@ def spec(name):
     try:
         click.echo(builtin_spec_text(name), nl=False)
     except SpecError as e:
-        raise click.UsageError(str(e)) from None
+        raise click.UsageError(say(e)) from None

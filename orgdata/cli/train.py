@@ -7,7 +7,7 @@ import sys
 
 import click
 
-from ._common import SetupFailed, UsageProblem, json_text, rerun_command
+from ._common import say, SetupFailed, UsageProblem, json_text, rerun_command
 
 
 @click.command(name="train", help="Train the ORG network on shards (resumes when RUN_DIR has a checkpoint). "
@@ -66,7 +66,7 @@ def train(ctx, data, config, out, objective, steps, batch_size, lr, size, worker
             click.echo(f"train: {e}; resume with: {rerun_command()}", err=True)
         sys.exit(0 if launched else exit_code(e.signum))
     except (ValueError, FileNotFoundError) as e:  # config, data or a refused resume: before step 1
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     if int(os.environ.get("RANK", "0")) == 0:
         click.echo(json_text(last, indent=None))
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ParameterError
 from ..geometry.camera import Camera
 
 __all__ = ["BackgroundCamera", "camera_from_horizon", "horizon_angles", "read_camera_json",
@@ -41,7 +42,7 @@ class BackgroundCamera:
 def _height(camera_height) -> float:
     h = 1.0 if camera_height is None else float(camera_height)
     if not (np.isfinite(h) and h > 0):
-        raise ValueError(f"--camera-height must be > 0, got {camera_height}")
+        raise ParameterError(f"$camera_height must be > 0, got {camera_height}", camera_height)
     return h
 
 
@@ -51,16 +52,16 @@ def horizon_angles(width: int, height: int, vfov_deg: float, p1, p2,
     ``p1``, ``p2`` (``(u, v)`` pixels, pixel centres as in geometry.md §1) at vertical field of
     view ``vfov_deg``; formula in the module docstring (geometry.md §9)."""
     if not 0 < float(vfov_deg) < 180:
-        raise ValueError(f"--vfov must be in (0, 180) degrees, got {vfov_deg}")
+        raise ParameterError(f"$vfov_deg must be in (0, 180) degrees, got {vfov_deg}", vfov_deg)
     p1 = np.asarray(p1, dtype=np.float64)
     p2 = np.asarray(p2, dtype=np.float64)
     d = p2 - p1
     if not np.isfinite(d).all() or np.hypot(*d) < 1.0:
-        raise ValueError(f"--horizon: the two points {p1.tolist()} and {p2.tolist()} must be at "
-                         "least one pixel apart")
+        raise ParameterError(f"$horizon: the two points {p1.tolist()} and {p2.tolist()} must be at "
+                             "least one pixel apart")
     if abs(d[0]) < 1e-9 * np.hypot(*d):
-        raise ValueError("--horizon: the marked line is vertical (a roll of ±90°): mark the "
-                         "horizon of an upright photo")
+        raise ParameterError("$horizon: the marked line is vertical (a roll of ±90°): mark the "
+                             "horizon of an upright photo")
     if d[0] < 0:
         d = -d
     roll = np.arctan2(-d[1], d[0])
@@ -112,12 +113,12 @@ def camera_from_fields(latitude, up_x, up_y, camera_height: float | None = None,
     try:
         cam, fit = from_fields.camera_from_fields(latitude, up_x, up_y, h)
     except ValueError as e:
-        raise ValueError(f"{source}: no camera from the perspective fields ({e}): give the camera "
-                         "with --camera or --horizon") from None
+        raise ParameterError(f"{source}: no camera from the perspective fields ({e}): give the camera "
+                             "with $camera_json or $horizon") from None
     if not (1.0 <= fit.vfov_deg <= 170.0 and abs(fit.pitch_deg) < 89.0 and abs(fit.roll_deg) < 89.0):
-        raise ValueError(f"{source}: the fields give no usable camera (vfov {fit.vfov_deg:.2f}°, "
-                         f"pitch {fit.pitch_deg:.2f}°, roll {fit.roll_deg:.2f}°, field residual "
-                         f"{fit.residual_deg:.2f}°): give the camera with --camera or --horizon")
+        raise ParameterError(f"{source}: the fields give no usable camera (vfov {fit.vfov_deg:.2f}°, "
+                             f"pitch {fit.pitch_deg:.2f}°, roll {fit.roll_deg:.2f}°, field residual "
+                             f"{fit.residual_deg:.2f}°): give the camera with $camera_json or $horizon")
     return BackgroundCamera(cam, f"recovered from {source}: vfov {fit.vfov_deg:.2f}°, pitch "
                                  f"{fit.pitch_deg:.2f}°, roll {fit.roll_deg:.2f}° (field residual "
                                  f"{fit.residual_deg:.2f}°), camera height {h:g}")
@@ -132,7 +133,7 @@ def camera_from_checkpoint(rgb, checkpoint, camera_height: float | None = None,
     try:
         from ..model.predict import load_predictor
     except ImportError as e:
-        raise ValueError(f"--checkpoint needs the 'train' extra (pip install '.[train]'): {e}") from None
+        raise ParameterError(f"$checkpoint needs the 'train' extra (pip install '.[train]'): {e}") from None
     rgb = np.asarray(rgb)
     rgba = np.concatenate([rgb[..., :3].astype(np.uint8),
                            np.full(rgb.shape[:2] + (1,), 255, np.uint8)], axis=-1)
@@ -147,14 +148,14 @@ def camera_from_checkpoint(rgb, checkpoint, camera_height: float | None = None,
 
 def check_camera_sources(camera_json, horizon, vfov_deg, checkpoint) -> None:
     """``ValueError`` unless exactly one camera source is given (``horizon`` with ``vfov_deg``)."""
-    given = [n for n, v in (("--camera", camera_json), ("--horizon", horizon),
-                            ("--checkpoint", checkpoint)) if v is not None]
+    given = [n for n, v in (("$camera_json", camera_json), ("$horizon", horizon),
+                            ("$checkpoint", checkpoint)) if v is not None]
     if len(given) != 1:
-        raise ValueError("give the background camera with exactly one of --camera JSON, "
-                         "--horizon U1,V1,U2,V2 --vfov DEG or --checkpoint RUN"
-                         + (f" (got {' and '.join(given)})" if given else ""))
+        raise ParameterError("give the background camera with exactly one of $camera_json JSON, "
+                             "$horizon U1,V1,U2,V2 $vfov_deg DEG or $checkpoint RUN"
+                             + (f" (got {' and '.join(given)})" if given else ""))
     if (horizon is None) != (vfov_deg is None):
-        raise ValueError("--horizon and --vfov go together")
+        raise ParameterError("$horizon and $vfov_deg go together")
 
 
 def background_camera(photo, *, camera_json=None, horizon=None, vfov_deg: float | None = None,

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ParameterError
 from ..geometry.camera import Camera
 from ..shadow import Light, ShadowInput, Slab, build_slab, composite, hard_shadow, soft_shadow
 from ..shadow.casting import OccluderScene
@@ -117,9 +118,9 @@ def compose(obj: ShadowInput, background, camera: Camera, at_uv, *, height_px: f
     check_size(camera, bg.shape, background_name)
     require_back(obj)
     if not 0 <= float(shadow_opacity) <= 1:
-        raise ValueError(f"--shadow-opacity must be in [0, 1], got {shadow_opacity}")
+        raise ParameterError(f"$shadow_opacity must be in [0, 1], got {shadow_opacity}", shadow_opacity)
     if int(samples) < 1:
-        raise ValueError(f"--samples must be ≥ 1, got {samples}")
+        raise ParameterError(f"$samples must be ≥ 1, got {samples}", samples)
     t0 = time.perf_counter()
     # The slab exactly as `orgdata shadow` builds it (orgdata.shadow.scene.cast).
     slab = build_slab(obj.camera, obj.ph_front, obj.ph_back, obj.mask, up=obj.up)
@@ -133,8 +134,8 @@ def compose(obj: ShadowInput, background, camera: Camera, at_uv, *, height_px: f
     ren = render_slab(slab, obj.rgba, pl, camera, supersample, scene)
     sec["render"] = time.perf_counter() - t0
     if not ren.alpha.sum() > 0:
-        raise ValueError(f"the placed object covers no pixel of {background_name} (it is smaller "
-                         "than a pixel or outside the frame): give a larger --height-px/--scale")
+        raise ParameterError(f"the placed object covers no pixel of {background_name} (it is smaller "
+                             "than a pixel or outside the frame): give a larger $height_px or $scale")
     H, W = camera.height, camera.width
     shadow = np.zeros((H, W), np.float32)
     if light is not None:

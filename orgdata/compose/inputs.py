@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ParameterError
 from ..shadow import ShadowInput, input_from_fields, input_from_row, read_fields
 
 __all__ = ["read_object", "read_photo", "require_back"]
@@ -52,11 +53,11 @@ def _prediction_row(pred_dir: Path, row_ref: str | None, image: Path | None):
         return ds.get(obj, view)
     keys = [k for k in ds.keys() if k[0] == image.stem]
     if not keys:
-        raise ValueError(f"{pred_dir}: no prediction row for {image.name} (no object id "
-                         f"{image.stem!r}); give --row OBJECT_ID:VIEW")
+        raise ParameterError(f"{pred_dir}: no prediction row for {image.name} (no object id "
+                             f"{image.stem!r}); give $row_ref OBJECT_ID:VIEW")
     if len(keys) > 1:
-        raise ValueError(f"{pred_dir}: {len(keys)} prediction rows are named {image.stem!r} "
-                         f"({', '.join(f'{o}:{v}' for o, v in keys[:5])}): pick one with --row")
+        raise ParameterError(f"{pred_dir}: {len(keys)} prediction rows are named {image.stem!r} "
+                             f"({', '.join(f'{o}:{v}' for o, v in keys[:5])}): pick one with $row_ref")
     return ds.get(*keys[0])
 
 
@@ -76,9 +77,9 @@ def read_object(source, row_ref: str | None = None, predictions=None, fields=Non
     src = Path(source)
     if src.is_dir():
         if fields is not None:
-            raise ValueError("--fields goes with an IMAGE, not a dataset directory")
+            raise ParameterError("$fields goes with an IMAGE, not a dataset directory")
         if row_ref is None:
-            raise ValueError(f"{src} is a directory: give --row OBJECT_ID:VIEW")
+            raise ParameterError(f"{src} is a directory: give $row_ref OBJECT_ID:VIEW")
         obj, view = parse_row_ref(row_ref)
         row = Dataset(src).get(obj, view)
         if predictions is None:
@@ -89,13 +90,13 @@ def read_object(source, row_ref: str | None = None, predictions=None, fields=Non
             inp = input_from_row(row, _with_mask(prow.labels, row, where), recover=True)
     else:
         if predictions is None and fields is None:
-            raise ValueError(f"{src} is an image: give --fields FIELDS.exr or --predictions DIR")
+            raise ParameterError(f"{src} is an image: give $fields FIELDS.exr or $predictions DIR")
         if predictions is not None and fields is not None:
-            raise ValueError("give --fields or --predictions with an IMAGE, not both")
+            raise ParameterError("give $fields or $predictions with an IMAGE, not both")
         rgba = _image_rgba(src)
         if fields is not None:
             if row_ref is not None:
-                raise ValueError("--row goes with a DATASET_DIR or --predictions")
+                raise ParameterError("$row_ref goes with a DATASET_DIR or $predictions")
             inp = input_from_fields(rgba, read_fields(fields), source=str(src))
         else:
             prow = _prediction_row(Path(predictions), row_ref, src)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import ParameterError
 from ..geometry.camera import Camera
 from ..geometry.fields import horizon_line, up_at
 from ..geometry.reproject import HORIZON_EPS
@@ -108,8 +109,8 @@ def check_in_image(u: float, v: float, width: int, height: int, source: str = "t
     on an image of ``width`` × ``height`` pixels."""
     W, H = width, height
     if not (np.isfinite(u) and np.isfinite(v) and -0.5 <= u <= W - 0.5 and -0.5 <= v <= H - 0.5):
-        raise ValueError(f"--at {u:g},{v:g} lies outside {source} ({W}x{H} pixels; u is the "
-                         "column, v the row, from the top-left pixel's centre)")
+        raise ParameterError(f"$at_uv {u:g},{v:g} lies outside {source} ({W}x{H} pixels; u is the "
+                             "column, v the row, from the top-left pixel's centre)")
 
 
 def foot_point(camera: Camera, u: float, v: float, source: str = "the background") -> np.ndarray:
@@ -123,8 +124,8 @@ def foot_point(camera: Camera, u: float, v: float, source: str = "the background
     if not (ok[0, 0] and -r[2] > HORIZON_EPS * np.linalg.norm(r)):
         vh = _horizon_v(camera, u)
         where = "" if vh is None else f" (the horizon crosses column {u:g} at row {vh:.1f})"
-        raise ValueError(f"--at {u:g},{v:g} is at or above the horizon of {source}{where}: there "
-                         "is no ground there for the object to stand on; pick a point below it")
+        raise ParameterError(f"$at_uv {u:g},{v:g} is at or above the horizon of {source}{where}: there "
+                             "is no ground there for the object to stand on; pick a point below it")
     return G[0, 0].copy()
 
 
@@ -177,7 +178,7 @@ def scale_for_height(camera: Camera, vertices, rotation, contact, foot, foot_uv,
     vanishing point bounds the image of a tall object)."""
     H = float(height_px)
     if not (np.isfinite(H) and H > 0):
-        raise ValueError(f"--height-px must be > 0, got {height_px}")
+        raise ParameterError(f"$height_px must be > 0, got {height_px}", height_px)
     D = (_hull_points(np.asarray(vertices, dtype=np.float64)) - contact) @ np.asarray(rotation).T
 
     def ext(s):
@@ -190,10 +191,10 @@ def scale_for_height(camera: Camera, vertices, rotation, contact, foot, foot_uv,
                 break
             lo, hi = hi, 2.0 * hi
         else:
-            raise ValueError(f"--height-px {H:g}: the object cannot appear that tall at "
-                             f"({foot_uv[0]:g}, {foot_uv[1]:g}) (its image extent there stays "
-                             f"below {ext(hi):.1f} px: the camera looks up toward the vertical "
-                             "vanishing point, which bounds the image of any tall object)")
+            raise ParameterError(f"$height_px {H:g}: the object cannot appear that tall at "
+                                 f"({foot_uv[0]:g}, {foot_uv[1]:g}) (its image extent there stays "
+                                 f"below {ext(hi):.1f} px: the camera looks up toward the vertical "
+                                 "vanishing point, which bounds the image of any tall object)")
     else:
         lo, hi = 0.5 * s0, s0
         for _ in range(200):
@@ -201,7 +202,7 @@ def scale_for_height(camera: Camera, vertices, rotation, contact, foot, foot_uv,
                 break
             lo, hi = 0.5 * lo, lo
         else:
-            raise ValueError(f"--height-px {H:g}: no scale makes the object that small")
+            raise ParameterError(f"$height_px {H:g}: no scale makes the object that small")
     for _ in range(64):
         mid = np.sqrt(lo * hi)
         if ext(mid) < H:
@@ -223,7 +224,7 @@ def place(vertices, object_camera: Camera, camera: Camera, at_uv, *, height_px: 
     or ``scale`` ``S`` (``s = S · h_b / h_o``; default 1); not both. ``contact``: the object's
     foot in its frame (default :func:`contact_center`)."""
     if height_px is not None and scale is not None:
-        raise ValueError("give --height-px or --scale, not both")
+        raise ParameterError("give $height_px or $scale, not both")
     V = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     u, v = float(at_uv[0]), float(at_uv[1])
     G = foot_point(camera, u, v, source)
@@ -241,6 +242,6 @@ def place(vertices, object_camera: Camera, camera: Camera, at_uv, *, height_px: 
     else:
         S = 1.0 if scale is None else float(scale)
         if not (np.isfinite(S) and S > 0):
-            raise ValueError(f"--scale must be > 0, got {scale}")
+            raise ParameterError(f"$scale must be > 0, got {scale}", scale)
         s = S * s0
     return Placement((u, v), G, c, float(s), float(delta), float(yaw_deg))

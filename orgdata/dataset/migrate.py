@@ -19,13 +19,14 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..errors import ParameterError
 from . import format as fmt
 from .store import DatasetStore, atomic_path, atomic_write_bytes, atomic_write_json, sha256_file, write_shard
 
 __all__ = ["MigrateReport", "MigrateRefused", "migrate_dataset", "migrate_record"]
 
 
-class MigrateRefused(ValueError):
+class MigrateRefused(ParameterError):
     """The source or the destination does not allow a migration (nothing was written)."""
 
 
@@ -71,11 +72,11 @@ def _check_places(src: Path, dst: Path) -> None:
         raise MigrateRefused(f"{src}: no manifest.json here (repair it first: orgdata repair {src})")
     s, d = src.resolve(), dst.resolve()
     if d == s or s in d.parents:
-        raise MigrateRefused(f"--out {dst} is inside {src}: migrate never writes into the source")
+        raise MigrateRefused(f"$dst {dst} is inside {src}: migrate never writes into the source")
     if d in s.parents:
-        raise MigrateRefused(f"--out {dst} contains {src}: give a new, empty directory")
+        raise MigrateRefused(f"$dst {dst} contains {src}: give a new, empty directory")
     if dst.exists() and (not dst.is_dir() or any(dst.iterdir())):
-        raise MigrateRefused(f"--out {dst} exists and is not empty: migrate writes only into a new or "
+        raise MigrateRefused(f"$dst {dst} exists and is not empty: migrate writes only into a new or "
                              "empty directory (remove it, or choose another)")
 
 

@@ -56,7 +56,7 @@ from urllib.parse import urlparse
 
 import pyarrow as pa
 
-from ..errors import SetupError
+from ..errors import ParameterError, SetupError
 from .remote import is_remote, join, s3_settings
 from .store import (DatasetLocked, DatasetStore, PlanMismatch, RunLock, atomic_write_bytes,
                     atomic_write_json, sha256_file, slice_shards)
@@ -309,7 +309,7 @@ class StagedStore(DatasetStore):
             mark = self.root / "destination.txt"  # which dataset this staging folder is for
             if mark.is_file() and mark.read_text().strip() != self.location:
                 raise PlanMismatch(f"the staging folder {self.root} belongs to {mark.read_text().strip()}, "
-                                   f"not {self.location}: pass another --stage folder")
+                                   f"not {self.location}: pass another $stage folder")
             if not mark.is_file():
                 atomic_write_bytes(mark, f"{self.location}\n".encode(), self.tmp_dir)
             local_plan = self.read_plan()
@@ -317,7 +317,7 @@ class StagedStore(DatasetStore):
                 raise PlanMismatch(
                     f"the staging folder {self.root} holds another dataset than {self.location} "
                     "(its plan.json differs from the bucket's): remove that folder, or pass another "
-                    "--stage folder")
+                    "$stage folder")
             if remote_plan is not None and local_plan is None:
                 atomic_write_json(self.plan_path, remote_plan, self.tmp_dir)
             remote_m, _ = self.bucket.get_json("manifest.json")
@@ -572,6 +572,6 @@ def open_store(out, stage=None) -> DatasetStore:
     ``s3://`` one. Nothing is read or written yet."""
     if not is_remote(str(out)):
         if stage is not None:
-            raise ValueError("--stage goes with an s3:// --out (a local --out is written in place)")
+            raise ParameterError("$stage goes with an s3:// $out (a local $out is written in place)")
         return DatasetStore(out)
     return StagedStore(str(out), Path(stage) if stage is not None else default_stage_dir(str(out)))

@@ -33,6 +33,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..errors import NamesParameters, ParameterError
 from .format import FORMAT_VERSION, SCHEMA, conform
 
 __all__ = ["DatasetStore", "PlanMismatch", "ManifestDamaged", "DatasetLocked", "RunLock",
@@ -46,7 +47,7 @@ LOCK_HEARTBEAT_S = 30.0
 LOCK_STALE_S = 600.0
 
 
-class PlanMismatch(RuntimeError):
+class PlanMismatch(NamesParameters, RuntimeError):
     """The directory holds a dataset made with another spec, seed or object set."""
 
 
@@ -55,7 +56,7 @@ class ManifestDamaged(RuntimeError):
     and the command that rebuilds it (``orgdata repair``)."""
 
 
-class DatasetLocked(RuntimeError):
+class DatasetLocked(NamesParameters, RuntimeError):
     """Another run holds (part of) this dataset; the message names it (host, pid, start)."""
 
 
@@ -64,9 +65,9 @@ def slice_shards(num_shards: int, slice_index: int | None, num_slices: int | Non
     if num_slices is None and slice_index is None:
         return list(range(num_shards))
     if num_slices is None or slice_index is None:
-        raise ValueError("--slice-index and --num-slices go together")
+        raise ParameterError("$slice_index and $num_slices go together")
     if num_slices < 1 or not 0 <= slice_index < num_slices:
-        raise ValueError(f"--slice-index {slice_index} must be in [0, {num_slices}) and --num-slices ≥ 1")
+        raise ParameterError(f"$slice_index {slice_index} must be in [0, {num_slices}) and $num_slices ≥ 1")
     return [i for i in range(num_shards) if i % num_slices == slice_index]
 
 
@@ -237,7 +238,7 @@ class DatasetStore:
                                     f"{len(old['objects'])} planned before)")
             if problems:
                 raise PlanMismatch(f"{self.root} already holds a dataset made differently: "
-                                   + "; ".join(problems) + ". Use another --out directory "
+                                   + "; ".join(problems) + ". Use another $out directory "
                                    "(or the original settings to resume). Execution settings "
                                    "(device, workers, backend, timeouts, recycling) may change freely.")
             return old
@@ -679,7 +680,7 @@ class RunLock:
             raise DatasetLocked(
                 f"{self.store_name} is being rendered by another run: {who}; last heartbeat "
                 f"{age:.0f} s ago (lock file {where}). Wait for it to finish, or render another "
-                f"slice. If that run is gone (its node died), --break-lock breaks a lock "
+                f"slice. If that run is gone (its node died), $break_lock breaks a lock "
                 f"whose heartbeat is older than {LOCK_STALE_S:.0f} s"
                 + ("." if age > LOCK_STALE_S or not break_lock else
                    f"; this one beat {age:.0f} s ago, so it is treated as alive."))

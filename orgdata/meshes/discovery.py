@@ -15,6 +15,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import ParameterError
 from .formats import SIDECAR_SUFFIXES, SUPPORTED_SUFFIXES, format_of, suffixes_read_by
 
 __all__ = ["Asset", "ObjectMeta", "LeftOut", "Discovery", "discover", "discover_assets",
@@ -218,8 +219,8 @@ def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str
                                  f"orgdata renders {', '.join(SUPPORTED_SUFFIXES)} files")
             why = renderer_problem(str(r_abs), renderer)
             if why:
-                raise ValueError(f"{r}: {why} (--renderer {renderer} reads "
-                                 f"{', '.join(suffixes_read_by(renderer))})")
+                raise ParameterError(f"{r}: {why} ($renderer {renderer} reads "
+                                     f"{', '.join(suffixes_read_by(renderer))})")
             found = [(r_abs.name, r_abs)]
             others: list = []
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ParameterError
 from ..dataset import format as fmt
 from ..dataset.store import atomic_write_json
 from ..dataset.viewfiles import MAP_SUFFIXES, write_map
@@ -36,10 +37,10 @@ def _check_out_dir(out: Path, checkpoint: str) -> None:
             prev = None
         if prev == checkpoint:
             return
-        raise ValueError(f"{out}: holds depth predictions of another checkpoint ({prev}); "
-                         "use another --out")
-    raise ValueError(f"{out}: not empty and not a depth prediction directory (no {MARKER}); "
-                     "use an empty or new --out")
+        raise ParameterError(f"{out}: holds depth predictions of another checkpoint ({prev}); "
+                             "use another $out_dir")
+    raise ParameterError(f"{out}: not empty and not a depth prediction directory (no {MARKER}); "
+                         "use an empty or new $out_dir")
 
 
 def predict_depth_dataset(checkpoint, data, out_dir, split: str = "test", index=None,

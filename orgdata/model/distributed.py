@@ -29,6 +29,8 @@ from datetime import timedelta
 import torch
 import torch.nn as nn
 
+from ..errors import ParameterError
+
 __all__ = ["DistEnv", "env_from_os", "init_process_group", "shutdown", "all_reduce_sum",
            "GlobalBatchNorm2d", "convert_batchnorm", "launch_command", "free_port"]
 
@@ -164,7 +166,7 @@ def launch_command(nproc: int, args: list[str], port: int | None = None) -> list
     """The ``torchrun`` command line that runs ``python -m orgdata ARGS`` in ``nproc`` local
     processes (rendezvous on 127.0.0.1 at ``port``, a free one by default)."""
     if nproc < 1:
-        raise ValueError(f"--nproc must be ≥ 1, got {nproc}")
+        raise ParameterError(f"$nproc must be ≥ 1, got {nproc}")
     return [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1",
             "--nproc-per-node", str(int(nproc)), "--master-addr", "127.0.0.1",
             "--master-port", str(port or free_port()), "-m", "orgdata", *args]

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..errors import ParameterError
 from ..dataset import format as fmt
 from ..dataset.store import sha256_file
 from .targets import decode_outputs
@@ -120,8 +121,8 @@ def load_rgba(path, mask_path=None, masker=None) -> np.ndarray:
     elif has_alpha:
         rgba[..., 3] = np.where(rgba[..., 3] > 127, 255, 0)
     else:
-        raise ValueError(f"{path}: no alpha channel and no mask: give --mask FILE for it (or "
-                         "--mask-model U2NET.onnx)")
+        raise ParameterError(f"{path}: no alpha channel and no mask: give $mask_path FILE for it (or "
+                             "$masker U2NET.onnx)")
     if not (rgba[..., 3] > 0).any():
         raise ValueError(f"{mask_path or path}: the mask is empty (no object pixel)")
     return rgba
@@ -139,8 +140,8 @@ class RembgMasker:
         try:
             from rembg import new_session, remove
         except ImportError as e:
-            raise ValueError(f"--mask-model needs rembg with onnxruntime (pip install 'rembg[cpu]'), "
-                             f"which is not installed here ({e}); or give --mask FILE per image") from None
+            raise ParameterError(f"$masker needs rembg with onnxruntime (pip install 'rembg[cpu]'), "
+                                 f"which is not installed here ({e}); or give $mask_path FILE per image") from None
         old = os.environ.get("U2NET_HOME")
         # rembg accepts custom model paths only inside its models directory: point it at the file's.
         os.environ["U2NET_HOME"] = str(p.parent)

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import torch
 
+from ..errors import ParameterError
+
 __all__ = ["InitReport", "load_init", "read_weights", "pvt_to_hf", "PVT_STAGE_MAP", "PVT_BLOCK_MAP"]
 
 #: Original PVTv2 module names → transformers' PvtV2 (inside ``PvtV2Model``), per stage
@@ -142,8 +144,8 @@ def read_weights(path) -> tuple[dict[str, torch.Tensor], str, dict | None]:
             if "network" in hf_cfg and "train" in hf_cfg and (p / "checkpoints" / "latest.json").is_file():
                 info = json.loads((p / "checkpoints" / "latest.json").read_text())
                 return _load_file(p / "checkpoints" / info["weights"]), "orgdata", None
-            raise ValueError(f"{cfg_p}: model_type {hf_cfg.get('model_type')!r} is not a PvtV2 "
-                             "('pvt_v2'); --init takes PvtV2 weights only")
+            raise ParameterError(f"{cfg_p}: model_type {hf_cfg.get('model_type')!r} is not a PvtV2 "
+                                 "('pvt_v2'); $init takes PvtV2 weights only")
         raise ValueError(f"{p}: neither a Hugging Face save_pretrained directory (config.json) nor an "
                          "orgdata run directory (config.json + checkpoints/latest.json)")
     sd = _load_file(p)

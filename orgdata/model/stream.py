@@ -319,7 +319,7 @@ def stream_loader(train_ds: ShardDataset, local_bs: int, seed: int, rank: int, w
         if not force:
             raise ResumeRefused(f"the checkpoint at step {start} holds a stream cut for {was}; this run has "
                                 f"{now.world} × {now.workers}, batch {now.batch}. Resume with the same "
-                                "--nproc/--workers, or pass --force to restart the stream at the "
+                                "$nproc and $workers, or pass $force to restart the stream at the "
                                 "beginning of the current epoch")
         n = len(train_ds)
         if old is not None:

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..errors import ParameterError
 from ..dataset.splits import DEFAULT_FRACTIONS
 from ..dataset.store import atomic_write_bytes, atomic_write_json
 from . import distributed as D
@@ -301,8 +302,8 @@ def load_checkpoint(path_or_run, device="cpu", objective: str | None = "org"):
     d = _read_run_config(cfg_p)
     cfg = config_from_dict(d["train"], str(cfg_p))
     if objective is not None and cfg.objective != objective:
-        raise ValueError(f"{p}: a checkpoint of the {cfg.objective!r} objective; this needs one of the "
-                         f"{objective!r} objective (train it with --objective {objective})")
+        raise ParameterError(f"{p}: a checkpoint of the {cfg.objective!r} objective; this needs one of the "
+                             f"{objective!r} objective (train it with $objective {objective})")
     net = build_network(d["network"])
     net.load_state_dict(load_file(str(wpath)))
     return net.to(device).eval(), cfg, step
@@ -318,7 +319,7 @@ def checkpoint_objective(path_or_run) -> str:
     return _read_run_config(cfg_p)["train"].get("objective", "org")
 
 
-class ResumeRefused(ValueError):
+class ResumeRefused(ParameterError):
     """The run directory holds a run whose settings differ from the requested ones."""
 
 
@@ -468,10 +469,10 @@ def _check_run_dir(run: Path, record: dict, force: bool) -> list[str]:
     hard, soft = resume_differences(old, record)
     if hard:
         raise ResumeRefused(f"{cfg_path}: this run directory holds another run ({'; '.join(hard)}); "
-                            "use a new --out")
+                            "use a new $out")
     if soft and not force:
-        raise ResumeRefused(f"{cfg_path}: resuming would change {'; '.join(soft)}. Pass --force to "
-                            "resume with the new values, or use a new --out")
+        raise ResumeRefused(f"{cfg_path}: resuming would change {'; '.join(soft)}. Pass $force to "
+                            "resume with the new values, or use a new $out")
     return soft
 
 

@@ -26,6 +26,7 @@ import logging
 import os
 from pathlib import Path
 
+from ..errors import ParameterError
 from ..dataset.store import DatasetStore
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 
@@ -37,7 +38,7 @@ log = logging.getLogger(__name__)
 _LOCAL_DASK: dict = {}
 
 
-class BackendUnavailable(ValueError):
+class BackendUnavailable(ParameterError):
     """The requested engine is not installed or its cluster cannot be reached."""
 
 
@@ -95,7 +96,7 @@ def _dask_client(workers: int, address: str | None):
     try:
         from distributed import Client, LocalCluster
     except ImportError as e:  # pragma: no cover - the cluster extra is installed in CI
-        raise BackendUnavailable("--backend dask needs the cluster extra: "
+        raise BackendUnavailable("$backend dask needs the cluster extra: "
                                  "pip install '.[cluster]'") from e
     if address:
         try:
@@ -186,7 +187,7 @@ def _ray_init(workers: int, address: str | None) -> None:
     try:
         import ray
     except ImportError as e:  # pragma: no cover
-        raise BackendUnavailable("--backend ray needs the cluster extra: pip install '.[cluster]'") from e
+        raise BackendUnavailable("$backend ray needs the cluster extra: pip install '.[cluster]'") from e
     if not ray.is_initialized():
         # ray.init() puts its own SIGTERM handler (sys.exit) in place of the driver's, which
         # must stop the run cleanly instead (pipeline/interrupt.py): keep the driver's.
@@ -223,7 +224,7 @@ def _execute_ray(tasks, workers, on_result, address) -> bool:
     try:
         from ray.util.joblib import register_ray
     except ImportError as e:  # pragma: no cover
-        raise BackendUnavailable("--backend ray needs the cluster extra: "
+        raise BackendUnavailable("$backend ray needs the cluster extra: "
                                  "pip install '.[cluster]'") from e
     from joblib import Parallel, delayed, parallel_config
 

@@ -36,6 +36,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import ParameterError
 from ..dataset.licenses import license_matches, normalize_license
 from ..meshes import UP_AXES, UP_AXIS_CHOICES, Asset, LeftOut, ObjectMeta, renderer_problem, resolve_up_axis
 
@@ -49,7 +50,7 @@ _OWN = ("path", "object_id", "license", "licence", "attribution", "source_url", 
 _AUTO_ID = ("object_id", "uid", "sha256")
 
 
-class TableError(ValueError):
+class TableError(ParameterError):
     """The object table itself cannot be used; the message names the file and the reason."""
 
 
@@ -265,7 +266,7 @@ def read_object_table(path: str | Path, id_from: str = "auto", licenses: list[st
                     id_col = next((c for c in _AUTO_ID if c in row), None)
                 elif id_from not in ("stem", "path"):
                     if id_from not in row:
-                        raise TableError(f"{path}: --id-from {id_from}: no such column "
+                        raise TableError(f"{path}: $id_from {id_from}: no such column "
                                          f"(columns: {', '.join(map(str, row))})")
                     id_col = id_from
                 out.id_column = id_col or (id_from if id_from in ("stem", "path") else "path")
@@ -295,7 +296,7 @@ def read_object_table(path: str | Path, id_from: str = "auto", licenses: list[st
                     continue
                 raise TableError(f"{path}: rows {seen[oid][0]} and {n} give the same object id {oid!r} "
                                  f"for different files ({seen[oid][1]} and {source}); choose another "
-                                 "--id-from")
+                                 "$id_from")
             seen[oid] = (n, source)
             ax, problem = _up_axis(row.get("up_axis"))
             used, warn = resolve_up_axis(source, ax or up_axis)
@@ -335,7 +336,7 @@ def select_assets(inputs, objects: str | None = None, id_from: str = "auto",
     from ..meshes import discover
 
     if objects and inputs:
-        raise ValueError("give mesh folders or --objects TABLE, not both")
+        raise ParameterError("give mesh folders or $objects TABLE, not both")
     if objects:
         t = read_object_table(objects, id_from=id_from, licenses=licenses, up_axis=up_axis)
         kept, left = [], []
@@ -347,10 +348,10 @@ def select_assets(inputs, objects: str | None = None, id_from: str = "auto",
                 kept.append(a)
         return kept, t.summary(), left
     if not inputs:
-        raise ValueError("nothing to render: give mesh folders/files or --objects TABLE")
+        raise ParameterError("nothing to render: give mesh folders/files or $objects TABLE")
     if licenses:
-        raise ValueError("--license needs --objects TABLE (folders carry no licences)")
+        raise ParameterError("$licenses needs $objects TABLE (folders carry no licences)")
     if id_from != "auto":
-        raise ValueError("--id-from goes with --objects TABLE")
+        raise ParameterError("$id_from goes with $objects TABLE")
     found = discover(list(inputs), up_axis=up_axis, renderer=renderer)
     return found.assets, "", found.left_out

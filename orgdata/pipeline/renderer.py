@@ -15,13 +15,23 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from ..errors import ParameterError
+
 if TYPE_CHECKING:  # pragma: no cover
     from ..geometry.camera import Camera
     from ..geometry.tracer import TraceResult
     from ..meshes import Limits
     from ..spec import ExposureSpec, RenderSettings, RenderSpec
 
-__all__ = ["Renderer", "LoadedMesh", "Rendered"]
+__all__ = ["Renderer", "LoadedMesh", "Rendered", "check_device"]
+
+
+def check_device(renderer: str, device: str | None) -> None:
+    """The one refusal of a renderer on a device it cannot use: Embree traces on the CPU only,
+    so ``renderer="embree"`` with ``device="gpu"`` is a :class:`~orgdata.errors.ParameterError`."""
+    if renderer == "embree" and device == "gpu":
+        raise ParameterError("$renderer embree runs on the CPU only: $device gpu does not apply "
+                             "(use $device auto or cpu, or $renderer blender)", device)
 
 
 @dataclass

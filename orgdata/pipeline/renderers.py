@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import InputError, SetupError
 from ..tempdirs import process_tmpdir
-from .renderer import LoadedMesh, Rendered, Renderer
+from .renderer import LoadedMesh, Rendered, Renderer, check_device
 
 if TYPE_CHECKING:
     from ..meshes import Limits
@@ -30,9 +30,7 @@ class EmbreeRenderer(Renderer):
     needs_trace = True  # shades the traced first hits
 
     def __init__(self, device: str = "cpu"):
-        if device == "gpu":
-            raise SetupError("--renderer embree runs on the CPU only: drop --device gpu (or use "
-                             "--renderer blender)")
+        check_device(self.name, device)
         self.objects_loaded = 0
         self._tris = None
         self._colors = None  # (n, 3) per-triangle base colour from vertex colours, or None

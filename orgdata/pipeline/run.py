@@ -24,6 +24,7 @@ from ..spec import RenderSpec
 from ..tempdirs import pid_alive, sweep_stale
 from .environment import EnvironmentProblem, describe, environment_errno, free_bytes, human_bytes
 from .interrupt import RunInterrupted, StopRequest, end_run_processes
+from .renderer import check_device
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 
 __all__ = ["make_plan", "render_dataset", "RenderSummary", "BACKENDS", "slice_shards"]
@@ -262,9 +263,7 @@ def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, 
         raise ValueError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
     if device is not None:
         spec = spec.with_overrides(device=device)
-    if renderer == "embree" and spec.render.device == "gpu":
-        raise ValueError("--renderer embree runs on the CPU only: --device gpu does not apply "
-                         "(use --device auto/cpu, or --renderer blender)")
+    check_device(renderer, spec.render.device)
     if workers < 1:
         raise ValueError(f"workers must be ≥ 1, got {workers}")
     if limit is not None and limit < 1:

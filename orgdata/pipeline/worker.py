@@ -108,7 +108,7 @@ def probe_renderer(renderer: str, spec: dict) -> ProbeResult:
         r.check(s)
         return ProbeResult(True, device_note=r.device_note)
     except SetupError as e:
-        return ProbeResult(False, message=str(e))
+        return ProbeResult(False, message=e.template)
     except Exception as e:  # noqa: BLE001 - anything here stops the run, so say what it was
         return ProbeResult(False, message=f"{type(e).__name__}: {e}")
 
@@ -271,7 +271,7 @@ def render_object(task: ObjectTask) -> ObjectResult:
     try:
         renderer = _renderer(task.renderer, spec.render.device)
     except SetupError as e:
-        res.status, res.reason = "setup_error", str(e)
+        res.status, res.reason = "setup_error", e.template
         return res
     execution = _execution(renderer)
     marker = store.run_marker_path(task.object_id)

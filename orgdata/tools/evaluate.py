@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ParameterError
 from ..dataset.format import ViewRow
 from ..geometry import metrics as M
 from ..geometry.camera import Camera
@@ -392,8 +393,8 @@ class _Methods:
         self.cameras = list(cameras)
         for c in self.cameras:
             if c == "recovered" and self.pred is None:
-                raise ValueError("--camera recovered needs ORG PREDICTIONS (the camera comes from "
-                                 "their fields)")
+                raise ParameterError("$cameras recovered needs ORG PREDICTIONS (the camera comes from "
+                                     "their fields)")
             if c not in ("constant", "recovered") and not Path(c).exists():
                 raise FileNotFoundError(f"{c}: no such camera file or directory")
         self.names = []
@@ -612,8 +613,8 @@ def _resolve_split(predictions, checkpoint, split, index, split_seed) -> tuple[R
     if rs is None:
         rs = RunSplit(None, 0 if split_seed is None else int(split_seed))
     elif split_seed is not None and int(split_seed) != rs.seed and index is None and rs.index is None:
-        raise SplitRefused(f"--split-seed {split_seed} contradicts the split seed {rs.seed} of {rs.run}: "
-                         "drop --split-seed (the run's split is used)")
+        raise SplitRefused(f"$split_seed {split_seed} contradicts the split seed {rs.seed} of {rs.run}: "
+                         "drop $split_seed (the run's split is used)")
     return rs, split or "test"
 
 
@@ -644,7 +645,7 @@ def evaluate(ground_truth, predictions=None, depth=(), depth_kinds=("depth",), c
         if k not in M.DEPTH_KINDS:
             raise ValueError(f"depth kind must be one of {', '.join(M.DEPTH_KINDS)}, got {k!r}")
     if predictions is None and not depth:
-        raise ValueError("nothing to evaluate: give ORG PREDICTIONS and/or --depth DIR")
+        raise ParameterError("nothing to evaluate: give ORG PREDICTIONS and/or $depth DIR")
     for d in depth:
         if not d.is_dir():
             raise FileNotFoundError(f"{d}: not a directory of depth maps")
@@ -664,8 +665,8 @@ def evaluate(ground_truth, predictions=None, depth=(), depth_kinds=("depth",), c
         ex = ", ".join(sorted(trained)[:3])
         raise SplitRefused(f"{n_train_views} of the {len(keys)} views of split {split!r} belong to "
                            f"{len(trained)} object(s) {rs.run} trained on (e.g. {ex}): a score on them "
-                           "is no held-out number. Evaluate --split test (the default) or val, or pass "
-                           "--include-train to score them anyway")
+                           "is no held-out number. Evaluate $split test (the default) or val, or pass "
+                           "$include_train to score them anyway")
     methods = _Methods(predictions, [_DepthSource(d, k) for d, k in zip(depth, kinds)], cameras)
     for ds in methods.depths:
         if not any(find_view_file(ds.directory, *k) for k in keys):

@@ -57,6 +57,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from ..errors import ParameterError
 from ..dataset import format as fmt
 from ..dataset.hf import with_features
 import pyarrow.parquet as pq
@@ -80,7 +81,7 @@ INDEX_SCHEMA = with_features(pa.schema(list(fmt.SCHEMA) + [pa.field(n, t) for n,
 _ROW_GROUP = 16
 
 
-class FolderRefused(ValueError):
+class FolderRefused(ParameterError):
     """``--out`` holds something this run must not write into."""
 
 
@@ -172,23 +173,23 @@ class PredictionFolder:
             what = ("a dataset (manifest.json / shards/)" if {"manifest.json", "shards"} & set(has)
                     else "other files: " + ", ".join(has))
             raise FolderRefused(f"{r}: not empty and not an orgdata prediction folder (it holds {what}); "
-                                "predict into a new or empty --out")
+                                "predict into a new or empty $out_dir")
         try:
             old = json.loads(self.manifest_path.read_text())
             old_ck = old["checkpoint"]
             old_sha, old_size = old_ck["sha256"], int(old["network_size"])
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise FolderRefused(f"{self.manifest_path}: not a readable prediction manifest "
-                                f"({type(e).__name__}: {e}); predict into a new or empty --out") from None
+                                f"({type(e).__name__}: {e}); predict into a new or empty $out_dir") from None
         if old_sha != self.checkpoint["sha256"]:
             raise FolderRefused(
                 f"{r}: holds predictions of another checkpoint ({old_ck.get('path')}, step "
                 f"{old_ck.get('step')}, weights sha256 {old_sha[:12]}); this run uses "
                 f"{self.checkpoint.get('path')} (step {self.checkpoint.get('step')}, sha256 "
-                f"{self.checkpoint['sha256'][:12]}): predict into another --out")
+                f"{self.checkpoint['sha256'][:12]}): predict into another $out_dir")
         if old_size != self.size:
             raise FolderRefused(f"{r}: its predictions were made at network size {old_size}, this run "
-                                f"uses {self.size}: predict into another --out")
+                                f"uses {self.size}: predict into another $out_dir")
         return old
 
     def _read_old_index(self):
@@ -197,7 +198,7 @@ class PredictionFolder:
                  if self.index_path.exists() else pa.table({"object_id": [], "view": [], "source": []}))
         except Exception as e:  # noqa: BLE001 - name the file
             raise FolderRefused(f"{self.index_path}: unreadable ({type(e).__name__}: {e}); predict "
-                                "into a new --out") from None
+                                "into a new $out_dir") from None
         for o, v, s in zip(*(t.column(c).to_pylist() for c in ("object_id", "view", "source"))):
             self._old_keys[(o, int(v))] = s
         good = []
@@ -398,7 +399,7 @@ def predict_images(predictor, images, out_dir, masks=None, masker=None, pictures
     if not images:
         raise ValueError("no images to predict")
     if masks and len(masks) != len(images):
-        raise ValueError(f"{len(masks)} masks for {len(images)} images: give one --mask per image")
+        raise ParameterError(f"{len(masks)} masks for {len(images)} images: give one mask per image ($masks)")
     folder = PredictionFolder(out_dir, predictor.checkpoint, predictor.size,
                               split={**_run_split_of(predictor).to_dict(), "name": None})
     keys = folder.image_keys(images)

@@ -18,13 +18,18 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..errors import NamesParameters, ParameterError
 from ..dataset.splits import DEFAULT_FRACTIONS, ViewIndex, object_splits, select_views
 
 __all__ = ["RunSplit", "run_split", "run_dir_of", "SplitRefused"]
 
 
-class SplitRefused(ValueError):
+class SplitRefused(ParameterError):
     """The selected views include objects the checkpoint trained on."""
+
+
+class IndexGone(NamesParameters, FileNotFoundError):
+    """The qc index a run trained with is no longer where the run recorded it."""
 
 
 @dataclass(frozen=True)
@@ -44,8 +49,8 @@ class RunSplit:
         try:
             return ViewIndex(self.index)
         except FileNotFoundError:
-            raise FileNotFoundError(f"{self.index}: the qc index run {self.run} trained with is gone; "
-                                    "pass --index to name it") from None
+            raise IndexGone(f"{self.index}: the qc index run {self.run} trained with is gone; "
+                            "pass $index to name it") from None
 
     def select(self, keys, split: str, index=None) -> list[tuple[str, int]]:
         """The keys of ``split`` under this run's split (``index``: another qc index instead)."""
