@@ -1,5 +1,7 @@
 """Thin command-line front end. Each command lives in its own module and is imported only
-when it runs, so ``orgdata --help`` stays fast and never imports bpy or torch."""
+when it runs, so ``orgdata --help`` stays fast and never imports bpy or torch; each command
+imports the library inside its function (the lazy imports of this room), so ``orgdata CMD
+--help`` loads no numpy, pyarrow or torch either."""
 from __future__ import annotations
 
 import importlib

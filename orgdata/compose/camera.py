@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset.viewfiles import read_camera_file
 from ..errors import ParameterError
+from ..geometry import from_fields
 from ..geometry.camera import Camera
 
 __all__ = ["BackgroundCamera", "camera_from_horizon", "horizon_angles", "read_camera_json",
@@ -88,8 +90,6 @@ def read_camera_json(path, width: int, height: int, camera_height: float | None 
     """A background camera from a JSON file (:func:`orgdata.dataset.viewfiles.read_camera_file`
     reads and checks it) for a background of ``width × height`` pixels, placed in the ground
     frame: its ``camera_position`` z is the camera height unless ``camera_height`` is given."""
-    from ..dataset.viewfiles import read_camera_file
-
     path = Path(path)
     cf = read_camera_file(path, width, height, what="background")
     if camera_height is None and cf.has_position:
@@ -107,8 +107,6 @@ def camera_from_fields(latitude, up_x, up_y, camera_height: float | None = None,
     """The background camera recovered from perspective fields by the recovery every command
     shares (:func:`orgdata.geometry.from_fields.camera_from_fields`, yaw 0), refused when it is
     too far from a usable photo camera to place anything on its ground."""
-    from ..geometry import from_fields
-
     h = _height(camera_height)
     try:
         cam, fit = from_fields.camera_from_fields(latitude, up_x, up_y, h)
@@ -131,7 +129,7 @@ def camera_from_checkpoint(rgb, checkpoint, camera_height: float | None = None,
     run directory or a ``.safetensors`` file, as ``orgdata predict``) over the whole photo and
     recover the camera from them. Needs the ``train`` extra (torch)."""
     try:
-        from ..model.predict import load_predictor
+        from ..model.predict import load_predictor  # lazy: torch, the optional 'train' extra
     except ImportError as e:
         raise ParameterError(f"$checkpoint needs the 'train' extra (pip install '.[train]'): {e}") from None
     rgb = np.asarray(rgb)

@@ -13,7 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
+from ..dataset.store import atomic_write_bytes
 from ..errors import ParameterError
 from ..geometry.camera import Camera
 from ..shadow import Light, ShadowInput, Slab, build_slab, composite, hard_shadow, soft_shadow
@@ -68,7 +70,7 @@ class ComposeResult:
     def ply_bytes(self) -> bytes:
         """The placed slab (background frame) as a binary PLY, vertices coloured from the nearest
         object texel."""
-        import trimesh
+        import trimesh  # lazy (with scipy): seconds to import; only the occluder mesh needs them
         from scipy.spatial import cKDTree
 
         valid = self.slab.valid
@@ -155,8 +157,6 @@ def compose(obj: ShadowInput, background, camera: Camera, at_uv, *, height_px: f
 
 def check_suffix(path) -> str:
     """The PIL format of ``path``'s suffix; ``ValueError`` for one PIL cannot write."""
-    from PIL import Image
-
     fmt = Image.registered_extensions().get(Path(path).suffix.lower())
     if fmt is None or fmt not in Image.SAVE:
         raise ValueError(f"{path}: unknown image suffix (use .png, .jpg, .tif, ...)")
@@ -165,8 +165,6 @@ def check_suffix(path) -> str:
 
 def encode_image(arr: np.ndarray, path) -> bytes:
     """``arr`` (uint8 grey, RGB or RGBA) encoded in the format of ``path``'s suffix."""
-    from PIL import Image
-
     fmt = check_suffix(path)
     im = Image.fromarray(np.ascontiguousarray(arr))
     if fmt == "JPEG" and im.mode == "RGBA":
@@ -179,8 +177,6 @@ def encode_image(arr: np.ndarray, path) -> bytes:
 def write_outputs(res: ComposeResult, out, debug_dir=None) -> list[str]:
     """Write the composite to ``out`` and, with ``debug_dir``, :data:`DEBUG_FILES`; everything is
     encoded first and each file written atomically. Returns the paths written."""
-    from ..dataset.store import atomic_write_bytes
-
     out = Path(out)
     files = [(out, encode_image(res.composite, out))]
     if debug_dir is not None:

@@ -21,7 +21,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, ImageOps
 
+from ..dataset.reader import Dataset, parse_row_ref
 from ..errors import ParameterError
 from ..shadow import ShadowInput, input_from_fields, input_from_row, read_fields
 
@@ -29,8 +31,6 @@ __all__ = ["read_object", "read_photo", "require_back"]
 
 
 def _image_rgba(path: Path) -> np.ndarray:
-    from PIL import Image, ImageOps
-
     try:
         with Image.open(path) as im:
             return np.asarray(ImageOps.exif_transpose(im).convert("RGBA"))
@@ -45,8 +45,6 @@ def read_photo(path) -> np.ndarray:
 
 
 def _prediction_row(pred_dir: Path, row_ref: str | None, image: Path | None):
-    from ..dataset.reader import Dataset, parse_row_ref
-
     ds = Dataset(pred_dir)
     if row_ref is not None:
         obj, view = parse_row_ref(row_ref)
@@ -72,8 +70,6 @@ def _with_mask(pred: dict, row, where: str) -> dict:
 def read_object(source, row_ref: str | None = None, predictions=None, fields=None) -> ShadowInput:
     """The object of ``orgdata compose`` (module docstring); ``ValueError``/``KeyError`` name the
     input that is wrong."""
-    from ..dataset.reader import Dataset, parse_row_ref
-
     src = Path(source)
     if src.is_dir():
         if fields is not None:

@@ -161,7 +161,7 @@ def image_extent(camera: Camera, X, foot_uv) -> float:
 def _hull_points(V: np.ndarray) -> np.ndarray:
     """Vertices of the convex hull of ``V`` (the extent under a projection is a maximum of
     linear-fractional functions, attained on the hull), or ``V`` itself when it is flat."""
-    from scipy.spatial import ConvexHull, QhullError
+    from scipy.spatial import ConvexHull, QhullError  # lazy: scipy costs ~0.5 s to import
 
     try:
         return V[ConvexHull(V).vertices]

@@ -78,7 +78,7 @@ class _Texture:
     """Colour look-up of object-frame points (module docstring)."""
 
     def __init__(self, slab: Slab, rgba: np.ndarray):
-        from scipy.spatial import cKDTree
+        from scipy.spatial import cKDTree  # lazy: scipy costs ~0.5 s to import
 
         self.camera = slab.camera
         self.rgba = np.asarray(rgba)

@@ -137,7 +137,7 @@ def lsiv_terms(pred_points, gt_points, mask=None, connectivity: int = 2) -> tupl
     ``Σ ‖s·P + t·e_z - G‖²``; the residual ``Σ ‖·‖²`` is summed. The dataset value is
     ``Σ sse / Σ count`` over images (:func:`lsiv` for one image). No square root, as in OASIS.
     Regions with fewer than 2 pixels or zero x-spread are skipped."""
-    from scipy import ndimage
+    from scipy import ndimage  # lazy: scipy costs ~0.5 s to import; one metric needs it
 
     m = _mask(mask, pred_points, gt_points)
     P = np.asarray(pred_points, np.float64)
@@ -180,7 +180,7 @@ def chamfer_distance(a, b) -> float:
     """Symmetric Chamfer distance between point sets ``(n, 3)`` and ``(m, 3)``, PyTorch3D's
     convention: ``mean_a min_b ‖a - b‖² + mean_b min_a ‖b - a‖²`` (squared distances, sum of
     the two directional means, no square root). Nearest neighbours by ``scipy.spatial.cKDTree``."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # lazy: as above
 
     a = np.asarray(a, np.float64).reshape(-1, 3)
     b = np.asarray(b, np.float64).reshape(-1, 3)

@@ -230,7 +230,7 @@ def _closed_form(s: _Samples, width, height, pp):
 
 
 def _fit_fast(s: _Samples, width, height, pp):
-    from scipy.optimize import minimize
+    from scipy.optimize import minimize  # lazy: scipy.optimize costs ~0.7 s to import
 
     x0 = _closed_form(s, width, height, pp)
     simplex = x0 + np.array([[0, 0, 0], [0.3, 0, 0], [0, 0.3, 0], [0, 0, 0.3]])

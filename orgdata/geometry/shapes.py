@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 __all__ = ["box", "cylinder", "composite_shape", "write_procedural_assets", "on_slab", "separated_pair",
            "write_obj", "simple_shape", "wire_chair", "write_textured_obj", "grid_texture"]
@@ -11,7 +12,7 @@ __all__ = ["box", "cylinder", "composite_shape", "write_procedural_assets", "on_
 
 def box(extents=(1.0, 1.0, 1.0)):
     """Axis-aligned box resting on z = 0, centred in x/y (Z-up world frame)."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     m = trimesh.creation.box(extents=extents)
     m.apply_translation((0, 0, extents[2] / 2.0))
@@ -20,7 +21,7 @@ def box(extents=(1.0, 1.0, 1.0)):
 
 def cylinder(radius=0.4, height=1.0, sections=64):
     """Upright cylinder resting on z = 0, axis along z."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     m = trimesh.creation.cylinder(radius=radius, height=height, sections=sections)
     m.apply_translation((0, 0, height / 2.0))
@@ -30,7 +31,7 @@ def cylinder(radius=0.4, height=1.0, sections=64):
 def composite_shape(rng: np.random.Generator):
     """A random union of 2–4 primitives (boxes, cylinders, spheres, cones, tori) touching each
     other, resting on z = 0: varied silhouettes, overhangs and concavities for training."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     parts = []
     n = int(rng.integers(2, 5))
@@ -71,7 +72,7 @@ def write_procedural_assets(out_dir: str | Path, n: int, seed: int = 0, y_up: bo
 def simple_shape(rng: np.random.Generator):
     """One primitive (box, cylinder, sphere, cone, capsule, torus) of random proportions resting on
     z = 0: a clean single object (one connected part, nothing flat on the ground)."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     kind = rng.choice(["box", "cylinder", "sphere", "cone", "capsule", "torus"])
     m = _primitive(kind, rng.uniform(0.4, 1.0, size=3), detail=1.5)
@@ -82,7 +83,7 @@ def simple_shape(rng: np.random.Generator):
 def _primitive(kind: str, s: np.ndarray, detail: float = 1.0):
     """A trimesh primitive of size ``s`` (x, y, z extents; radii from ``s[0]``); ``detail``
     scales its tessellation (1: 32 sections, icosphere subdivision 2)."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     sec = int(round(32 * detail))
     if kind == "box":
@@ -104,7 +105,7 @@ def _primitive(kind: str, s: np.ndarray, detail: float = 1.0):
 def on_slab(mesh, margin: float = 0.5, thickness: float = 0.004):
     """``mesh`` standing on a thin slab (a baked-in floor): the slab extends ``margin`` × the
     object's size beyond it on every side and is ``thickness`` × its height thick."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     lo, hi = mesh.bounds
     size = hi - lo
@@ -119,7 +120,7 @@ def on_slab(mesh, margin: float = 0.5, thickness: float = 0.004):
 def separated_pair(a, b, gap: float = 1.2):
     """Two objects side by side along x with a gap of ``gap`` × the larger one's size: not one
     object (a scene)."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     a, b = a.copy(), b.copy()
     s = max(float(np.ptp(a.vertices, axis=0).max()), float(np.ptp(b.vertices, axis=0).max()))
@@ -133,7 +134,7 @@ def wire_chair(leg_width: float = 0.012, size: float = 1.0):
     on four legs ``leg_width`` × ``size`` thick that stand on two floor runners (sled base). One
     body, whose legs are thinner than a pixel at small image sizes, so its silhouette breaks
     into the seat and the two runners in many views (a thin part's gap, not two objects)."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     s, w = float(size), float(leg_width) * float(size)
     seat_z, seat_t, run_h, run_w = 0.5 * s, 0.06 * s, 0.05 * s, 0.08 * s
@@ -172,8 +173,6 @@ def write_textured_obj(mesh, path: str | Path, texture: np.ndarray, y_up: bool =
     """Write ``mesh`` (Z-up world frame) as an OBJ with an MTL whose diffuse map is ``texture``
     (``(H, W, 3)`` uint8, written as a PNG beside it; no specular). UVs are a cylindrical
     projection about the object's vertical axis (u: angle, v: height)."""
-    from PIL import Image
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     v = np.asarray(mesh.vertices, dtype=np.float64)

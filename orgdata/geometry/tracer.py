@@ -11,10 +11,12 @@ triangle Embree reported, so labels carry ~1e-12 relative error instead of ~1e-7
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from .camera import Camera
+from .fields import up_at
 
 __all__ = ["Tracer", "TraceResult", "heights_from_depth", "bounding_sphere"]
 
@@ -105,8 +107,6 @@ def heights_from_depth(camera: Camera, u, v, depth, dtype=np.float64, feet: bool
     or the foot is not in front of the camera (``z_F ≤ 0``). ``dtype=np.float32``: ~1e-4 px at
     512², at a fraction of the cost (the training loader). Returns ``ph_px``, or with ``feet``
     ``(ph_px, foot_uv (..., 2), foot_ok)``."""
-    from .fields import up_at
-
     K = np.asarray(camera.K, dtype=np.float64)
     a = camera.up
     t = dtype
@@ -142,6 +142,7 @@ class Tracer:
     """
 
     def __init__(self, triangles: np.ndarray, threads: int | None = None):
+        # lazy: embreex wheels exist for few platforms; heights_from_depth (the loader's) needs none
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -176,7 +177,6 @@ class Tracer:
         threads = min(self.threads, max(1, n // 32768))
         if threads <= 1:
             return self._scene.run(origins32, directions32, output=output)
-        from concurrent.futures import ThreadPoolExecutor
 
         cuts = np.linspace(0, n, threads + 1).astype(int)
         with ThreadPoolExecutor(threads) as ex:

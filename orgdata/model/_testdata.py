@@ -10,18 +10,21 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from ..dataset import format as fmt
 from ..geometry.labels import view_labels
 from ..geometry.sampler import sample_view, stable_id_int
 from ..geometry.tracer import Tracer
+from ..spec import load_spec
 
 __all__ = ["procedural_mesh", "make_view", "write_shards"]
 
 
 def procedural_mesh(object_id: str):
     """A composite trimesh (1–3 primitives) resting on z = 0, seeded by ``object_id``."""
-    import trimesh
+    import trimesh  # lazy: trimesh takes seconds to import; only the mesh writers need it
 
     rng = np.random.default_rng(stable_id_int(object_id))
     parts = []
@@ -94,11 +97,6 @@ def write_shards(out_dir, object_ids, views: int = 2, spec="test", size: int | N
                  full_labels: bool = False) -> list[Path]:
     """Write ``DIR/shards/shard-XXXXX.parquet`` for the given objects; returns the paths.
     ``full_labels``: every label channel stored (the format 3/4 layout) instead of format 5's."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from ..spec import load_spec
-
     spec = load_spec(spec) if isinstance(spec, (str, Path)) else spec
     shard_dir = Path(out_dir) / "shards"
     shard_dir.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from PIL import Image
 
 from ..geometry.camera import Camera
 from ..geometry.fields import perspective_fields
@@ -69,8 +70,6 @@ def rotate(v: View, angle_deg: float) -> View:
     stored fields take the nearest source pixel (ph is an image distance: a rotation keeps it);
     stored up vectors turn with the picture. Pixels from outside the source are empty (alpha 0,
     ph NaN, mask False): :func:`augment` crops inside :func:`inscribed_square`."""
-    from PIL import Image
-
     H, W = v.mask.shape
     cam = v.camera.rotated(angle_deg)
     a = np.radians(float(angle_deg))
@@ -136,8 +135,6 @@ def resize(v: View, scale: float) -> View:
     Pillow bilinear (antialiased when shrinking), ph and mask by nearest neighbour with ph × s,
     camera by :meth:`Camera.resized`. Stored fields (if any) are resampled nearest: recompute
     them from the camera for exact values."""
-    from PIL import Image
-
     cam = v.camera.resized(scale)
     H, W = v.mask.shape
     iy = _nearest_index(cam.height, scale, H)

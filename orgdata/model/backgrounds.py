@@ -21,6 +21,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 __all__ = ["BackgroundConfig", "KINDS", "IMAGE_SUFFIXES", "composite", "draw_background",
            "composite_view"]
@@ -76,8 +77,6 @@ def _image_files(folder: str) -> tuple[Path, ...]:
 
 
 def _image_crop(path: Path, H: int, W: int, rng: np.random.Generator, crop_scale) -> np.ndarray:
-    from PIL import Image
-
     try:
         with Image.open(path) as im:
             im = im.convert("RGB")

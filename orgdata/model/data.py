@@ -18,16 +18,20 @@ from __future__ import annotations
 import math
 import os
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import torch
 
 from ..dataset import format as fmt
+from ..dataset.remote import is_remote, list_shards, open_location
 from ..dataset.splits import DEFAULT_FRACTIONS, SPLITS, ViewIndex, object_splits
 from . import malloc
 from .augment import AugmentConfig, View, augment, center_square, to_planes
+from .backgrounds import composite_view
 from .targets import encode_targets
 
 __all__ = ["ShardDataset", "StepBatchSampler", "SAMPLERS", "object_splits", "shard_paths",
@@ -45,8 +49,6 @@ def shard_paths(root) -> list:
     """The shards of a dataset location (:func:`orgdata.dataset.remote.list_shards`: those
     ``manifest.json`` lists, else ``shards/*.parquet``, or ``*.parquet``, or ``root`` itself if
     it is a file), sorted: ``Path`` objects for a local location, URIs for a remote one."""
-    from ..dataset.remote import is_remote, list_shards
-
     found = list_shards(root)
     return found if is_remote(str(root)) else [Path(p) for p in found]
 
@@ -55,10 +57,6 @@ def open_parquet(path, cache=None):
     """A ``pyarrow.parquet.ParquetFile`` on a shard: a local path as it is; a remote URI through
     ``cache`` (a :class:`~orgdata.dataset.remote.ShardCache`: the whole shard, cached on local
     disk) or, when ``cache`` is None, read in place through the remote filesystem."""
-    import pyarrow.parquet as pq
-
-    from ..dataset.remote import is_remote, open_location
-
     if not is_remote(str(path)):
         return pq.ParquetFile(path)
     if cache is not None:
@@ -91,12 +89,8 @@ def _file_index(p) -> tuple[list[int], list, list]:
 
 
 def _read_index(paths) -> _Index:
-    from ..dataset.remote import is_remote
-
     if any(is_remote(str(p)) for p in paths):
         # object storage answers each request in milliseconds: overlap them (order kept)
-        from concurrent.futures import ThreadPoolExecutor
-
         with ThreadPoolExecutor(16) as ex:
             per_file = list(ex.map(_file_index, paths))
     else:
@@ -273,7 +267,6 @@ class ShardDataset(torch.utils.data.Dataset):
         malloc.tune()  # once per process: recycle the item's large arrays (model/malloc.py)
         v, lab = self.decode_record(rec, self.where(i), stored_fields=not self.recompute_fields)
         if self.backgrounds is not None:  # before the geometric augmentations: they crop it too
-            from .backgrounds import composite_view
 
             bg_rng = np.random.default_rng([self.seed, aug_seed if aug_seed is not None else i, 1]) \
                 if aug_seed is not None or not self.augment else np.random.default_rng()

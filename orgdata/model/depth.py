@@ -13,11 +13,15 @@ import json
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from ..errors import ParameterError
 from ..dataset import format as fmt
 from ..dataset.store import atomic_write_json
 from ..dataset.viewfiles import MAP_SUFFIXES, write_map
+from ..errors import ParameterError
+from .data import ShardDataset
+from .infer import forward_letterboxed
+from .train import load_checkpoint
 
 __all__ = ["predict_depth_dataset", "MARKER"]
 
@@ -54,12 +58,6 @@ def predict_depth_dataset(checkpoint, data, out_dir, split: str = "test", index=
 
     Refuses a checkpoint of another objective, an empty split, and a non-empty ``out_dir`` that
     is not an earlier output of the same checkpoint."""
-    from tqdm import tqdm
-
-    from .data import ShardDataset
-    from .infer import forward_letterboxed
-    from .train import load_checkpoint
-
     if suffix not in MAP_SUFFIXES[:2]:
         raise ValueError(f"suffix must be .npy or .exr, got {suffix!r}")
     out = Path(out_dir)

@@ -71,7 +71,7 @@ _BN_GROUP = None
 def init_process_group(env: DistEnv, device: torch.device, timeout_s: float = 1800) -> None:
     """Join the job's process group (NCCL on CUDA, gloo otherwise) and create the group the
     batch norms reduce over (kept apart from DDP's gradient reductions)."""
-    import torch.distributed as dist
+    import torch.distributed as dist  # lazy: missing from some torch builds (is_available())
 
     global _BN_GROUP
     if dist.is_initialized():
@@ -87,7 +87,7 @@ def init_process_group(env: DistEnv, device: torch.device, timeout_s: float = 18
 
 
 def shutdown() -> None:
-    import torch.distributed as dist
+    import torch.distributed as dist  # lazy: missing from some torch builds (is_available())
 
     global _BN_GROUP
     if dist.is_initialized():
@@ -97,7 +97,7 @@ def shutdown() -> None:
 
 def all_reduce_sum(t: torch.Tensor) -> torch.Tensor:
     """Sum over processes (no gradient); the tensor itself when not distributed."""
-    import torch.distributed as dist
+    import torch.distributed as dist  # lazy: missing from some torch builds (is_available())
 
     if not (dist.is_available() and dist.is_initialized()):
         return t
@@ -115,10 +115,11 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
     which are updated from the global statistics and so stay identical on every rank."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
+        import torch.distributed as dist  # lazy: missing from some torch builds (is_available())
 
         if not self.training or not (dist.is_available() and dist.is_initialized()):
             return super().forward(x)
+        # lazy: torch.distributed is missing from some torch builds (is_available())
         from torch.distributed.nn.functional import all_reduce
 
         C = x.shape[1]

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+from PIL import Image
 
 __all__ = ["forward_letterboxed", "resolve_device"]
 
@@ -24,8 +25,6 @@ def forward_letterboxed(net, rgba: np.ndarray, size: int, device="cpu") -> tuple
     by ``s = size / max(H, W)`` (bilinear) and centred in the ``size``² input (padding black);
     the outputs are cropped back to the picture and resized bilinearly to ``H × W``. Outputs in
     pixel units of the network input (the ``org`` pixel heights) are in units of ``size / s``."""
-    from PIL import Image
-
     H, W = rgba.shape[:2]
     s = size / max(H, W)
     w, h = max(1, round(W * s)), max(1, round(H * s))

@@ -21,6 +21,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .pretrained import load_init
+
 __all__ = ["NetConfig", "NET_CONFIGS", "ORGNet", "build_network", "count_parameters"]
 
 
@@ -59,7 +61,7 @@ def _conv_bn_relu(cin, cout, k):
 class ORGNet(nn.Module):
     def __init__(self, cfg: NetConfig):
         super().__init__()
-        from transformers import PvtV2Backbone, PvtV2Config
+        from transformers import PvtV2Backbone, PvtV2Config  # lazy: seconds to import; the backbone only
 
         self.cfg = cfg
         pc = PvtV2Config(depths=list(cfg.depths), hidden_sizes=list(cfg.hidden_sizes),
@@ -116,7 +118,5 @@ def build_network(name_or_cfg="b3", init: str | Path | None = None, out_channels
     net = ORGNet(cfg)
     net.init_report = None
     if init:
-        from .pretrained import load_init
-
         net.init_report = load_init(net, init)
     return net

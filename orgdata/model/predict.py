@@ -20,11 +20,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image
 
-from ..errors import ParameterError
 from ..dataset import format as fmt
 from ..dataset.store import sha256_file
+from ..errors import ParameterError
+from .infer import forward_letterboxed, resolve_device
 from .targets import decode_outputs
+from .train import latest_checkpoint, load_checkpoint
 
 __all__ = ["Predictor", "load_predictor", "checkpoint_identity", "predict_image", "load_rgba",
            "image_has_alpha", "RembgMasker"]
@@ -48,8 +51,6 @@ class Predictor:
 def checkpoint_identity(path) -> dict:
     """``{"path", "weights", "sha256", "step"}`` of a run directory (its latest checkpoint) or a
     ``.safetensors`` file: the weights' sha256 is what "the same checkpoint" means."""
-    from .train import latest_checkpoint
-
     p = Path(path).resolve()
     if p.is_dir():
         info = latest_checkpoint(p)
@@ -64,10 +65,6 @@ def checkpoint_identity(path) -> dict:
 def load_predictor(checkpoint, device="auto", size: int | None = None) -> Predictor:
     """Load a checkpoint for prediction. Refuses a checkpoint trained for another objective than
     ORG's labels (e.g. the depth ablation: score its maps with ``orgdata eval --depth``)."""
-    from .train import load_checkpoint
-
-    from .infer import resolve_device
-
     dev = torch.device(resolve_device(device))
     ident = checkpoint_identity(checkpoint)
     # the weights file identified above (a run's latest.json is read once), refused by
@@ -83,8 +80,6 @@ def load_predictor(checkpoint, device="auto", size: int | None = None) -> Predic
 def image_has_alpha(path) -> bool:
     """True if the image file has an alpha channel (or a transparency key). Raises ``ValueError``
     naming the file if it cannot be opened."""
-    from PIL import Image
-
     try:
         with Image.open(path) as im:
             return "A" in im.getbands() or "transparency" in im.info
@@ -97,8 +92,6 @@ def load_rgba(path, mask_path=None, masker=None) -> np.ndarray:
     if given, else from ``masker(rgb)`` if given, else the file's own alpha (> 127). Raises
     ``ValueError`` naming the file when it cannot be read, the mask does not match, or there is
     no mask at all."""
-    from PIL import Image
-
     path = Path(path)
     try:
         with Image.open(path) as im:
@@ -138,7 +131,7 @@ class RembgMasker:
         if not p.is_file():
             raise FileNotFoundError(f"{p}: no such mask model file")
         try:
-            from rembg import new_session, remove
+            from rembg import new_session, remove  # lazy: optional, never installed by orgdata
         except ImportError as e:
             raise ParameterError(f"$masker needs rembg with onnxruntime (pip install 'rembg[cpu]'), "
                                  f"which is not installed here ({e}); or give $mask_path FILE per image") from None
@@ -158,8 +151,6 @@ class RembgMasker:
         self._remove = remove
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
-        from PIL import Image
-
         m = self._remove(Image.fromarray(np.ascontiguousarray(rgb, np.uint8)), session=self._session,
                          only_mask=True)
         return np.asarray(m.convert("L"))
@@ -171,8 +162,6 @@ def predict_image(net, rgba: np.ndarray, size: int, device="cpu") -> dict[str, n
     ``ph_front``, ``ph_back`` (pixels, NaN off the mask), ``latitude`` (radians), ``up_x``,
     ``up_y`` (unit, image axes; every pixel) and ``mask`` (1/0), float32 ``(H, W)`` at the
     row format's stored precision."""
-    from .infer import forward_letterboxed
-
     H, W = rgba.shape[:2]
     out, s = forward_letterboxed(net, rgba, size, device)
     # ph was encoded as ph / (network input height) = ph_orig * s / size.

@@ -90,7 +90,7 @@ class InitReport:
 # reading -------------------------------------------------------------------------------------
 def _load_file(p: Path) -> dict[str, torch.Tensor]:
     if p.suffix == ".safetensors":
-        from safetensors.torch import load_file
+        from safetensors.torch import load_file  # lazy: only for .safetensors sources
 
         try:
             return load_file(str(p))

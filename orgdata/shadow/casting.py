@@ -43,7 +43,7 @@ class OccluderScene:
     ``first_hits`` interface, plus :meth:`occluded`."""
 
     def __init__(self, vertices, faces):
-        from embreex import rtcore_scene
+        from embreex import rtcore_scene  # lazy: embreex wheels exist for few platforms
         from embreex.mesh_construction import TriangleMesh
 
         v = np.asarray(vertices, dtype=np.float64)

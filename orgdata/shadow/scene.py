@@ -19,9 +19,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import OpenEXR
+from PIL import Image
 
+from ..dataset.format import camera_of
 from ..geometry.camera import Camera
 from ..geometry.from_fields import FIELD_CHANNELS  # re-exported: what an IMAGE + FIELDS input needs
+from ..geometry.from_fields import camera_from_fields
 from .casting import Light, hard_shadow, reflection, soft_shadow
 from .slab import Slab, build_slab
 
@@ -83,8 +87,6 @@ def input_from_row(row, predicted_labels: dict | None = None, recover: bool = Fa
     same view) with the row's camera; ``recover=True`` (or a row whose K/R are NaN) recovers the
     camera from the (predicted) fields instead (scale-free, yaw 0). A row of a prediction shard
     set (``orgdata predict``) carries the camera recovered from its predicted fields."""
-    from ..dataset.format import camera_of
-
     labels = row.labels if predicted_labels is None else predicted_labels
     missing = [c for c in ("ph_front", "ph_back") if c not in labels]
     if missing:
@@ -110,8 +112,6 @@ def input_from_row(row, predicted_labels: dict | None = None, recover: bool = Fa
 
 
 def _recover(fields: dict, mask: np.ndarray) -> tuple[Camera, str]:
-    from ..geometry.from_fields import camera_from_fields
-
     cam, fit = camera_from_fields(fields["latitude"], fields["up_x"], fields["up_y"], camera_height=1.0)
     note = (f"recovered: vfov {fit.vfov_deg:.2f}°, pitch {fit.pitch_deg:.2f}°, roll "
             f"{fit.roll_deg:.2f}° (residual {fit.residual_deg:.3f}°), yaw 0, camera height 1")
@@ -120,8 +120,6 @@ def _recover(fields: dict, mask: np.ndarray) -> tuple[Camera, str]:
 
 def read_fields(path) -> dict[str, np.ndarray]:
     """Read an EXR of field maps (channels :data:`FIELD_CHANNELS`, optional ``mask``) as float64."""
-    import OpenEXR
-
     path = Path(path)
     try:
         with OpenEXR.File(str(path), separate_channels=True) as f:
@@ -169,8 +167,6 @@ def parse_background(spec, shape: tuple[int, int]) -> np.ndarray:
         return np.broadcast_to(c, (H, W, 3)).copy()
     p = Path(s)
     if p.exists():
-        from PIL import Image
-
         try:
             with Image.open(p) as im:
                 im = im.convert("RGB").resize((W, H), Image.LANCZOS)

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..geometry.camera import Camera
 from ..geometry.reproject import reproject
+from .casting import OccluderScene
 
 __all__ = ["Slab", "build_slab", "grid_triangles", "depth_sheet", "boundary_edges", "grid_boundary_edges",
            "silhouette_offsets"]
@@ -60,8 +61,6 @@ class Slab:
 
     def scene(self):
         """An :class:`~orgdata.shadow.casting.OccluderScene` (Embree) over the mesh."""
-        from .casting import OccluderScene
-
         return OccluderScene(self.vertices, self.faces)
 
     @property

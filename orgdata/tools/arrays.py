@@ -28,6 +28,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from ..dataset.format import conform, labels_of, OPTIONAL_CHANNELS, SCHEMA
+from ..dataset.hf import with_features
+from ..dataset.reader import require_dataset
+from ..dataset.store import atomic_path, atomic_write_json, sha256_file
 
 __all__ = ["ARRAY_LAYOUT", "ZSTD_LEVEL", "ArraysReport", "arrays_schema", "check_out_dir", "export_arrays",
            "map_type", "to_arrays"]
@@ -60,9 +66,6 @@ def _leaf(channel: str) -> str:
 def arrays_schema(channels, height: int, width: int) -> pa.Schema:
     """The copy's schema: :data:`~orgdata.dataset.format.SCHEMA` without ``labels_exr``, then
     one column per map of ``channels``, with the ``datasets`` features."""
-    from ..dataset.format import SCHEMA
-    from ..dataset.hf import with_features
-
     fields = [f for f in SCHEMA if f.name != "labels_exr"]
     fields += [pa.field(c, map_type(c, height, width)) for c in channels]
     meta = {**{k.decode(): v.decode() for k, v in (SCHEMA.metadata or {}).items() if k != b"huggingface"},
@@ -73,8 +76,6 @@ def arrays_schema(channels, height: int, width: int) -> pa.Schema:
 def _channels(first: dict) -> list[str]:
     """The maps of the copy: those of the dataset's first row (a spec gives every row the same
     maps; a later row without an optional one has a null there)."""
-    from ..dataset.format import labels_of
-
     names = set(labels_of(first))
     return [c for c in _ORDER if c in names] + sorted(names - set(_ORDER))
 
@@ -83,8 +84,6 @@ def to_arrays(table: pa.Table, schema: pa.Schema, where: str = "") -> pa.Table:
     """Rows of ``table`` (a dataset's rows, any format version) in the copy's ``schema``
     (:func:`arrays_schema`). ``ValueError`` naming ``where`` and the row when a row's size is
     not the schema's or it lacks a map that is not optional."""
-    from ..dataset.format import OPTIONAL_CHANNELS, SCHEMA, conform, labels_of
-
     base = conform(table, SCHEMA, where)
     maps = [f for f in schema if f.name not in SCHEMA.names]
     shape = (maps[0].type.list_size, maps[0].type.value_type.list_size)
@@ -163,11 +162,6 @@ class ArraysReport:
 def export_arrays(dataset_dir: str | Path, out_dir: str | Path, progress: bool = False) -> ArraysReport:
     """Write the arrays copy of ``dataset_dir`` into ``out_dir`` (module docstring). Raises
     ``ValueError`` for a non-empty ``out_dir`` or a dataset without rows, before writing."""
-    from tqdm import tqdm
-
-    from ..dataset.reader import require_dataset
-    from ..dataset.store import atomic_path, atomic_write_json, sha256_file
-
     out = check_out_dir(out_dir)
     ds = require_dataset(dataset_dir)
     first = None

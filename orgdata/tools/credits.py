@@ -14,7 +14,10 @@ are prefixed with ``'``; JSON escapes ``< > &`` as ``\u003c`` … so it can be e
 """
 from __future__ import annotations
 
+import csv
 import html
+import io
+import json
 import re
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -24,6 +27,9 @@ from urllib.parse import quote
 import pyarrow.parquet as pq
 
 from ..dataset.licenses import UNKNOWN, is_recognised, license_name, license_url, needs_attribution, normalize_license
+from ..dataset.reader import Dataset
+from ..dataset.splits import ViewIndex
+from ..pipeline.objects import read_object_table
 
 __all__ = ["collect_credits", "credits_markdown", "credits_csv", "credits_json", "Credits", "FORMATS",
            "UNKNOWN_HEADING"]
@@ -63,8 +69,6 @@ def collect_credits(dataset: str | Path, index: str | Path | None = None,
     """One entry per object with rows in ``dataset``. ``index``: only objects with a kept view
     in this ``orgdata qc`` index. ``objects_table``: take licence/attribution/URL from this
     object table instead of the rows (a corrected table after rendering)."""
-    from ..dataset.reader import Dataset
-
     ds = Dataset(dataset)
     meta: dict[str, tuple[str, str, str]] = {}
     for p in ds.shard_paths:
@@ -76,13 +80,9 @@ def collect_credits(dataset: str | Path, index: str | Path | None = None,
             meta.setdefault(r["object_id"], (normalize_license(r.get("license")), str(r.get("attribution") or ""),
                                              str(r.get("source_url") or "")))
     if index is not None:
-        from ..dataset.splits import ViewIndex
-
         kept = ViewIndex(index).kept_objects()
         meta = {o: m for o, m in meta.items() if o in kept}
     if objects_table is not None:
-        from ..pipeline.objects import read_object_table
-
         fresh = {a.object_id: (normalize_license(a.meta.license), str(a.meta.attribution or ""),
                                str(a.meta.source_url or ""))
                  for a in read_object_table(objects_table).assets}
@@ -172,9 +172,6 @@ _FORMULA = ("=", "+", "-", "@", "\t", "\r")
 def credits_csv(c: Credits) -> str:
     """One CSV row per object (:meth:`Credits.entries`); cells a spreadsheet would evaluate as
     a formula are prefixed with ``'``."""
-    import csv
-    import io
-
     buf = io.StringIO()
     cols = ["license", "license_name", "license_url", "recognised", "attribution_required", "object_id",
             "attribution", "source_url"]
@@ -187,8 +184,6 @@ def credits_csv(c: Credits) -> str:
 
 def credits_json(c: Credits, title: str = "Credits") -> str:
     """The entries as JSON (``<``, ``>``, ``&`` as ``\\u`` escapes: safe to embed in HTML)."""
-    import json
-
     doc = {"title": title, "dataset": c.dataset, "objects": c.objects, "unrecognised_licenses": c.unrecognised,
            "missing_attribution": c.missing_attribution, "entries": c.entries()}
     text = json.dumps(doc, indent=1, ensure_ascii=False)

@@ -15,10 +15,17 @@ MiDaS, LeReS, Depth Anything ... on them, save one map per view under the same s
 """
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from ..dataset.format import camera_of, decode_png, encode_labels, labels_of, labels_version, rgb_png_of
+from ..dataset.store import atomic_write_bytes
+from ..dataset.viewfiles import view_stem
 
 __all__ = ["export_view", "channel_image", "export_images"]
 
@@ -34,7 +41,7 @@ _VIS = {
 
 def channel_image(a: np.ndarray, name: str) -> np.ndarray:
     """RGBA uint8 visualisation of one channel; NaN pixels are transparent."""
-    from matplotlib import colormaps
+    from matplotlib import colormaps  # lazy: matplotlib costs ~0.4 s to import; only --pictures need it
 
     a = np.asarray(a, dtype=np.float64)
     cmap, rng = _VIS.get(name, ("viridis", None))
@@ -50,10 +57,6 @@ def channel_image(a: np.ndarray, name: str) -> np.ndarray:
 
 def export_view(record: dict, out_dir: str | Path) -> list[Path]:
     """Write one row (a ``to_pylist()`` record) into ``out_dir``; returns the paths written."""
-    from PIL import Image
-
-    from ..dataset.format import camera_of, encode_labels, labels_of, labels_version, rgb_png_of
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -92,15 +95,6 @@ def export_images(ds, out_dir: str | Path, keys, rgb: bool = False, progress: bo
     """Write ``<view stem>.png`` for each ``(object_id, view)`` of ``keys`` from the dataset
     ``ds`` (a :class:`~orgdata.dataset.reader.Dataset`) into ``out_dir``, each atomically; an
     existing file of the same name is replaced (the names are the views'). Returns the paths."""
-    import io
-
-    from PIL import Image
-    from tqdm import tqdm
-
-    from ..dataset.format import decode_png, rgb_png_of
-    from ..dataset.store import atomic_write_bytes
-    from ..dataset.viewfiles import view_stem
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []

@@ -8,9 +8,12 @@ sharing one colour bar scale, and the mask. ``--row`` draws one view large.
 """
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
+
+from ..dataset.format import record_to_row
 
 __all__ = ["select_records", "contact_sheet", "single_view", "checkerboard_composite",
            "fields_picture", "ph_picture"]
@@ -19,7 +22,7 @@ PANELS = ("RGB", "perspective field", "pixel height, front", "pixel height, back
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # lazy: ~1 s with pyplot, and the Agg backend is chosen first
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
@@ -133,8 +136,6 @@ def _draw_row(fig, axes, row, fontsize=6.0, arrows=9):
 
 def contact_sheet(records: list[dict], out: str | Path, dpi: int = 110) -> Path:
     """Draw one row of panels per record into the PNG ``out``."""
-    from ..dataset.format import record_to_row
-
     if not records:
         raise ValueError("no views to draw")
     plt = _plt()
@@ -156,8 +157,6 @@ def contact_sheet(records: list[dict], out: str | Path, dpi: int = 110) -> Path:
 
 def single_view(record: dict, out: str | Path, dpi: int = 120) -> Path:
     """One view large: RGB, perspective field and mask above; pixel heights and latitude below."""
-    from ..dataset.format import record_to_row
-
     plt = _plt()
     row = record_to_row(record)
     fig, axes = plt.subplots(2, 3, figsize=(13, 8.6), gridspec_kw={"wspace": 0.22, "hspace": 0.2})
@@ -182,8 +181,6 @@ def single_view(record: dict, out: str | Path, dpi: int = 120) -> Path:
 
 
 def _figure_png(fig, dpi) -> bytes:
-    import io
-
     plt = _plt()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")

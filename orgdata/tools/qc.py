@@ -39,8 +39,13 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from tqdm import tqdm
 
+from ..dataset.format import warning_kind
+from ..dataset.licenses import license_matches
+from ..dataset.reader import Dataset
 from ..dataset.splits import DEFAULT_FRACTIONS, SPLITS, object_splits
+from ..dataset.store import atomic_write_bytes
 
 __all__ = ["Rule", "QCConfig", "load_rules", "default_rules_text", "run_qc", "QCReport", "QCError"]
 
@@ -84,7 +89,6 @@ class Rule:
         if self.op == "equals":
             return np.array([v is not None and v == self.value for v in values], dtype=bool)
         if self.op == "any_of":  # a list of warnings: any of the rule's kinds
-            from ..dataset.format import warning_kind
 
             kinds = set(self.value)
             return np.array([bool(v) and any(warning_kind(str(w)) in kinds for w in v) for v in values],
@@ -240,12 +244,6 @@ def run_qc(dataset: str | Path, out: str | Path, config: QCConfig | None = None,
     (atomically). ``licenses``: also fail (rule ``license``) views whose licence is not one of
     these (ids or patterns, :func:`orgdata.dataset.licenses.license_matches`). ``progress``: a
     bar with ETA over the rows read (on a terminal's stderr only)."""
-    from tqdm import tqdm
-
-    from ..dataset.licenses import license_matches
-    from ..dataset.reader import Dataset
-    from ..dataset.store import atomic_write_bytes
-
     config = config or load_rules()
     ds = Dataset(dataset)
     out = Path(out)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..dataset.format import ViewRow, camera_of
+from ..dataset.reader import Dataset
 from ..dataset.store import atomic_write_bytes, atomic_write_json
 from ..dataset.viewfiles import exr_bytes  # re-exported
 from ..geometry.camera import Camera
@@ -103,7 +104,7 @@ def _cloud(rec: Reconstruction):
 
 
 def _pyplot():
-    import matplotlib
+    import matplotlib  # lazy: ~1 s with pyplot, and the Agg backend is chosen first
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
@@ -184,7 +185,7 @@ def write_geometry_files(rec: Reconstruction, out_dir, source: str, extra: dict 
     """``camera.json`` (with ``extra`` keys), ``depth.exr`` and ``cloud.ply`` of ``rec`` into
     ``out_dir``, each atomically. Raises ``ValueError`` (before writing anything) when no pixel
     could be reconstructed. Returns counts and the cloud's lowest object point."""
-    import trimesh
+    import trimesh  # lazy: seconds to import; only the PLY writer needs it
 
     out = Path(out_dir)
     pts, cols, ground = _cloud(rec)
@@ -218,8 +219,6 @@ def write_outputs(rec: Reconstruction, out_dir, source: str = "gt") -> dict:
 
 def run(dataset_dir, object_id: str, view: int, out_dir, source: str = "gt") -> dict:
     """Open the dataset (and predictions unless ``source == "gt"``) and write the outputs."""
-    from ..dataset.reader import Dataset
-
     row = Dataset(dataset_dir).get(object_id, view)
     pred = None if source == "gt" else Dataset(source).get(object_id, view)
     return write_outputs(reconstruct_row(row, pred), out_dir, source)

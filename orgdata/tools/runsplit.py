@@ -18,8 +18,9 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import NamesParameters, ParameterError
+from ..dataset.reader import Dataset
 from ..dataset.splits import DEFAULT_FRACTIONS, ViewIndex, object_splits, select_views
+from ..errors import NamesParameters, ParameterError
 
 __all__ = ["RunSplit", "run_split", "run_dir_of", "SplitRefused"]
 
@@ -68,8 +69,6 @@ class RunSplit:
             return ids & self.view_index().kept_objects("train")
         train_ids = None
         if self.data and Path(self.data).is_dir():
-            from ..dataset.reader import Dataset
-
             try:
                 train_ids = {o for o, _ in Dataset(self.data).keys()}
             except (OSError, ValueError):
