@@ -134,6 +134,8 @@ def test_read_only_output_is_a_setup_error(work, tmp_path):
                 out.chmod(0o700)
         assert r.returncode == 2, r.stderr
         assert any(w in r.stderr for w in words) and str(out) in r.stderr and "free" in r.stderr, r.stderr
+        # the library's words arrive as the CLI's, through the worker
+        assert "use another --out or TMPDIR" in r.stderr and "(no --retry-failed needed)" in r.stderr, r.stderr
         assert "Traceback" not in r.stderr
 
 

@@ -86,12 +86,12 @@ def describe(exc: BaseException | None, out: str | Path, code: int | None = None
     folders = [("output folder", Path(out)), ("temp folder", temp_folder())]
     space = "; ".join(f"{name} {p}: {human_bytes(free_bytes(p))} free" for name, p in folders)
     hint = {errno.EDQUOT: "raise the quota or free space",
-            errno.EROFS: "make the folder writable or use another --out / TMPDIR",
-            errno.EACCES: "make the folder writable or use another --out / TMPDIR",
-            errno.EPERM: "make the folder writable or use another --out / TMPDIR",
+            errno.EROFS: "make the folder writable or use another $out or TMPDIR",
+            errno.EACCES: "make the folder writable or use another $out or TMPDIR",
+            errno.EPERM: "make the folder writable or use another $out or TMPDIR",
             errno.EFBIG: "raise the file size limit (ulimit -f)"}.get(code, "free space")
     return (f"{what}" + (f": {path}" if path else "") + f" ({space}). This is the machine, not an "
-            f"object: {hint}, then rerun the same command (no --retry-failed needed)")
+            f"object: {hint}, then rerun the same command (no $retry_failed needed)")
 
 
 def probe_writable(folders, size: int = 1 << 16) -> tuple[int, str] | None:
