@@ -1,5 +1,7 @@
 """Thin command-line front end. Each command lives in its own module and is imported only
-when it runs, so ``orgdata --help`` stays fast and never imports bpy or torch."""
+when it runs, so ``orgdata --help`` stays fast and never imports bpy or torch; each command
+imports the library inside its function (the lazy imports of this room), so ``orgdata CMD
+--help`` loads no numpy, pyarrow or torch either."""
 from __future__ import annotations
 
 import importlib
@@ -7,7 +9,7 @@ import sys
 
 import click
 
-from ._common import EXIT_STATUS, SetupFailed, missing_extra_message
+from ._common import EXIT_STATUS, SetupFailed, missing_extra_message, say
 
 #: command name → "module:function" (a click.Command) inside orgdata.cli
 COMMANDS = {
@@ -87,7 +89,7 @@ class LazyGroup(click.Group):
             sys.stderr.close()
             sys.exit(1)
         except OSError as e:  # a file system that refuses (permissions, a full disk): no traceback
-            click.echo(f"Error: {e}", err=True)
+            click.echo(f"Error: {say(e)}", err=True)
             sys.exit(1)
         sys.exit(rv if isinstance(rv, int) else 0)
 

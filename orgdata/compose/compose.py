@@ -13,7 +13,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
+from ..dataset.store import atomic_write_bytes
+from ..errors import ParameterError
 from ..geometry.camera import Camera
 from ..shadow import Light, ShadowInput, Slab, build_slab, composite, hard_shadow, soft_shadow
 from ..shadow.casting import OccluderScene
@@ -67,7 +70,7 @@ class ComposeResult:
     def ply_bytes(self) -> bytes:
         """The placed slab (background frame) as a binary PLY, vertices coloured from the nearest
         object texel."""
-        import trimesh
+        import trimesh  # lazy (with scipy): seconds to import; only the occluder mesh needs them
         from scipy.spatial import cKDTree
 
         valid = self.slab.valid
@@ -117,9 +120,9 @@ def compose(obj: ShadowInput, background, camera: Camera, at_uv, *, height_px: f
     check_size(camera, bg.shape, background_name)
     require_back(obj)
     if not 0 <= float(shadow_opacity) <= 1:
-        raise ValueError(f"--shadow-opacity must be in [0, 1], got {shadow_opacity}")
+        raise ParameterError(f"$shadow_opacity must be in [0, 1], got {shadow_opacity}", shadow_opacity)
     if int(samples) < 1:
-        raise ValueError(f"--samples must be ≥ 1, got {samples}")
+        raise ParameterError(f"$samples must be ≥ 1, got {samples}", samples)
     t0 = time.perf_counter()
     # The slab exactly as `orgdata shadow` builds it (orgdata.shadow.scene.cast).
     slab = build_slab(obj.camera, obj.ph_front, obj.ph_back, obj.mask, up=obj.up)
@@ -133,8 +136,8 @@ def compose(obj: ShadowInput, background, camera: Camera, at_uv, *, height_px: f
     ren = render_slab(slab, obj.rgba, pl, camera, supersample, scene)
     sec["render"] = time.perf_counter() - t0
     if not ren.alpha.sum() > 0:
-        raise ValueError(f"the placed object covers no pixel of {background_name} (it is smaller "
-                         "than a pixel or outside the frame): give a larger --height-px/--scale")
+        raise ParameterError(f"the placed object covers no pixel of {background_name} (it is smaller "
+                             "than a pixel or outside the frame): give a larger $height_px or $scale")
     H, W = camera.height, camera.width
     shadow = np.zeros((H, W), np.float32)
     if light is not None:
@@ -154,8 +157,6 @@ def compose(obj: ShadowInput, background, camera: Camera, at_uv, *, height_px: f
 
 def check_suffix(path) -> str:
     """The PIL format of ``path``'s suffix; ``ValueError`` for one PIL cannot write."""
-    from PIL import Image
-
     fmt = Image.registered_extensions().get(Path(path).suffix.lower())
     if fmt is None or fmt not in Image.SAVE:
         raise ValueError(f"{path}: unknown image suffix (use .png, .jpg, .tif, ...)")
@@ -164,8 +165,6 @@ def check_suffix(path) -> str:
 
 def encode_image(arr: np.ndarray, path) -> bytes:
     """``arr`` (uint8 grey, RGB or RGBA) encoded in the format of ``path``'s suffix."""
-    from PIL import Image
-
     fmt = check_suffix(path)
     im = Image.fromarray(np.ascontiguousarray(arr))
     if fmt == "JPEG" and im.mode == "RGBA":
@@ -178,8 +177,6 @@ def encode_image(arr: np.ndarray, path) -> bytes:
 def write_outputs(res: ComposeResult, out, debug_dir=None) -> list[str]:
     """Write the composite to ``out`` and, with ``debug_dir``, :data:`DEBUG_FILES`; everything is
     encoded first and each file written atomically. Returns the paths written."""
-    from ..dataset.store import atomic_write_bytes
-
     out = Path(out)
     files = [(out, encode_image(res.composite, out))]
     if debug_dir is not None:

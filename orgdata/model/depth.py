@@ -13,10 +13,15 @@ import json
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from ..dataset import format as fmt
 from ..dataset.store import atomic_write_json
 from ..dataset.viewfiles import MAP_SUFFIXES, write_map
+from ..errors import ParameterError
+from .data import ShardDataset
+from .infer import forward_letterboxed
+from .train import load_checkpoint
 
 __all__ = ["predict_depth_dataset", "MARKER"]
 
@@ -36,10 +41,10 @@ def _check_out_dir(out: Path, checkpoint: str) -> None:
             prev = None
         if prev == checkpoint:
             return
-        raise ValueError(f"{out}: holds depth predictions of another checkpoint ({prev}); "
-                         "use another --out")
-    raise ValueError(f"{out}: not empty and not a depth prediction directory (no {MARKER}); "
-                     "use an empty or new --out")
+        raise ParameterError(f"{out}: holds depth predictions of another checkpoint ({prev}); "
+                             "use another $out_dir")
+    raise ParameterError(f"{out}: not empty and not a depth prediction directory (no {MARKER}); "
+                         "use an empty or new $out_dir")
 
 
 def predict_depth_dataset(checkpoint, data, out_dir, split: str = "test", index=None,
@@ -53,12 +58,6 @@ def predict_depth_dataset(checkpoint, data, out_dir, split: str = "test", index=
 
     Refuses a checkpoint of another objective, an empty split, and a non-empty ``out_dir`` that
     is not an earlier output of the same checkpoint."""
-    from tqdm import tqdm
-
-    from .data import ShardDataset
-    from .infer import forward_letterboxed
-    from .train import load_checkpoint
-
     if suffix not in MAP_SUFFIXES[:2]:
         raise ValueError(f"suffix must be .npy or .exr, got {suffix!r}")
     out = Path(out_dir)
