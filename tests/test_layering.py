@@ -20,6 +20,7 @@ LAYERS = [
     {"blender"},
     {"pipeline", "model", "shadow"},
     {"compose", "tools"},
+    {"view"},
     {"cli"},
     {"__main__"},
 ]
@@ -27,7 +28,6 @@ LAYER = {room: i for i, rooms in enumerate(LAYERS) for room in rooms}
 
 #: Circles the issue 26 work removes on other branches; each entry is to be deleted with its fix.
 KNOWN_CIRCLES = [
-    {"orgdata.meshes.archive", "orgdata.meshes.formats", "orgdata.meshes.preflight", "orgdata.meshes.threemf"},
     {"orgdata.model.stream", "orgdata.model.train"},
 ]
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from ._common import SetupFailed, UsageProblem
+from ._common import SetupFailed, UsageProblem, say
 
 
 @click.command(name="view")
@@ -36,7 +36,7 @@ def view(dataset, against, qc_index, host, port, cache_dir):
         source = open_source(dataset, cache_dir=cache_dir, qc_index=qc_index)
         truth = open_source(against, cache_dir=cache_dir) if against else None
     except (FileNotFoundError, ValueError) as e:
-        raise UsageProblem(str(e)) from None
+        raise UsageProblem(say(e)) from None
     except OSError as e:
         raise SetupFailed(f"{dataset}: cannot read it ({e})".replace("\n", " ")) from None
     if against and "status" not in source.facets and not source.predictions:
@@ -50,7 +50,7 @@ def view(dataset, against, qc_index, host, port, cache_dir):
         server = make_server(create_app(source, truth, hosts=set(LOOPBACK_NAMES | {host.lower()}) if loopback else None),
                              host, port)
     except PortUnavailable as e:
-        raise SetupFailed(str(e)) from None
+        raise SetupFailed(say(e)) from None
     bad = f", {len(source.errors)} shard(s) unreadable" if source.errors else ""
     click.echo(f"{source.location}: {source.n} views in {len(source.shards)} shard(s){bad}, "
                f"indexed in {time.perf_counter() - t0:.1f} s", err=True)

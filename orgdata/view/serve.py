@@ -13,6 +13,7 @@ import threading
 from typing import Callable
 
 from .. import signals
+from ..errors import NamesParameters
 
 __all__ = ["is_loopback", "LOOPBACK_NAMES", "make_server", "serve_until_stopped", "PortUnavailable"]
 
@@ -20,7 +21,7 @@ __all__ = ["is_loopback", "LOOPBACK_NAMES", "make_server", "serve_until_stopped"
 LOOPBACK_NAMES = frozenset({"127.0.0.1", "localhost", "::1"})
 
 
-class PortUnavailable(OSError):
+class PortUnavailable(NamesParameters, OSError):
     """The address cannot be bound (in use, not ours, privileged): a setup problem."""
 
 
@@ -48,7 +49,7 @@ def make_server(app, host: str, port: int):
     try:
         return _make(host, port, app, threaded=True)
     except (OSError, SystemExit) as e:  # werkzeug exits on an address in use
-        raise PortUnavailable(f"cannot listen on {host}:{port} ({e}); --port 0 picks a free port") from None
+        raise PortUnavailable(f"cannot listen on {host}:{port} ({e}); $port 0 picks a free port") from None
 
 
 def serve_until_stopped(server, on_ready: Callable[[str], None] | None = None) -> int:
