@@ -149,17 +149,11 @@ def test_references_sit_below_a_model_that_fits_the_labels(data):
     # the mean predictor is the mean of the ground truth over the evaluated views
     ph = np.concatenate([np.asarray(r.labels["ph_front"], float)[r.mask] for r in data["rows"]])
     assert res["mean_reference"]["ph_front_px"] == pytest.approx(np.nanmean(ph), rel=1e-6)
-    # intervals: 95 % bootstrap over objects, around the mean
+    # intervals: none behind fewer than 10 objects (here 6); test_eval_honesty checks them from 10 on
+    assert org["objects"] == len(data["ids"]) < 10
     for s in (org, flat, mean):
-        for k in ("abs_rel_pct", "chamfer_st", "ph_l1_px"):
-            lo, hi = s[k]["ci95"]
-            if np.isfinite(s[k]["mean"]):
-                assert lo <= s[k]["mean"] <= hi and lo < hi, (k, s[k])
-        lo, hi = s["lsiv"]["ci95"]
-        assert lo <= s["lsiv"]["dataset"] <= hi
-    assert res["bootstrap"] == {"samples": 1000, "seed": 0, "over": "objects", "level": 0.95}
-    again = evaluate(data["ds"], predictions=data["model"], split="all")
-    assert again["methods"]["ORG"]["all"]["chamfer_st"]["ci95"] == org["chamfer_st"]["ci95"]   # fixed seed
+        assert all(np.isnan(s[k]["ci95"]).all() for k in ("abs_rel_pct", "chamfer_st", "lsiv"))
+    assert res["bootstrap"] == {"samples": 1000, "seed": 0, "over": "objects", "level": 0.95, "min_objects": 10}
 
 
 def test_report_prints_references_beside_methods_in_the_table4_layout(data):
@@ -167,11 +161,12 @@ def test_report_prints_references_beside_methods_in_the_table4_layout(data):
     assert r.exit_code == 0, r.output
     out = r.output
     for s in ("Overall:", f"*{REFERENCE_FLAT}*", f"*{REFERENCE_MEAN}*", "depth nRMSE", "CD s+t", "CD LeReS",
-              "95 % bootstrap interval over objects", "Small pitch", "Medium pitch"):
+              "95 % bootstrap interval over the row's objects, from 10 objects on", "Small pitch", "Medium pitch",
+              "No interval where a row has fewer than 10 objects (here 6)", "Every row is scored on the same 12 views"):
         assert s in out, s
     overall = out[out.index("Overall:"):out.index("Small pitch") if "Small pitch" in out else None]
     assert overall.index("| ORG |") < overall.index(REFERENCE_FLAT)
-    assert "[" in overall.split("| ORG |")[1].splitlines()[0]            # mean [lo, hi]
+    assert "[" not in overall.split("| ORG |")[1].splitlines()[0]        # 6 objects: no interval
 
 
 def test_predict_resumes_into_its_own_folder(data, tmp_path, monkeypatch):

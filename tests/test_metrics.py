@@ -53,7 +53,7 @@ def test_lsiv_invariant_to_scale_and_depth_shift():
     m1 = np.zeros((16, 16), bool)
     m1[2:7, 2:7] = True
     Q = G + [0.2, 0, 0]
-    sd = G[m1][:, 0].std()
+    sd = G[m1][:, 0].std(ddof=1) + 1e-8  # OASIS: ddof=1 over the valid ground truth, once per image
     val = M.lsiv(Q, G, m1)
     # exact optimum: solve the same 2-parameter least squares by lstsq
     p, g = Q[m1], G[m1] / sd

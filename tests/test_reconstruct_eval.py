@@ -313,10 +313,12 @@ def test_eval_depth_missing_bad_files_and_cameras(data, tmp_path):
     runner = CliRunner()
     res = runner.invoke(main, ["eval", str(data["gt"]), "--depth", str(dep), "--camera", "constant",
                                "--camera", str(cams), "--split", "all", "--json", "--quiet"])
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 1, res.output             # ran, and some views could not be scored
     js = json.loads(res.stdout)
     const, files = "est (depth) + constant camera", "est (depth) + cameras cams"
-    assert js["methods"][const]["all"]["n"] == 6
+    # every row on the views every method was scored on; each method's own coverage beside
+    assert js["methods"][const]["all"]["n"] == 5 and js["coverage"][const]["scored"] == 6
+    assert js["coverage"][files]["scored"] == 5 and js["views_scored"] == 5
     miss = {(m["object_id"], m["view"]): m["reason"] for m in js["missing"][const]}
     assert list(miss) == [keys[0]] and f"{view_stem(*keys[0])}" in miss[keys[0]]
     fail = {(m["object_id"], m["view"]): m["reason"] for m in js["failed"][const]}
@@ -327,7 +329,7 @@ def test_eval_depth_missing_bad_files_and_cameras(data, tmp_path):
     assert js["methods"][files]["all"]["n"] == 5
     # the printed table says what was missing and what failed
     res = runner.invoke(main, ["eval", str(data["gt"]), "--depth", str(dep), "--split", "all", "--quiet"])
-    assert res.exit_code == 0 and "1 view(s) missing" in res.output and "2 view(s) failed" in res.output
+    assert res.exit_code == 1 and "1 view(s) missing" in res.output and "2 view(s) failed" in res.output
     # a folder whose names match no view is a setup error, said once
     other = tmp_path / "other"
     write_map(other, "nothing", 0, np.ones((SIZE, SIZE)))
@@ -338,10 +340,10 @@ def test_eval_depth_missing_bad_files_and_cameras(data, tmp_path):
     assert res.exit_code == 2 and "PREDICTIONS" in res.output
     res = runner.invoke(main, ["eval", str(data["same"]), str(data["gt"]), "--depth", str(dep), "--camera",
                                "recovered", "--split", "all", "--json", "--quiet"])
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 1, res.output
     js = json.loads(res.stdout)
     rec = js["methods"]["est (depth) + ORG camera"]["all"]
-    assert rec["n"] == 6 and rec["vfov_abs_err_deg"]["mean"] < 0.05 and {ORG, CONST} <= set(js["methods"])
+    assert rec["n"] == 6 and js["methods"][ORG]["all"]["n"] == 6 and rec["vfov_abs_err_deg"]["mean"] < 0.05 and {ORG, CONST} <= set(js["methods"])
 
 
 def test_export_images_for_estimators(data, tmp_path):

@@ -43,9 +43,13 @@ def evaluate(paths, depth, depth_kinds, cameras, split, checkpoint, include_trai
     nRMSE, LSIV, Chamfer distance (LeReS-calibrated, scale-and-shift aligned, raw), L1 and MSE of
     pixel height, latitude and up vector, and camera errors, per method and pitch split, each with
     a 95 % bootstrap interval over objects, beside the flat-depth and mean-predictor references.
-    Exit status 2 on a usage problem or a refused split."""
-    from ..tools.evaluate import SplitRefused, evaluate as run, format_table
-    from ._common import UsageProblem, json_text
+    Every row is scored on the same views (those every method could be scored on). Exit status 1
+    when a method could not be scored on some views (failed or missing), 2 on a usage problem,
+    a refused split or a --checkpoint of another run than the one PREDICTIONS record."""
+    import sys
+
+    from ..tools.evaluate import NothingInCommon, SplitRefused, evaluate as run, format_table
+    from ._common import Problems, UsageProblem, json_text
 
     if len(paths) > 2:
         raise click.UsageError(f"expected [PREDICTIONS] GROUND_TRUTH, got {len(paths)} paths")
@@ -59,6 +63,12 @@ def evaluate(paths, depth, depth_kinds, cameras, split, checkpoint, include_trai
         result = run(ground_truth, predictions=predictions, depth=depth, depth_kinds=depth_kinds or ("depth",),
                      cameras=cameras, split=split, index=index, limit=limit, progress=not quiet,
                      split_seed=split_seed, checkpoint=checkpoint, include_train=include_train)
+    except NothingInCommon as e:  # it ran: no view every method could be scored on
+        raise Problems(str(e)) from None
     except (SplitRefused, KeyError, ValueError, FileNotFoundError) as e:  # inputs that do not fit: before scoring
         raise UsageProblem(str(e.args[0] if e.args else e)) from None
     click.echo(json_text(result, indent=2) if as_json else format_table(result))
+    if result["problems"]:
+        for p in result["problems"]:
+            click.echo(f"problem: {p}", err=True)
+        sys.exit(1)

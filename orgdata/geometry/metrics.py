@@ -11,15 +11,23 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "scale_shift", "align_depth", "abs_rel", "delta1", "depth_nrmse", "lsiv_terms", "lsiv", "chamfer_distance",
+    "scale_shift", "depth_fit", "align_depth", "abs_rel", "delta1", "depth_nrmse", "lsiv_terms", "lsiv", "chamfer_distance",
     "leres_scale", "ph_l1_px", "ph_mse_px2", "latitude_l1_deg", "latitude_mse_deg2", "up_l1_deg",
     "up_mse_deg2", "aggregate", "pitch_split", "PITCH_SPLIT_DEG", "DEPTH_KINDS",
     "DISPARITY_DEPTH_CAP", "bootstrap_ratio_ci", "BOOTSTRAP_SAMPLES", "BOOTSTRAP_SEED",
+    "LSIV_MIN_REGION_PX", "MIN_CI_OBJECTS",
 ]
 
 #: Resamples and seed of :func:`bootstrap_ratio_ci` (fixed: a rerun prints the same interval).
 BOOTSTRAP_SAMPLES = 1000
 BOOTSTRAP_SEED = 0
+
+#: Fewest objects behind a printed 95 % interval. Measured coverage of the percentile bootstrap
+#: of a mean over objects (skewed per-object values, 400 trials): 47 % at 2 objects, 80 % at 5,
+#: 88.5 % at 10, 90.5 % at 15 (docs/reconstruct.md): below 10 the "95 %" would mislead.
+MIN_CI_OBJECTS = 10
+#: OASIS drops ground-truth regions under this many pixels (``obtain_surface_ids``).
+LSIV_MIN_REGION_PX = 10
 
 #: Bucket edges (degrees) on |pitch - mean pitch|: small < 10, medium 10-30, large > 30.
 PITCH_SPLIT_DEG = (10.0, 30.0)
@@ -28,7 +36,8 @@ PITCH_SPLIT_DEG = (10.0, 30.0)
 DEPTH_KINDS = ("depth", "disparity")
 #: An aligned disparity is capped below at ``1 / (cap · max ground-truth depth)`` before it is
 #: inverted, so a disparity that the fit pushes to ≤ 0 becomes a far depth, not an infinite one
-#: (MiDaS's evaluation caps depth the same way, at a fixed range).
+#: (MiDaS's evaluation caps depth the same way, at a fixed per-dataset depth, e.g. 10 m on NYU;
+#: object renders have no fixed units, so the cap is relative to the view's farthest true depth).
 DISPARITY_DEPTH_CAP = 10.0
 
 
@@ -51,12 +60,29 @@ def scale_shift(pred, gt, mask=None) -> tuple[float, float]:
     return float(s), float(t)
 
 
+def depth_fit(pred, gt, mask=None) -> tuple[float, float, bool]:
+    """LeReS's ``recover_metric_depth`` (AdelaiDepth, LeReS/Train/lib/utils/evaluate_depth_error.py):
+    the least-squares ``(s, t)`` of ``s·pred + t`` onto ``gt`` over the mask pixels when the
+    slope is positive; otherwise the scale-only ``s = mean gt / mean pred``, ``t = 0`` (a fit
+    never turns near into far). Returns ``(s, t, fell_back)``; NaN, NaN, False with < 2 pixels."""
+    m = _mask(mask, pred, gt)
+    p, g = np.asarray(pred, np.float64)[m], np.asarray(gt, np.float64)[m]
+    s, t = scale_shift(p, g)
+    if not np.isfinite(s):
+        return s, t, False
+    if s > 0:
+        return s, t, False
+    mp = float(p.mean())
+    return (float(g.mean()) / mp if mp != 0 else float("nan")), 0.0, True
+
+
 def align_depth(pred, gt, mask=None, kind: str = "depth") -> np.ndarray:
-    """An estimate aligned onto ground-truth depth ``gt`` (> 0) by least squares over the mask
-    pixels (finite in both): ``kind="depth"``: ``s·pred + t`` fitted to ``gt``;
-    ``kind="disparity"``: ``q = s·pred + t`` fitted to ``1 / gt`` (the MiDaS protocol), depth
-    ``1 / max(q, 1 / (DISPARITY_DEPTH_CAP · max gt))``. Returns the aligned depth ``(H, W)``,
-    NaN outside the fitted pixels (all NaN when fewer than 2 pixels are left)."""
+    """An estimate aligned onto ground-truth depth ``gt`` (> 0) over the mask pixels (finite in
+    both): ``kind="depth"``: :func:`depth_fit` (least-squares ``s·pred + t``, scale only when
+    the slope is ≤ 0, as LeReS); ``kind="disparity"``: the same fit of ``q`` onto ``1 / gt`` (the
+    MiDaS protocol; the slope guard is ours), depth ``1 / max(q, 1 / (DISPARITY_DEPTH_CAP · max
+    gt))``. Returns the aligned depth ``(H, W)``, NaN outside the fitted pixels (all NaN when
+    fewer than 2 pixels are left)."""
     if kind not in DEPTH_KINDS:
         raise ValueError(f"kind must be one of {DEPTH_KINDS}, got {kind!r}")
     p, g = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
@@ -66,10 +92,10 @@ def align_depth(pred, gt, mask=None, kind: str = "depth") -> np.ndarray:
     if m.sum() < 2:
         return out
     if kind == "depth":
-        s, t = scale_shift(p[m], g[m])
+        s, t, _ = depth_fit(p[m], g[m])
         out[m] = s * p[m] + t
     else:
-        s, t = scale_shift(p[m], 1.0 / g[m])
+        s, t, _ = depth_fit(p[m], 1.0 / g[m])
         q = np.maximum(s * p[m] + t, 1.0 / (DISPARITY_DEPTH_CAP * float(g[m].max())))
         out[m] = 1.0 / q
     return out
@@ -127,31 +153,40 @@ def depth_nrmse(pred, gt, mask=None, kind: str = "depth", align: bool = True) ->
     return float(np.sqrt(np.mean((p - g) ** 2)) / sd) if sd > 0 else float("nan")
 
 
-def lsiv_terms(pred_points, gt_points, mask=None, connectivity: int = 2) -> tuple[float, int]:
-    """OASIS LSIV of one image as ``(sum of squared errors, pixel count)``.
+def lsiv_terms(pred_points, gt_points, mask=None, pred_valid=None) -> tuple[float, int]:
+    """OASIS LSIV of one image as ``(sum of squared errors, pixel count)``: princeton-vl/oasis,
+    ``experiments/depth/valid2.py: metric_gt_no_order`` with ``eval/metric_depth/
+    surface_wise_3D_MSE.py``.
 
-    Points are camera-frame ``(H, W, 3)`` (x right, y down, z = depth). For each connected
-    region of valid ground truth (8-connected by default; ``connectivity=1`` for 4-connected)
-    the ground-truth points are divided by the standard deviation of their x; the prediction
-    gets one closed-form scale ``s`` and a shift ``t`` along depth (z) minimising
-    ``Σ ‖s·P + t·e_z - G‖²``; the residual ``Σ ‖·‖²`` is summed. The dataset value is
-    ``Σ sse / Σ count`` over images (:func:`lsiv` for one image). No square root, as in OASIS.
-    Regions with fewer than 2 pixels or zero x-spread are skipped."""
+    Points are camera-frame ``(H, W, 3)`` (x right, y down, z = depth): the ground truth's over
+    ``mask`` (its valid pixels) and the prediction's **own** cloud as it gives it (no fit to the
+    ground truth first). As OASIS: the regions are the 4-connected components of the ground
+    truth's valid pixels alone, those under :data:`LSIV_MIN_REGION_PX` pixels dropped; the
+    ground-truth cloud is divided once by the standard deviation (``ddof=1``) of its x over the
+    remaining pixels; per region the prediction gets one closed-form scale ``s`` and shift ``t``
+    along z minimising ``Σ ‖s·P + t·e_z - G/σ‖²``; the residuals are summed. The dataset value
+    is ``Σ sse / Σ count`` over images (:func:`lsiv` for one image), no square root.
+    ``pred_valid``: pixels where the prediction has a point (default: finite ones); inside a
+    region only those are fitted and counted (OASIS's predictions are dense; holes never split a
+    region)."""
     from scipy import ndimage
 
-    m = _mask(mask, pred_points, gt_points)
-    P = np.asarray(pred_points, np.float64)
     G = np.asarray(gt_points, np.float64)
-    structure = ndimage.generate_binary_structure(2, connectivity)
-    labels, n = ndimage.label(m, structure=structure)
+    P = np.asarray(pred_points, np.float64)
+    m = _mask(mask, gt_points)
+    labels, n = ndimage.label(m, structure=ndimage.generate_binary_structure(2, 1))
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    keep = m & (sizes[labels] >= LSIV_MIN_REGION_PX)
+    if keep.sum() < 2:
+        return 0.0, 0
+    sigma = float(np.std(G[keep][:, 0], ddof=1)) + 1e-8
+    has = keep & np.isfinite(P).all(axis=-1)
+    if pred_valid is not None:
+        has &= np.asarray(pred_valid, bool)
     sse, count = 0.0, 0
-    for k in range(1, n + 1):
-        sel = labels == k
-        g, p = G[sel], P[sel]
-        sd = g[:, 0].std()
-        if len(g) < 2 or not sd > 0:
-            continue
-        g = g / sd
+    for k in np.unique(labels[has]):
+        sel = has & (labels == k)
+        g, p = G[sel] / sigma, P[sel]
         # normal equations of [s, t] with rows (p_x,0), (p_y,0), (p_z,1) → (g_x, g_y, g_z)
         a11 = float((p * p).sum())
         a12 = float(p[:, 2].sum())
@@ -159,10 +194,11 @@ def lsiv_terms(pred_points, gt_points, mask=None, connectivity: int = 2) -> tupl
         b1 = float((p * g).sum())
         b2 = float(g[:, 2].sum())
         det = a11 * a22 - a12 * a12
-        if not abs(det) > 0:
-            continue
-        s = (b1 * a22 - a12 * b2) / det
-        t = (a11 * b2 - a12 * b1) / det
+        if abs(det) > 0:
+            s = (b1 * a22 - a12 * b2) / det
+            t = (a11 * b2 - a12 * b1) / det
+        else:  # one pixel (or a degenerate cloud): the shift alone
+            s, t = 0.0, b2 / a22
         r = s * p - g
         r[:, 2] += t
         sse += float((r * r).sum())
@@ -170,9 +206,9 @@ def lsiv_terms(pred_points, gt_points, mask=None, connectivity: int = 2) -> tupl
     return sse, count
 
 
-def lsiv(pred_points, gt_points, mask=None, connectivity: int = 2) -> float:
+def lsiv(pred_points, gt_points, mask=None, pred_valid=None) -> float:
     """:func:`lsiv_terms` of one image as ``sse / count`` (NaN when no region is scored)."""
-    sse, n = lsiv_terms(pred_points, gt_points, mask, connectivity)
+    sse, n = lsiv_terms(pred_points, gt_points, mask, pred_valid)
     return sse / n if n else float("nan")
 
 
@@ -197,16 +233,23 @@ def chamfer_distance(a, b) -> float:
 
 
 def leres_scale(pred_points, gt_points) -> float:
-    """LeReS scale calibration: the least-squares scale ``s* = argmin_s Σ ‖s·p_i - g_i‖² =
-    Σ ⟨p_i, g_i⟩ / Σ ‖p_i‖²`` of predicted points ``p_i`` onto their ground-truth points
-    ``g_i`` (``(n, 3)`` each, row ``i`` = the same pixel; rows with a non-finite coordinate in
-    either are dropped). Both clouds must share the origin the scale acts about (the camera
-    centre: scaling about it is scaling the depth). NaN when no row is left."""
+    """LeReS scale calibration (the ORG supplement: "a linear scaling following LeReS"): the
+    least-squares scale ``s* = argmin_s Σ ‖s·p_i - g_i‖² = Σ ⟨p_i, g_i⟩ / Σ ‖p_i‖²`` of predicted
+    points ``p_i`` onto their ground-truth points ``g_i`` (``(n, 3)`` each, row ``i`` = the same
+    pixel; rows with a non-finite coordinate in either are dropped). Both clouds must share the
+    origin the scale acts about (the camera centre: scaling about it is scaling the depth). When
+    ``s* ≤ 0`` the scale is ``mean ‖g‖ / mean ‖p‖`` instead, as ``recover_metric_depth`` falls back
+    to a ratio of means (a calibration never mirrors a cloud). NaN when no row is left."""
     p = np.asarray(pred_points, np.float64).reshape(-1, 3)
     g = np.asarray(gt_points, np.float64).reshape(-1, 3)
     ok = np.isfinite(p).all(axis=1) & np.isfinite(g).all(axis=1)
     den = float((p[ok] * p[ok]).sum())
-    return float((p[ok] * g[ok]).sum() / den) if den > 0 else float("nan")
+    if not den > 0:
+        return float("nan")
+    s = float((p[ok] * g[ok]).sum() / den)
+    if s > 0:
+        return s
+    return float(np.linalg.norm(g[ok], axis=1).mean() / np.linalg.norm(p[ok], axis=1).mean())
 
 
 def _ph_diff(pred, gt, mask):

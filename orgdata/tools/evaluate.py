@@ -236,27 +236,35 @@ class MeanReference:
                 "latitude_deg": float(np.degrees(self.latitude_rad)), "up_x": self.up_x, "up_y": self.up_y}
 
 
-def mean_reference(rows) -> MeanReference:
-    """:class:`MeanReference` of ground-truth ``rows`` (an iterable of ViewRow): pixel-weighted
-    means over each view's object mask (finite values)."""
+def _mean_sums(r: ViewRow) -> np.ndarray:
+    """One ground-truth view's share of :func:`mean_reference`: sums and counts ``(8,)``."""
     acc = np.zeros(8)
-    for r in rows:
-        lab, m = r.labels, r.mask
-        for j, k in enumerate(("ph_front", "ph_back", "latitude")):
-            x = _f64(lab[k])[m]
-            x = x[np.isfinite(x)]
-            acc[2 * j] += x.sum()
-            acc[2 * j + 1] += x.size
-        ux, uy = _f64(lab["up_x"])[m], _f64(lab["up_y"])[m]
-        ok = np.isfinite(ux) & np.isfinite(uy)
-        n = np.hypot(ux[ok], uy[ok])
-        n[n == 0] = 1.0
-        acc[6] += (ux[ok] / n).sum()
-        acc[7] += (uy[ok] / n).sum()
+    lab, m = r.labels, r.mask
+    for j, k in enumerate(("ph_front", "ph_back", "latitude")):
+        x = _f64(lab[k])[m]
+        x = x[np.isfinite(x)]
+        acc[2 * j] += x.sum()
+        acc[2 * j + 1] += x.size
+    ux, uy = _f64(lab["up_x"])[m], _f64(lab["up_y"])[m]
+    ok = np.isfinite(ux) & np.isfinite(uy)
+    n = np.hypot(ux[ok], uy[ok])
+    n[n == 0] = 1.0
+    acc[6] += (ux[ok] / n).sum()
+    acc[7] += (uy[ok] / n).sum()
+    return acc
+
+
+def _mean_of_sums(acc: np.ndarray) -> MeanReference:
     mean = [acc[2 * j] / acc[2 * j + 1] if acc[2 * j + 1] else float("nan") for j in range(3)]
     norm = float(np.hypot(acc[6], acc[7]))
     ux, uy = (acc[6] / norm, acc[7] / norm) if norm > 0 else (0.0, -1.0)
     return MeanReference(float(mean[0]), float(mean[1]), float(mean[2]), float(ux), float(uy))
+
+
+def mean_reference(rows) -> MeanReference:
+    """:class:`MeanReference` of ground-truth ``rows`` (an iterable of ViewRow): pixel-weighted
+    means over each view's object mask (finite values)."""
+    return _mean_of_sums(sum((_mean_sums(r) for r in rows), np.zeros(8)))
 
 
 def mean_estimate(ref: MeanReference, truth: Truth) -> Estimate:
@@ -320,15 +328,22 @@ def score(est: Estimate, truth: Truth) -> dict:
         "depth_nrmse": M.depth_nrmse(aligned, truth.depth, has, align=False),
         "coverage_pct": 100 * float(vp.sum() / max(m.sum(), 1)),
     }
-    pts = np.where(vp[..., None], np.nan_to_num(aligned)[..., None] * est.camera.rays(world=False), np.nan)
-    sse, n = M.lsiv_terms(pts, truth.cam_points, vp)
+    # the fit's parameters (LeReS's recover_metric_depth: scale only when the slope is ≤ 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        target = truth.depth if est.kind == "depth" else 1.0 / truth.depth
+        s_fit, t_fit, out["depth_fit_fallback"] = M.depth_fit(est.depth, target, has & (truth.depth > 0))
+    # LSIV (OASIS): the method's own cloud, fitted per ground-truth region
+    own = _own_depth(est.depth, est.kind)
+    with np.errstate(invalid="ignore"):
+        ov = has & np.isfinite(own) & (own > 0)
+    pts = np.where(ov[..., None], np.nan_to_num(own)[..., None] * est.camera.rays(world=False), np.nan)
+    sse, n = M.lsiv_terms(pts, truth.cam_points, m, ov)
     out["lsiv_sse"], out["lsiv_n"] = sse, n
     out["lsiv"] = sse / n if n else float("nan")
     # CD s+t: the aligned depth (the back surface with the front's s, t), in camera heights
     back_al = None
     if est.depth_back is not None and est.kind == "depth":
-        s, t = M.scale_shift(est.depth, truth.depth, has & np.isfinite(truth.depth) & (truth.depth > 0))
-        back_al = s * est.depth_back + t if np.isfinite(s) else None
+        back_al = s_fit * est.depth_back + t_fit if np.isfinite(s_fit) else None
     f_al, b_al = _cloud(np.where(vp, aligned, np.nan) / h, None if back_al is None else back_al / h, est.camera)
     out["chamfer_st"] = _chamfer(f_al, b_al, truth)
     # CD LeReS: the method's own cloud, scale-calibrated by per-pixel correspondences
@@ -492,7 +507,8 @@ def _stem(key) -> str:
 
 
 def _ci_of(rows: list[dict], k: str) -> list[float]:
-    """95 % bootstrap interval over objects of the mean of ``k`` over views (LSIV: Σsse/Σn)."""
+    """95 % bootstrap interval over objects of the mean of ``k`` over views (LSIV: Σsse/Σn);
+    NaN, NaN below :data:`~orgdata.geometry.metrics.MIN_CI_OBJECTS` objects."""
     by: dict[str, list[float]] = {}
     for r in rows:
         acc = by.setdefault(r["object_id"], [0.0, 0.0])
@@ -502,12 +518,16 @@ def _ci_of(rows: list[dict], k: str) -> list[float]:
         elif np.isfinite(r[k]):
             acc[0] += r[k]
             acc[1] += 1
+    if sum(v[1] > 0 for v in by.values()) < M.MIN_CI_OBJECTS:
+        return [float("nan"), float("nan")]
     num, den = (np.array([v[j] for v in by.values()]) for j in (0, 1))
     return list(M.bootstrap_ratio_ci(num, den))
 
 
 def _summarise(per_view: list[dict]) -> dict:
-    res = {"n": len(per_view), "objects": len({r["object_id"] for r in per_view})}
+    objects = len({r["object_id"] for r in per_view})
+    res = {"n": len(per_view), "objects": objects, "ci_objects": objects,
+           "depth_fit_fallbacks": int(sum(bool(r.get("depth_fit_fallback")) for r in per_view))}
     for k in METRICS:
         res[k] = M.aggregate([r[k] for r in per_view])
         res[k]["ci95"] = _ci_of(per_view, k)
@@ -526,14 +546,28 @@ def _blocks(rows: list[dict], splits: list[str]) -> dict:
     return block
 
 
-def _collect(keys, truth_for, methods: _Methods, mean_ref: MeanReference | None, progress=False) -> dict:
+def _collect(keys, truth_for, methods, progress=False) -> dict:
+    """Score every method and the references on ``keys`` under the one rule of the report:
+    **every row on the same views**, those on which every method (and the references) could be
+    scored. Pass 1 scores the methods and the flat reference; the mean predictor is then fitted
+    on the common views and scored on them (pass 2 reads their ground truth again)."""
     from tqdm import tqdm
 
     names = methods.names + list(REFERENCES)
-    per = {n: [] for n in names}
+    per = {n: {} for n in names}
     missing = {n: [] for n in names}
     failed = {n: [] for n in names}
-    gt_failed = []
+    gt_failed, sums = [], {}
+
+    def put(name, key, est, truth):
+        rec = {"object_id": key[0], "view": key[1]}
+        if isinstance(est, LookupError):
+            missing[name].append({**rec, "reason": str(est.args[0] if est.args else est)})
+        elif isinstance(est, Exception):
+            failed[name].append({**rec, "reason": str(est)})
+        else:
+            per[name][key] = {**rec, **score(est, truth)}
+
     for key in tqdm(keys, disable=not progress, desc="eval", unit="view"):
         miss = methods.missing(key)
         if len(miss) == len(methods.names):  # nothing to score: do not even read the ground truth
@@ -545,18 +579,17 @@ def _collect(keys, truth_for, methods: _Methods, mean_ref: MeanReference | None,
         except (ValueError, KeyError) as e:
             gt_failed.append({"object_id": key[0], "view": key[1], "reason": str(e)})
             continue
-        refs = [(REFERENCE_FLAT, lambda: flat_estimate(truth))]
-        if mean_ref is not None:
-            refs.append((REFERENCE_MEAN, lambda: mean_estimate(mean_ref, truth)))
-        for name, est in list(methods.estimates(key, truth)) + [(n, _try(f)) for n, f in refs]:
-            rec = {"object_id": key[0], "view": key[1]}
-            if isinstance(est, LookupError):
-                missing[name].append({**rec, "reason": str(est.args[0] if est.args else est)})
-            elif isinstance(est, Exception):
-                failed[name].append({**rec, "reason": str(est)})
-            else:
-                per[name].append({**rec, **score(est, truth)})
-    return {"per": per, "missing": missing, "failed": failed, "gt_failed": gt_failed}
+        for name, est in list(methods.estimates(key, truth)) + [(REFERENCE_FLAT, _try(lambda: flat_estimate(truth)))]:
+            put(name, key, est, truth)
+        sums[key] = _mean_sums(truth.row)
+    common = [k for k in keys if all(k in per[n] for n in methods.names + [REFERENCE_FLAT])]
+    mean_ref = _mean_of_sums(sum((sums[k] for k in common), np.zeros(8))) if common else None
+    for key in common:
+        truth = truth_for(key)
+        put(REFERENCE_MEAN, key, _try(lambda: mean_estimate(mean_ref, truth)), truth)
+    common = [k for k in common if k in per[REFERENCE_MEAN]]
+    return {"per": per, "missing": missing, "failed": failed, "gt_failed": gt_failed, "common": common,
+            "mean_ref": mean_ref, "names": list(methods.names)}
 
 
 def _try(f):
@@ -566,35 +599,60 @@ def _try(f):
         return e
 
 
-def _result(keys, col, names: list[str]) -> dict:
-    pitches = {}
-    for n in names:
-        for r in col["per"][n]:
-            pitches[(r["object_id"], r["view"])] = r["gt_pitch_deg"]
-    if not pitches:
-        reasons = [f"{n}: {(col['failed'][n] or col['missing'][n] or [{'reason': '?'}])[0]['reason']}"
-                   for n in names]
+class NothingInCommon(ValueError):
+    """No view on which every method could be scored: the report would compare nothing."""
+
+
+def _coverage(col, n_keys: int) -> dict:
+    return {n: {"scored": len(col["per"][n]), "selected": n_keys, "missing": len(col["missing"][n]),
+                "failed": len(col["failed"][n])} for n in col["names"] + list(REFERENCES)}
+
+
+def _result(keys, col) -> dict:
+    names, common = col["names"], col["common"]
+    cover = _coverage(col, len(keys))
+    if not common:
+        reasons = [f"{n}: scored on {c['scored']} of {c['selected']} views"
+                   + (f" ({(col['failed'][n] or col['missing'][n])[0]['reason']})"
+                      if col["failed"][n] or col["missing"][n] else "")
+                   for n, c in cover.items() if n in names]
         if col["gt_failed"]:
             reasons.append("ground truth: " + col["gt_failed"][0]["reason"])
-        raise ValueError("no view could be evaluated (" + "; ".join(reasons) + ")")
-    ref = float(np.mean(list(pitches.values())))
-    result = {"views": len(keys), "views_scored": len(pitches),
-              "objects_scored": len({k[0] for k in pitches}), "constant_camera": dict(EYEBALLED_CAMERA),
-              "mean_gt_pitch_deg": ref, "methods": {}, "references": [n for n in REFERENCES if n in col["per"]],
+        raise NothingInCommon("no view on which every method could be scored (" + "; ".join(reasons)
+                              + "): evaluate the methods separately")
+    pitches = [col["per"][names[0] if names else REFERENCE_FLAT][k]["gt_pitch_deg"] for k in common]
+    ref = float(np.mean(pitches))  # the pitch split's centre: the mean true pitch of the scored views
+    split = [str(s) for s in M.pitch_split(pitches, ref)]
+    result = {"views": len(keys), "views_scored": len(common),
+              "objects_scored": len({k[0] for k in common}), "common_views": [list(k) for k in common],
+              "coverage": cover, "constant_camera": dict(EYEBALLED_CAMERA),
+              "mean_gt_pitch_deg": ref, "methods": {}, "references": list(REFERENCES),
               "missing": {}, "failed": {}, "ground_truth_failed": col["gt_failed"], "per_view": {},
               "bootstrap": {"samples": M.BOOTSTRAP_SAMPLES, "seed": M.BOOTSTRAP_SEED, "over": "objects",
-                            "level": 0.95}}
-    cols = list(METRICS) + ["leres_scale"]
-    for name in names + [n for n in REFERENCES if n in col["per"] and n not in names]:
-        rows = col["per"][name]
-        split = [str(s) for s in M.pitch_split([r["gt_pitch_deg"] for r in rows], ref)] if rows else []
-        if rows:
-            result["methods"][name] = _blocks(rows, split)
+                            "level": 0.95, "min_objects": M.MIN_CI_OBJECTS}}
+    cols = list(METRICS) + ["leres_scale", "depth_fit_fallback"]
+    for name in names + list(REFERENCES):
+        rows = [col["per"][name][k] for k in common]
+        result["methods"][name] = _blocks(rows, split)
         result["missing"][name] = col["missing"][name]
         result["failed"][name] = col["failed"][name]
         result["per_view"][name] = [{"object_id": r["object_id"], "view": r["view"], "split": s,
                                      **{k: r[k] for k in cols}} for r, s in zip(rows, split)]
+    result["problems"] = _problems(result)
     return result
+
+
+def _problems(result) -> list[str]:
+    """What makes ``orgdata eval`` exit 1: views a method (or the ground truth) could not be
+    scored on."""
+    out = []
+    for name, c in result["coverage"].items():
+        if c["failed"] or (name not in REFERENCES and (c["missing"] or c["scored"] < c["selected"])):
+            out.append(f"{name}: scored on {c['scored']} of {c['selected']} views ({c['failed']} failed, "
+                       f"{c['missing']} missing)")
+    if result["ground_truth_failed"]:
+        out.append(f"ground truth: {len(result['ground_truth_failed'])} view(s) unusable")
+    return out
 
 
 def _resolve_split(predictions, checkpoint, split, index, split_seed) -> tuple[RunSplit, str]:
@@ -609,12 +667,47 @@ def _resolve_split(predictions, checkpoint, split, index, split_seed) -> tuple[R
     if checkpoint is not None and rs is None:
         raise SplitRefused(f"{checkpoint}: not a run directory, checkpoint file or prediction folder "
                          "(no config.json / predictions.json)")
+    if checkpoint is not None and predictions is not None:
+        _check_same_run(predictions, checkpoint, rs)
     if rs is None:
         rs = RunSplit(None, 0 if split_seed is None else int(split_seed))
     elif split_seed is not None and int(split_seed) != rs.seed and index is None and rs.index is None:
         raise SplitRefused(f"--split-seed {split_seed} contradicts the split seed {rs.seed} of {rs.run}: "
                          "drop --split-seed (the run's split is used)")
     return rs, split or "test"
+
+
+def _recorded_checkpoint(predictions) -> tuple[str | None, str | None]:
+    """``(run directory, checkpoint path)`` that ``predictions.json`` records (None, None: none)."""
+    import json
+
+    from .runsplit import run_dir_of
+
+    man = Path(predictions) / "predictions.json"
+    try:
+        d = json.loads(man.read_text())
+    except (OSError, ValueError):
+        return None, None
+    ck = (d.get("checkpoint") or {}).get("path") if isinstance(d, dict) else None
+    run = (d.get("split") or {}).get("run") if isinstance(d.get("split"), dict) else None
+    if run is None and ck and Path(ck).exists():
+        r = run_dir_of(ck)
+        run = str(r) if r is not None else None
+    return run, ck
+
+
+def _check_same_run(predictions, checkpoint, given: RunSplit):
+    """``--checkpoint`` must name the run the predictions came from: another run's split could
+    hold the very views the predicting checkpoint trained on."""
+    rec_run, rec_ck = _recorded_checkpoint(predictions)
+    if rec_run is None or given.run is None:
+        return
+    if Path(rec_run).resolve() != Path(given.run).resolve():
+        raise SplitRefused(
+            f"--checkpoint {checkpoint} is run {given.run}, but {predictions} was predicted by "
+            f"{rec_ck or rec_run} (run {rec_run}, predictions.json): its split would score views "
+            "the predicting checkpoint may have trained on. Drop --checkpoint (the recorded run's split "
+            "is used) or name that run")
 
 
 def evaluate(ground_truth, predictions=None, depth=(), depth_kinds=("depth",), cameras=("constant",),
@@ -676,9 +769,9 @@ def evaluate(ground_truth, predictions=None, depth=(), depth_kinds=("depth",), c
         if int(limit) < 1:
             raise ValueError(f"limit must be ≥ 1, got {limit}")
         keys = keys[:int(limit)]
-    mean_ref = _mean_over(gt, keys, methods)
-    col = _collect(keys, lambda k: truth_of(gt.get(*k)), methods, mean_ref, progress)
-    res = _result(keys, col, methods.names)
+    col = _collect(keys, lambda k: truth_of(gt.get(*k)), methods, progress)
+    res = _result(keys, col)
+    mean_ref = col["mean_ref"]
     res.update({"ground_truth": str(ground_truth), "predictions": None if predictions is None else str(predictions),
                 "depth": [{"directory": str(d.directory), "kind": d.kind} for d in methods.depths],
                 "cameras": [str(c) for c in cameras] if depth else [],
@@ -702,45 +795,34 @@ def _views_index_of(predictions) -> str | None:
     return vi if vi and Path(vi).is_file() else None
 
 
-def _mean_over(gt, keys, methods: _Methods) -> MeanReference | None:
-    """The mean predictor of the views some method has an input for (unreadable views skipped)."""
-    def rows():
-        for k in keys:
-            if len(methods.missing(k)) == len(methods.names):
-                continue
-            try:
-                yield gt.get(*k)
-            except (ValueError, KeyError):
-                continue
-    ref = mean_reference(rows())
-    return ref if np.isfinite(ref.ph_front_px) else None
+class _RowMethods:
+    """ORG's two rows for in-memory prediction rows (:func:`evaluate_rows`)."""
+
+    names = ["ORG", "ORG ph + constant camera"]
+
+    def __init__(self, preds: dict):
+        self.preds = preds
+
+    def missing(self, key) -> dict[str, str]:
+        return {} if key in self.preds else {n: "no prediction" for n in self.names}
+
+    def estimates(self, key, truth):
+        p = self.preds[key]
+        for name, cam in zip(self.names, (None, constant_camera(truth.row.width, truth.row.height))):
+            yield name, _try(lambda cam=cam: org_estimate(p, truth, cam))
 
 
 def evaluate_rows(pairs) -> dict:
     """ORG rows of :func:`evaluate` (and the references) for in-memory ``[(pred ViewRow, gt
-    ViewRow), ...]``."""
+    ViewRow), ...]``, under the same rules."""
     pairs = list(pairs)
     if not pairs:
         raise ValueError("no view of the ground truth has a prediction: nothing to evaluate")
-    names = ["ORG", "ORG ph + constant camera"]
-    mean_ref = mean_reference(g for _, g in pairs)
-    allnames = names + list(REFERENCES)
-    col = {"per": {n: [] for n in allnames}, "missing": {n: [] for n in allnames},
-           "failed": {n: [] for n in allnames}, "gt_failed": []}
-    for p, g in pairs:
-        truth = truth_of(g)
-        ests = [(n, _try(lambda cam=cam: org_estimate(p, truth, cam)))
-                for n, cam in (("ORG", None), ("ORG ph + constant camera", constant_camera(g.width, g.height)))]
-        ests += [(REFERENCE_FLAT, _try(lambda: flat_estimate(truth))),
-                 (REFERENCE_MEAN, _try(lambda: mean_estimate(mean_ref, truth)))]
-        for name, est in ests:
-            rec = {"object_id": g.object_id, "view": g.view}
-            if isinstance(est, Exception):
-                col["failed"][name].append({**rec, "reason": str(est)})
-            else:
-                col["per"][name].append({**rec, **score(est, truth)})
-    res = _result([(g.object_id, g.view) for _, g in pairs], col, names)
-    res["mean_reference"] = mean_ref.to_dict()
+    keys = [(g.object_id, g.view) for _, g in pairs]
+    gts = {(g.object_id, g.view): g for _, g in pairs}
+    col = _collect(keys, lambda k: truth_of(gts[k]), _RowMethods({(g.object_id, g.view): p for p, g in pairs}))
+    res = _result(keys, col)
+    res["mean_reference"] = col["mean_ref"].to_dict()
     return res
 
 
@@ -787,6 +869,10 @@ def _table(result, metrics, stat, title, splits=("all", "small", "medium", "larg
         if body:
             lines += ["", f"{_SPLIT_TITLES[split]}:", "", "| " + " | ".join(heads) + " |",
                       "|" + "---|" * len(heads)] + body
+            few = {b[split]["objects"] for b in result["methods"].values() if split in b}
+            if stat == "mean" and min(few) < M.MIN_CI_OBJECTS:
+                lines += ["", f"No interval where a row has fewer than {M.MIN_CI_OBJECTS} objects (here "
+                          f"{min(few)}): a bootstrap over so few objects covers far less than 95 %."]
     return lines
 
 
@@ -805,9 +891,21 @@ def format_table(result: dict, stat: str = "mean") -> str:
         if sp.get("train_views_included"):
             lines.append(f"WARNING: includes {sp['train_views_included']} views of {sp['train_objects_included']} "
                          "objects the checkpoint trained on (--include-train): not a held-out score.")
+        if sp.get("note"):
+            lines.append(sp["note"])
         lines.append("")
+    cover = result.get("coverage", {})
+    lines += [f"Every row is scored on the same {result['views_scored']} views: those on which every method "
+              "could be scored. Views a method could not be scored on (failed or missing) count against "
+              "its coverage below, and are left out of every row.", "",
+              "| method | scored | failed | missing | of views |", "|---|---|---|---|---|"]
+    for name, c in cover.items():
+        if name not in REFERENCES or c["failed"]:
+            lines.append(f"| {name} | {c['scored']} | {c['failed']} | {c['missing']} | {c['selected']} |")
+    lines.append("")
     lines += _table(result, GEOMETRY_METRICS, stat, f"Geometry ({stat}s over views [95 % bootstrap interval "
-                    "over objects]; LSIV: Σsse / Σpixels; CD in camera heights²)")
+                    f"over the row's objects, from {M.MIN_CI_OBJECTS} objects on]; LSIV: Σsse / Σpixels; "
+                    "CD in camera heights²)")
     lines += [""] + _table(result, FIELD_METRICS, stat, f"Fields and camera ({stat}s over views, over the "
                            "object mask)", splits=("all",))
     lines += ["", "Medians over views (all):", "",
@@ -838,4 +936,8 @@ def format_table(result: dict, stat: str = "mean") -> str:
         items = result["ground_truth_failed"]
         lines.append(f"ground truth: {len(items)} view(s) unusable: "
                      + "; ".join(f"{i['object_id']}:{i['view']} ({i['reason']})" for i in items[:3]))
+    fb = {n: b["all"]["depth_fit_fallbacks"] for n, b in result["methods"].items() if b["all"]["depth_fit_fallbacks"]}
+    if fb:
+        lines.append("Depth fit with a slope ≤ 0 (scale only, as LeReS; the map's near and far are swapped): "
+                     + ", ".join(f"{n} {k} view(s)" for n, k in fb.items()))
     return "\n".join(lines)
