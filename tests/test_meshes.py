@@ -369,6 +369,27 @@ def test_discovery_lists_every_file_left_out(tmp_path):
     assert ".png: 2 files, sidecar of x.obj (orphans/lonely.png, tex.png)" in lines
 
 
+def test_a_sidecar_belongs_to_the_mesh_that_names_it(tmp_path):
+    """spot.obj reads cow.mtl (mtllib), which reads cow_texture.png (map_Kd): both are spot.obj's,
+    not the first mesh of the folder's."""
+    from orgdata.meshes import discover, left_out_lines
+
+    src = tmp_path / "in"
+    src.mkdir()
+    tri = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+    (src / "spot.obj").write_text("# spot\nmtllib cow.mtl\nusemtl m\n" + tri)
+    (src / "apple.obj").write_text(tri)
+    (src / "BoxTextured.obj").write_text(tri)
+    (src / "cow.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd -s 1 1 1 cow_texture.png\n")
+    (src / "cow_texture.png").write_bytes(b"png")
+    (src / "apple.png").write_bytes(b"png")
+    d = discover([src], renderer="embree")
+    got = {x.path: x.reason for x in d.left_out}
+    assert got == {"cow.mtl": "sidecar of spot.obj", "cow_texture.png": "sidecar of spot.obj",
+                   "apple.png": "sidecar of apple.obj"}
+    assert ".mtl: 1 file, sidecar of spot.obj (cow.mtl)" in left_out_lines(d.left_out)
+
+
 def test_plan_and_summary_list_files_left_out(tmp_path):
     src = tmp_path / "in"
     _mixed_folder(src)

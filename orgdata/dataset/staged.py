@@ -524,7 +524,8 @@ class RemoteRunLock(RunLock):
                 if note is not None:
                     with contextlib.suppress(Conflict):  # changed meanwhile: judged again below
                         b.delete(rel, if_match=etag)
-                        self.notes.append(note)
+                        if note not in self.notes:  # the staging folder's copy of it: said once
+                            self.notes.append(note)
             try:
                 self._etag = b.put_json(self.rel, self.record, if_none_match=True)
                 break

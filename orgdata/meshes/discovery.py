@@ -10,6 +10,7 @@ listed once, the second path left out with the reason.
 """
 from __future__ import annotations
 
+import functools
 import os
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -175,15 +176,62 @@ def _walk(root: Path, show, left_out: list, meshes: list, others: list) -> None:
     others.sort()
 
 
-def _sidecar_of(rel: str, by_dir: dict[str, dict[str, list[str]]]) -> str | None:
-    """The mesh (rel path) a sidecar belongs to: one with the same stem in its folder, else the
-    meshes of its folder or the nearest folder above it; None when no mesh is near.
-    ``by_dir``: folder → {lower-case stem → meshes, "": every mesh of the folder}."""
+#: OBJ / MTL statements whose last token names a file the mesh needs (``mtllib`` names several)
+_REFERENCE_KEYS = ("mtllib", "bump", "disp", "decal", "refl", "norm")
+_HEAD_BYTES = 1 << 16
+
+
+@functools.lru_cache(maxsize=4096)
+def _named_files(path: str) -> frozenset[str]:
+    """Lower-case base names an OBJ (``mtllib``) or MTL (``map_*``, ``bump``, ...) file names in its
+    first 64 KiB: the sidecars it reads."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(_HEAD_BYTES).decode("utf-8", "replace")
+    except OSError:
+        return frozenset()
+    out = set()
+    for line in head.splitlines():
+        t = line.split()
+        if len(t) < 2:
+            continue
+        key = t[0].lower()
+        if key == "mtllib" or key in _REFERENCE_KEYS or key.startswith("map_"):
+            for name in (t[1:] if key == "mtllib" else t[-1:]):
+                out.add(name.replace("\\", "/").rsplit("/", 1)[-1].lower())
+    return frozenset(out)
+
+
+def _referencing(root: Path, folder: str, name: str, meshes: list[str]) -> str | None:
+    """The OBJ of ``meshes`` (rel paths in ``folder``) that names the file ``name`` (lower case), or
+    names a material file of ``folder`` that names it."""
+    for mesh in meshes:
+        if not mesh.lower().endswith(".obj"):
+            continue
+        named = _named_files(str(root / mesh))
+        if name in named:
+            return mesh
+        for mtl in (n for n in named if n.endswith(".mtl")):
+            if name in _named_files(str(root / folder / mtl if folder else root / mtl)):
+                return mesh
+    return None
+
+
+def _sidecar_of(rel: str, by_dir: dict[str, dict[str, list[str]]], root: Path | None = None) -> str | None:
+    """The mesh (rel path) a sidecar belongs to: an OBJ in its folder that names it (``mtllib``,
+    or through its material file's texture maps; read under ``root``), else one with the same
+    stem in its folder, else the meshes of its folder or the nearest folder above it; None when
+    no mesh is near. ``by_dir``: folder → {lower-case stem → meshes, "": every mesh of the folder}."""
     parts = rel.split("/")
     stem = os.path.splitext(parts[-1])[0].lower()
     for k in range(len(parts) - 1, -1, -1):
-        cands = by_dir.get("/".join(parts[:k]))
+        folder = "/".join(parts[:k])
+        cands = by_dir.get(folder)
         if cands:
+            if root is not None:
+                owner = _referencing(root, folder, parts[-1].lower(), cands[""])
+                if owner is not None:
+                    return owner
             pick = cands.get(stem) if stem else None
             pick = pick or cands[""]
             return pick[0] if len(pick) == 1 else f"{pick[0]} (and {len(pick) - 1} more)"
@@ -248,7 +296,7 @@ def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str
             assets[oid] = Asset(oid, str(f), resolve_up_axis(str(f), up_axis)[0])
         for rel, f in others:
             suffix = os.path.splitext(rel.rpartition("/")[2])[1].lower()
-            owner = _sidecar_of(rel, by_dir) if suffix in SIDECAR_SUFFIXES else None
+            owner = _sidecar_of(rel, by_dir, r_abs if r_abs.is_dir() else None) if suffix in SIDECAR_SUFFIXES else None
             if owner is not None:
                 left_out.append(LeftOut(show(rel), "sidecar", f"sidecar of {show(owner)}"))
             elif not suffix:
