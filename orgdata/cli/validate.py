@@ -5,7 +5,7 @@ import sys
 
 import click
 
-from ._common import DatasetLocation, json_text
+from ._common import DatasetLocation, json_text, remote_origin
 
 
 @click.command(name="validate")
@@ -26,13 +26,18 @@ def validate(dataset_dir, deep, jobs, max_details, max_failed_fraction, as_json,
 
     rep = validate_dataset(dataset_dir, deep=deep, jobs=jobs, max_failed_fraction=max_failed_fraction,
                            progress=not quiet)
+    origin = remote_origin(dataset_dir)
+
+    def echo(text: str):  # a dataset in object storage is named by its URL, not by the local copy
+        click.echo(text.replace(str(dataset_dir), origin) if origin else text)
+
     if as_json:
-        click.echo(json_text(rep.to_dict()))
+        echo(json_text(rep.to_dict()))
     else:
-        click.echo(rep.summary_table())
+        echo(rep.summary_table())
         for n in rep.notes:
-            click.echo(f"  note: {n}")
+            echo(f"  note: {n}")
         if rep.problems:
-            click.echo("details:")
-            click.echo(rep.details(None if max_details == 0 else max_details))
+            echo("details:")
+            echo(rep.details(None if max_details == 0 else max_details))
     sys.exit(0 if rep.ok else 1)
