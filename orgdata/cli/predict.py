@@ -106,6 +106,12 @@ def predict(checkpoint, images, dataset, split, index, limit, masks, mask_model,
                    "(--redo predicts them again)")
     click.echo(f"predicted {summary['ok'] + summary['failed']} view(s) into {summary['out']}: "
                f"{summary['ok']} ok, {summary['failed']} failed; index {summary['index']}")
+    earlier = summary.get("failed_earlier", [])
+    if earlier:
+        click.echo(f"{len(earlier)} of the skipped view(s) had failed in an earlier run and still have no "
+                   "geometry (--redo predicts them again)")
     for f in summary["failures"]:
         click.echo(f"failed {f['object_id']}:{f['view']}: {f['reason']}", err=True)
-    sys.exit(1 if summary["failed"] else 0)
+    for f in earlier:
+        click.echo(f"failed earlier {f['object_id']}:{f['view']}: {f['reason']}", err=True)
+    sys.exit(1 if summary["failed"] or earlier else 0)

@@ -150,6 +150,7 @@ class PredictionFolder:
         self.partial_dir = self.root / PARTIAL_DIR
         self.old_manifest = self._check()
         self._old_keys: dict[tuple[str, int], str] = {}
+        self._old_failed: dict[tuple[str, int], str] = {}
         self._parts = sorted(self.partial_dir.glob("part-*.parquet")) if self.old_manifest else []
         if self.index_path.exists() or self._parts:
             self._read_old_index()
@@ -157,6 +158,7 @@ class PredictionFolder:
         self._writer = None
         self._buffer: list[dict] = []
         self.skipped = 0
+        self.skipped_failures: list[dict] = []  # skipped views that had failed before
         self.results: list[ViewResult] = []
         self.failures: list[dict] = []
 
@@ -191,25 +193,41 @@ class PredictionFolder:
                                 f"uses {self.size}: predict into another --out")
         return old
 
+    _OLD_COLUMNS = ("object_id", "view", "source", "status", "reason")
+
+    def _remember(self, t):
+        cols = [t.column(c).to_pylist() if c in t.column_names else [None] * t.num_rows for c in self._OLD_COLUMNS]
+        for o, v, s, status, reason in zip(*cols):
+            self._old_keys[(o, int(v))] = s
+            if status is not None and status != "ok":
+                self._old_failed[(o, int(v))] = reason or status
+            else:
+                self._old_failed.pop((o, int(v)), None)
+
     def _read_old_index(self):
+        empty = pa.table({c: pa.array([], pa.string()) for c in self._OLD_COLUMNS})
         try:
-            t = (pq.read_table(self.index_path, columns=["object_id", "view", "source"])
-                 if self.index_path.exists() else pa.table({"object_id": [], "view": [], "source": []}))
+            t = (pq.read_table(self.index_path, columns=list(self._OLD_COLUMNS))
+                 if self.index_path.exists() else empty)
         except Exception as e:  # noqa: BLE001 - name the file
             raise FolderRefused(f"{self.index_path}: unreadable ({type(e).__name__}: {e}); predict "
                                 "into a new --out") from None
-        for o, v, s in zip(*(t.column(c).to_pylist() for c in ("object_id", "view", "source"))):
-            self._old_keys[(o, int(v))] = s
+        self._remember(t)
         good = []
         for p in self._parts:  # rows a killed run committed
             try:
-                t = pq.read_table(p, columns=["object_id", "view", "source"])
+                t = pq.read_table(p, columns=list(self._OLD_COLUMNS))
             except Exception:  # noqa: BLE001 - a torn part is ignored: its views are predicted again
                 continue
             good.append(p)
-            for o, v, s in zip(*(t.column(c).to_pylist() for c in ("object_id", "view", "source"))):
-                self._old_keys[(o, int(v))] = s
+            self._remember(t)
         self._parts = good
+
+    def earlier_failures(self, keys) -> list[dict]:
+        """Those of ``keys`` whose row in this folder (from an earlier run) is a failed view, with
+        the reason: a resume that skips them must still report them."""
+        return [{"object_id": k[0], "view": int(k[1]), "reason": self._old_failed[(k[0], int(k[1]))]}
+                for k in keys if (k[0], int(k[1])) in self._old_failed]
 
     def written(self, keys) -> list[tuple[str, int]]:
         """Those of ``keys`` that already have a row in this folder (to skip on a resume)."""
@@ -369,7 +387,7 @@ class PredictionFolder:
         ok = [r for r in self.results if r.status == "ok"]
         bad = [r for r in self.results if r.status != "ok"]
         return {"out": str(self.root), "index": str(self.index_path), "ok": len(ok), "failed": len(bad),
-                "skipped": self.skipped,
+                "skipped": self.skipped, "failed_earlier": list(self.skipped_failures),
                 "rows": sum(r.status != "error" for r in self.results),
                 "failures": [{"object_id": r.object_id, "view": r.view, "reason": r.reason} for r in bad]}
 
@@ -405,6 +423,7 @@ def predict_images(predictor, images, out_dir, masks=None, masker=None, pictures
     done = set() if redo else set(folder.written(keys))
     todo = [(k, p, key) for k, (p, key) in enumerate(zip(images, keys)) if key not in done]
     folder.skipped = len(keys) - len(todo)
+    folder.skipped_failures = folder.earlier_failures(sorted(done))
     with folder.writing([key for _, _, key in todo]):
         for k, p, key in tqdm(todo, disable=not progress, desc="predict", unit="image"):
             src = str(p.resolve())
@@ -452,6 +471,7 @@ def predict_dataset(predictor, data, out_dir, split: str | None = None, index=No
     done = set() if redo else set(folder.written(keys))
     todo = [k for k in keys if k not in done]
     folder.skipped = len(keys) - len(todo)
+    folder.skipped_failures = folder.earlier_failures(sorted(done))
     with folder.writing(todo):
         for key in tqdm(todo, disable=not progress, desc="predict", unit="view"):
             si = ds.index()[key][0]
