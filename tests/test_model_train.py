@@ -238,10 +238,10 @@ def test_cli_train_then_predict_dataset(shards, tmp_path):
     cfg.write_text(json.dumps({"base": "tiny", "val_every": 1, "val_batches": 1, "ckpt_every": 1, "seed": 2}))
     r = CliRunner().invoke(main, ["train", "--data", str(shards), "--config", str(cfg), "--out",
                                   str(tmp_path / "run"), "--steps", "1", "--batch-size", "2",
-                                  "--size", "32", "--workers", "0", "--device", "cpu"])
+                                  "--size", "32", "--workers", "0", "--device", "cpu", "--json"])
     assert r.exit_code == 0, r.output
     assert latest_checkpoint(tmp_path / "run")["step"] == 1
-    assert '"val/ph_front"' in r.output
+    assert "val/ph_front" in json.loads(r.stdout.strip().splitlines()[-1])     # --json: for scripts
     r = CliRunner().invoke(main, ["predict", "--checkpoint", str(tmp_path / "run"), "--dataset",
                                   str(shards), "--split", "train", "--out", str(tmp_path / "p")])
     assert r.exit_code in (0, 1), r.output   # 1: a 1-step network's cameras do not recover
@@ -249,6 +249,29 @@ def test_cli_train_then_predict_dataset(shards, tmp_path):
         [(o, v) for o in OBJECTS if split_of(o) == "train" for v in range(2)]
     r = CliRunner().invoke(main, ["train", "--data", str(shards), "--config", "nope", "--out", str(tmp_path / "x")])
     assert r.exit_code != 0 and "no such config" in r.output
+
+
+def test_cli_train_says_what_it_trains_and_ends_with_a_summary(shards, tmp_path):
+    """Before the bar: views of each split, device, steps, run directory and the learning-rate
+    schedule (at --steps 100 its last 17 steps run at 5e-7); after it a line for a person."""
+    from click.testing import CliRunner
+
+    from orgdata.cli import main
+
+    r = CliRunner().invoke(main, ["train", "--data", str(shards), "--config", "tiny", "--out", str(tmp_path / "run"),
+                                  "--steps", "2", "--batch-size", "2", "--size", "32", "--workers", "0",
+                                  "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    start = _log(tmp_path / "run")[0]
+    assert (f"train: {start['train_views']} train and {start['val_views']} val views of {shards} "
+            "(split seed 0, 0.8/0.1/0.1 by object); device cpu; 2 steps of batch 2 at 32²") in r.stderr
+    last = r.stdout.strip().splitlines()[-1]
+    assert last.startswith("trained to step 2, loss ") and "step_0000002.safetensors" in last, last
+    assert not last.startswith("{")
+    from orgdata.model.train import load_config, schedule_text
+
+    text = schedule_text(load_config("tiny", steps=100))
+    assert "×0.1 at steps 50, 67, 83 of 100" in text and "the last 17 steps at 5.0e-07" in text
 
 
 def test_cli_init_reports_what_it_loaded(shards, tmp_path):

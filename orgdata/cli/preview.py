@@ -20,6 +20,10 @@ def preview(dataset_dir, more_objects, out, rows, objects, row_ref, dpi):
     if more_objects and not objects:
         raise click.UsageError(f"unexpected argument(s) {' '.join(more_objects)}")
     objects = [o for x in (*objects, *more_objects) for o in x.split(",") if o]
+    from pathlib import Path
+
+    if not Path(out).parent.is_dir():  # a typo'd folder is not created: said before any work
+        raise UsageProblem(f"--out {out}: the folder {Path(out).parent} does not exist (create it first)")
     from ..dataset.reader import Dataset, parse_row_ref
     from ..tools.preview import contact_sheet, select_records, selected_count, single_view
 

@@ -42,9 +42,11 @@ from ._common import SetupFailed, UsageProblem, json_text, rerun_command
               help="Stop (after a checkpoint) at the first step past this many seconds; rerun to resume.")
 @click.option("--nproc", type=click.IntRange(min=1), default=None,
               help="Launch this many local processes with torchrun (CPU: gloo; CUDA: NCCL, one GPU each).")
+@click.option("--json", "as_json", is_flag=True, help="End with the last logged scalars as one JSON line "
+              "(for scripts) instead of the summary line.")
 @click.pass_context
 def train(ctx, data, config, out, objective, steps, batch_size, lr, size, workers, init, index,
-          split_seed, loader, device, force, time_limit, nproc):
+          split_seed, loader, device, force, time_limit, nproc, as_json):
     try:
         from ..model.train import TrainingInterrupted, load_config, train as run_train
         from ..signals import exit_code
@@ -68,7 +70,21 @@ def train(ctx, data, config, out, objective, steps, batch_size, lr, size, worker
     except (ValueError, FileNotFoundError) as e:  # config, data or a refused resume: before step 1
         raise UsageProblem(str(e)) from None
     if int(os.environ.get("RANK", "0")) == 0:
-        click.echo(json_text(last, indent=None))
+        click.echo(json_text(last, indent=None) if as_json else _summary_line(out, last))
+
+
+def _summary_line(out, last: dict) -> str:
+    """How the run ended, for a person: step, losses, the checkpoint to predict with."""
+    from ..model.train import latest_checkpoint
+
+    info = latest_checkpoint(out)
+    parts = [f"trained to step {last.get('step', info['step'] if info else 0)}"]
+    if "loss" in last:
+        parts.append(f"loss {last['loss']:.4g}")
+    if "val/loss" in last:
+        parts.append(f"val loss {last['val/loss']:.4g}")
+    where = f"checkpoint {info['weights']}" if info else f"run directory {out}"
+    return ", ".join(parts) + f"; {where} (log: {out}/log.jsonl; --json prints the scalars)"
 
 
 def _dataset_location(value: str) -> str:

@@ -128,6 +128,19 @@ class TrainConfig:
         return self.lr * self.lr_gamma ** sum(step >= m for m in self.milestones())
 
 
+def schedule_text(cfg: TrainConfig) -> str:
+    """The learning-rate schedule of ``cfg`` in one line: the step decay at its fractions of
+    ``steps`` (the paper's 30K/40K/50K of 60K, scaled to the run's length) and how many steps run
+    at the final rate."""
+    ms = [m for m in cfg.milestones() if 0 < m < cfg.steps]
+    if not ms:
+        return f"learning rate {cfg.lr:g} for all {cfg.steps} steps"
+    tail = cfg.steps - ms[-1]
+    return (f"learning rate {cfg.lr:g}, ×{cfg.lr_gamma:g} at steps {', '.join(map(str, ms))} of {cfg.steps} "
+            f"(fractions {', '.join(f'{f:.3g}' for f in cfg.lr_decay_at)} of --steps, as the paper's "
+            f"30K/40K/50K of 60K): the last {tail} steps at {cfg.lr_at(cfg.steps - 1):.1e}")
+
+
 #: ``paper``: PVTv2-b3, 60K steps, batch 8, 512². ``tiny``: the b0-width net for CPU work.
 #: ``*-depth``: the same with the Table-3 ``depth`` objective.
 BUILTIN_CONFIGS: dict[str, TrainConfig] = {
@@ -564,6 +577,13 @@ def _train(data, cfg, run, env, device, stop_at, progress, time_limit_s, force, 
              **({"forced_changes": changed} if changed else {})})
         if echo:
             echo(f"resuming {run} at step {start}" + (f" with changes: {'; '.join(changed)}" if changed else ""))
+    if echo:  # what this run trains on, where, and how, before its bar
+        split = (f"qc index {cfg.index}" if cfg.index else
+                 f"split seed {cfg.split_seed}, {'/'.join(f'{f:g}' for f in cfg.split_fractions)} by object")
+        echo(f"train: {len(train_ds)} train and {len(val_ds)} val views of {data} ({split}); device {device}"
+             + (f" × {env.world} processes" if env.world > 1 else "")
+             + f"; {cfg.steps} steps of batch {cfg.batch_size} at {cfg.size}²; run directory {run}")
+        echo(f"train: {schedule_text(cfg)}")
     last: dict = {}
     end = cfg.steps if stop_at is None else min(cfg.steps, int(stop_at))
     bar = tqdm(total=cfg.steps, initial=start, disable=not (progress and env.is_main), desc="train",
