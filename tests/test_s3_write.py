@@ -122,7 +122,8 @@ def test_a_killed_render_resumes_and_readers_never_see_a_partial_shard(s3, rende
     assert rendered["rc"] == 0, rendered["out"]
     # killed after its first shards: the resume took over the dead run's lock and did the rest
     assert 1 <= len(rendered["at_kill"]["shards"]) < 7 and rendered["lock_left"]
-    assert "took over the lock of a run that is gone" in rendered["out"]
+    # said once, although the staging folder's copy of the lock was taken over too
+    assert rendered["out"].count("took over the lock of a run that is gone") == 1, rendered["out"]
     assert final["complete"] and len(final["shards"]) == 7 and len(final["objects_done"]) == OBJECTS
     # every object a reader ever saw under a shard key is the committed shard (never a part)
     committed = {f"{prefix}/{sh['file']}": sh["sha256"] for sh in final["shards"]}

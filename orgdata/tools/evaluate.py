@@ -6,9 +6,12 @@ object-centric views and how the numbers relate to the paper's Table 4; the summ
 
 Views: the ground truth's views of ``split`` under the split of the run that made the
 checkpoint (:mod:`orgdata.tools.runsplit`: its split seed or qc index), by default its **test**
-split. Views of objects the run trained on are refused unless ``include_train``. Each method is
-scored on the views it has an input for; views without one are listed as missing, views whose
-input is unusable as failed, never fatal.
+split. Views of objects the run trained on are refused unless ``include_train``; a
+``checkpoint`` of another run than the one the predictions record is refused. Views without an
+input are listed as missing, views whose input is unusable as failed, never fatal; **every row
+(methods and references) is scored on the same views**, those every method could be scored on,
+and each method's coverage is reported (``result["problems"]`` is non-empty when a method missed
+views: ``orgdata eval`` exits 1).
 
 Methods (rows): ``ORG`` (predicted pixel heights + the camera recovered from the predicted
 fields, :func:`~orgdata.geometry.from_fields.geometry_from_labels`); ``ORG ph + constant camera``;
@@ -20,13 +23,15 @@ the constant camera). The constant camera is fixed (:data:`EYEBALLED_CAMERA`), n
 from the ground truth.
 
 Per view, over the ground-truth object mask ``M`` (object pixels with a finite depth), every
-method's front depth gets the same least-squares scale and shift onto the true depth (for a
-disparity in disparity space): AbsRel, δ1, depth nRMSE, LSIV and ``CD s+t`` use that aligned
-depth; ``CD LeReS`` scale-calibrates the method's own cloud (the LeReS protocol: the shift is the
+method's front depth gets the same scale-and-shift fit onto the true depth (LeReS's
+``recover_metric_depth``: scale only when the slope is ≤ 0; for a disparity in disparity space):
+AbsRel, δ1, depth nRMSE and ``CD s+t`` use that aligned depth; LSIV (OASIS) fits the method's own
+cloud per ground-truth region; ``CD LeReS`` scale-calibrates the method's own cloud (the LeReS protocol: the shift is the
 method's); ``CD raw`` is the own cloud as it is (methods with a scale of their own only). Field
 and camera errors as in :mod:`orgdata.geometry.metrics`. Aggregates: mean and median over views
-(LSIV: Σ sse / Σ pixels), with a 95 % bootstrap interval over objects (fixed seed), for all views
-and the small / medium / large pitch split.
+(LSIV: Σ sse / Σ pixels), with a 95 % bootstrap interval over objects (fixed seed; only from
+:data:`~orgdata.geometry.metrics.MIN_CI_OBJECTS` objects on), for all views and the small /
+medium / large pitch split.
 """
 from __future__ import annotations
 
@@ -46,7 +51,7 @@ __all__ = ["EYEBALLED_CAMERA", "METRICS", "GEOMETRY_METRICS", "FIELD_METRICS", "
            "REFERENCE_FLAT", "REFERENCE_MEAN", "REFERENCES", "Truth", "Estimate", "MeanReference",
            "truth_of", "org_estimate", "depth_estimate", "flat_estimate", "mean_estimate",
            "mean_reference", "score", "evaluate", "evaluate_rows", "evaluate_datasets", "format_table",
-           "constant_camera", "SplitRefused"]
+           "constant_camera", "SplitRefused", "NothingInCommon"]
 
 #: The baseline's fixed camera (degrees): an eyeballed everyday photo, not a dataset statistic.
 EYEBALLED_CAMERA = {"vfov_deg": 50.0, "pitch_deg": -20.0, "roll_deg": 0.0}
