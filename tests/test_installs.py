@@ -137,7 +137,7 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     assert where.startswith(str(venv)), where  # the installed copy, not the checkout
 
     r = _orgdata(venv, "train", "--data", dataset, "--config", "tiny", "--out", "run", "--steps", "2",
-                 "--size", "32", cwd=tmp_path)
+                 "--size", "32", "--json", cwd=tmp_path)
     assert r.returncode == 0 and json.loads(r.stdout.splitlines()[-1])["step"] == 2, r.stderr[-3000:]
     r = _orgdata(venv, "predict", "--checkpoint", "run", "--dataset", dataset, "--split", "test", "--out", "pred",
                  "--quiet", "--no-pictures", cwd=tmp_path)
@@ -146,7 +146,7 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     assert m and r.returncode == (1 if int(m[2]) else 0), r.stdout + r.stderr[-3000:]
     assert "Traceback" not in r.stderr
     r = _orgdata(venv, "eval", "pred", dataset, "--split", "test", "--quiet", "--json", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.returncode == (1 if int(m[2]) else 0), r.stderr[-3000:]  # 1: a method missed views
     assert "Traceback" not in r.stderr
     # the low end of the transformers range trains too (torch's low end is a CUDA download on PyPI)
     low = _run([venv / "bin" / "python", "-m", "pip", "install", "-q", "--no-input", f"transformers=={TRANSFORMERS_LOW}"],
