@@ -863,6 +863,7 @@ _SPLIT_TITLES = {"all": "Overall", "small": "Small pitch (|pitch − mean| < 10�
 def _table(result, metrics, stat, title, splits=("all", "small", "medium", "large")) -> list[str]:
     heads = ["method", "views", "objects"] + [metrics[k][0] + (" ↓" if metrics[k][1] else " ↑") for k in metrics]
     lines = [title]
+    said = False
     refs = set(result.get("references", ()))
     for split in splits:
         body = []
@@ -874,10 +875,11 @@ def _table(result, metrics, stat, title, splits=("all", "small", "medium", "larg
         if body:
             lines += ["", f"{_SPLIT_TITLES[split]}:", "", "| " + " | ".join(heads) + " |",
                       "|" + "---|" * len(heads)] + body
-            few = {b[split]["objects"] for b in result["methods"].values() if split in b}
-            if stat == "mean" and min(few) < M.MIN_CI_OBJECTS:
+            few = min(b[split]["objects"] for b in result["methods"].values() if split in b)
+            if stat == "mean" and few < M.MIN_CI_OBJECTS and not said:
+                said = True  # once per table
                 lines += ["", f"No interval where a row has fewer than {M.MIN_CI_OBJECTS} objects (here "
-                          f"{min(few)}): a bootstrap over so few objects covers far less than 95 %."]
+                          f"{few}): a bootstrap over so few objects covers far less than 95 %."]
     return lines
 
 
@@ -929,8 +931,9 @@ def format_table(result: dict, stat: str = "mean") -> str:
               f"{cc['pitch_deg']:.0f}°, roll {cc['roll_deg']:.0f}°. A method that does not beat them in depth "
               "nRMSE, LSIV, CD and the field errors has learnt nothing about the shape or the camera; AbsRel "
               "and δ1 barely separate anything on object-centric views (docs/reconstruct.md)."]
-    lines.append(f"{result['views']} ground-truth views; pitch split around {result['mean_gt_pitch_deg']:.1f}° "
-                 "(small < 10°, medium 10–30°, large > 30°). ↑ higher is better, ↓ lower.")
+    lines.append(f"{result['views']} ground-truth views selected, {result['views_scored']} scored; pitch split "
+                 f"around their mean true pitch {result['mean_gt_pitch_deg']:.1f}° (small < 10°, medium "
+                 "10–30°, large > 30°). ↑ higher is better, ↓ lower.")
     for what in ("missing", "failed"):
         for name, items in result[what].items():
             if items:
