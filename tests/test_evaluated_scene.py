@@ -248,7 +248,9 @@ def test_loaded_images_are_held_to_the_pixel_budget(session, built):
     its header, as in every format: over it is an ``input`` failure naming the image."""
     from orgdata.meshes import Limits
 
-    with pytest.raises(AssetError, match=r"texture red\.png declares 64 px, over job.max_texture_px = 63"):
+    # pre-flight reads the packed PNG's header first (meshes/blend.py); the post-import judge is
+    # the same budget for images only Blender resolves
+    with pytest.raises(AssetError, match=r"texture red\.png .*64 px, over job.max_texture_px = 63"):
         session.load_object(built / "packed" / "packed.blend", limits=Limits(max_texture_px=63))
     lo = session.load_object(built / "packed" / "packed.blend", limits=Limits(max_texture_px=64))
     assert not lo.untextured
