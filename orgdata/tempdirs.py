@@ -23,14 +23,25 @@ def _host() -> str:
 
 
 def pid_alive(pid: int) -> bool:
-    """True if a process ``pid`` exists on this host (also one of another user)."""
+    """True if a process ``pid`` runs on this host (also one of another user). A zombie — a
+    process that has ended but whose parent has not reaped it — holds no lock and writes
+    nothing: it is not alive, although signal 0 still reaches its pid."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
+        pass
+    try:
+        import psutil
+    except ImportError:  # pragma: no cover - psutil is a dependency
         return True
-    return True
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+    except psutil.Error:  # pragma: no cover - no access to ask: signal 0 is all there is
+        return True
 
 
 def sweep_stale(prefix: str, root: str | Path | None = None) -> int:

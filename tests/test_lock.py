@@ -95,6 +95,30 @@ def test_lock_of_a_dead_process_is_taken_over(work, tmp_path):
     assert not list((out / "locks").iterdir())
 
 
+def test_lock_of_a_zombie_driver_is_taken_over(work, tmp_path):
+    """A driver killed but not yet reaped by its parent (state Z) holds no lock."""
+    import psutil
+
+    from orgdata.dataset.store import _process_start
+
+    out = tmp_path / "ds"
+    zombie = subprocess.Popen(["sleep", "60"])
+    try:
+        start = _process_start(zombie.pid)
+        zombie.kill()
+        for _ in range(100):  # not waited for: it stays a zombie until reaped
+            if psutil.Process(zombie.pid).status() == psutil.STATUS_ZOMBIE:
+                break
+            time.sleep(0.02)
+        assert psutil.Process(zombie.pid).status() == psutil.STATUS_ZOMBIE
+        _write_lock(out, "all", pid=zombie.pid, process_start=start)
+        r = subprocess.run(_cmd(work, out), capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert f"took over the lock of a run that is gone (pid {zombie.pid}" in r.stderr
+    finally:
+        zombie.wait()
+
+
 def test_another_hosts_lock_needs_break_lock_once_stale(work, tmp_path):
     out = tmp_path / "ds"
     fresh = _write_lock(out, "all", host="node-17", pid=4242, heartbeat=time.time() - 5)
