@@ -154,6 +154,20 @@ def test_failures_are_recorded_and_the_run_goes_on(run, tmp_path):
     assert not (out / "broken@0").exists()
 
 
+def test_a_picture_too_small_is_its_own_failure_with_a_reason(run, tmp_path):
+    """A 1×1 (or 1-pixel-wide) picture: the view fails saying why, not with a library's error."""
+    for name, (w, h) in {"dot": (1, 1), "line": (5, 1)}.items():
+        Image.new("RGBA", (w, h), (200, 100, 50, 255)).save(tmp_path / f"{name}.png")
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["predict", "--checkpoint", str(run / "run"), "--images",
+                                  str(tmp_path / "dot.png"), str(tmp_path / "line.png"), "--out", str(out),
+                                  "--quiet"])
+    assert r.exit_code == 1, r.output
+    fails = {f["object_id"]: f["reason"] for f in json.loads((out / "predictions.json").read_text())["failures"]}
+    assert fails == {"dot": "the picture is 1×1 px; predict needs at least 2×2",
+                     "line": "the picture is 5×1 px; predict needs at least 2×2"}
+
+
 def test_refuses_folders_it_must_not_write_into(run, tmp_path):
     ds = run / "ds"
     before = {p: _sha(p) for p in ds.rglob("*") if p.is_file()}

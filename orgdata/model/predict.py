@@ -164,15 +164,24 @@ class RembgMasker:
         return np.asarray(m.convert("L"))
 
 
+#: The smallest picture side :func:`predict_image` accepts, px (contours and gradients of a
+#: field need two samples per axis).
+MIN_SIDE_PX = 2
+
+
 @torch.no_grad()
 def predict_image(net, rgba: np.ndarray, size: int, device="cpu") -> dict[str, np.ndarray]:
     """Labels of one RGBA picture (alpha > 127 = object) with the network at ``size``²:
     ``ph_front``, ``ph_back`` (pixels, NaN off the mask), ``latitude`` (radians), ``up_x``,
     ``up_y`` (unit, image axes; every pixel) and ``mask`` (1/0), float32 ``(H, W)`` at the
     row format's stored precision."""
+    from ..errors import InputError
     from .infer import forward_letterboxed
 
     H, W = rgba.shape[:2]
+    if H < MIN_SIDE_PX or W < MIN_SIDE_PX:  # no field, picture or camera can be made of it
+        raise InputError(f"the picture is {W}×{H} px; predict needs at least "
+                         f"{MIN_SIDE_PX}×{MIN_SIDE_PX}")
     out, s = forward_letterboxed(net, rgba, size, device)
     # ph was encoded as ph / (network input height) = ph_orig * s / size.
     lab = decode_outputs(out, height=size / s)

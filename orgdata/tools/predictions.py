@@ -360,8 +360,12 @@ class PredictionFolder:
         """:meth:`add` of ``predict(rgba)`` (stored-precision labels); any error while predicting
         or writing this view (a picture too small to draw, a network that refuses the size ...)
         is this view's failure with its reason, and the run goes on."""
+        from ..errors import InputError
+
         try:
             return self.add(key, source, rgba, predict(rgba), pictures, stored=True)
+        except InputError as e:  # the picture's own problem: its reason as it is
+            return self.fail(key, source, " ".join(str(e).split()))
         except Exception as e:  # noqa: BLE001 - one view's problem, never the run's
             return self.fail(key, source, f"{type(e).__name__}: {e}")
 
