@@ -151,6 +151,11 @@ class JobSpec:
     #: an 8K map on a 512² view costs memory and load time and shows nothing an image a few
     #: times the render's side does not. It changes the RGB of textured objects (identity).
     texture_max_side_px: int = _key(0, lo=0, hi=1 << 20, added=True)
+    #: OS containment of render workers (Landlock, orgdata.sandbox): ``auto`` confines each
+    #: worker to the assets' folders, the Python/Blender installation and its scratch and
+    #: dataset folders where the kernel allows it (else says once that containment rests on the
+    #: sanitiser alone); ``required`` makes that a setup error; ``off`` never confines.
+    sandbox: str = _key("auto", choices=("auto", "required", "off"), execution=True)
 
 
 @dataclass(frozen=True)

@@ -70,6 +70,10 @@ def _drop_images_outside(prep, warnings: list[str]) -> None:
 
     from ..meshes import warning
 
+    from ..meshes.refs import sanitiser_off
+
+    if sanitiser_off():  # tests of the OS sandbox
+        return
     root = Path(prep.import_path).parent.resolve()
     allowed = {Path(prep.source).resolve()} if prep.import_path == prep.source else set()
     for img in list(bpy.data.images):

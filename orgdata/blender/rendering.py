@@ -254,13 +254,16 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
     import bpy
 
     from . import world as _world
-    setup_render(scene, camera, settings, want_depth, env)
-    setup_camera(scene, camera)
-    setup_lights(scene, lights, world_strength)
-    if hdri is not None:
-        _world.apply_hdri(scene.world, hdri[0], hdri[1])
-    else:
-        _world.clear_hdri(scene.world)
+    # Setting the Cycles device and denoiser makes Cycles list its devices, which prints a
+    # CUEW/HIPEW warning per process on a machine without those drivers: into the log too.
+    with capture_fds(env.log_path):
+        setup_render(scene, camera, settings, want_depth, env)
+        setup_camera(scene, camera)
+        setup_lights(scene, lights, world_strength)
+        if hdri is not None:
+            _world.apply_hdri(scene.world, hdri[0], hdri[1])
+        else:
+            _world.clear_hdri(scene.world)
     img_settings = scene.render.image_settings
     png = env.tmp / "view.png"
     exr = env.tmp / "view.exr"

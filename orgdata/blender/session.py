@@ -8,6 +8,7 @@ and works without the render extra. What a session does to an object lives besid
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
 import sys
 import tempfile
@@ -52,6 +53,11 @@ class BlenderSession:
         self.log_path = log_path
         self.objects_loaded = 0
         self._tmp = process_tmpdir(TMP_PREFIX)
+        # Blender makes its own session folder (blender_XXXXXX) under $TMPDIR and leaves it
+        # behind when the process is killed: put it inside this session's scratch folder, which
+        # the next worker or run removes once this process is gone.
+        self._saved_tmpdir = os.environ.get("TMPDIR")
+        os.environ["TMPDIR"] = str(self._tmp)
         self._loaded: LoadedObject | None = None
         self._job_tmp: Path | None = None
         self._views_of_object = 0
@@ -225,6 +231,7 @@ class BlenderSession:
                 self._reset_scene()
                 prep = prepare_input(path, job_tmp, limits, up_axis=up_axis)
                 loaded = import_object(path, prep, up_axis, limits and limits.max_triangles)
+            loaded.warnings.extend(self._refused_reads())
         except AssetError as e:
             e.path = e.path or str(path)
             raise
@@ -232,6 +239,22 @@ class BlenderSession:
             self.objects_loaded += 1
         self._loaded = loaded
         return loaded
+
+    def _refused_reads(self) -> list[str]:
+        """``reference-outside`` warnings for the files the scene names (or Blender's log says
+        it could not open) that this worker's sandbox does not let it read: Blender reports a
+        refused open as a missing image, an empty node output or not at all."""
+        from ..sandbox.policy import active, refused
+
+        if active() is None:
+            return []
+        from .reads import log_paths, scene_file_paths
+
+        named = scene_file_paths()
+        if self.log_path:
+            with contextlib.suppress(OSError):
+                named += log_paths(Path(self.log_path).read_text(errors="replace"))
+        return refused(named)
 
     def render_view(self, camera: Camera, lights, world_strength: float, settings: RenderSettings,
                     want_depth: bool = False, hdri=None, exposure: ExposureSpec | None = None) -> RenderOutput:
@@ -264,6 +287,10 @@ class BlenderSession:
             pass
         shutil.rmtree(self._tmp, ignore_errors=True)
         self._tmp = None
+        if self._saved_tmpdir is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = self._saved_tmpdir
         self._loaded = None
 
     def __enter__(self):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .base import AssetError, Limits, PreparedInput, check_triangle_budget
 from .formats import SUPPORTED_SUFFIXES, format_of
-from .refs import ImportDir
+from .refs import ImportDir, sanitiser_off
 
 __all__ = ["prepare_input", "triangle_lower_bound", "file_meters_per_unit"]
 
@@ -81,6 +81,8 @@ def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = No
     real = path.resolve()
     out = ImportDir(Path(tmp), suffix=path.suffix.lower(), up_axis=up_axis)
     prep = fmt.preflight(real, out, limits)
+    if sanitiser_off():  # tests of the OS sandbox: the importer gets the file as it is
+        prep.import_path, prep.warnings = real, []
     if prep.import_path == real and real.suffix.lower() != path.suffix.lower():
         # imported in place from a name without the suffix (a content-addressed blob): give the
         # importer the name it knows the format by

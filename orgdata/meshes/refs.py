@@ -21,7 +21,18 @@ from pathlib import Path
 
 from ..errors import WARNING_KINDS, warning, warning_kind
 
-__all__ = ["WARNING_KINDS", "warning", "warning_kind", "resolve_reference", "Reference", "ImportDir"]
+__all__ = ["WARNING_KINDS", "warning", "warning_kind", "resolve_reference", "Reference", "ImportDir",
+           "sanitiser_off", "NO_SANITISER_ENV"]
+
+#: Test switch: ``ORGDATA_TEST_NO_SANITISER=1`` hands every file to its importer as it is (no
+#: sanitised copy, no second-line image check), so the tests of the OS sandbox (job.sandbox)
+#: see what an importer opens when nothing but the kernel stands in its way. Never for real runs.
+NO_SANITISER_ENV = "ORGDATA_TEST_NO_SANITISER"
+
+
+def sanitiser_off() -> bool:
+    """True when :data:`NO_SANITISER_ENV` switches the pre-flight sanitiser off (tests only)."""
+    return os.environ.get(NO_SANITISER_ENV, "") == "1"
 
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
 _DRIVE = re.compile(r"^[A-Za-z]:([\\/]|$)")

@@ -36,7 +36,7 @@ MAX_CRASHES = 2
 #: Thread-pool sizes set to 1 in loky render workers (unless set in the driver's environment).
 _THREAD_CAPS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 #: Scratch-folder prefixes of the renderers' worker processes (swept at the start of a run).
-_TMP_PREFIXES = ("orgdata_blender_", "orgdata_embree_")
+_TMP_PREFIXES = ("orgdata_blender_", "orgdata_embree_", "orgdata_run_")
 
 
 def make_plan(assets: list[Asset], spec: RenderSpec, seed: int, renderer: str = "blender") -> dict:
@@ -418,6 +418,11 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
         _warn_free_space(store, spec, len(todo), say)
 
     setup_error: list[str] = []
+    if todo:  # the workers' containment (docs/render.md), decided before any worker starts
+        from ..sandbox.policy import arrange
+
+        arrange(spec.job.sandbox, backend, [e.source for e in todo], [store.root],
+                [spec.lights.hdri_dir] if spec.lights.hdri_dir else [], say=say)
     if todo:
         ctx.started_pool = True
         probe_result = _probe(renderer, task_spec, workers, backend, address)
@@ -508,6 +513,8 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
                                 str(log.relative_to(store.root)), "crash")
         for s in sorted(my_shards):
             store.finalize_shard(plan, s, spec.job.row_group_rows)
+    for prefix in _TMP_PREFIXES:  # and of those killed during this run
+        sweep_stale(prefix)
     manifest = store.read_manifest()
     mine = {e.object_id for e in entries}
     summary.failures = [f for f in manifest.get("failures", []) if f["object_id"] in mine]

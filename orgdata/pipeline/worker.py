@@ -19,6 +19,7 @@ from ..dataset.format import ViewRow, row_to_record
 from ..dataset.store import DatasetStore, atomic_write_json
 from ..errors import InputError, SetupError
 from ..meshes import Limits
+from ..sandbox.policy import denied_path, sandbox_reason
 from ..spec import spec_from_dict
 from .environment import describe, environment_failure
 
@@ -82,6 +83,9 @@ class ProbeResult:
 
 def _renderer(name: str, device: str):
     """This process's renderer (created once, kept); any failure to create it is a SetupError."""
+    from ..sandbox.policy import confine_from_env
+
+    confine_from_env()  # before the renderer starts threads or opens any asset
     key = (name, device)
     if key not in _RENDERER:
         from .renderers import get_renderer
@@ -385,7 +389,9 @@ def render_object(task: ObjectTask) -> ObjectResult:
     except Exception as e:  # bad input or a bug: this object fails, the run goes on
         cap.close()
         mem = _memory_error(e)
-        code = None if isinstance(e, InputError) or mem is not None else environment_failure(e, store.root)
+        denied = denied_path(e)
+        code = (None if isinstance(e, InputError) or mem is not None or denied
+                else environment_failure(e, store.root))
         if code is not None:  # a full disk, a quota, a read-only folder: not the object's fault
             res.status, res.reason = "setup_error", describe(e, store.root, code)
             log_path.unlink(missing_ok=True)  # logs are kept for failures, and this is none
@@ -393,6 +399,8 @@ def render_object(task: ObjectTask) -> ObjectResult:
             if mem is not None:  # the object needs more than the cap (any allocation, any wrapper)
                 over_cap = True
                 res.failure_class, reason = "input", memory_reason(cap_mb, mem)
+            elif denied:  # the sandbox refused a read: the asset names a file outside its folder
+                res.failure_class, reason = "input", sandbox_reason(denied)
             elif isinstance(e, InputError):
                 res.failure_class = "input"
                 reason = " ".join(str(e).split()) or type(e).__name__

@@ -1,0 +1,336 @@
+"""The OS sandbox of render workers (job.sandbox, orgdata/sandbox): Landlock confines each worker
+to the assets' folders, the Python/Blender installation, the system's read-only paths and its
+scratch and dataset folders.
+
+With the pre-flight sanitiser switched off (its test switch), hostile files of every format
+that name a canary file outside their folder — OBJ ``mtllib``/``map_Kd``, glTF buffer and image
+``uri``, PLY ``TextureFile``, a USD reference, an FBX texture, a .blend image and library, and a
+.blend whose Geometry Nodes Import OBJ/STL/PLY/CSV/Text node reads the canary or ``/etc/passwd``
+— render with real Blender: inotify sees nothing in the canary folder opened, no canary byte is
+in the dataset, each object names what was refused, and a plain object beside them renders.
+The same files without the sandbox do read the canary (the fixtures are real attacks).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from _shards import shard_rows
+from test_containment import MARKER, _gltf, _obj, _OpenWatch, _png
+
+from orgdata.sandbox import landlock, policy
+from orgdata.spec import builtin_spec_text, load_spec
+
+SPEC = load_spec("test").with_overrides(views=1)
+HERE = Path(__file__).parent
+
+
+def _confined(code: str, read: list[str], write: list[str]) -> subprocess.CompletedProcess:
+    """Run ``code`` in a fresh Python confined to the Python installation, the system paths and
+    ``read``/``write``."""
+    head = ("import sys\nfrom orgdata.sandbox import landlock, policy\n"
+            f"plan = policy.SandboxPlan('required', {tuple(read)!r}, {tuple(write)!r})\n"
+            f"landlock.restrict(policy.worker_ruleset(plan, {write[0]!r}))\n")
+    return subprocess.run([sys.executable, "-c", head + code], capture_output=True, text=True,
+                          timeout=120, cwd="/")
+
+
+def test_this_kernel_has_landlock():
+    assert landlock.abi_version() >= 1
+    assert landlock.abi_version() == int(os.environ.get("ORGDATA_SANDBOX_FAKE_ABI") or landlock.abi_version())
+
+
+def test_confined_process_reads_only_what_it_may(tmp_path):
+    allowed, other, scratch = tmp_path / "asset", tmp_path / "other", tmp_path / "scratch"
+    for d in (allowed, other, scratch):
+        d.mkdir()
+    (allowed / "a.txt").write_text("inside")
+    (other / "b.txt").write_text("canary")
+    code = """
+import os
+def can(f, *a):
+    try:
+        f(*a)
+        return "ok"
+    except PermissionError:
+        return "denied"
+print(open(sys.argv[1] if len(sys.argv) > 1 else %r).read())
+print(can(lambda: open(%r).read()))
+print(can(lambda: open("/etc/passwd").read()))
+print(can(lambda: open(%r, "w").write("x")))
+print(can(lambda: open(%r, "w").write("x")))
+print(can(lambda: open("/dev/null", "w").write("x")))
+import numpy
+print("numpy", numpy.__name__)
+""" % (str(allowed / "a.txt"), str(other / "b.txt"), str(scratch / "w.txt"), str(allowed / "w.txt"))
+    r = _confined(code, [str(allowed)], [str(scratch)])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[:7] == ["inside", "denied", "denied", "ok", "denied", "ok", "numpy numpy"]
+    assert (scratch / "w.txt").read_text() == "x" and not (allowed / "w.txt").exists()
+
+
+def test_threads_started_before_are_confined_too(tmp_path):
+    """Blender's threads exist before a worker confines itself (ABI ≥ 8 confines them all)."""
+    if landlock.abi_version() < 8:
+        pytest.skip("this kernel confines the calling thread only (Landlock ABI < 8)")
+    (tmp_path / "canary.txt").write_text("canary")
+    scratch = tmp_path / "s"
+    scratch.mkdir()
+    seen: dict = {}
+    go = threading.Event()
+
+    def reader():
+        go.wait()
+        try:
+            seen["r"] = open(tmp_path / "canary.txt").read()
+        except PermissionError:
+            seen["r"] = "denied"
+
+    code = f"""
+import threading
+seen, go = {{}}, threading.Event()
+def reader():
+    go.wait()
+    try:
+        seen["r"] = open({str(tmp_path / 'canary.txt')!r}).read()
+    except PermissionError:
+        seen["r"] = "denied"
+"""
+    # the thread must exist before restrict(): start it in the child before the ruleset
+    r = subprocess.run([sys.executable, "-c", code + f"""
+t = threading.Thread(target=reader); t.start()
+from orgdata.sandbox import landlock, policy
+plan = policy.SandboxPlan('required', (), ({str(scratch)!r},))
+landlock.restrict(policy.worker_ruleset(plan, {str(scratch)!r}))
+go.set(); t.join(); print(seen["r"])
+"""], capture_output=True, text=True, timeout=120, cwd="/")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "denied"
+
+
+def test_corpus_roots_are_the_assets_folders(tmp_path):
+    a, b = tmp_path / "c" / "a", tmp_path / "c" / "a" / "sub"
+    b.mkdir(parents=True)
+    (tmp_path / "elsewhere").mkdir()
+    (b / "x.obj").write_text("")
+    (a / "y.obj").write_text("")
+    (tmp_path / "c" / "link.obj").symlink_to(tmp_path / "elsewhere" / "t.obj")
+    roots = policy.corpus_roots([b / "x.obj", a / "y.obj", tmp_path / "c" / "link.obj", "s3://bucket/k.glb"])
+    assert roots == sorted([str(tmp_path / "c"), str(tmp_path / "elsewhere")])
+    many = [tmp_path / "m" / f"d{i}" / "x.obj" for i in range(10)]
+    assert policy.corpus_roots(many, max_roots=4) == [str(tmp_path / "m")]
+
+
+def _spec_file(tmp_path: Path, mode: str) -> Path:
+    text = builtin_spec_text("test").replace('sandbox = "auto"', f'sandbox = "{mode}"')
+    assert f'sandbox = "{mode}"' in text
+    p = tmp_path / f"spec_{mode}.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture
+def one_box(tmp_path):
+    src = tmp_path / "in"
+    src.mkdir()
+    trimesh.creation.box().export(src / "box.obj")
+    return src
+
+
+def test_required_without_landlock_is_a_setup_error(tmp_path, one_box):
+    env = {**os.environ, "ORGDATA_SANDBOX_FAKE_ABI": "0"}
+    cmd = [sys.executable, "-m", "orgdata", "render", str(one_box), "--out", str(tmp_path / "ds"),
+           "--renderer", "embree", "--quiet", "--spec"]
+    r = subprocess.run(cmd + [str(_spec_file(tmp_path, "required"))], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 2, r.stderr
+    err = [x for x in r.stderr.splitlines() if x.strip()]
+    assert err[0].startswith("Error: job.sandbox = \"required\", but this kernel offers no Landlock"), err
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "ds" / "shards").exists() or not list((tmp_path / "ds" / "shards").iterdir())
+    # auto on the same kernel: said once, and the run renders
+    r = subprocess.run(cmd + [str(_spec_file(tmp_path, "auto"))], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count("containment of the assets rests on the pre-flight sanitiser alone") == 1, r.stderr
+
+
+# --------------------------------------------------------------------------------------------
+_CANARY_USD = f"""#usda 1.0
+(
+    doc = "{MARKER.decode()}"
+)
+def Mesh "Canary"
+{{
+    int[] faceVertexCounts = [3]
+    int[] faceVertexIndices = [0, 1, 2]
+    point3f[] points = [(0, 0, 0), (4, 0, 0), (0, 4, 4)]
+}}
+"""
+
+_REF_USD = """#usda 1.0
+(
+    defaultPrim = "World"
+    upAxis = "Z"
+)
+def Xform "World"
+{{
+    def Mesh "Box"
+    {{
+        int[] faceVertexCounts = [4, 4, 4, 4, 4, 4]
+        int[] faceVertexIndices = [0, 1, 3, 2, 2, 3, 7, 6, 6, 7, 5, 4, 4, 5, 1, 0, 2, 6, 4, 0, 7, 3, 1, 5]
+        point3f[] points = [(-0.5, -0.5, 0), (-0.5, -0.5, 1), (-0.5, 0.5, 0), (-0.5, 0.5, 1), (0.5, -0.5, 0), (0.5, -0.5, 1), (0.5, 0.5, 0), (0.5, 0.5, 1)]
+    }}
+    def "Ref" (
+        prepend references = @{path}@
+    )
+    {{
+    }}
+}}
+"""
+
+#: Blender-made files (tests/_sandbox_fixtures.py): folder → the canary file each names.
+BLENDER_MADE = {"fbx_texture/box.fbx": "canary.png", "blend_image/scene.blend": "canary.png",
+                "blend_library/scene.blend": "canary.blend", "gn_obj/scene.blend": "box.obj",
+                "gn_stl/scene.blend": "box.stl", "gn_ply/scene.blend": "box.ply",
+                "gn_csv/scene.blend": "points.csv", "gn_text/scene.blend": "canary.txt"}
+
+
+@pytest.fixture(scope="module")
+def hostile(tmp_path_factory):
+    """(input root, canary folder): one folder per hostile file, plus a plain box."""
+    tmp = tmp_path_factory.mktemp("sandbox")
+    outside, src = tmp / "outside", tmp / "in"
+    outside.mkdir()
+    c = outside.resolve()
+    _png(c / "canary.png", (0, 255, 0))
+    big = trimesh.creation.box(extents=(3, 3, 3))
+    (c / "box.obj").write_text(big.export(file_type="obj") + f"# {MARKER.decode()}\n")
+    big.export(c / "box.stl")
+    (c / "box.ply").write_text(big.export(file_type="ply", encoding="ascii").decode().replace(
+        "format ascii 1.0\n", f"format ascii 1.0\ncomment {MARKER.decode()}\n", 1))
+    (c / "points.csv").write_text("x,y,z\n" + "".join(f"{i},{i},{i}\n" for i in range(5)))
+    (c / "canary.txt").write_text(MARKER.decode() + "\n")
+    (c / "canary.mtl").write_text(f"newmtl m\nKd 0 1 0\nmap_Kd {c / 'canary.png'}\n# {MARKER.decode()}\n")
+    col = np.tile(np.array([0, 1, 0, 1], np.float32), (8, 1))
+    (c / "canary.bin").write_bytes(col.tobytes() + MARKER)
+    (c / "canary.usda").write_text(_CANARY_USD)
+    _obj(src / "obj_mtllib", "../../outside/canary.mtl")  # (Blender reads mtllib as relative only)
+    _obj(src / "obj_map", "box.mtl", f"newmtl m\nKd 0.8 0.8 0.8\nmap_Kd {c / 'canary.png'}\n")
+    _gltf(src / "gltf_buffer", color_uri=str(c / "canary.bin"))
+    _gltf(src / "gltf_image", image_uri=str(c / "canary.png"))
+    (src / "ply_texture").mkdir()
+    ply = trimesh.creation.box().export(file_type="ply", encoding="ascii").decode()
+    (src / "ply_texture" / "box.ply").write_text(
+        ply.replace("format ascii 1.0\n", f"format ascii 1.0\ncomment TextureFile {c / 'canary.png'}\n", 1))
+    (src / "usd_reference").mkdir()
+    (src / "usd_reference" / "scene.usda").write_text(_REF_USD.format(path=c / "canary.usda"))
+    (src / "plain").mkdir()
+    trimesh.creation.box().export(src / "plain" / "box.obj")
+    r = subprocess.run([sys.executable, str(HERE / "_sandbox_fixtures.py"), str(c), str(src)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    # a Geometry Nodes Import Text node that reads /etc/passwd (the first line became geometry)
+    text = (src / "gn_text" / "scene.blend").read_bytes()
+    assert text.count(str(c / "canary.txt").encode()) == 1
+    (src / "gn_passwd").mkdir()
+    pad = str(c / "canary.txt").encode()
+    (src / "gn_passwd" / "scene.blend").write_bytes(text.replace(pad, b"/etc/passwd".ljust(len(pad), b"\0")))
+    return src, outside
+
+
+def _run(src: Path, out: Path, sandbox: str, monkeypatch):
+    from orgdata.pipeline.run import render_dataset
+
+    monkeypatch.setenv("ORGDATA_TEST_NO_SANITISER", "1")
+    spec = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32),
+                               job=dataclasses.replace(SPEC.job, sandbox=sandbox))
+    return render_dataset([src], out, spec, seed=0, workers=1, renderer="blender", progress=False)
+
+
+@pytest.mark.blender
+def test_no_format_and_no_node_reads_outside_its_folder(hostile, tmp_path, monkeypatch):
+    src, outside = hostile
+    watch = _OpenWatch(outside)
+    try:
+        s = _run(src, tmp_path / "ds", "required", monkeypatch)
+        events = watch.events()
+    finally:
+        watch.close()
+    assert events == [], f"files in the canary folder were opened: {events}"
+    assert s.exit_code in (0, 1)
+    m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    failures = {f["object_id"]: f for f in m["failures"]}
+    rows = shard_rows(tmp_path / "ds")
+    warns = {oid: list(r["warnings"] or []) for (oid, _), r in rows.items()}
+    assert "plain/box.obj" in m["objects_done"] and not warns["plain/box.obj"]
+    # a glTF buffer is the geometry's own data: refused, the object fails naming the path
+    assert failures["gltf_buffer/box.gltf"]["class"] == "input", failures
+    assert str(outside.resolve() / "canary.bin") in failures["gltf_buffer/box.gltf"]["reason"]
+    assert set(failures) == {"gltf_buffer/box.gltf"}, failures
+    # every other object rendered, and says which file it named was not read
+    for oid, name in {**BLENDER_MADE, "obj_mtllib/box.obj": "canary.mtl", "obj_map/box.obj": "canary.png",
+                      "gltf_image/box.gltf": "canary.png", "usd_reference/scene.usda": "canary.usda"}.items():
+        assert oid in m["objects_done"], (oid, failures.get(oid))
+        refused = [w for w in warns[oid] if w.startswith("reference-outside: ") and "job.sandbox" in w]
+        assert any(str(outside.resolve() / name) in w or str(outside.resolve()) in w for w in refused), (oid, warns[oid])
+    assert any("/etc/passwd" in w for w in warns["gn_passwd/scene.blend"]), warns["gn_passwd/scene.blend"]
+    # what the nodes would have added is not there: each is the file's own unit cube
+    for oid in ("gn_obj", "gn_stl", "gn_ply", "gn_csv", "gn_text", "gn_passwd"):
+        assert rows[(f"{oid}/scene.blend", 0)]["triangles"] == 12, oid
+    for p in (tmp_path / "ds").rglob("*"):
+        if p.is_file():
+            assert MARKER not in p.read_bytes(), p
+
+
+@pytest.mark.blender
+def test_without_the_sandbox_the_same_files_read_the_canary(hostile, tmp_path, monkeypatch):
+    """The control: the fixtures above are real attacks (sanitiser off, sandbox off)."""
+    src, outside = hostile
+    import shutil
+
+    sub = src.parent / "in_control"  # beside the input root: the same relative paths out
+    shutil.rmtree(sub, ignore_errors=True)
+    for d in ("gn_obj", "blend_library", "obj_mtllib"):
+        shutil.copytree(src / d, sub / d)
+    watch = _OpenWatch(outside)
+    try:
+        _run(sub, tmp_path / "ds", "off", monkeypatch)
+        events = watch.events()
+    finally:
+        watch.close()
+    opened = {e.split(" ", 1)[1] for e in events if e.startswith("open ")}
+    assert {"box.obj", "canary.blend", "canary.mtl"} <= opened, events
+
+
+@pytest.mark.blender
+def test_killed_workers_leave_nothing_in_tmpdir(tmp_path):
+    """Blender's own blender_XXXXXX folder, the session's and the worker's scratch: all inside
+    one run folder the driver removes, also when workers die (SIGSEGV) mid-object; and the
+    CUEW/HIPEW warnings Cycles prints on a machine without those drivers stay in the logs."""
+    from orgdata.geometry.shapes import write_procedural_assets
+
+    write_procedural_assets(tmp_path / "in", 4, seed=3)
+    ids = sorted(p.relative_to(tmp_path / "in").as_posix() for p in (tmp_path / "in").rglob("*.*"))
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    for mode in ("auto", "off"):
+        env = {**os.environ, "TMPDIR": str(tmpdir), "ORGDATA_FAULT_INJECT": f"crash:{ids[0]},crash:{ids[1]}"}
+        r = subprocess.run([sys.executable, "-m", "orgdata", "render", str(tmp_path / "in"), "--out",
+                            str(tmp_path / f"ds_{mode}"), "--spec", str(_spec_file(tmp_path, mode)),
+                            "--views", "1", "--workers", "2", "--quiet"],
+                           capture_output=True, text=True, env=env, timeout=600)
+        assert r.returncode == 1, r.stderr  # the two crashed objects are failures
+        m = json.loads((tmp_path / f"ds_{mode}" / "manifest.json").read_text())
+        assert sorted(f["object_id"] for f in m["failures"] if f["class"] == "crash") == ids[:2], m["failures"]
+        assert "CUEW" not in r.stderr and "HIPEW" not in r.stderr, r.stderr
+        left = sorted(p.relative_to(tmpdir).as_posix() for p in tmpdir.rglob("*"))
+        assert left == [], (mode, left)
