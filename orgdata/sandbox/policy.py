@@ -178,8 +178,14 @@ def _python_paths() -> list[str]:
         spec = importlib.util.find_spec("bpy")
         if spec is not None and spec.origin:
             out.add(str(Path(spec.origin).resolve().parent))
+        specs = importlib.util.find_spec("orgdata.specs")  # the built-in specs, installed
+        if specs is not None:
+            out.update(str(Path(x).resolve()) for x in specs.submodule_search_locations or [])
     except (ImportError, ValueError):
         pass
+    checkout_specs = Path(__file__).resolve().parents[2] / "render_specs"  # ... or in a checkout
+    if checkout_specs.is_dir():
+        out.add(str(checkout_specs))
     exe = os.path.realpath(sys.executable)
     out.add(os.path.dirname(exe))
     return sorted(p for p in out if p not in ("/", cwd, home))
