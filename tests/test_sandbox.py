@@ -334,3 +334,16 @@ def test_killed_workers_leave_nothing_in_tmpdir(tmp_path):
         assert "CUEW" not in r.stderr and "HIPEW" not in r.stderr, r.stderr
         left = sorted(p.relative_to(tmpdir).as_posix() for p in tmpdir.rglob("*"))
         assert left == [], (mode, left)
+
+
+def test_the_driver_never_confines_itself(tmp_path, one_box):
+    """A run publishes its policy to its workers; the driver process (which may run an object
+    in-process afterwards, as tests and the cluster backends do) stays unconfined."""
+    code = f"""
+from orgdata.sandbox import policy
+policy.arrange("required", "loky", [{str(one_box / 'box.obj')!r}], [{str(tmp_path)!r}])
+assert policy.confine_from_env() is None and policy.active() is None
+print(len(open("/etc/passwd").read()) > 0)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "True", r.stderr

@@ -35,6 +35,8 @@ ENV = "ORGDATA_SANDBOX"
 RUN_PREFIX = "orgdata_run_"
 #: A confined worker's scratch folder inside the run's: ``orgdata_worker_<host>_<pid>_*``.
 SCRATCH_PREFIX = "orgdata_worker_"
+#: The driver's pid: the driver itself (which may also run an object in-process) is never confined.
+_DRIVER_ENV = "ORGDATA_SANDBOX_DRIVER"
 #: The driver's main-script folder (workers of a spawned pool run another __main__).
 _MAIN_DIR_ENV = "ORGDATA_SANDBOX_MAIN_DIR"
 #: More corpus roots than this are merged into their parent folders (one rule each).
@@ -115,8 +117,8 @@ def arrange(mode: str, backend: str, sources, write, read=(), say=None) -> str:
     be had. ``off``: nothing."""
     if mode not in MODES:
         raise SetupError(f"job.sandbox must be one of {', '.join(MODES)}, got {mode!r}")
-    os.environ.pop(ENV, None)
-    os.environ.pop(_MAIN_DIR_ENV, None)
+    for k in (ENV, _MAIN_DIR_ENV, _DRIVER_ENV):
+        os.environ.pop(k, None)
     if mode == "off":
         return ""
     why = ""
@@ -137,6 +139,7 @@ def arrange(mode: str, backend: str, sources, write, read=(), say=None) -> str:
     plan = SandboxPlan(mode, tuple(_minimal([*corpus_roots(sources), *map(str, read)])),
                        tuple(_minimal(os.path.abspath(str(w)) for w in write)), str(_run_scratch()))
     os.environ[ENV] = plan.to_env()
+    os.environ[_DRIVER_ENV] = str(os.getpid())
     main = getattr(sys.modules.get("__main__"), "__file__", None)
     os.environ[_MAIN_DIR_ENV] = os.path.dirname(os.path.abspath(main)) if main else os.getcwd()
     return ""
@@ -209,11 +212,11 @@ def active() -> SandboxPlan | None:
 
 def confine_from_env() -> SandboxPlan | None:
     """Confine this worker process by the run's policy in :data:`ENV` (once; later calls check
-    the policy is the same). Its scratch folder (``$TMPDIR`` from then on, also for Blender's
+    the policy is the same; never the driver that published it). Its scratch folder (``$TMPDIR`` from then on, also for Blender's
     own temporary files) is made first. Returns the plan, or None when there is none or Landlock
     failed under ``auto``. Raises :class:`SetupError` when ``required`` cannot be had."""
     raw = os.environ.get(ENV, "")
-    if not raw:
+    if not raw or os.environ.get(_DRIVER_ENV) == str(os.getpid()):
         return None
     plan = SandboxPlan.from_env(raw)
     if "plan" in _APPLIED or "failed" in _APPLIED:
