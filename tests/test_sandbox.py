@@ -331,9 +331,23 @@ def test_killed_workers_leave_nothing_in_tmpdir(tmp_path):
         assert r.returncode == 1, r.stderr  # the two crashed objects are failures
         m = json.loads((tmp_path / f"ds_{mode}" / "manifest.json").read_text())
         assert sorted(f["object_id"] for f in m["failures"] if f["class"] == "crash") == ids[:2], m["failures"]
-        assert "CUEW" not in r.stderr and "HIPEW" not in r.stderr, r.stderr
+        said = r.stdout + r.stderr  # (Cycles writes to the worker's stdout)
+        assert "CUEW" not in said and "HIPEW" not in said, said
         left = sorted(p.relative_to(tmpdir).as_posix() for p in tmpdir.rglob("*"))
         assert left == [], (mode, left)
+    # a run without crashes, textured meshes: the worker that did not run the probe renders too
+    import shutil
+
+    for name in ("spot.obj", "penguin.obj"):
+        (tmp_path / "plain").mkdir(exist_ok=True)
+        shutil.copy(HERE / "assets" / name, tmp_path / "plain" / name)
+    r = subprocess.run([sys.executable, "-m", "orgdata", "render", str(tmp_path / "plain"), "--out",
+                        str(tmp_path / "ds_plain"), "--spec", str(_spec_file(tmp_path, "off")),
+                        "--views", "1", "--workers", "2", "--quiet"],
+                       capture_output=True, text=True, env={**os.environ, "TMPDIR": str(tmpdir)}, timeout=600)
+    assert r.returncode == 0, r.stderr
+    said = r.stdout + r.stderr
+    assert "CUEW" not in said and "HIPEW" not in said, said
 
 
 def test_the_driver_never_confines_itself(tmp_path, one_box):
