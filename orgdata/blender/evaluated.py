@@ -33,6 +33,7 @@ import numpy as np
 
 from ..errors import warning
 from ..meshes import AssetError, Limits, check_triangle_budget
+from ..meshes.refs import sanitiser_off
 
 __all__ = ["EvaluatedScene", "judge_scene", "check_file_readers", "image_files", "realise_instances",
            "render_visible", "renderable_meshes", "evaluated_geometry", "RENDERABLE", "MAX_INSTANCES",
@@ -146,6 +147,9 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> No
     not hold: where that file is inside ``asset_dir`` (the asset's folder), the node's path is set
     to it, so the node reads what the file means."""
     import bpy
+
+    if sanitiser_off():  # tests of the OS sandbox: only the kernel stands in the importer's way
+        return
 
     def judge(raw: str, owner, what: str, redirect: bool = True) -> str | None:
         """None: fine as it is; a path: what to read instead; raises when outside."""
@@ -261,7 +265,7 @@ def _judge_images(allowed: list[Path], limits: Limits, warnings: list[str]) -> N
     for img in list(bpy.data.images):
         files = image_files(img)
         outside = [f for f in files if not _inside(f, allowed)]
-        if outside:
+        if outside and not sanitiser_off():
             for mat in bpy.data.materials:
                 nt = mat.node_tree
                 for node in [n for n in nt.nodes if n.bl_idname == "ShaderNodeTexImage" and n.image == img] if nt else []:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from .base import AssetError, Limits, PreparedInput, check_triangle_budget
 from .formats import SUPPORTED_SUFFIXES, format_of, is_mesh_name, mesh_suffixes
-from .refs import ImportDir
+from .refs import ImportDir, sanitiser_off
 
 __all__ = ["prepare_input", "triangle_lower_bound", "file_meters_per_unit", "FACT_ERRORS"]
 
@@ -95,6 +95,8 @@ def prepare_input(path: str | os.PathLike, tmp: Path, limits: Limits | None = No
     prep = fmt.preflight(real, out, limits)
     prep.limits = limits
     prep.meters_per_unit = file_meters_per_unit(real)
+    if sanitiser_off():  # tests of the OS sandbox: the importer gets the file as it is
+        prep.import_path, prep.warnings = real, []
     if prep.import_path == real and real.suffix.lower() != path.suffix.lower():
         # imported in place from a name without the suffix (a content-addressed blob): give the
         # importer the name it knows the format by
