@@ -15,7 +15,7 @@ PKG = Path(__file__).resolve().parents[1] / "orgdata"
 #: (errors, spec, signals, tempdirs, the package's __init__), which import nothing above them.
 LAYERS = [
     {"."},
-    {"geometry"},
+    {"geometry", "sandbox"},
     {"dataset", "meshes"},
     {"blender"},
     {"pipeline", "model", "shadow"},
