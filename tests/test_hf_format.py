@@ -13,7 +13,8 @@ import pytest
 from _shards import as_version
 
 from orgdata.dataset import format as fmt
-from orgdata.dataset.store import DatasetStore, sha256_file
+from orgdata.fileio import sha256_file
+from orgdata.dataset.store import DatasetStore
 
 
 def _load_hf(files, tmp_path):

@@ -15,7 +15,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from orgdata.dataset.reader import Dataset
-from orgdata.dataset.store import PlanMismatch, sha256_file
+from orgdata.fileio import sha256_file
+from orgdata.dataset.store import PlanMismatch
 from orgdata.geometry.shapes import write_procedural_assets
 from orgdata.meshes import discover_assets
 from orgdata.pipeline.run import make_plan, render_dataset

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from orgdata.cli import main
 from orgdata.dataset.splits import ViewIndex, split_of
-from orgdata.dataset.store import sha256_file
+from orgdata.fileio import sha256_file
 from orgdata.geometry.shapes import on_slab, separated_pair, simple_shape, wire_chair, write_obj
 from orgdata.tools.qc import QCError, load_rules, run_qc
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from orgdata.dataset.store import DatasetStore, sha256_file
+from orgdata.fileio import sha256_file
+from orgdata.dataset.store import DatasetStore
 from orgdata.errors import SetupError
 from orgdata.geometry.shapes import write_procedural_assets
 from orgdata.pipeline.run import render_dataset

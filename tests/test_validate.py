@@ -10,7 +10,7 @@ from click.testing import CliRunner
 
 from orgdata.cli import main
 from orgdata.dataset.format import camera_of, encode_labels, labels_of
-from orgdata.dataset.store import sha256_file
+from orgdata.fileio import sha256_file
 from orgdata.tools.validate import validate_dataset
 
 SHARD = "shards/shard-00000.parquet"

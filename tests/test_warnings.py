@@ -187,7 +187,7 @@ def test_warnings_reach_rows_summary_validate_stats_and_qc(tmp_path):
 
 def test_datasets_without_the_warnings_column_stay_valid(embree_dataset_copy):
     """A format-3 dataset (no ``warnings`` column): validate is clean, stats and qc read it."""
-    from orgdata.dataset.store import sha256_file
+    from orgdata.fileio import sha256_file
     from orgdata.tools.qc import run_qc
     from orgdata.tools.stats import dataset_stats
     from orgdata.tools.validate import validate_dataset

@@ -25,7 +25,7 @@ def credits(dataset_dir, out, fmt, index, objects, title):
     source, grouped by licence; objects under licences orgdata does not recognise are listed under
     "Licence unknown — check before use". Exit status 1 if an object under an attribution licence
     has no attribution recorded (the file is written and lists them), 2 on a usage problem."""
-    from ..dataset.store import atomic_write_bytes
+    from ..fileio import atomic_write_bytes
     from ..tools.credits import collect_credits, credits_csv, credits_json, credits_markdown
 
     from ..dataset.reader import require_dataset

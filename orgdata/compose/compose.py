@@ -178,7 +178,7 @@ def encode_image(arr: np.ndarray, path) -> bytes:
 def write_outputs(res: ComposeResult, out, debug_dir=None) -> list[str]:
     """Write the composite to ``out`` and, with ``debug_dir``, :data:`DEBUG_FILES`; everything is
     encoded first and each file written atomically. Returns the paths written."""
-    from ..dataset.store import atomic_write_bytes
+    from ..fileio import atomic_write_bytes
 
     out = Path(out)
     files = [(out, encode_image(res.composite, out))]

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from .store import DatasetStore, atomic_write_json, sha256_file
+from ..fileio import atomic_write_json, sha256_file
+from .store import DatasetStore
 
 __all__ = ["MergeReport", "merge_dataset"]
 

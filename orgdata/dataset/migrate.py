@@ -20,7 +20,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import format as fmt
-from .store import DatasetStore, atomic_path, atomic_write_bytes, atomic_write_json, sha256_file, write_shard
+from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
+from .store import DatasetStore, write_shard
 
 __all__ = ["MigrateReport", "MigrateRefused", "migrate_dataset", "migrate_record"]
 

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from .store import DatasetStore, ManifestDamaged, atomic_write_bytes, atomic_write_json, sha256_file
+from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
+from .store import DatasetStore, ManifestDamaged
 
 __all__ = ["repair_dataset", "RepairReport"]
 

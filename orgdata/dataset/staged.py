@@ -58,8 +58,8 @@ import pyarrow as pa
 
 from ..errors import SetupError
 from .remote import is_remote, join, s3_settings
-from .store import (DatasetLocked, DatasetStore, PlanMismatch, RunLock, atomic_write_bytes,
-                    atomic_write_json, sha256_file, slice_shards)
+from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
+from .store import DatasetLocked, DatasetStore, PlanMismatch, RunLock, slice_shards
 
 __all__ = ["RemoteUnavailable", "Conflict", "Bucket", "StagedStore", "RemoteRunLock", "overlay",
            "open_store", "default_stage_dir", "SINGLE_PUT_MAX"]

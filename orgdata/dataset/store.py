@@ -33,10 +33,11 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
 from .format import FORMAT_VERSION, SCHEMA, conform
 
 __all__ = ["DatasetStore", "PlanMismatch", "ManifestDamaged", "DatasetLocked", "RunLock",
-           "object_key", "sha256_file", "atomic_write_bytes", "atomic_write_json", "atomic_path", "write_shard",
+           "object_key", "write_shard",
            "ObjectEntry", "slice_shards", "LOCK_HEARTBEAT_S", "LOCK_STALE_S"]
 
 #: A run's lock file is rewritten this often (seconds): its heartbeat.
@@ -75,48 +76,6 @@ def object_key(object_id: str) -> str:
     return hashlib.blake2b(object_id.encode("utf-8"), digest_size=10).hexdigest()
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while b := f.read(chunk):
-            h.update(b)
-    return h.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-@contextlib.contextmanager
-def atomic_path(path: Path, tmp_dir: Path | None = None):
-    """A temporary path to write ``path``'s new content into (for writers that stream, e.g. a
-    ``pyarrow.parquet.ParquetWriter``): when the block ends normally the file is fsynced and
-    renamed onto ``path``; on an exception it is removed and ``path`` keeps its old content."""
-    path = Path(path)
-    tmp_dir = Path(tmp_dir or path.parent)
-    tmp_dir.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_dir / f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.part"
-    try:
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    _fsync_dir(path.parent)
-
-
-def atomic_write_bytes(path: Path, data: bytes, tmp_dir: Path | None = None) -> None:
-    with atomic_path(path, tmp_dir) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-
-
 def write_shard(table: pa.Table, final: Path, tmp_dir: Path | None, row_group_rows: int) -> None:
     """Write a shard file atomically, the one way every shard is written (render, migrate)."""
     with atomic_path(final, tmp_dir) as tmp:
@@ -125,10 +84,6 @@ def write_shard(table: pa.Table, final: Path, tmp_dir: Path | None, row_group_ro
                        # payload columns are already compressed (PNG, EXR)
                        use_dictionary=["object_id", "source", "spec_hash", "render_device",
                                        "blender_version", "orgdata_version"])
-
-
-def atomic_write_json(path: Path, obj, tmp_dir: Path | None = None) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=False) + "\n").encode(), tmp_dir)
 
 
 def _normalised(spec: dict) -> dict:

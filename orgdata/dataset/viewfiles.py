@@ -42,7 +42,7 @@ __all__ = ["view_stem", "MAX_STEM_BYTES", "parse_view_stem", "find_view_file", "
 
 MAP_SUFFIXES = (".npy", ".exr", ".png")
 #: Longest view stem, in UTF-8 bytes: file names are limited to 255 bytes, and atomic writes add
-#: a ~40-byte temporary prefix and suffix (``dataset.store.atomic_path``), extensions a few more.
+#: a ~40-byte temporary prefix and suffix (``orgdata.fileio.atomic_path``), extensions a few more.
 MAX_STEM_BYTES = 120
 _UNSAFE = re.compile(r'[\x00-\x1f\x7f\\:*?"<>|\ud800-\udfff]')
 _HASH_HEX = 12
@@ -145,7 +145,7 @@ def write_map(directory: str | Path, object_id: str, view: int, arr: np.ndarray,
     """Write a float map for one view (atomically) and return its path."""
     import io
 
-    from .store import atomic_write_bytes
+    from ..fileio import atomic_write_bytes
 
     a = np.asarray(arr, dtype=np.float32)
     if a.ndim != 2:

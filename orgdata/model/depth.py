@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..dataset import format as fmt
-from ..dataset.store import atomic_write_json
+from ..fileio import atomic_write_json
 from ..dataset.viewfiles import MAP_SUFFIXES, write_map
 
 __all__ = ["predict_depth_dataset", "MARKER"]

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ..dataset import format as fmt
-from ..dataset.store import sha256_file
+from ..fileio import sha256_file
 from .targets import decode_outputs
 
 __all__ = ["Predictor", "load_predictor", "checkpoint_identity", "predict_image", "load_rgba",

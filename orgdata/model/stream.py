@@ -47,10 +47,18 @@ import torch
 from ..dataset.remote import is_remote
 from .data import ROW_COLUMNS, ShardDataset, open_parquet
 
-__all__ = ["StreamDataset", "StreamPosition", "DEFAULT_SHUFFLE_BUFFER", "LOADERS", "stream_loader"]
+
+__all__ = ["StreamDataset", "StreamPosition", "DEFAULT_SHUFFLE_BUFFER", "LOADERS", "stream_loader",
+           "ResumeRefused"]
 
 #: the training loaders (``TrainConfig.loader``): map-style (data.py) or this module's stream
 LOADERS = ("map", "stream")
+
+
+class ResumeRefused(ValueError):
+    """The run directory holds a run whose settings differ from the requested ones (here, the
+    loader's stream cut; :mod:`orgdata.model.train` raises it for every other setting)."""
+
 
 #: rows held for shuffling per stream (~100 MB of encoded 512² paper-spec rows)
 DEFAULT_SHUFFLE_BUFFER = 256
@@ -304,7 +312,6 @@ def stream_loader(train_ds: ShardDataset, local_bs: int, seed: int, rank: int, w
     None. A checkpoint cut for another layout (process count, workers, per-process batch) is
     refused unless ``force``; forced, the new layout starts at the beginning of the epoch the run
     was in (``⌊views consumed / views per epoch⌋``): views of that epoch are seen again."""
-    from .train import ResumeRefused
 
     now = StreamPosition(world, max(1, int(workers)), local_bs)
     old = StreamPosition.from_dict(info["stream"]) if info is not None and info.get("stream") else None

@@ -8,7 +8,7 @@ Run directory layout::
     RUN_DIR/checkpoints/step_XXXXXXX.optim.pt      optimiser state (torch.save)
     RUN_DIR/checkpoints/latest.json     {"step": N, "weights": ..., "optim": ..., "objective": ...}
 
-Every file goes through :func:`orgdata.dataset.store.atomic_write_bytes` (temporary name,
+Every file goes through :func:`orgdata.fileio.atomic_write_bytes` (temporary name,
 fsync, ``os.replace``), ``latest.json`` last, so a ``kill -9`` at any moment leaves the previous
 checkpoint usable. Restarting the same command resumes from ``latest.json``; batches and
 augmentations are a pure function of ``(seed, step)`` (:class:`~orgdata.model.data.StepBatchSampler`),
@@ -34,11 +34,11 @@ import numpy as np
 import torch
 
 from ..dataset.splits import DEFAULT_FRACTIONS
-from ..dataset.store import atomic_write_bytes, atomic_write_json
+from ..fileio import atomic_write_bytes, atomic_write_json
 from . import distributed as D
 from .augment import AugmentConfig
 from .data import SAMPLERS, ShardDataset, StepBatchSampler
-from .stream import LOADERS, stream_loader
+from .stream import LOADERS, ResumeRefused, stream_loader
 from .network import build_network, count_parameters
 from .objectives import OBJECTIVES, get_objective
 
@@ -316,10 +316,6 @@ def checkpoint_objective(path_or_run) -> str:
     if not cfg_p.exists():
         raise FileNotFoundError(f"{cfg_p}: missing (not an orgdata run directory)")
     return _read_run_config(cfg_p)["train"].get("objective", "org")
-
-
-class ResumeRefused(ValueError):
-    """The run directory holds a run whose settings differ from the requested ones."""
 
 
 def resume_differences(old: dict, new: dict) -> tuple[list[str], list[str]]:

@@ -341,7 +341,7 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
         ctx.bar.close()
         ctx.bar = None
     killed = set(end_run_processes(ctx.backend)) if ctx.started_pool else set()
-    from ..dataset.store import atomic_write_json
+    from ..fileio import atomic_write_json
 
     with contextlib.suppress(OSError):
         for e in (x for s in sorted(ctx.my_shards) for x in store.shard_members(plan, s)):
@@ -573,7 +573,7 @@ def _attribute_crashes(store: DatasetStore, group, isolated: bool, isolate: set[
     Objects that timed out fail at once (``timeout``). In a shared pool the culprit is unknown,
     so every object that was running goes to isolation (alone, one worker); in isolation a crash
     counts, and ``MAX_CRASHES`` of them quarantine the object as a ``crash`` failure."""
-    from ..dataset.store import atomic_write_json
+    from ..fileio import atomic_write_json
 
     for e in group:
         if store.is_staged(e.object_id):

@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..dataset.format import ViewRow, row_to_record
-from ..dataset.store import DatasetStore, atomic_write_json
+from ..fileio import atomic_write_json
+from ..dataset.store import DatasetStore
 from ..errors import InputError, SetupError
 from ..meshes import Limits
 from ..spec import spec_from_dict

@@ -166,7 +166,7 @@ def export_arrays(dataset_dir: str | Path, out_dir: str | Path, progress: bool =
     from tqdm import tqdm
 
     from ..dataset.reader import require_dataset
-    from ..dataset.store import atomic_path, atomic_write_json, sha256_file
+    from ..fileio import atomic_path, atomic_write_json, sha256_file
 
     out = check_out_dir(out_dir)
     ds = require_dataset(dataset_dir)

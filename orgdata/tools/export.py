@@ -98,7 +98,7 @@ def export_images(ds, out_dir: str | Path, keys, rgb: bool = False, progress: bo
     from tqdm import tqdm
 
     from ..dataset.format import decode_png, rgb_png_of
-    from ..dataset.store import atomic_write_bytes
+    from ..fileio import atomic_write_bytes
     from ..dataset.viewfiles import view_stem
 
     out = Path(out_dir)

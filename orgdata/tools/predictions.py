@@ -61,7 +61,7 @@ from ..dataset import format as fmt
 from ..dataset.hf import with_features
 import pyarrow.parquet as pq
 
-from ..dataset.store import atomic_path, atomic_write_bytes, atomic_write_json
+from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json
 from ..dataset.viewfiles import view_stem
 
 __all__ = ["INDEX_NAME", "MANIFEST_NAME", "VIEW_FILES", "LABEL_FILE_CHANNELS", "INDEX_SCHEMA",

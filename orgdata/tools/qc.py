@@ -244,7 +244,7 @@ def run_qc(dataset: str | Path, out: str | Path, config: QCConfig | None = None,
 
     from ..dataset.licenses import license_matches
     from ..dataset.reader import Dataset
-    from ..dataset.store import atomic_write_bytes
+    from ..fileio import atomic_write_bytes
 
     config = config or load_rules()
     ds = Dataset(dataset)

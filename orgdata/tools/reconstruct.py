@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..dataset.format import ViewRow, camera_of
-from ..dataset.store import atomic_write_bytes, atomic_write_json
+from ..fileio import atomic_write_bytes, atomic_write_json
 from ..dataset.viewfiles import exr_bytes  # re-exported
 from ..geometry.camera import Camera
 from ..geometry.from_fields import FieldGeometry, geometry_from_labels

@@ -150,7 +150,7 @@ def stats_table(s: dict) -> str:
 
 def write_stats_json(s: dict, out_dir: str | Path) -> Path:
     """``stats.json`` (everything but the raw values) in ``out_dir``, written atomically."""
-    from ..dataset.store import atomic_write_json
+    from ..fileio import atomic_write_json
 
     p = Path(out_dir) / "stats.json"
     atomic_write_json(p, {k: v for k, v in s.items() if k != "_values"})

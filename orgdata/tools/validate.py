@@ -553,7 +553,7 @@ def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[s
 # --- units of work ---------------------------------------------------------------------------
 
 def _sha_unit(path: str) -> tuple[str, str | None, str | None]:
-    from ..dataset.store import sha256_file
+    from ..fileio import sha256_file
 
     try:
         return path, sha256_file(Path(path)), None
