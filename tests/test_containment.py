@@ -23,6 +23,7 @@ import pytest
 from _shards import shard_rows
 import trimesh
 
+from orgdata.dataset.records import read_left_out
 from orgdata.pipeline.run import render_dataset
 from orgdata.spec import load_spec
 
@@ -213,7 +214,7 @@ def check_canary_run(out: Path, events: list[str], expected: dict[str, str], inp
 def _check_run(out: Path, src: Path, events: list[str]) -> dict:
     m, rows = check_canary_run(out, events, EXPECTED, lambda reason: "outside the asset folder" in reason)
     # the symlinks out of the input root were not followed, and the manifest says so
-    left = {x["path"]: x["reason"] for x in m["left_out"]}
+    left = {x["path"]: x["reason"] for x in read_left_out(out, m)}
     assert left["link_mesh.obj"] == left["link_dir"] == "symlink to outside the input folder"
     for p in out.rglob("*"):
         if p.is_file():

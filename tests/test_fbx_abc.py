@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from orgdata.dataset.records import read_left_out
 from orgdata.meshes import AssetError, Limits, discover, file_meters_per_unit, prepare_input, triangle_lower_bound
 from orgdata.meshes.fbx import fbx_up_axis, read_fbx
 
@@ -342,7 +343,7 @@ def test_embree_run_lists_blender_only_files_left_out(tmp_path):
                        renderer="embree", progress=False, assets=found.assets, left_out=found.left_out)
     assert s.exit_code == 0
     m = json.loads((out / "manifest.json").read_text())
-    assert {x["path"]: x["reason"] for x in m["left_out"]} == {
+    assert {x["path"]: x["reason"] for x in read_left_out(out)} == {
         "box.fbx": "FBX needs --renderer blender", "hand.abc": "Alembic needs --renderer blender"}
     assert ".abc: 1 file, Alembic needs --renderer blender (hand.abc)" in s.table()
     assert m["objects_done"] == ["hand.obj"]

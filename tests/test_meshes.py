@@ -382,10 +382,11 @@ def test_plan_and_summary_list_files_left_out(tmp_path):
     r = CliRunner().invoke(main, ["render", str(src), "--out", str(out), "--spec", "test", "--views", "1",
                                   "--renderer", "embree", "--quiet"])
     assert r.exit_code == 0, r.output
-    assert "left out (not objects): 12 files, listed in manifest.json" in r.output
+    assert "left out (not objects): 12 files, listed in left_out.json" in r.output
     assert ".max: 1 file, unsupported suffix .max (scene.max)" in r.output
     m = _manifest(out)
-    assert {x["path"]: x["reason"] for x in m["left_out"]} == LEFT_OUT
+    assert {x["path"]: x["reason"] for x in json.loads((out / "left_out.json").read_text())} == LEFT_OUT
+    assert m["left_out_count"] == len(LEFT_OUT) and "left_out" not in m  # counted, listed aside
     assert m["objects_done"] == ["x.obj"]
 
 

@@ -37,7 +37,7 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
     store = open_store(out)  # an s3:// --out: the plan goes to the bucket (docs/storage.md)
     try:
         p = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
-        store.ensure_manifest({**p, "left_out": [x.record() for x in left_out]})
+        store.ensure_manifest(p, left_out=left_out)
     except (PlanMismatch, ManifestDamaged) as e:
         raise UsageProblem(str(e)) from None
     except RemoteUnavailable as e:

@@ -15,6 +15,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from ..fileio import atomic_write_json, sha256_file
+from .records import FailureClass
 from .store import DatasetStore
 
 __all__ = ["MergeReport", "merge_dataset"]
@@ -129,7 +130,7 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
         rep.failures = len(failed & set(planned))
         for f in m.get("failures", []):
             if f["object_id"] in planned:
-                c = f.get("class", "internal")
+                c = FailureClass.of(f.get("class")).value
                 rep.failures_by_class[c] = rep.failures_by_class.get(c, 0) + 1
         # Leftovers of a duplicate run (an engine retried an object whose shard was already
         # committed): never read again, safe to remove.

@@ -19,6 +19,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
+from .records import Failure, FailureClass
 from .store import DatasetStore, ManifestDamaged
 
 __all__ = ["repair_dataset", "RepairReport"]
@@ -153,8 +154,8 @@ def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: 
         for oid in (o for o in member_ids if o not in have):  # a failure the lost manifest recorded
             if store.is_staged(oid):
                 continue
-            m["retrying"][oid] = {"object_id": oid, "reason": "failure record lost with manifest.json",
-                                  "class": "internal", "attempts": 0}
+            m["retrying"][oid] = Failure(oid, reason="failure record lost with manifest.json",
+                                         failure_class=FailureClass.INTERNAL, attempts=0).to_json()
             atomic_write_bytes(store.retry_marker_path(oid), b"", store.tmp_dir)
     m["shards"].sort(key=lambda s: s["index"])
     m["objects_done"] = sorted(set(m["objects_done"]))
@@ -170,6 +171,8 @@ def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: 
                         "the next render renders their objects")
     rep.lost.append("the import warnings (missing textures, references not followed) of committed "
                     "objects, and the manifest's creation time")
+    if not store.left_out_path.is_file():  # (the side file, when there is one, is kept as it is)
+        rep.lost.append("the list of files left out (an older dataset kept it in manifest.json only)")
     m["complete"] = not absent and not m["retrying"]
     m["repaired"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     atomic_write_json(store.manifest_path, m, store.tmp_dir)

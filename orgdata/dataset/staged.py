@@ -59,6 +59,7 @@ import pyarrow as pa
 from ..errors import SetupError
 from .remote import is_remote, join, s3_settings
 from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
+from .records import LEFT_OUT_FILE
 from .store import DatasetLocked, DatasetStore, PlanMismatch, RunLock, slice_shards
 
 __all__ = ["RemoteUnavailable", "Conflict", "Bucket", "StagedStore", "RemoteRunLock", "overlay",
@@ -320,6 +321,10 @@ class StagedStore(DatasetStore):
                     "--stage folder")
             if remote_plan is not None and local_plan is None:
                 atomic_write_json(self.plan_path, remote_plan, self.tmp_dir)
+            if not self.left_out_path.is_file():
+                data, _ = self.bucket.get(LEFT_OUT_FILE)
+                if data is not None:
+                    atomic_write_bytes(self.left_out_path, data, self.tmp_dir)
             remote_m, _ = self.bucket.get_json("manifest.json")
             plan = remote_plan or local_plan
             if remote_m and plan is not None:
@@ -414,8 +419,11 @@ class StagedStore(DatasetStore):
                                f"another run meanwhile); the staging folder {self.root} was planned differently")
         return out
 
-    def ensure_manifest(self, plan: dict) -> dict:
-        out = super().ensure_manifest(plan)
+    def ensure_manifest(self, plan: dict, left_out=None) -> dict:
+        out = super().ensure_manifest(plan, left_out)
+        if self.left_out_path.is_file():  # written once: uploaded unless the bucket has one
+            with contextlib.suppress(Conflict):
+                self.bucket.put_bytes(LEFT_OUT_FILE, self.left_out_path.read_bytes(), if_none_match=True)
         self.publish()
         return out
 

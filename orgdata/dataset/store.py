@@ -4,6 +4,7 @@ Layout of ``DATASET_DIR``::
 
     plan.json                 objects (sorted ids) → shard index, spec, seed (written once)
     manifest.json             what is done: shards with sha256/rows/bytes, objects done, failures
+    left_out.json             the files under the inputs that are not objects (written once)
     shards/shard-00000.parquet  complete shards only (written under .tmp/, then renamed)
     staging/<key>.parquet     one finished object's rows, waiting for its shard to complete
     staging/<key>.fail.json   one failed object's reason
@@ -35,6 +36,7 @@ import pyarrow.parquet as pq
 
 from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
 from .format import FORMAT_VERSION, SCHEMA, conform
+from .records import LEFT_OUT_FILE, FailureClass, LeftOutList, Manifest, Plan, read_left_out, write_left_out
 
 __all__ = ["DatasetStore", "PlanMismatch", "ManifestDamaged", "DatasetLocked", "RunLock",
            "object_key", "write_shard",
@@ -230,15 +232,18 @@ class DatasetStore:
                                   f"from the shards with: orgdata repair {self.root}")
         return m
 
+    @property
+    def left_out_path(self) -> Path:
+        return self.root / LEFT_OUT_FILE
+
     def _new_manifest(self, plan: dict) -> dict:
+        """An empty manifest for ``plan``; the files left out are counted from
+        :data:`~orgdata.dataset.records.LEFT_OUT_FILE` (listed there, not here)."""
         from .. import __version__
-        return {"orgdata_version": __version__, "format_version": FORMAT_VERSION,
-                "spec": plan["spec"], "spec_hash": plan["spec_hash"], "seed": plan["seed"],
-                "views": plan["views"], "renderer": plan.get("renderer", "blender"),
-                "objects_planned": len(plan["objects"]), "num_shards": plan["num_shards"],
-                "shards": [], "empty_shards": [], "objects_done": [], "failures": [],
-                "executions": [], "retrying": {}, "left_out": plan.get("left_out", []),
-                "complete": False, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+        count = len(read_left_out(self.root)) if self.left_out_path.is_file() else 0
+        return Manifest(__version__, FORMAT_VERSION, Plan.from_json(plan), left_out_count=count,
+                        created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())).to_json()
 
     # --- staging ------------------------------------------------------------------------------
     def staged_rows_path(self, object_id: str) -> Path:
@@ -333,7 +338,7 @@ class DatasetStore:
             m = self.read_manifest() or self._new_manifest(plan)
             keep, opened = [], []
             for f in m.get("failures", []):
-                if f.get("class", "internal") in classes and shard_of.get(f["object_id"]) in shards:
+                if FailureClass.of(f.get("class")).value in classes and shard_of.get(f["object_id"]) in shards:
                     m.setdefault("retrying", {})[f["object_id"]] = f
                     opened.append(f["object_id"])
                 else:
@@ -446,9 +451,11 @@ class DatasetStore:
         """The ``shard-*.parquet`` files under ``shards/`` (committed or left by a lost manifest)."""
         return sorted(self.shards_dir.glob("shard-*.parquet")) if self.shards_dir.is_dir() else []
 
-    def ensure_manifest(self, plan: dict) -> dict:
+    def ensure_manifest(self, plan: dict, left_out=None) -> dict:
         """The manifest, created empty for a new dataset. A missing manifest next to shard files
-        is a lost one (they would be rendered again): :class:`ManifestDamaged`."""
+        is a lost one (they would be rendered again): :class:`ManifestDamaged`. ``left_out``
+        (:class:`orgdata.meshes.LeftOut` values): written to ``left_out.json`` with the new
+        manifest (once; a resume keeps the list the dataset was made with)."""
         with self.lock():
             m = self.read_manifest()
             if not m and not self.manifest_path.exists() and self.shard_files():
@@ -457,6 +464,8 @@ class DatasetStore:
                     f"{len(self.shard_files())} shard files. Rebuild it from the shards with: "
                     f"orgdata repair {self.root}")
             if not m:
+                if left_out is not None:
+                    write_left_out(self.root, LeftOutList.of(left_out), self.tmp_dir)
                 m = self._new_manifest(plan)
                 atomic_write_json(self.manifest_path, m, self.tmp_dir)
             return m
@@ -518,7 +527,7 @@ class DatasetStore:
                         ex = f.get("execution")
                         ex = executions[ex] if isinstance(ex, int) and ex < len(executions) else ex
                         self.stage_failure(f["object_id"], f.get("source", e.source), f["reason"],
-                                           f.get("log"), f.get("class", "internal"), ex)
+                                           f.get("log"), FailureClass.of(f.get("class")).value, ex)
             m["shards"] = [sh for sh in m.get("shards", []) if int(sh["index"]) not in bad]
             m["objects_done"] = [o for o in m.get("objects_done", []) if o not in gone]
             m["warnings"] = [w for w in m.get("warnings", []) if w.get("object_id") not in gone]

@@ -15,6 +15,7 @@ from concurrent.futures import CancelledError
 from dataclasses import dataclass, field
 from typing import Callable
 
+from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
 from ..errors import FAILURE_CLASSES, SetupError
@@ -70,6 +71,7 @@ class RenderSummary:
     #: This slice's objects are all accounted for (done or failed) and its shards committed.
     complete: bool = False
     device_note: str = ""
+    #: this slice's failure records as the manifest holds them (:class:`~orgdata.dataset.records.Failure`'s JSON)
     failures: list = field(default_factory=list)
     results: list = field(default_factory=list)
     #: Files under the inputs that are not objects (:class:`orgdata.meshes.LeftOut`).
@@ -79,11 +81,12 @@ class RenderSummary:
     def images_per_min(self) -> float:
         return 60.0 * self.views / self.wall_s if self.wall_s > 0 else 0.0
 
+    def failure_records(self) -> list[Failure]:
+        """:attr:`failures` (the manifest's records of this slice) as typed records."""
+        return [Failure.from_json(f) for f in self.failures]
+
     def failures_by_class(self) -> dict[str, int]:
-        out = {c: 0 for c in FAILURE_CLASSES}
-        for f in self.failures:
-            out[f.get("class", "internal")] = out.get(f.get("class", "internal"), 0) + 1
-        return out
+        return failures_by_class(self.failures)
 
     def warnings_by_kind(self) -> dict[str, int]:
         """``{kind: objects}`` over the objects rendered now (orgdata.errors.WARNING_KINDS)."""
@@ -98,7 +101,7 @@ class RenderSummary:
         errors, never reaches a summary.)"""
         if not self.complete:
             return 1
-        return 0 if all(f.get("class", "internal") == "input" for f in self.failures) else 1
+        return 0 if all(f.failure_class is FailureClass.INPUT for f in self.failure_records()) else 1
 
     def table(self) -> str:
         by = self.failures_by_class()
@@ -118,15 +121,14 @@ class RenderSummary:
             rows.append(("renderer", self.device_note))
         w = max(len(r[0]) for r in rows)
         lines = [f"  {k:<{w}}  {v}" for k, v in rows]
-        for f in self.failures[:20]:
-            lines.append(f"  FAILED [{f.get('class', 'internal')}] {f['object_id']}: {f['reason']}"
-                         f"  (log: {f.get('log')})")
+        for f in self.failure_records()[:20]:
+            lines.append(f"  FAILED [{f.cls}] {f.object_id}: {f.reason}  (log: {f.log})")
         if len(self.failures) > 20:
             lines.append(f"  ... {len(self.failures) - 20} more failures in manifest.json")
         if self.left_out:
             from ..meshes import left_out_lines
 
-            lines.append(f"  left out (not objects): {len(self.left_out)} files, listed in manifest.json")
+            lines.append(f"  left out (not objects): {len(self.left_out)} files, listed in {LEFT_OUT_FILE}")
             lines += [f"    {line}" for line in left_out_lines(self.left_out)]
         return "\n".join(lines)
 
@@ -380,7 +382,7 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
                    progress, retry_classes, echo, say, verify, stop: StopRequest,
                    t_start) -> RenderSummary:
     store, plan, my_shards = ctx.store, ctx.plan, ctx.my_shards
-    store.ensure_manifest({**plan, "left_out": [x.record() for x in left_out or []]})
+    store.ensure_manifest(plan, left_out=left_out or [])
     entries = [e for e in store.entries(plan) if e.shard in my_shards]
     summary = RenderSummary(out=store.location, planned=len(entries), left_out=list(left_out or []))
     for prefix in _TMP_PREFIXES:  # scratch folders of workers that died on this host

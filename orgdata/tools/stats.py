@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from ..dataset.records import Manifest
+
 __all__ = ["dataset_stats", "stats_table", "write_histograms", "write_stats_json", "DISTRIBUTIONS"]
 
 #: column → (label, unit) of each distribution reported.
@@ -76,7 +78,7 @@ def dataset_stats(root: str | Path) -> dict:
         "views_per_object": m.get("views"),
         "image_sizes": dict(Counter(f"{w}x{h}" for w, h in zip(values["width"], values["height"]))),
         "failures": len(failures),
-        "failures_by_class": dict(Counter(f.get("class", "unclassified") for f in failures).most_common()),
+        "failures_by_class": dict(Counter(f.cls for f in Manifest.failures(m)).most_common()),
         "failures_by_reason": dict(Counter(_failure_kind(f.get("reason", "")) for f in failures).most_common()),
         "distributions": {c: _summary(np.asarray(values[c], dtype=np.float64))
                           for c in DISTRIBUTIONS if values[c]},

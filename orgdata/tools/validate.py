@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from ..dataset.records import FailureClass
 from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
                               STORED_CHANNELS, STORED_OPTIONAL)
 
@@ -708,7 +709,7 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
     rep.shards = len(listed)
     rep.failures = len(manifest.get("failures", []))
     for x in manifest.get("failures", []):
-        c = x.get("class", "unclassified")
+        c = FailureClass.of(x.get("class")).value
         rep.failures_by_class[c] = rep.failures_by_class.get(c, 0) + 1
     spec_img = (plan.get("spec") or manifest.get("spec") or {}).get("image", {})
     ctx = {"width": spec_img.get("width"), "height": spec_img.get("height"),

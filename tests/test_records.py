@@ -1,0 +1,118 @@
+"""The bookkeeping records (orgdata.dataset.records): one reader and one writer each, old forms
+read the same everywhere, the files left out listed once beside the manifest."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from orgdata.dataset.records import (LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject,
+                                     failures_by_class, read_left_out)
+from orgdata.geometry.shapes import write_procedural_assets
+from orgdata.spec import load_spec
+
+BROKEN = "zz_broken.obj"
+
+
+def _json_bytes(obj) -> bytes:
+    return (json.dumps(obj, indent=1) + "\n").encode()
+
+
+def test_plan_reads_and_writes_every_form_it_was_written_in():
+    spec = load_spec("test")
+    new = {"spec": spec.to_dict(), "spec_hash": spec.hash, "seed": 3, "views": 2, "renderer": "embree",
+           "objects_per_shard": 2, "num_shards": 2,
+           "objects": [["a.obj", "/d/a.obj", 0], ["b.fbx", "/d/b.fbx", 0, "z"], ["c.obj", "/d/c.obj", 1]]}
+    p = Plan.from_json(new)
+    assert [o.up_axis for o in p.objects] == ["y", "z", "y"]
+    assert p.objects[1] == PlanObject("b.fbx", "/d/b.fbx", 0, "z")
+    assert _json_bytes(p.to_json()) == _json_bytes(new)
+    # a plan made before renderers were recorded: Blender's, and written back without the key
+    old = {k: v for k, v in new.items() if k != "renderer"}
+    q = Plan.from_json(old)
+    assert q.renderer is None and q.renderer_name == "blender"
+    assert _json_bytes(q.to_json()) == _json_bytes(old)
+    # keys of a newer orgdata are kept
+    assert Plan.from_json({**new, "future": [1]}).to_json()["future"] == [1]
+
+
+def test_failure_without_a_class_is_internal_and_written_back_as_read():
+    old = {"object_id": "a", "source": "/d/a", "reason": "boom", "log": "logs/x.log", "execution": 0}
+    f = Failure.from_json(old)
+    assert f.failure_class is FailureClass.INTERNAL and f.cls == "internal"
+    assert _json_bytes(f.to_json()) == _json_bytes(old)
+    new = {**old, "class": "input", "attempts": 2, "note": "kept"}
+    assert Failure.from_json(new).to_json() == new
+    assert FailureClass.of("no-such-class") is FailureClass.INTERNAL
+    assert failures_by_class([old, new, {"object_id": "c", "class": "timeout"}]) == {
+        "input": 1, "timeout": 1, "crash": 0, "internal": 1}
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    from orgdata.pipeline.run import render_dataset
+
+    d = tmp_path_factory.mktemp("records")
+    write_procedural_assets(d / "in", 2, seed=4)
+    (d / "in" / BROKEN).write_text("v 0 0 0\nf 1 2 3\n")  # a face of missing vertices: input
+    (d / "in" / "README.txt").write_text("not a mesh")
+    (d / "in" / "notes.max").write_text("")
+    out = d / "ds"
+    s = render_dataset([d / "in"], out, load_spec("test").with_overrides(views=1), seed=0, workers=1,
+                       renderer="embree", progress=False)
+    assert s.done == 2 and [f["object_id"] for f in s.failures] == [BROKEN]
+    return out, s
+
+
+def test_left_out_is_listed_once_beside_the_manifest(rendered):
+    out, s = rendered
+    m = json.loads((out / "manifest.json").read_text())
+    listed = json.loads((out / LEFT_OUT_FILE).read_text())
+    assert {x["path"] for x in listed} == {"README.txt", "notes.max"}
+    assert m["left_out_count"] == 2 and "left_out" not in m
+    assert read_left_out(out) == listed
+    assert f"left out (not objects): 2 files, listed in {LEFT_OUT_FILE}" in s.table()
+    # a dataset made before the side file listed them in its manifest
+    old = out.parent / "old"
+    old.mkdir()
+    (old / "manifest.json").write_text(json.dumps({**m, "left_out": listed}))
+    assert read_left_out(old, json.loads((old / "manifest.json").read_text())) == listed
+
+
+def test_repair_keeps_the_left_out_list(rendered, tmp_path):
+    import shutil
+
+    from orgdata.dataset.repair import repair_dataset
+
+    ds = tmp_path / "ds"
+    shutil.copytree(rendered[0], ds)
+    before = (ds / LEFT_OUT_FILE).read_bytes()
+    (ds / "manifest.json").write_text("{\"shards\": [")  # truncated
+    rep = repair_dataset(ds)
+    assert rep.rebuilt
+    m = json.loads((ds / "manifest.json").read_text())
+    assert m["left_out_count"] == 2 and (ds / LEFT_OUT_FILE).read_bytes() == before
+    assert not any("left out" in x for x in rep.lost), rep.lost
+
+
+def test_a_failure_without_a_class_counts_the_same_in_stats_validate_and_the_summary(rendered, tmp_path):
+    """A failure record written before classes existed: ``internal`` everywhere (stats and
+    validate used to say ``unclassified`` where the run summary and merge said ``internal``)."""
+    import shutil
+
+    from orgdata.pipeline.run import RenderSummary
+    from orgdata.tools.stats import dataset_stats
+    from orgdata.tools.validate import validate_dataset
+
+    ds = tmp_path / "ds"
+    shutil.copytree(rendered[0], ds)
+    m = json.loads((ds / "manifest.json").read_text())
+    assert [f.pop("class") for f in m["failures"]] == ["input"]
+    (ds / "manifest.json").write_text(json.dumps(m, indent=1))
+    want = {"internal": 1}
+    assert dataset_stats(ds)["failures_by_class"] == want
+    assert validate_dataset(ds).failures_by_class == want
+    summary = RenderSummary(out=str(ds), failures=m["failures"], complete=True)
+    assert {k: v for k, v in summary.failures_by_class().items() if v} == want
+    assert summary.exit_code == 1  # not known to be the object's fault
