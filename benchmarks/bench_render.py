@@ -94,8 +94,8 @@ def baseline(src, out, spec, workers):
     store.ensure_manifest(plan)
 
     def one(a):
-        task = {"root": str(out), "object_id": a.object_id, "source": a.source, "spec": plan["spec"],
-                "seed": 0, "renderer": "blender", "spec_hash": plan["spec_hash"]}
+        task = {"root": str(out), "object_id": a.object_id, "source": a.source, "spec": plan.spec,
+                "seed": 0, "renderer": "blender", "spec_hash": plan.spec_hash}
         p = subprocess.run([sys.executable, "-c", _ONE, json.dumps(task)], capture_output=True,
                            text=True, check=True)
         return json.loads(p.stdout.strip().splitlines()[-1])
@@ -103,7 +103,7 @@ def baseline(src, out, spec, workers):
     t0 = time.perf_counter()
     with ThreadPoolExecutor(workers) as ex:
         res = list(ex.map(one, assets))
-    for s in range(plan["num_shards"]):
+    for s in range(plan.num_shards):
         store.finalize_shard(plan, s, spec.job.row_group_rows)
     wall = time.perf_counter() - t0
     return wall, spec.job.views * sum(r["status"] == "done" for r in res), sum(r["render_s"] for r in res)
@@ -150,13 +150,13 @@ def label_bytes(tmp: Path, n_objects: int, views: int) -> None:
     t0 = time.perf_counter()
     try:
         for a in assets:
-            r = worker.render_object(worker.ObjectTask(str(out), a.object_id, a.source, plan["spec"], 0,
-                                                       "blender", spec_hash=plan["spec_hash"]))
+            r = worker.render_object(worker.ObjectTask(str(out), a.object_id, a.source, plan.spec, 0,
+                                                       "blender", spec_hash=plan.spec_hash))
             if r.status != "done":
                 raise SystemExit(f"{a.object_id}: {r.status} {r.reason}")
     finally:
         worker.row_to_record = build
-    for sh in range(plan["num_shards"]):
+    for sh in range(plan.num_shards):
         store.finalize_shard(plan, sh, spec.job.row_group_rows)
     wall = time.perf_counter() - t0
     t5 = pa.concat_tables([pq.read_table(p) for p in sorted((out / "shards").glob("*.parquet"))])

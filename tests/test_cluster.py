@@ -115,7 +115,7 @@ def reference(work):
                        renderer="embree", progress=False)
     assert s.done == N_OBJECTS and s.failed == 0
     assert make_plan(discover_assets([work["inputs"]]), load_spec(work["spec_path"]), 0,
-                     "embree")["num_shards"] == 6
+                     "embree").num_shards == 6
     return out
 
 
@@ -238,7 +238,7 @@ def test_dask_worker_killed_mid_run(work, reference, dask_cluster):
     s = result["summary"]
     # Dask rescheduled the killed worker's object itself: one run, every object reported once.
     assert (s.done, s.failed, s.views) == (N_OBJECTS, 0, N_OBJECTS * VIEWS)
-    assert sorted(r.object_id for r in s.results) == sorted(o[0] for o in store.read_plan()["objects"])
+    assert sorted(r.object_id for r in s.results) == sorted(o.object_id for o in store.read_plan().objects)
     assert killed[0] not in _worker_pids(dask_cluster["address"])  # the nanny started a new one
     # A result the dead worker held but had not sent yet is recomputed by Dask: its object is
     # staged again after its shard was committed; merge removes such leftovers.
@@ -402,9 +402,9 @@ from orgdata.dataset.store import DatasetStore
 from orgdata.pipeline.worker import ObjectTask, render_object
 root, shard = sys.argv[1], int(sys.argv[2])
 plan = DatasetStore(root).read_plan()
-for oid, src, s in plan["objects"]:
-    if s == shard:
-        assert render_object(ObjectTask(root, oid, src, plan["spec"], plan["seed"], "embree")).status == "done"
+for o in plan.objects:
+    if o.shard == shard:
+        assert render_object(ObjectTask(root, o.object_id, o.source, plan.spec, plan.seed, "embree")).status == "done"
 """
 
 _LOCK_WORKER = r"""
@@ -414,8 +414,8 @@ root, start, stop = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 store = DatasetStore(root)
 plan = store.read_plan()
 for s in range(start, stop):
-    oid = plan["objects"][s][0]
-    store.stage_failure(oid, plan["objects"][s][1], f"reason {s}", None, "input")
+    oid = plan.objects[s].object_id
+    store.stage_failure(oid, plan.objects[s].source, f"reason {s}", None, "input")
     assert store.finalize_shard(plan, s, 16)
 """
 
@@ -423,14 +423,15 @@ for s in range(start, stop):
 def test_manifest_lock_under_concurrent_processes(tmp_path):
     """Four processes commit 160 one-object shards into one manifest at the same time: every
     read-modify-write is serialised by the lock, so no update is lost."""
+    from orgdata.dataset.records import PlanObject
     from orgdata.meshes import Asset
 
     n = 160
     spec = load_spec("test")
     assets = [Asset(f"o{i:04d}", f"/nowhere/o{i:04d}.obj") for i in range(n)]
     plan = make_plan(assets, spec, 0, "embree")
-    plan["objects"] = [[a.object_id, a.source, i] for i, a in enumerate(assets)]
-    plan["num_shards"] = n
+    plan.objects = [PlanObject(a.object_id, a.source, i) for i, a in enumerate(assets)]
+    plan.num_shards = n
     store = DatasetStore(tmp_path)
     store.write_or_check_plan(plan)
     store.ensure_manifest(plan)

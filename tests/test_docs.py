@@ -240,7 +240,7 @@ def test_cluster_doc_plan_numbers_come_from_the_code():
     assert m, "docs/cluster.md no longer states the plan of the paper spec"
     n, shards, per, rows = (int(g.replace(",", "")) for g in m.groups())
     p = make_plan([Asset(f"{i:07d}.glb", f"/d/{i:07d}.glb") for i in range(n)], load_spec("paper"), 0)
-    assert (p["num_shards"], p["objects_per_shard"], n * p["views"]) == (shards, per, rows)
+    assert (p.num_shards, p.objects_per_shard, n * p.views) == (shards, per, rows)
 
 
 def test_submitit_recipe_refuses_without_slurm(tmp_path):

@@ -130,7 +130,7 @@ def test_slices_lock_only_their_own_shards(work, tmp_path):
     out = tmp_path / "ds"
     store = DatasetStore(out)
     plan = store.write_or_check_plan(_plan(work))
-    assert plan["num_shards"] >= 4
+    assert plan.num_shards >= 4
     holder = subprocess.Popen(["sleep", "60"])  # a live process on this host holds slice 0 of 2
     try:
         _write_lock(out, "slice-0-of-2", pid=holder.pid, slice=[0, 2])

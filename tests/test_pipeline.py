@@ -230,8 +230,9 @@ def test_discovery_ids_and_plan(tmp_path):
     two = discover_assets([tmp_path / "a", tmp_path / "b"])
     assert [a.object_id for a in two] == ["a/sub/y.GLB", "a/x.obj", "b/x.obj"]
     plan = make_plan(two, _spec(shard_max_bytes=64 * 64 * 3 * 2 * 2), seed=0)
-    assert plan["objects_per_shard"] == 2 and plan["num_shards"] == 2
-    assert [o[2] for o in plan["objects"]] == [0, 0, 1]
+    assert plan.objects_per_shard == 2 and plan.num_shards == 2
+    assert [o.shard for o in plan.objects] == [0, 0, 1]
+    assert [o[2] for o in plan.to_json()["objects"]] == [0, 0, 1]  # plan.json's form
     with pytest.raises(FileNotFoundError, match="does not exist"):
         discover_assets([tmp_path / "nope"])
 

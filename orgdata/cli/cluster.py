@@ -42,11 +42,10 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
         raise UsageProblem(str(e)) from None
     except RemoteUnavailable as e:
         raise SetupFailed(str(e)) from None
-    n = p["num_shards"]
+    n = p.num_shards
     click.echo(f"plan written to {join(store.location, 'plan.json')}")
-    click.echo(f"  objects {len(p['objects'])}, views/object {p['views']}, "
-               f"rows {len(p['objects']) * p['views']}")
-    click.echo(f"  shards {n} ({p['objects_per_shard']} objects each, the last may hold fewer)")
+    click.echo(f"  objects {len(p.objects)}, views/object {p.views}, rows {len(p.objects) * p.views}")
+    click.echo(f"  shards {n} ({p.objects_per_shard} objects each, the last may hold fewer)")
     if left_out:
         from ..meshes import left_out_lines
 

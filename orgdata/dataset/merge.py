@@ -73,13 +73,13 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
     if plan is None:
         raise FileNotFoundError(f"{store.plan_path}: no plan here (run `orgdata plan` or `orgdata render` first)")
     store.ensure_manifest(plan)
-    rep = MergeReport(str(root), num_shards=plan["num_shards"], objects_planned=len(plan["objects"]),
-                      views=plan["views"])
-    row_group_rows = plan["spec"]["job"]["row_group_rows"]
+    rep = MergeReport(str(root), num_shards=plan.num_shards, objects_planned=len(plan.objects),
+                      views=plan.views)
+    row_group_rows = plan.spec["job"]["row_group_rows"]
     entries = store.entries(plan)
     m0 = store.read_manifest()
     committed0, retrying0 = store.committed_shards(m0), store.retrying(m0)
-    for s in range(plan["num_shards"]):
+    for s in range(plan.num_shards):
         reopened = [e.object_id for e in entries if e.shard == s and e.object_id in retrying0]
         if s not in committed0 or reopened:
             if store.finalize_shard(plan, s, row_group_rows):
@@ -107,9 +107,9 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
             if verify_sha256 and sha256_file(path) != sh["sha256"]:
                 rep.problems.append(f"shard {sh['index']}: sha256 differs from the manifest")
             t = pq.read_table(path, columns=["object_id", "view"])
-            if t.num_rows != sh["rows"] or t.num_rows != plan["views"] * len(sh["objects"]):
+            if t.num_rows != sh["rows"] or t.num_rows != plan.views * len(sh["objects"]):
                 rep.problems.append(f"shard {sh['index']}: {t.num_rows} rows, manifest says "
-                                    f"{sh['rows']} ({len(sh['objects'])} objects × {plan['views']} views)")
+                                    f"{sh['rows']} ({len(sh['objects'])} objects × {plan.views} views)")
             wrong = [o for o in set(t.column("object_id").to_pylist()) if planned.get(o) != sh["index"]]
             if wrong:
                 rep.problems.append(f"shard {sh['index']}: holds objects planned elsewhere, e.g. {wrong[0]}")
@@ -141,7 +141,7 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
                     if p.exists():
                         p.unlink(missing_ok=True)
                         rep.cleaned += 1
-        m["complete"] = rep.complete and len(committed) == plan["num_shards"] and not retrying
+        m["complete"] = rep.complete and len(committed) == plan.num_shards and not retrying
         m["merged"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         atomic_write_json(store.manifest_path, m, store.tmp_dir)
     return rep

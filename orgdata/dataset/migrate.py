@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 
 from . import format as fmt
 from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
+from .records import Plan
 from .store import DatasetStore, write_shard
 
 __all__ = ["MigrateReport", "MigrateRefused", "migrate_dataset", "migrate_record"]
@@ -87,8 +88,8 @@ def migrate_dataset(src, dst, progress: bool = True) -> MigrateReport:
     src, dst = Path(src), Path(dst)
     _check_places(src, dst)
     manifest = json.loads((src / "manifest.json").read_text())
-    plan = json.loads((src / "plan.json").read_text())
-    rg_rows = int(plan["spec"]["job"]["row_group_rows"])
+    plan = Plan.read(src / "plan.json")
+    rg_rows = int(plan.spec["job"]["row_group_rows"])
     rep = MigrateReport(str(src), str(dst))
     out = DatasetStore(dst)
     out.ensure_dirs()

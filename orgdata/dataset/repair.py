@@ -19,7 +19,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
-from .records import Failure, FailureClass
+from .records import Failure, FailureClass, Plan
 from .store import DatasetStore, ManifestDamaged
 
 __all__ = ["repair_dataset", "RepairReport"]
@@ -92,7 +92,7 @@ def repair_dataset(root: str | Path, verify: bool = False) -> RepairReport:
         except ManifestDamaged:
             manifest, damaged = {}, True
         if manifest:
-            for problem in store.check_committed(plan, set(range(plan["num_shards"])), verify=verify):
+            for problem in store.check_committed(plan, set(range(plan.num_shards)), verify=verify):
                 rep.fixed.append(f"{problem}: taken out of the manifest, its objects are rendered again")
         else:
             _rebuild(store, plan, verify, damaged, rep)
@@ -104,13 +104,13 @@ def repair_dataset(root: str | Path, verify: bool = False) -> RepairReport:
     return rep
 
 
-def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: RepairReport) -> None:
+def _rebuild(store: DatasetStore, plan: Plan, verify: bool, damaged: bool, rep: RepairReport) -> None:
     rep.rebuilt = True
     if damaged:
         kept = _move_aside(store, store.manifest_path)
         rep.fixed.append(f"the damaged manifest.json was moved to {kept.relative_to(store.root)}")
     m = store._new_manifest(plan)
-    views = int(plan["views"])
+    views = plan.views
     for path in store.shard_files():
         index = _shard_index(path)
         members = store.shard_members(plan, index) if index is not None else []
@@ -132,7 +132,7 @@ def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: 
         have: dict[str, set[int]] = {}
         for o, v in zip(ids, vs):
             have.setdefault(o, set()).add(int(v))
-        wrong = (hashes - {plan["spec_hash"]} or set(have) - set(member_ids)
+        wrong = (hashes - {plan.spec_hash} or set(have) - set(member_ids)
                  or any(v != set(range(views)) for v in have.values()) or len(ids) != views * len(have))
         if wrong:
             kept = _move_aside(store, path)
@@ -160,7 +160,7 @@ def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: 
     m["shards"].sort(key=lambda s: s["index"])
     m["objects_done"] = sorted(set(m["objects_done"]))
     committed = {s["index"] for s in m["shards"]}
-    absent = [i for i in range(plan["num_shards"]) if i not in committed]
+    absent = [i for i in range(plan.num_shards) if i not in committed]
     reopened = sorted(m["retrying"])
     if reopened:
         rep.lost.append(f"the failure records of {len(reopened)} objects of committed shards (e.g. "

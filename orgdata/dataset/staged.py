@@ -59,7 +59,7 @@ import pyarrow as pa
 from ..errors import SetupError
 from .remote import is_remote, join, s3_settings
 from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
-from .records import LEFT_OUT_FILE
+from .records import LEFT_OUT_FILE, Plan
 from .store import DatasetLocked, DatasetStore, PlanMismatch, RunLock, slice_shards
 
 __all__ = ["RemoteUnavailable", "Conflict", "Bucket", "StagedStore", "RemoteRunLock", "overlay",
@@ -304,7 +304,8 @@ class StagedStore(DatasetStore):
         """Check the bucket, then bring the staging folder up to the bucket's plan and manifest:
         the bucket is the truth except for shards committed here and not uploaded yet."""
         self.bucket.check()
-        remote_plan, _ = self.bucket.get_json("plan.json")
+        remote_json, _ = self.bucket.get_json("plan.json")
+        remote_plan = Plan.from_json(remote_json) if remote_json is not None else None
         self.ensure_dirs()
         with self.lock():
             mark = self.root / "destination.txt"  # which dataset this staging folder is for
@@ -320,7 +321,7 @@ class StagedStore(DatasetStore):
                     "(its plan.json differs from the bucket's): remove that folder, or pass another "
                     "--stage folder")
             if remote_plan is not None and local_plan is None:
-                atomic_write_json(self.plan_path, remote_plan, self.tmp_dir)
+                remote_plan.write(self.plan_path, self.tmp_dir)
             if not self.left_out_path.is_file():
                 data, _ = self.bucket.get(LEFT_OUT_FILE)
                 if data is not None:
@@ -373,7 +374,7 @@ class StagedStore(DatasetStore):
             held = self.run_lock_held
             if held is not None and held.lost:
                 raise DatasetLocked(held.lost)
-            shards = self.my_shards if self.my_shards is not None else set(range(plan["num_shards"]))
+            shards = self.my_shards if self.my_shards is not None else set(range(plan.num_shards))
             members = {e.object_id for s in shards for e in self.shard_members(plan, s)}
             for attempt in range(50):
                 remote_m, etag = self.bucket.get_json("manifest.json")
@@ -401,7 +402,7 @@ class StagedStore(DatasetStore):
                 self._logs_up.add(log)
 
     # --- the store's operations, published --------------------------------------------------------
-    def write_or_check_plan(self, plan: dict) -> dict:
+    def write_or_check_plan(self, plan: Plan) -> dict:
         if not self._synced:
             self.sync_down()
         try:
@@ -411,15 +412,15 @@ class StagedStore(DatasetStore):
         theirs, _ = self.bucket.get_json("plan.json")
         if theirs is None:
             try:
-                self.bucket.put_json("plan.json", out, if_none_match=True)
+                self.bucket.put_json("plan.json", out.to_json(), if_none_match=True)
             except Conflict:  # another host planned it at the same moment
                 theirs, _ = self.bucket.get_json("plan.json")
-        if theirs is not None and theirs != out:
+        if theirs is not None and Plan.from_json(theirs) != out:
             raise PlanMismatch(f"{self.location} holds another dataset's plan.json (written by "
                                f"another run meanwhile); the staging folder {self.root} was planned differently")
         return out
 
-    def ensure_manifest(self, plan: dict, left_out=None) -> dict:
+    def ensure_manifest(self, plan: Plan, left_out=None) -> dict:
         out = super().ensure_manifest(plan, left_out)
         if self.left_out_path.is_file():  # written once: uploaded unless the bucket has one
             with contextlib.suppress(Conflict):
@@ -427,7 +428,7 @@ class StagedStore(DatasetStore):
         self.publish()
         return out
 
-    def check_committed(self, plan: dict, shards: set[int], verify: bool = False) -> list[str]:
+    def check_committed(self, plan: Plan, shards: set[int], verify: bool = False) -> list[str]:
         # one listing for every shard, not a HEAD each
         self._remote_sizes, self._listed_at = self.bucket.list("shards"), time.monotonic()
         out = super().check_committed(plan, shards, verify)
@@ -436,22 +437,22 @@ class StagedStore(DatasetStore):
         found, self.notes = self.notes, []  # staged shards publishing set aside, said once
         return found + out
 
-    def reopen_failures(self, plan: dict, shards: set[int], classes: set[str]) -> list[str]:
+    def reopen_failures(self, plan: Plan, shards: set[int], classes: set[str]) -> list[str]:
         out = super().reopen_failures(plan, shards, classes)
         if out:
             self.publish()
         return out
 
-    def finalize_shard(self, plan: dict, index: int, row_group_rows: int) -> bool:
+    def finalize_shard(self, plan: Plan, index: int, row_group_rows: int) -> bool:
         before = self.manifest_path.stat().st_mtime_ns if self.manifest_path.exists() else None
         out = super().finalize_shard(plan, index, row_group_rows)
         if out and self.manifest_path.stat().st_mtime_ns != before:  # a new commit
             self.publish()
         return out
 
-    def run_lock(self, plan: dict, slice_index: int | None = None, num_slices: int | None = None,
+    def run_lock(self, plan: Plan, slice_index: int | None = None, num_slices: int | None = None,
                  break_lock: bool = False) -> "RemoteRunLock":
-        self.my_shards = set(slice_shards(plan["num_shards"], slice_index, num_slices))
+        self.my_shards = set(slice_shards(plan.num_shards, slice_index, num_slices))
         self.run_lock_held = RemoteRunLock(self, plan, slice_index, num_slices, break_lock)
         return self.run_lock_held
 
@@ -493,7 +494,7 @@ class RemoteRunLock(RunLock):
     """:class:`RunLock` on the staging folder plus ``locks/<slice>.json`` in the bucket (see the
     module docstring). ``lost`` is a message once another run broke the bucket's lock."""
 
-    def __init__(self, store: StagedStore, plan: dict, slice_index, num_slices, break_lock: bool):
+    def __init__(self, store: StagedStore, plan: Plan, slice_index, num_slices, break_lock: bool):
         self.lost: str | None = None
         self._etag: str | None = None
         self.bucket = store.bucket
@@ -503,7 +504,7 @@ class RemoteRunLock(RunLock):
     def rel(self) -> str:
         return f"locks/{self.name}.json"
 
-    def _acquire(self, plan: dict, break_lock: bool) -> None:
+    def _acquire(self, plan: Plan, break_lock: bool) -> None:
         super()._acquire(plan, break_lock)  # the staging folder's lock (same host) and heartbeat
         self.store_name = self.store.location
         try:
@@ -519,7 +520,7 @@ class RemoteRunLock(RunLock):
                 if data is not None:
                     yield rel, data, etag
 
-    def _acquire_remote(self, plan: dict, break_lock: bool) -> None:
+    def _acquire_remote(self, plan: Plan, break_lock: bool) -> None:
         b = self.bucket
         for attempt in range(5):
             for rel, data, etag in [(self.rel, *b.get(self.rel)), *self._others()]:

@@ -28,7 +28,6 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow as pa
@@ -36,7 +35,8 @@ import pyarrow.parquet as pq
 
 from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
 from .format import FORMAT_VERSION, SCHEMA, conform
-from .records import LEFT_OUT_FILE, FailureClass, LeftOutList, Manifest, Plan, read_left_out, write_left_out
+from .records import (LEFT_OUT_FILE, FailureClass, LeftOutList, Manifest, Plan, PlanObject, read_left_out,
+                      write_left_out)
 
 __all__ = ["DatasetStore", "PlanMismatch", "ManifestDamaged", "DatasetLocked", "RunLock",
            "object_key", "write_shard",
@@ -99,12 +99,8 @@ def _normalised(spec: dict) -> dict:
         return spec
 
 
-@dataclass(frozen=True)
-class ObjectEntry:
-    object_id: str
-    source: str
-    shard: int
-    up_axis: str = "y"  # a plan lists it (4th item) only when it is not y
+#: One planned object (its id, source, shard and up axis): :class:`~orgdata.dataset.records.PlanObject`.
+ObjectEntry = PlanObject
 
 
 class DatasetStore:
@@ -141,12 +137,10 @@ class DatasetStore:
                 fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
     # --- plan ------------------------------------------------------------------------------
-    def read_plan(self) -> dict | None:
-        if not self.plan_path.exists():
-            return None
-        return json.loads(self.plan_path.read_text())
+    def read_plan(self) -> Plan | None:
+        return Plan.read(self.plan_path)
 
-    def write_or_check_plan(self, plan: dict) -> dict:
+    def write_or_check_plan(self, plan: Plan) -> Plan:
         """Write ``plan`` if none exists; otherwise refuse unless the spec's identity, the seed,
         the renderer and the objects match. Returns the plan in force (the stored one: its
         ``spec_hash`` is what rows carry, also when a newer orgdata computes hashes over more keys)."""
@@ -154,44 +148,44 @@ class DatasetStore:
         with self.lock():
             old = self.read_plan()
             if old is None:
-                atomic_write_json(self.plan_path, plan, self.tmp_dir)
+                plan.write(self.plan_path, self.tmp_dir)
                 return plan
             problems = []
             diff = []
-            if old["spec_hash"] != plan["spec_hash"]:
+            if old.spec_hash != plan.spec_hash:
                 from ..spec import spec_diff
 
                 # absent keys take their defaults: a key added to the schema later defaults to
                 # what older orgdata did, so such a dataset still resumes
-                diff = spec_diff(_normalised(old["spec"]), _normalised(plan["spec"]))
+                diff = spec_diff(_normalised(old.spec), _normalised(plan.spec))
             if diff:
                 shown = "; ".join(f"{k}: {a!r} (this dataset) vs {b!r} (requested)" for k, a, b in diff[:12])
                 if len(diff) > 12:
                     shown += f"; ... {len(diff) - 12} more"
                 problems.append(f"the spec differs in {len(diff)} key(s) that change the rows: {shown}")
-            if old["seed"] != plan["seed"]:
-                problems.append(f"seed: {old['seed']} (this dataset) vs {plan['seed']} (requested)")
-            if old.get("renderer", "blender") != plan.get("renderer", "blender"):
-                problems.append(f"renderer: {old.get('renderer', 'blender')} (this dataset) vs "
-                                f"{plan.get('renderer', 'blender')} (requested)")
-            if not problems and old["objects"] != plan["objects"]:
-                a = {o[0] for o in old["objects"]}
-                b = {o[0] for o in plan["objects"]}
-                moved = [(o, n) for o, n in zip(old["objects"], plan["objects"]) if o[1] != n[1]]
-                axis = {e.object_id: e.up_axis for e in self.entries(old)}
-                turned = [(e.object_id, axis.get(e.object_id), e.up_axis) for e in self.entries(plan)
+            if old.seed != plan.seed:
+                problems.append(f"seed: {old.seed} (this dataset) vs {plan.seed} (requested)")
+            if old.renderer_name != plan.renderer_name:
+                problems.append(f"renderer: {old.renderer_name} (this dataset) vs "
+                                f"{plan.renderer_name} (requested)")
+            if not problems and old.objects != plan.objects:
+                a = {o.object_id for o in old.objects}
+                b = {o.object_id for o in plan.objects}
+                moved = [(o, n) for o, n in zip(old.objects, plan.objects) if o.source != n.source]
+                axis = {e.object_id: e.up_axis for e in old.objects}
+                turned = [(e.object_id, axis.get(e.object_id), e.up_axis) for e in plan.objects
                           if axis.get(e.object_id, "y") != e.up_axis]
                 if a == b and not moved and turned:
                     oid, was, now = turned[0]
                     problems.append(f"the up axis of {len(turned)} object(s) differs ({oid}: {was} in "
                                     f"this dataset, {now} requested); the up axis changes the rows")
                 elif a == b and moved:  # e.g. a cluster node that mounts the inputs elsewhere
-                    problems.append(f"the input files are at other paths ({moved[0][1][1]} was planned "
-                                    f"as {moved[0][0][1]}; {len(moved)} differ): every slice must see "
+                    problems.append(f"the input files are at other paths ({moved[0][1].source} was planned "
+                                    f"as {moved[0][0].source}; {len(moved)} differ): every slice must see "
                                     "the inputs under the same absolute paths")
                 else:
                     problems.append(f"the object set changed ({len(b - a)} new, {len(a - b)} missing, "
-                                    f"{len(old['objects'])} planned before)")
+                                    f"{len(old.objects)} planned before)")
             if problems:
                 raise PlanMismatch(f"{self.root} already holds a dataset made differently: "
                                    + "; ".join(problems) + ". Use another --out directory "
@@ -200,10 +194,10 @@ class DatasetStore:
             return old
 
     @staticmethod
-    def entries(plan: dict) -> list[ObjectEntry]:
-        return [ObjectEntry(o[0], o[1], int(o[2]), o[3] if len(o) > 3 else "y") for o in plan["objects"]]
+    def entries(plan: Plan) -> list[ObjectEntry]:
+        return list(plan.objects)
 
-    def shard_members(self, plan: dict, index: int) -> list[ObjectEntry]:
+    def shard_members(self, plan: Plan, index: int) -> list[ObjectEntry]:
         """The entries of shard ``index``, grouped once per plan: :meth:`finalize_shard` runs
         after every object, and walking the whole plan each time is O(plan) per object."""
         if self._by_shard is None or self._by_shard[0] is not plan:
@@ -236,13 +230,13 @@ class DatasetStore:
     def left_out_path(self) -> Path:
         return self.root / LEFT_OUT_FILE
 
-    def _new_manifest(self, plan: dict) -> dict:
+    def _new_manifest(self, plan: Plan) -> dict:
         """An empty manifest for ``plan``; the files left out are counted from
         :data:`~orgdata.dataset.records.LEFT_OUT_FILE` (listed there, not here)."""
         from .. import __version__
 
         count = len(read_left_out(self.root)) if self.left_out_path.is_file() else 0
-        return Manifest(__version__, FORMAT_VERSION, Plan.from_json(plan), left_out_count=count,
+        return Manifest(__version__, FORMAT_VERSION, plan, left_out_count=count,
                         created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())).to_json()
 
     # --- staging ------------------------------------------------------------------------------
@@ -329,7 +323,7 @@ class DatasetStore:
             table.append(execution)
         return table.index(execution)
 
-    def reopen_failures(self, plan: dict, shards: set[int], classes: set[str]) -> list[str]:
+    def reopen_failures(self, plan: Plan, shards: set[int], classes: set[str]) -> list[str]:
         """Move the failures of ``classes`` in ``shards`` to ``retrying`` so they are rendered
         again; their shard is rewritten (whole, atomically) once the new attempts are staged.
         Returns the reopened object ids. Survives a kill: ``retrying`` is in the manifest."""
@@ -364,7 +358,7 @@ class DatasetStore:
         rewritten from old and new rows has one schema."""
         return conform(pq.read_table(path), SCHEMA, str(path))
 
-    def finalize_shard(self, plan: dict, index: int, row_group_rows: int) -> bool:
+    def finalize_shard(self, plan: Plan, index: int, row_group_rows: int) -> bool:
         """Assemble shard ``index`` from staging if all its objects are staged. Returns True
         if the shard is committed after the call, False if there was nothing to commit yet (or
         nothing staged: a committed shard called again answers False). Safe to call from several
@@ -437,7 +431,7 @@ class DatasetStore:
             manifest["failures"].sort(key=lambda f: f["object_id"])
             for e in waiting:
                 retrying.pop(e.object_id, None)  # the manifest's own dict, when it has one
-            manifest["complete"] = (len(self.committed_shards(manifest)) == plan["num_shards"]
+            manifest["complete"] = (len(self.committed_shards(manifest)) == plan.num_shards
                                     and not retrying)
             manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
             atomic_write_json(self.manifest_path, manifest, self.tmp_dir)
@@ -451,7 +445,7 @@ class DatasetStore:
         """The ``shard-*.parquet`` files under ``shards/`` (committed or left by a lost manifest)."""
         return sorted(self.shards_dir.glob("shard-*.parquet")) if self.shards_dir.is_dir() else []
 
-    def ensure_manifest(self, plan: dict, left_out=None) -> dict:
+    def ensure_manifest(self, plan: Plan, left_out=None) -> dict:
         """The manifest, created empty for a new dataset. A missing manifest next to shard files
         is a lost one (they would be rendered again): :class:`ManifestDamaged`. ``left_out``
         (:class:`orgdata.meshes.LeftOut` values): written to ``left_out.json`` with the new
@@ -491,7 +485,7 @@ class DatasetStore:
             (self.root / "damaged").mkdir(exist_ok=True)
             os.replace(path, self.root / "damaged" / f"{path.name}.{int(time.time())}")
 
-    def check_committed(self, plan: dict, shards: set[int], verify: bool = False) -> list[str]:
+    def check_committed(self, plan: Plan, shards: set[int], verify: bool = False) -> list[str]:
         """Check that each committed shard of ``shards`` exists with its recorded size (and its
         recorded sha256 when ``verify``). A shard that does not is taken out of the manifest so
         its objects are rendered again (identical rows): its file, if any, moves to ``damaged/``,
@@ -540,7 +534,7 @@ class DatasetStore:
     def locks_dir(self) -> Path:
         return self.root / "locks"
 
-    def run_lock(self, plan: dict, slice_index: int | None = None, num_slices: int | None = None,
+    def run_lock(self, plan: Plan, slice_index: int | None = None, num_slices: int | None = None,
                  break_lock: bool = False) -> "RunLock":
         """Take the lock of this run's shards (its slice, or all of them); see :class:`RunLock`.
         Raises :class:`DatasetLocked` naming the holder when a live run holds any of them."""
@@ -585,7 +579,7 @@ class RunLock:
     Use as a context manager; :meth:`release` removes the file (a killed run leaves it behind,
     which the next run on the same host takes over)."""
 
-    def __init__(self, store: DatasetStore, plan: dict, slice_index, num_slices, break_lock: bool):
+    def __init__(self, store: DatasetStore, plan: Plan, slice_index, num_slices, break_lock: bool):
         import socket
         import sys
         import threading
@@ -594,7 +588,7 @@ class RunLock:
         self.store_name = str(store.root)  # how messages name the dataset
         self.name = "all" if num_slices is None else f"slice-{slice_index}-of-{num_slices}"
         self.path = store.locks_dir / f"{self.name}.json"
-        self.shards = set(slice_shards(plan["num_shards"], slice_index, num_slices))
+        self.shards = set(slice_shards(plan.num_shards, slice_index, num_slices))
         now = time.time()
         self.record = {"host": socket.gethostname(), "pid": os.getpid(),
                        "process_start": _process_start(os.getpid()),
@@ -613,7 +607,7 @@ class RunLock:
         return (f"pid {h.get('pid')} on {h.get('host')}, started {h.get('started')} ({what}"
                 + (f", Slurm job {h['slurm_job']}" if h.get("slurm_job") else "") + ")")
 
-    def judge(self, h: dict, where: str, plan: dict, break_lock: bool) -> str | None:
+    def judge(self, h: dict, where: str, plan: Plan, break_lock: bool) -> str | None:
         """What to do about the lock record ``h`` (found at ``where``) of another run: None when
         its shards do not overlap this run's, a note when it may be taken over or broken (see the
         class docstring); raises :class:`DatasetLocked` naming its holder otherwise."""
@@ -622,7 +616,7 @@ class RunLock:
         from ..tempdirs import pid_alive
 
         sl = h.get("slice")
-        theirs = set(slice_shards(plan["num_shards"], sl[0] if sl else None, sl[1] if sl else None))
+        theirs = set(slice_shards(plan.num_shards, sl[0] if sl else None, sl[1] if sl else None))
         if not theirs & self.shards:
             return None
         who = self._holder_text(h)
@@ -652,7 +646,7 @@ class RunLock:
             "for it to finish, or render another slice; two runs of the same shards would "
             "render every object twice.")
 
-    def _acquire(self, plan: dict, break_lock: bool) -> None:
+    def _acquire(self, plan: Plan, break_lock: bool) -> None:
         store = self.store
         store.locks_dir.mkdir(parents=True, exist_ok=True)
         with store.lock():

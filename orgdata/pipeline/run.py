@@ -15,7 +15,7 @@ from concurrent.futures import CancelledError
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, failures_by_class
+from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
 from ..errors import FAILURE_CLASSES, SetupError
@@ -40,20 +40,16 @@ _THREAD_CAPS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _TMP_PREFIXES = ("orgdata_blender_", "orgdata_embree_")
 
 
-def make_plan(assets: list[Asset], spec: RenderSpec, seed: int, renderer: str = "blender") -> dict:
+def make_plan(assets: list[Asset], spec: RenderSpec, seed: int, renderer: str = "blender") -> Plan:
     """Deterministic plan: objects sorted by id, consecutive runs of them per shard, the shard
     size derived from the spec only (so every machine computes the same plan)."""
     assets = sorted(assets, key=lambda a: a.object_id)
     view_bytes = spec.image.width * spec.image.height * _EST_BYTES_PER_PIXEL
     per_shard = max(1, int(spec.job.shard_max_bytes // (view_bytes * spec.job.views)))
-    # The up axis changes the rows (identity); it is listed only where it is not the default
-    # `y`, so plans of folders made before it existed stay valid.
-    objects = [[a.object_id, a.source, i // per_shard] + ([a.up_axis] if a.up_axis != "y" else [])
-               for i, a in enumerate(assets)]
+    objects = [PlanObject(a.object_id, a.source, i // per_shard, a.up_axis) for i, a in enumerate(assets)]
     num_shards = (len(assets) + per_shard - 1) // per_shard
-    return {"spec": spec.to_dict(), "spec_hash": spec.hash, "seed": int(seed),
-            "views": spec.job.views, "renderer": renderer, "objects_per_shard": per_shard,
-            "num_shards": num_shards, "objects": objects}
+    return Plan(spec=spec.to_dict(), spec_hash=spec.hash, seed=int(seed), views=spec.job.views,
+                renderer=renderer, objects_per_shard=per_shard, num_shards=num_shards, objects=objects)
 
 
 @dataclass
@@ -283,7 +279,7 @@ def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, 
     store = open_store(out, stage)
     try:
         plan = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
-        my_shards = set(slice_shards(plan["num_shards"], slice_index, num_slices))
+        my_shards = set(slice_shards(plan.num_shards, slice_index, num_slices))
         lock = store.run_lock(plan, slice_index, num_slices, break_lock=break_lock)
     except OSError as e:
         _raise_if_environment(e, store)
@@ -318,7 +314,7 @@ class _RunState:
     """What the abort path needs to end a run cleanly (see :func:`_abort`)."""
 
     store: DatasetStore
-    plan: dict
+    plan: Plan
     my_shards: set
     backend: str
     spec: RenderSpec
@@ -459,9 +455,9 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
     def task(e):
         a = asset_of.get(e.object_id)
         meta = dataclasses.asdict(a.meta) if a is not None else None
-        return ObjectTask(str(store.root), e.object_id, e.source, task_spec, plan["seed"], renderer,
+        return ObjectTask(str(store.root), e.object_id, e.source, task_spec, plan.seed, renderer,
                           up_axis=e.up_axis, meta=meta, problem=a.problem if a is not None else "",
-                          spec_hash=plan["spec_hash"])
+                          spec_hash=plan.spec_hash)
 
     isolate: set[str] = set()
     pending = list(todo)
@@ -528,7 +524,7 @@ def _is_env_reason(reason: str) -> bool:
     return "This is the machine, not an object" in reason
 
 
-def _report_other_slices(store: DatasetStore, plan: dict, my_shards: set, say) -> None:
+def _report_other_slices(store: DatasetStore, plan: Plan, my_shards: set, say) -> None:
     """Committed shards of other slices whose file is gone: said, not touched (their slice's own
     run renders them again)."""
     manifest = store.read_manifest()
@@ -545,8 +541,8 @@ def _warn_free_space(store: DatasetStore, spec: RenderSpec, objects: int, say) -
     (views × bytes per view of the spec, as estimated for the shard size). A staging folder
     holds the open shards' objects and a shard waiting for its upload, not the dataset."""
     if isinstance(store, StagedStore):
-        plan = store.read_plan() or {}
-        objects = min(objects, 2 * int(plan.get("objects_per_shard", objects)))
+        plan = store.read_plan()
+        objects = min(objects, 2 * (plan.objects_per_shard if plan is not None else objects))
     need = objects * spec.job.views * spec.image.width * spec.image.height * _EST_BYTES_PER_PIXEL
     free = free_bytes(store.root)
     if free is not None and free < need:
