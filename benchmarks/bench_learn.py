@@ -24,6 +24,7 @@ from _report import Report  # noqa: E402
 from orgdata.model._testdata import write_shards  # noqa: E402
 from orgdata.model.data import ShardDataset  # noqa: E402
 from orgdata.model.targets import CHANNELS  # noqa: E402
+from orgdata.model.augment import AugmentConfig  # noqa: E402
 from orgdata.model.train import TrainConfig, load_checkpoint, train  # noqa: E402
 
 DESCRIPTION = """\
@@ -126,7 +127,7 @@ def main():
     cfg = TrainConfig(model="tiny", steps=a.steps, batch_size=a.batch_size, size=a.size, lr=a.lr,
                       workers=a.workers, val_every=max(1, a.steps // 4), val_batches=8,
                       ckpt_every=max(1, a.steps // 10), log_every=50, seed=0, device="cpu",
-                      **({} if a.rotate_deg is None else {"rotate_deg": a.rotate_deg}))
+                      **({} if a.rotate_deg is None else {"augment": AugmentConfig(rotate_deg=a.rotate_deg)}))
     run = work / f"run-{int(time.time())}"
     cpu0, t1 = cpu_seconds(), time.perf_counter()
     train(data, cfg, run, progress=sys.stderr.isatty())

@@ -10,7 +10,9 @@ pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("one_torch_thread")]
 
 from orgdata.dataset.splits import split_of  # noqa: E402
 from orgdata.model._testdata import write_shards  # noqa: E402
+from orgdata.model.augment import AugmentConfig  # noqa: E402
 from orgdata.model.train import (  # noqa: E402
+    AUGMENT_KEYS,
     config_from_dict,
     TrainConfig, latest_checkpoint, load_checkpoint, load_config, masked_mse, train)
 
@@ -29,7 +31,8 @@ def _cfg(**kw):
     base = dict(model="tiny", steps=6, batch_size=2, size=32, workers=0,
                 val_every=3, val_batches=2, ckpt_every=3, log_every=1, seed=11, device="cpu")
     base.update(kw)
-    return TrainConfig(**base)
+    aug = {k: base.pop(k) for k in AUGMENT_KEYS if k in base}  # flat, as in a config file
+    return TrainConfig(**base, augment=AugmentConfig(**aug))
 
 
 def _log(run):
@@ -271,3 +274,21 @@ def test_cli_init_reports_what_it_loaded(shards, tmp_path):
     assert init["kind"] == "huggingface" and init["loaded"] == 192 and init["ignored"] == ["classifier.bias",
                                                                                             "classifier.weight"]
     assert init["missing"] and not any(k.startswith("encoder.") for k in init["missing"])
+
+
+def test_augment_keys_stay_flat_in_config_files_and_config_json(tmp_path):
+    """TrainConfig holds an AugmentConfig; files and config.json keep its keys at the top level
+    (in the order runs recorded them), and a file's augment keys reach the training views."""
+    d = TrainConfig().to_dict()
+    keys = list(d)
+    assert "augment" not in d
+    assert keys[keys.index("seed") + 1:keys.index("device")] == [
+        "flip_p", "crop_scale", "brightness", "contrast", "saturation", "rotate_deg"]
+    assert config_from_dict(d) == TrainConfig()
+    p = tmp_path / "c.toml"
+    p.write_text('base = "tiny"\nflip_p = 0.0\ncrop_scale = [0.9, 1.0]\nrotate_deg = 5\n')
+    cfg = load_config(p)
+    assert cfg.augment == AugmentConfig(flip_p=0.0, crop_scale=(0.9, 1.0), rotate_deg=5.0)
+    assert cfg.model == "tiny" and cfg.to_dict()["rotate_deg"] == 5.0
+    with pytest.raises(ValueError, match=r"rotate_deg' must be within"):
+        config_from_dict({"rotate_deg": 90})

@@ -116,3 +116,29 @@ def test_a_failure_without_a_class_counts_the_same_in_stats_validate_and_the_sum
     summary = RenderSummary(out=str(ds), failures=m["failures"], complete=True)
     assert {k: v for k, v in summary.failures_by_class().items() if v} == want
     assert summary.exit_code == 1  # not known to be the object's fault
+
+
+def test_the_cli_builds_the_request_the_library_builds_by_default(tmp_path):
+    """``orgdata render IN --out OUT`` asks for what ``render_dataset(IN, OUT, spec)`` does:
+    every default (renderer, backend, workers, seed, ...) is the library's."""
+    import dataclasses
+
+    from orgdata.cli.render import render, render_request
+    from orgdata.meshes import discover
+    from orgdata.pipeline.run import DEFAULT_RENDERER, RenderRequest
+
+    write_procedural_assets(tmp_path / "in", 1, seed=1)
+    found = discover([tmp_path / "in"])
+    ctx = render.make_context("render", [str(tmp_path / "in"), "--out", str(tmp_path / "ds")])
+    spec = load_spec("preview")  # the command's default spec
+    req = render_request(ctx.params, spec, None, found.assets, found.left_out)
+    lib = RenderRequest(inputs=(str(tmp_path / "in"),), out=str(tmp_path / "ds"), spec=spec,
+                        assets=tuple(found.assets), left_out=tuple(found.left_out))
+    assert req.echo is not None  # the command's notes go to stderr
+    assert dataclasses.replace(req, echo=None) == lib
+    assert req.renderer == DEFAULT_RENDERER
+    # and a flag reaches its field
+    ctx = render.make_context("render", [str(tmp_path / "in"), "--out", "o", "--renderer", "embree",
+                                         "--workers", "3", "--quiet"])
+    req = render_request(ctx.params, spec, None, found.assets, found.left_out)
+    assert (req.renderer, req.workers, req.progress) == ("embree", 3, False)

@@ -54,7 +54,7 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
     from ..signals import exit_code
     from ..errors import FAILURE_CLASSES, RETRY_DEFAULT_CLASSES, SetupError
     from ..pipeline.backends import BackendUnavailable
-    from ..pipeline.run import render_dataset
+    from ..pipeline.run import render as run_render
     from ..spec import SpecError, load_spec
 
     classes = None
@@ -83,14 +83,9 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
         sys.exit(exit_code(e.signum))
     if note:
         click.echo(f"objects: {note}", err=True)
+    req = render_request(click.get_current_context().params, spec, classes, assets, left_out)
     try:
-        summary = render_dataset(list(inputs), out, spec, seed=seed, workers=workers, limit=limit,
-                                 renderer=renderer, backend=backend, address=address,
-                                 slice_index=slice_index, num_slices=num_slices,
-                                 progress=not quiet, assets=assets, retry_failed=classes,
-                                 echo=lambda m: click.echo(m, err=True), left_out=left_out,
-                                 verify=verify,
-                                 break_lock=break_lock, stage=stage)
+        summary = run_render(req)
     except RunInterrupted as e:
         click.echo(f"render: {e}; resume with: {rerun_command()}", err=True)
         if backend != "loky":
@@ -115,3 +110,18 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
     click.echo(summary.table())
     sys.exit(summary.exit_code)
 
+
+def render_request(params: dict, spec, retry_classes, assets, left_out):
+    """The :class:`~orgdata.pipeline.run.RenderRequest` of ``orgdata render`` from its parsed
+    ``params`` (click's), the loaded ``spec`` (views applied), the failure classes to retry and
+    the objects resolved from the inputs. The one place the command's options become a request."""
+    from ..pipeline.run import RenderRequest
+
+    return RenderRequest(
+        inputs=tuple(params["inputs"]), out=params["out"], spec=spec, seed=params["seed"],
+        workers=params["workers"], limit=params["limit"], device=params["device"],
+        renderer=params["renderer"], backend=params["backend"], address=params["address"],
+        slice_index=params["slice_index"], num_slices=params["num_slices"],
+        progress=not params["quiet"], assets=tuple(assets), retry_failed=retry_classes,
+        echo=lambda m: click.echo(m, err=True), left_out=tuple(left_out), verify=params["verify"],
+        break_lock=params["break_lock"], stage=params["stage"])

@@ -42,7 +42,7 @@ from .stream import LOADERS, ResumeRefused, stream_loader
 from .network import build_network, count_parameters
 from .objectives import OBJECTIVES, get_objective
 
-__all__ = ["TrainConfig", "BUILTIN_CONFIGS", "load_config", "masked_mse", "train", "evaluate",
+__all__ = ["TrainConfig", "AUGMENT_KEYS", "BUILTIN_CONFIGS", "load_config", "masked_mse", "train", "evaluate",
            "latest_checkpoint", "load_checkpoint", "resume_differences", "ResumeRefused",
            "TrainingInterrupted", "TRAIN_STOP_SIGNALS"]
 
@@ -85,14 +85,11 @@ class TrainConfig:
     keep_checkpoints: int = 3
     log_every: int = 20
     seed: int = 0
-    flip_p: float = 0.5
-    crop_scale: tuple[float, float] = (0.7, 1.0)
-    brightness: float = 0.3
-    contrast: float = 0.3
-    saturation: float = 0.3
-    #: in-plane rotation ±rotate_deg (a camera roll; augment.rotate), off by default: measured
-    #: neutral on bench_learn (docs/benchmarks.md#learn_rotate)
-    rotate_deg: float = 0.0
+    #: The training views' augmentations. Config files and ``config.json`` keep its keys at the
+    #: top level (``flip_p``, ``crop_scale``, ``brightness``, ``contrast``, ``saturation``,
+    #: ``rotate_deg``: :data:`AUGMENT_KEYS`); in-plane rotation is off by default, measured
+    #: neutral on bench_learn (docs/benchmarks.md#learn_rotate).
+    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
     device: str = "auto"
     #: Training backgrounds (orgdata.model.backgrounds): kinds drawn per sample (black, solid,
     #: gradient, image; [] = none), the probability of one, the image folder, the contact-shadow
@@ -104,12 +101,13 @@ class TrainConfig:
     background_val: bool = False
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @property
-    def augment(self) -> AugmentConfig:
-        return AugmentConfig(self.flip_p, tuple(self.crop_scale), self.brightness, self.contrast,
-                             self.saturation, self.rotate_deg)
+        """The flat form of config files and ``config.json`` (:attr:`augment`'s keys inline)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            items = dataclasses.asdict(v).items() if f.name == "augment" else [(f.name, v)]
+            out.update((k, list(x) if isinstance(x, tuple) else x) for k, x in items)
+        return out
 
     @property
     def background_config(self):
@@ -138,6 +136,8 @@ BUILTIN_CONFIGS: dict[str, TrainConfig] = {
 BUILTIN_CONFIGS.update({f"{k}-depth": dataclasses.replace(v, objective="depth")
                         for k, v in list(BUILTIN_CONFIGS.items())})
 
+#: the keys of :class:`~orgdata.model.augment.AugmentConfig`, flat in config files and config.json
+AUGMENT_KEYS = tuple(f.name for f in dataclasses.fields(AugmentConfig))
 #: keys that may change between a run and its resumption without ``force``: they do not change
 #: what is trained (``init`` only matters at step 0)
 FREE_KEYS = frozenset({"workers", "device", "val_every", "val_batches", "ckpt_every",
@@ -151,17 +151,19 @@ _ABSENT_MEANS = {"rotate_deg": 0.0}
 
 
 def config_from_dict(d: dict, where: str = "<dict>", base: TrainConfig | None = None) -> TrainConfig:
+    """The config ``base`` with the flat keys of ``d`` (a config file's, ``config.json``'s
+    ``train``) applied, checked; ``ValueError`` naming ``where`` and the key otherwise."""
     base = base or TrainConfig()
-    names = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    names = {f.name for f in dataclasses.fields(TrainConfig) if f.name != "augment"} | set(AUGMENT_KEYS)
     if "val_fraction" in d:
         raise ValueError(f"{where}: 'val_fraction' was removed: objects are split 8:1:1 by hash "
                          "(split_seed, split_fractions) or by an orgdata qc index (index)")
     unknown = set(d) - set(names)
     if unknown:
         raise ValueError(f"{where}: unknown training keys {sorted(unknown)} (known: {sorted(names)})")
-    vals = {}
+    vals, aug = {}, {}
     for k, v in d.items():
-        default = getattr(base, k)
+        default = getattr(base.augment if k in AUGMENT_KEYS else base, k)
         if isinstance(default, tuple):
             if not isinstance(v, (list, tuple)):
                 raise ValueError(f"{where}: '{k}' must be a list, got {v!r}")
@@ -181,12 +183,12 @@ def config_from_dict(d: dict, where: str = "<dict>", base: TrainConfig | None = 
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ValueError(f"{where}: '{k}' must be a number, got {v!r}")
             v = float(v)
-        vals[k] = v
-    cfg = dataclasses.replace(base, **vals)
+        (aug if k in AUGMENT_KEYS else vals)[k] = v
+    cfg = dataclasses.replace(base, **vals, augment=dataclasses.replace(base.augment, **aug))
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.size < 32 or cfg.lr <= 0:
         raise ValueError(f"{where}: need steps ≥ 1, batch_size ≥ 1, size ≥ 32, lr > 0")
-    if not 0.0 <= cfg.rotate_deg <= 45.0:
-        raise ValueError(f"{where}: 'rotate_deg' must be within [0, 45] degrees, got {cfg.rotate_deg}")
+    if not 0.0 <= cfg.augment.rotate_deg <= 45.0:
+        raise ValueError(f"{where}: 'rotate_deg' must be within [0, 45] degrees, got {cfg.augment.rotate_deg}")
     try:
         cfg.background_config  # kinds and ranges are checked now (the folder when training starts)
     except ValueError as e:

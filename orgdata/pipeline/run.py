@@ -27,9 +27,12 @@ from .environment import EnvironmentProblem, describe, environment_errno, free_b
 from .interrupt import RunInterrupted, StopRequest, end_run_processes
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 
-__all__ = ["make_plan", "render_dataset", "RenderSummary", "BACKENDS", "slice_shards"]
+__all__ = ["make_plan", "render_dataset", "render", "RenderRequest", "RenderSummary", "BACKENDS",
+           "DEFAULT_RENDERER", "slice_shards"]
 
 BACKENDS = ("loky", "dask", "ray")
+#: The renderer of a run that names none (``orgdata render`` without ``--renderer``).
+DEFAULT_RENDERER = "blender"
 #: Bytes per pixel of a stored view (PNG + EXR), to size shards before anything is rendered.
 _EST_BYTES_PER_PIXEL = 3.0
 #: A worker crash is retried in isolation; an object that crashes its worker this often is quarantined.
@@ -40,7 +43,7 @@ _THREAD_CAPS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _TMP_PREFIXES = ("orgdata_blender_", "orgdata_embree_")
 
 
-def make_plan(assets: list[Asset], spec: RenderSpec, seed: int, renderer: str = "blender") -> Plan:
+def make_plan(assets: list[Asset], spec: RenderSpec, seed: int, renderer: str = DEFAULT_RENDERER) -> Plan:
     """Deterministic plan: objects sorted by id, consecutive runs of them per shard, the shard
     size derived from the spec only (so every machine computes the same plan)."""
     assets = sorted(assets, key=lambda a: a.object_id)
@@ -211,34 +214,81 @@ def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: 
     return probe(renderer, spec_dict, workers, backend, address)
 
 
-def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 1,
-                   limit: int | None = None, device: str | None = None, renderer: str = "blender",
-                   backend: str = "loky", address: str | None = None,
-                   slice_index: int | None = None, num_slices: int | None = None,
-                   progress: bool = True, assets: list[Asset] | None = None,
-                   retry_failed: tuple[str, ...] | None = None,
-                   echo: Callable[[str], None] | None = None, left_out: list | None = None,
-                   verify: bool = False, break_lock: bool = False,
-                   stage=None) -> RenderSummary:
-    """Render every object under ``inputs`` into dataset ``out``; resumes what is there.
+@dataclass(frozen=True)
+class RenderRequest:
+    """Everything one render run is asked to do; built once (by ``orgdata render``, or by
+    :func:`render_dataset` from its keywords) and read by every step of the run.
 
     ``out`` is a folder or an ``s3://bucket/prefix``; the latter is rendered through the local
-    staging folder ``stage`` (default: :func:`orgdata.dataset.staged.default_stage_dir`), and
-    a failure of object storage is :class:`~orgdata.dataset.staged.RemoteUnavailable`, a setup
-    error (see :mod:`orgdata.dataset.staged`).
-
+    staging folder ``stage`` (default: :func:`orgdata.dataset.staged.default_stage_dir`).
     ``device`` overrides the spec's ``render.device`` (an execution setting: it never changes
     the dataset's identity). ``retry_failed``: failure classes to attempt again (see
-    :data:`orgdata.errors.FAILURE_CLASSES`). ``echo`` receives one-line notes (the device, a
-    lock taken over, shards found damaged, too little free space). ``left_out``: the files
-    discovery left out (with ``assets``; found here otherwise), listed in the summary and kept
-    in the manifest. ``verify``: also check the sha256 of every committed shard of this slice
-    (its size is always checked). ``break_lock``: break another host's lock whose heartbeat is
-    older than :data:`~orgdata.dataset.store.LOCK_STALE_S`.
+    :class:`orgdata.dataset.records.FailureClass`). ``echo`` receives one-line notes (the
+    device, a lock taken over, shards found damaged, too little free space; None: Python
+    warnings). ``assets``/``left_out``: the objects and the files discovery left out (found
+    under ``inputs`` when ``assets`` is None), the latter listed in the summary and in
+    ``left_out.json``. ``verify``: also check the sha256 of every committed shard of this
+    slice (its size is always checked). ``break_lock``: break another host's lock whose
+    heartbeat is older than :data:`~orgdata.dataset.store.LOCK_STALE_S`."""
+
+    inputs: tuple = ()
+    out: str = ""
+    spec: RenderSpec | None = None
+    seed: int = 0
+    workers: int = 1
+    limit: int | None = None
+    device: str | None = None
+    renderer: str = DEFAULT_RENDERER
+    backend: str = "loky"
+    address: str | None = None
+    slice_index: int | None = None
+    num_slices: int | None = None
+    progress: bool = True
+    assets: tuple | None = None
+    retry_failed: tuple[str, ...] | None = None
+    echo: Callable[[str], None] | None = None
+    left_out: tuple | None = None
+    verify: bool = False
+    break_lock: bool = False
+    stage: str | None = None
+
+    def run_spec(self) -> RenderSpec:
+        """The spec with this run's ``device`` applied."""
+        return self.spec if self.device is None else self.spec.with_overrides(device=self.device)
+
+    def check(self) -> None:
+        """``ValueError`` naming the first bad argument (before anything is written)."""
+        if self.spec is None:
+            raise ValueError("a render request needs a spec")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {self.backend!r} (choose from {', '.join(BACKENDS)})")
+        if self.renderer == "embree" and self.run_spec().render.device == "gpu":
+            raise ValueError("--renderer embree runs on the CPU only: --device gpu does not apply "
+                             "(use --device auto/cpu, or --renderer blender)")
+        if self.workers < 1:
+            raise ValueError(f"workers must be ≥ 1, got {self.workers}")
+        if self.limit is not None and self.limit < 1:
+            raise ValueError(f"limit must be ≥ 1, got {self.limit}")
+        unknown = set(self.retry_failed or ()) - set(FAILURE_CLASSES)
+        if unknown:
+            raise ValueError(f"unknown failure classes {sorted(unknown)} (choose from {', '.join(FAILURE_CLASSES)})")
+
+
+def render_dataset(inputs, out, spec: RenderSpec, **options) -> RenderSummary:
+    """Render every object under ``inputs`` into dataset ``out``; resumes what is there.
+    ``options`` are the other fields of :class:`RenderRequest` (``seed``, ``workers``,
+    ``renderer``, ...), at its defaults when not given; see :func:`render`."""
+    inputs = (inputs,) if isinstance(inputs, (str, os.PathLike)) else tuple(inputs)
+    return render(RenderRequest(inputs=inputs, out=out, spec=spec, **options))
+
+
+def render(req: RenderRequest) -> RenderSummary:
+    """Run the render ``req`` asks for; resumes what is in ``req.out``.
 
     Raises :class:`~orgdata.errors.SetupError` (nothing recorded against any object) when the
     renderer cannot start or refuses the spec, or the output or temp folder cannot be written
-    (:class:`~orgdata.pipeline.environment.EnvironmentProblem`);
+    (:class:`~orgdata.pipeline.environment.EnvironmentProblem`), or object storage fails
+    (:class:`~orgdata.dataset.staged.RemoteUnavailable`);
     :class:`~orgdata.dataset.store.PlanMismatch` when ``out`` holds another dataset;
     :class:`~orgdata.dataset.store.DatasetLocked` when another run renders these shards;
     :class:`~orgdata.dataset.store.ManifestDamaged`; ``ValueError`` for bad arguments; and
@@ -246,50 +296,34 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
     SIGHUP), once every worker is ended and what was complete is committed."""
     stop = StopRequest()
     with catch_signals(stop):
-        return _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, address,
-                       slice_index, num_slices, progress, assets, retry_failed, echo, left_out,
-                       verify, break_lock, stop, stage)
+        return _render(req, stop)
 
 
-def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, address,
-            slice_index, num_slices, progress, assets, retry_failed, echo, left_out, verify,
-            break_lock, stop: StopRequest, stage=None) -> RenderSummary:
+def _render(req: RenderRequest, stop: StopRequest) -> RenderSummary:
     t_start = time.perf_counter()
-    say = echo if echo is not None else (lambda m: warnings.warn(m, stacklevel=3))
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
-    if device is not None:
-        spec = spec.with_overrides(device=device)
-    if renderer == "embree" and spec.render.device == "gpu":
-        raise ValueError("--renderer embree runs on the CPU only: --device gpu does not apply "
-                         "(use --device auto/cpu, or --renderer blender)")
-    if workers < 1:
-        raise ValueError(f"workers must be ≥ 1, got {workers}")
-    if limit is not None and limit < 1:
-        raise ValueError(f"limit must be ≥ 1, got {limit}")
-    retry_classes = set(retry_failed or ())
-    unknown = retry_classes - set(FAILURE_CLASSES)
-    if unknown:
-        raise ValueError(f"unknown failure classes {sorted(unknown)} (choose from {', '.join(FAILURE_CLASSES)})")
+    say = req.echo if req.echo is not None else (lambda m: warnings.warn(m, stacklevel=3))
+    req.check()
+    spec = req.run_spec()
+    assets, left_out = req.assets, req.left_out
     if assets is None:
-        found = discover(inputs, renderer=renderer)
+        found = discover(req.inputs, renderer=req.renderer)
         assets, left_out = found.assets, found.left_out
-    if limit is not None:
-        assets = assets[:limit]
-    store = open_store(out, stage)
+    assets = list(assets)
+    if req.limit is not None:
+        assets = assets[:req.limit]
+    store = open_store(req.out, req.stage)
     try:
-        plan = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
-        my_shards = set(slice_shards(plan.num_shards, slice_index, num_slices))
-        lock = store.run_lock(plan, slice_index, num_slices, break_lock=break_lock)
+        plan = store.write_or_check_plan(make_plan(assets, spec, req.seed, req.renderer))
+        my_shards = set(slice_shards(plan.num_shards, req.slice_index, req.num_slices))
+        lock = store.run_lock(plan, req.slice_index, req.num_slices, break_lock=req.break_lock)
     except OSError as e:
         _raise_if_environment(e, store)
         raise
-    ctx = _RunState(store=store, plan=plan, my_shards=my_shards, backend=backend, spec=spec)
+    ctx = _RunState(store=store, plan=plan, my_shards=my_shards, backend=req.backend, spec=spec)
     try:
         for note in lock.notes:
             say(f"render: {note}")
-        return _render_locked(ctx, assets, left_out, spec, workers, renderer, backend, address,
-                              progress, retry_classes, echo, say, verify, stop, t_start)
+        return _render_locked(ctx, req, assets, list(left_out or []), say, stop, t_start)
     except RunInterrupted as e:
         raise _abort(ctx, e.signum) from None
     except (RemoteUnavailable, DatasetLocked):
@@ -374,18 +408,19 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
     return RunInterrupted(signum, done=done, planned=planned, shards=committed)
 
 
-def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, backend, address,
-                   progress, retry_classes, echo, say, verify, stop: StopRequest,
-                   t_start) -> RenderSummary:
-    store, plan, my_shards = ctx.store, ctx.plan, ctx.my_shards
-    store.ensure_manifest(plan, left_out=left_out or [])
+def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left_out: list, say,
+                   stop: StopRequest, t_start: float) -> RenderSummary:
+    store, plan, my_shards, spec = ctx.store, ctx.plan, ctx.my_shards, ctx.spec
+    workers, renderer, backend, address = req.workers, req.renderer, req.backend, req.address
+    retry_classes = set(req.retry_failed or ())
+    store.ensure_manifest(plan, left_out=left_out)
     entries = [e for e in store.entries(plan) if e.shard in my_shards]
-    summary = RenderSummary(out=store.location, planned=len(entries), left_out=list(left_out or []))
+    summary = RenderSummary(out=store.location, planned=len(entries), left_out=left_out)
     for prefix in _TMP_PREFIXES:  # scratch folders of workers that died on this host
         sweep_stale(prefix)
     # Completeness is checked, not remembered: a committed shard that is gone or damaged is
     # rendered again (identical rows); shards of other slices are only reported.
-    for problem in store.check_committed(plan, my_shards, verify=verify):
+    for problem in store.check_committed(plan, my_shards, verify=req.verify):
         say(f"render: {problem}: its objects are rendered again")
     _report_other_slices(store, plan, my_shards, say)
     if retry_classes:
@@ -422,10 +457,10 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
         if not probe_result.ok:
             raise SetupError(probe_result.message)
         summary.device_note = probe_result.device_note
-        if echo is not None:
-            echo(f"render: {probe_result.device_note}")
+        if req.echo is not None:
+            req.echo(f"render: {probe_result.device_note}")
 
-    if progress and todo:
+    if req.progress and todo:
         from tqdm.auto import tqdm
 
         ctx.bar = tqdm(total=len(entries), initial=summary.skipped, unit="obj", desc="render",
