@@ -142,3 +142,54 @@ def test_the_cli_builds_the_request_the_library_builds_by_default(tmp_path):
                                          "--workers", "3", "--quiet"])
     req = render_request(ctx.params, spec, None, found.assets, found.left_out)
     assert (req.renderer, req.workers, req.progress) == ("embree", 3, False)
+
+
+FBX_Z = Path(__file__).parent / "assets" / "fbx" / "box_embedded_ascii.fbx"  # ASCII FBX, Z-up
+
+
+def _axis_folder(tmp_path: Path) -> Path:
+    import shutil
+
+    src = tmp_path / "in"
+    src.mkdir()
+    shutil.copy(FBX_Z, src / "box.fbx")
+    write_procedural_assets(src, 1, seed=2)  # shape_0000.obj: an OBJ states no axis
+    return src
+
+
+def test_planning_leaves_a_header_axis_to_the_worker(tmp_path):
+    """``orgdata plan`` under ``--up-axis auto`` opens no mesh file: the FBX's axis is ``auto``
+    in the plan (the worker reads its header; the row carries the axis it read), an explicit
+    axis is planned as asked, and an OBJ keeps the plan form older orgdata wrote."""
+    from click.testing import CliRunner
+
+    from orgdata.cli import main
+
+    src = _axis_folder(tmp_path)
+    objs = {}
+    for extra in ([], ["--up-axis", "z"]):
+        out = tmp_path / f"p{len(objs)}"
+        r = CliRunner().invoke(main, ["plan", str(src), "--out", str(out), "--spec", "test",
+                                      "--renderer", "blender", *extra])
+        assert r.exit_code == 0, r.output
+        objs[tuple(extra)] = {o[0]: o[3:] for o in json.loads((out / "plan.json").read_text())["objects"]}
+    assert objs[()] == {"box.fbx": ["auto"], "shape_0000.obj": []}
+    assert objs[("--up-axis", "z")] == {"box.fbx": ["z"], "shape_0000.obj": ["z"]}
+
+
+def test_a_plan_that_resolved_the_axis_at_plan_time_still_resumes(tmp_path):
+    from orgdata.dataset.store import DatasetStore, PlanMismatch
+    from orgdata.meshes import discover
+    from orgdata.pipeline.run import make_plan
+
+    src = _axis_folder(tmp_path)
+    spec = load_spec("test")
+    store = DatasetStore(tmp_path / "ds")
+    # as orgdata before this change planned it: the header read at plan time
+    old = store.write_or_check_plan(make_plan(discover([src]).assets, spec, 0))
+    assert {o.object_id: o.up_axis for o in old.objects} == {"box.fbx": "z", "shape_0000.obj": "y"}
+    new = make_plan(discover([src], read_headers=False).assets, spec, 0)
+    assert {o.object_id: o.up_axis for o in new.objects}["box.fbx"] == "auto"
+    assert store.write_or_check_plan(new) == old  # the stored plan stays in force
+    with pytest.raises(PlanMismatch, match=r"up axis of 1 object\(s\) differs \(box.fbx: z in this dataset, y"):
+        store.write_or_check_plan(make_plan(discover([src], up_axis="y").assets, spec, 0))

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from . import format as fmt
 from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
-from .records import Plan
+from .records import LEFT_OUT_FILE, Plan
 from .store import DatasetStore, write_shard
 
 __all__ = ["MigrateReport", "MigrateRefused", "migrate_dataset", "migrate_record"]
@@ -94,6 +94,8 @@ def migrate_dataset(src, dst, progress: bool = True) -> MigrateReport:
     out = DatasetStore(dst)
     out.ensure_dirs()
     atomic_write_bytes(out.plan_path, (src / "plan.json").read_bytes(), out.tmp_dir)
+    if (src / LEFT_OUT_FILE).is_file():  # the files left out, which the manifest only counts
+        atomic_write_bytes(out.left_out_path, (src / LEFT_OUT_FILE).read_bytes(), out.tmp_dir)
     if (src / "logs").is_dir():  # failures point at their logs
         shutil.copytree(src / "logs", out.logs_dir, dirs_exist_ok=True)
     shards = list(manifest.get("shards", []))

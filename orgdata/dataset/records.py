@@ -103,7 +103,8 @@ def failures_by_class(records) -> dict[str, int]:
 
 @dataclass(frozen=True)
 class PlanObject:
-    """One planned object: its id, source path, shard and up axis (``y`` unless stated)."""
+    """One planned object: its id, source path, shard and up axis (``y`` unless stated;
+    ``auto``: the worker reads it from the file's header, :func:`orgdata.meshes.planned_up_axis`)."""
 
     object_id: str
     source: str
@@ -113,6 +114,13 @@ class PlanObject:
     @classmethod
     def from_json(cls, item: list) -> "PlanObject":
         return cls(item[0], item[1], int(item[2]), item[3] if len(item) > 3 else "y")
+
+    def resumes(self, stored: "PlanObject") -> bool:
+        """This requested object is the planned ``stored`` one: equal, or equal but for an up
+        axis this request leaves to the worker's read of the file's header (``auto``), which
+        matches whatever axis an older plan resolved at plan time (that plan stays in force)."""
+        return self == stored or (self.up_axis == "auto" and
+                                  PlanObject(self.object_id, self.source, self.shard, stored.up_axis) == stored)
 
     def to_json(self) -> list:
         # The up axis changes the rows (identity); it is listed only where it is not the default

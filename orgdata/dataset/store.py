@@ -168,13 +168,15 @@ class DatasetStore:
             if old.renderer_name != plan.renderer_name:
                 problems.append(f"renderer: {old.renderer_name} (this dataset) vs "
                                 f"{plan.renderer_name} (requested)")
-            if not problems and old.objects != plan.objects:
+            if not problems and (len(old.objects) != len(plan.objects)
+                                 or not all(n.resumes(o) for o, n in zip(old.objects, plan.objects))):
                 a = {o.object_id for o in old.objects}
                 b = {o.object_id for o in plan.objects}
                 moved = [(o, n) for o, n in zip(old.objects, plan.objects) if o.source != n.source]
                 axis = {e.object_id: e.up_axis for e in old.objects}
                 turned = [(e.object_id, axis.get(e.object_id), e.up_axis) for e in plan.objects
-                          if axis.get(e.object_id, "y") != e.up_axis]
+                          if e.object_id in axis and not e.resumes(PlanObject(e.object_id, e.source, e.shard,
+                                                                               axis[e.object_id]))]
                 if a == b and not moved and turned:
                     oid, was, now = turned[0]
                     problems.append(f"the up axis of {len(turned)} object(s) differs ({oid}: {was} in "

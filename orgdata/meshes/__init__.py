@@ -15,7 +15,7 @@ No bpy here (or anywhere below): the Embree renderer and the Blender session bot
 """
 from .base import AssetError, Limits, PreparedInput, check_triangle_budget
 from .discovery import (UP_AXES, UP_AXIS_CHOICES, Asset, Discovery, LeftOut, ObjectMeta, discover,
-                        discover_assets, left_out_lines, renderer_problem, resolve_up_axis)
+                        discover_assets, left_out_lines, renderer_problem, resolve_up_axis, planned_up_axis, AUTO_UP_AXIS)
 from .formats import FORMATS, SUPPORTED_SUFFIXES, MeshFormat, format_of
 from .preflight import file_meters_per_unit, prepare_input, triangle_lower_bound
 from .refs import WARNING_KINDS, warning, warning_kind
@@ -23,5 +23,5 @@ from .refs import WARNING_KINDS, warning, warning_kind
 __all__ = ["AssetError", "Limits", "PreparedInput", "check_triangle_budget", "UP_AXES", "UP_AXIS_CHOICES",
            "renderer_problem", "file_meters_per_unit", "Asset",
            "Discovery", "LeftOut", "ObjectMeta", "discover", "discover_assets", "left_out_lines",
-           "resolve_up_axis", "FORMATS", "SUPPORTED_SUFFIXES", "MeshFormat", "format_of",
+           "resolve_up_axis", "planned_up_axis", "AUTO_UP_AXIS", "FORMATS", "SUPPORTED_SUFFIXES", "MeshFormat", "format_of",
            "prepare_input", "triangle_lower_bound", "WARNING_KINDS", "warning", "warning_kind"]

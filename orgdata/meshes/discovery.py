@@ -18,12 +18,14 @@ from pathlib import Path
 from .formats import SIDECAR_SUFFIXES, SUPPORTED_SUFFIXES, format_of, suffixes_read_by
 
 __all__ = ["Asset", "ObjectMeta", "LeftOut", "Discovery", "discover", "discover_assets",
-           "left_out_lines", "UP_AXES", "UP_AXIS_CHOICES", "resolve_up_axis", "renderer_problem"]
+           "left_out_lines", "UP_AXES", "UP_AXIS_CHOICES", "AUTO_UP_AXIS", "resolve_up_axis",
+           "planned_up_axis", "renderer_problem"]
 
 #: Up axes a file may declare (``--up-axis``, a table's ``up_axis``); ``y`` is the importers' default.
 UP_AXES = ("y", "z")
 #: What ``--up-axis`` accepts: ``auto`` (the default) is the file's own axis where it states one.
-UP_AXIS_CHOICES = ("auto",) + UP_AXES
+AUTO_UP_AXIS = "auto"
+UP_AXIS_CHOICES = (AUTO_UP_AXIS,) + UP_AXES
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,8 @@ class ObjectMeta:
 class Asset:
     object_id: str  # path relative to its input root, '/'-separated, with extension
     source: str  # absolute path
-    #: Up axis of the file's coordinates (``y`` or ``z``), resolved per format (identity).
+    #: Up axis of the file's coordinates (``y`` or ``z``), resolved per format (identity), or
+    #: ``auto``: the file's header says, read by the worker (:func:`planned_up_axis`).
     up_axis: str = "y"
     meta: ObjectMeta = field(default_factory=ObjectMeta, compare=False)
     #: A problem found while reading the object table (bad up_axis, ...): the object fails as
@@ -73,6 +76,18 @@ def resolve_up_axis(source: str, requested: str | None) -> tuple[str, str]:
     if req == "auto":
         return stated or "y", ""
     return req, ""
+
+
+def planned_up_axis(source: str, requested: str | None) -> str:
+    """The up axis a plan records for a file, found without reading it where that is possible:
+    under ``auto`` a file whose format states its axis in a header gets :data:`AUTO_UP_AXIS`
+    (the worker reads the header: :func:`resolve_up_axis`, and the row carries what it found);
+    every other case is :func:`resolve_up_axis` (which reads only for an explicit axis asked of
+    a format whose stated axis is always applied: USD, Collada)."""
+    fmt = format_of(source)
+    if (requested or "auto").lower() == AUTO_UP_AXIS and fmt is not None and fmt.up_axis_in_file:
+        return AUTO_UP_AXIS
+    return resolve_up_axis(source, requested)[0]
 
 
 def renderer_problem(source: str, renderer: str | None) -> str:
@@ -190,7 +205,8 @@ def _sidecar_of(rel: str, by_dir: dict[str, dict[str, list[str]]]) -> str | None
     return None
 
 
-def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str | None = None) -> Discovery:
+def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str | None = None,
+             read_headers: bool = True) -> Discovery:
     """Every mesh file of a registered format (:data:`~orgdata.meshes.formats.FORMATS`) under
     ``inputs`` (recursively), sorted by id, and every other file, each with its reason.
 
@@ -200,7 +216,9 @@ def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str
     supported suffixes. Hidden files and folders are left out, symlinks follow the rule in the
     module docstring. ``up_axis`` (``auto``/None, ``y``, ``z``): :func:`resolve_up_axis`.
     ``renderer``: files of formats it does not read are left out with the reason (kind
-    ``renderer``); one given directly is a ``ValueError`` naming it (None: no renderer rule)."""
+    ``renderer``); one given directly is a ``ValueError`` naming it (None: no renderer rule).
+    ``read_headers=False`` (planning a run): no file is opened; an axis only a header states is
+    ``auto``, read by the worker (:func:`planned_up_axis`)."""
     if up_axis is not None and up_axis not in UP_AXIS_CHOICES:
         raise ValueError(f"up axis must be one of {', '.join(UP_AXIS_CHOICES)}, got {up_axis!r}")
     roots = [Path(p) for p in inputs]
@@ -245,7 +263,8 @@ def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str
             if oid in assets:
                 raise ValueError(f"two inputs give the same object id {oid!r}: "
                                  f"{assets[oid].source} and {f}")
-            assets[oid] = Asset(oid, str(f), resolve_up_axis(str(f), up_axis)[0])
+            axis = resolve_up_axis(str(f), up_axis)[0] if read_headers else planned_up_axis(str(f), up_axis)
+            assets[oid] = Asset(oid, str(f), axis)
         for rel, f in others:
             suffix = os.path.splitext(rel.rpartition("/")[2])[1].lower()
             owner = _sidecar_of(rel, by_dir) if suffix in SIDECAR_SUFFIXES else None

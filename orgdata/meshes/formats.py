@@ -31,9 +31,19 @@ __all__ = ["MeshFormat", "ALL_RENDERERS", "FORMATS", "SUPPORTED_SUFFIXES", "form
            "suffixes_read_by"]
 
 
+@dataclass(frozen=True)
+class _Fixed:
+    """A file fact that the format fixes for every file (answered without reading the file)."""
+
+    value: object
+
+    def __call__(self, path: Path):
+        return self.value
+
+
 def _fixed(value):
     """A file fact that the format fixes for every file (or None: the file does not say)."""
-    return lambda path: value
+    return _Fixed(value)
 
 
 #: Every renderer (``orgdata.pipeline.renderers``) reads the format.
@@ -65,6 +75,12 @@ class MeshFormat:
     #: specification fixes it (glTF +Y, 3MF +Z, .blend is Blender's Z-up world) or the
     #: importer/converter applies the file's own header whatever is asked (USD, Collada).
     up_axis_by_spec: bool = False
+
+    @property
+    def up_axis_in_file(self) -> bool:
+        """:attr:`up_axis` reads the file (a header: FBX, USD, Collada, a zip's member), rather
+        than answering for the format; planning leaves that read to the worker."""
+        return not isinstance(self.up_axis, _Fixed)
 
 
 _ENTRIES = (

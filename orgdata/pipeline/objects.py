@@ -352,5 +352,6 @@ def select_assets(inputs, objects: str | None = None, id_from: str = "auto",
         raise ValueError("--license needs --objects TABLE (folders carry no licences)")
     if id_from != "auto":
         raise ValueError("--id-from goes with --objects TABLE")
-    found = discover(list(inputs), up_axis=up_axis, renderer=renderer)
+    # a plan opens no file: a header's up axis is read by the worker that renders the object
+    found = discover(list(inputs), up_axis=up_axis, renderer=renderer, read_headers=False)
     return found.assets, "", found.left_out

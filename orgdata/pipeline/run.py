@@ -306,7 +306,7 @@ def _render(req: RenderRequest, stop: StopRequest) -> RenderSummary:
     spec = req.run_spec()
     assets, left_out = req.assets, req.left_out
     if assets is None:
-        found = discover(req.inputs, renderer=req.renderer)
+        found = discover(req.inputs, renderer=req.renderer, read_headers=False)
         assets, left_out = found.assets, found.left_out
     assets = list(assets)
     if req.limit is not None:

@@ -11,6 +11,7 @@ import socket
 import threading
 import time
 import traceback
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,7 +20,7 @@ from ..dataset.format import ViewRow, row_to_record
 from ..fileio import atomic_write_json
 from ..dataset.store import DatasetStore
 from ..errors import InputError, SetupError
-from ..meshes import Limits
+from ..meshes import AUTO_UP_AXIS, Limits, resolve_up_axis
 from ..spec import spec_from_dict
 from .environment import describe, environment_failure
 
@@ -316,6 +317,8 @@ def render_object(task: ObjectTask) -> ObjectResult:
         _inject_fault(task.object_id, cap_mb)
         if task.problem:
             raise InputError(task.problem)
+        if task.up_axis == AUTO_UP_AXIS:  # the plan left the file's header to this worker
+            task = dataclasses.replace(task, up_axis=resolve_up_axis(task.source, AUTO_UP_AXIS)[0])
         tl = time.perf_counter()
         mesh = renderer.load(task.source, log_path=str(log_path), up_axis=task.up_axis,
                              limits=Limits.from_job(spec.job))

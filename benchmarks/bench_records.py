@@ -1,0 +1,206 @@
+"""Benchmark planning and committing on a synthetic corpus of small files, this tree vs a baseline.
+
+    .venv/bin/python benchmarks/bench_records.py [--objects 500000] [--commits 20]
+        [--baseline 5a8440d] [--work /tmp/orgdata-bench-records]
+
+The corpus: ``--objects`` tiny OBJ files, each with a PNG sidecar (so half the files are left
+out as sidecars), 1,000 per folder: ``2 × --objects`` files. Each code version (the baseline
+commit's ``orgdata/``, extracted with ``git archive``, and this tree's) runs in its own process:
+
+- plan: discovery + plan + ``plan.json`` + the empty manifest (what ``orgdata render`` does
+  before its first object), wall time and peak RSS;
+- commit: ``--commits`` shard commits (every object of a shard staged as an ``input`` failure,
+  then ``finalize_shard``: the manifest read-modify-write under the lock), mean time per commit,
+  manifest bytes afterwards, peak RSS.
+
+Writes docs/benchmarks/records.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import ROOT, Report  # noqa: E402
+
+OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+PNG = b"\x89PNG\r\n\x1a\n" + b"\0" * 24
+
+
+def make_corpus(root: Path, n: int) -> None:
+    done = root / ".complete"
+    if done.exists() and done.read_text() == str(n):
+        return
+    for i in range(n):
+        d = root / f"d{i // 1000:04d}"
+        if i % 1000 == 0:
+            d.mkdir(parents=True, exist_ok=True)
+        (d / f"o{i:07d}.obj").write_bytes(OBJ)
+        (d / f"o{i:07d}.png").write_bytes(PNG)
+    done.write_text(str(n))
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _spec():
+    import dataclasses
+
+    from orgdata.spec import load_spec
+
+    # 1,000 objects per shard: the test spec (64², 2 views) with shards sized for it
+    spec = load_spec("test").with_overrides(views=2)
+    per_object = spec.image.width * spec.image.height * 3.0 * spec.job.views
+    return dataclasses.replace(spec, job=dataclasses.replace(spec.job, shard_max_bytes=int(1000 * per_object)))
+
+
+def phase_plan(corpus: Path, out: Path) -> dict:
+    from orgdata.meshes import discover
+    from orgdata.pipeline.run import make_plan
+    from orgdata.dataset.store import DatasetStore
+
+    spec = _spec()
+    t0 = time.perf_counter()
+    found = discover([corpus], renderer="embree")
+    t_discover = time.perf_counter() - t0
+    plan = make_plan(found.assets, spec, 0, "embree")
+    store = DatasetStore(out)
+    plan = store.write_or_check_plan(plan)
+    try:  # this tree: the list goes to left_out.json once
+        store.ensure_manifest(plan, left_out=found.left_out)
+    except TypeError:  # the baseline: inline in the manifest
+        store.ensure_manifest({**plan, "left_out": [x.record() for x in found.left_out]})
+    wall = time.perf_counter() - t0
+    return {"objects": len(found.assets), "left_out": len(found.left_out), "discover_s": t_discover,
+            "plan_s": wall, "plan_bytes": store.plan_path.stat().st_size,
+            "manifest_bytes": store.manifest_path.stat().st_size, "peak_mb": _peak_mb()}
+
+
+def phase_commit(out: Path, commits: int) -> dict:
+    from orgdata.dataset.store import DatasetStore
+
+    try:
+        from orgdata.fileio import atomic_write_json as write_json
+    except ImportError:  # the baseline
+        from orgdata.dataset.store import atomic_write_json as write_json
+
+    store = DatasetStore(out)
+    plan = store.read_plan()
+    num_shards = plan["num_shards"] if isinstance(plan, dict) else plan.num_shards
+    times = []
+    for s in range(min(commits, num_shards)):
+        for e in store.shard_members(plan, s):
+            store.stage_failure(e.object_id, e.source, "bench", None, "input")
+        t0 = time.perf_counter()
+        assert store.finalize_shard(plan, s, 16)
+        times.append(time.perf_counter() - t0)
+    # the manifest's own share of a commit: one read-modify-write as finalize_shard does it
+    t0 = time.perf_counter()
+    m = store.read_manifest()
+    m["updated"] = "bench"
+    write_json(store.manifest_path, m, store.tmp_dir)
+    t_manifest = time.perf_counter() - t0
+    return {"commits": len(times), "commit_s_mean": sum(times) / len(times), "commit_s_last": times[-1],
+            "manifest_rw_s": t_manifest,
+            "manifest_bytes": store.manifest_path.stat().st_size, "peak_mb": _peak_mb()}
+
+
+def _child(src: Path, *args: str) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    r = subprocess.run([sys.executable, __file__, "--child", str(src), *args], capture_output=True,
+                       text=True, env=env)
+    if r.returncode != 0:
+        raise SystemExit(f"bench child {args} on {src} failed:\n{r.stderr[-4000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--objects", type=int, default=500_000)
+    ap.add_argument("--commits", type=int, default=20)
+    ap.add_argument("--baseline", default="5a8440d")
+    ap.add_argument("--work", default="/tmp/orgdata-bench-records")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--phase", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--corpus", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        sys.path.insert(0, a.child)
+        import orgdata
+
+        assert Path(orgdata.__file__).resolve().is_relative_to(Path(a.child).resolve()), orgdata.__file__
+        res = phase_plan(Path(a.corpus), Path(a.out)) if a.phase == "plan" else phase_commit(Path(a.out), a.commits)
+        print(json.dumps(res))
+        return
+
+    import shutil
+
+    work = Path(a.work)
+    corpus = work / f"corpus-{a.objects}"
+    t0 = time.perf_counter()
+    make_corpus(corpus, a.objects)
+    t_corpus = time.perf_counter() - t0
+    base = work / f"base-{a.baseline}"
+    if not (base / "orgdata" / "__init__.py").exists():
+        base.mkdir(parents=True, exist_ok=True)
+        tar = subprocess.run(["git", "-C", str(ROOT), "archive", a.baseline, "orgdata", "render_specs"],
+                             capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(base)], input=tar, check=True)
+        os.replace(base / "render_specs", base / "orgdata" / "specs")  # as pyproject installs it
+    versions = [(f"baseline {a.baseline}", base), ("this tree", ROOT)]
+    rep = Report("records", f"Planning and committing with {2 * a.objects:,} input files "
+                 f"({a.objects:,} objects + as many sidecars)", description=(
+        f"A synthetic corpus of {a.objects:,} four-line OBJ files, each with a 32-byte PNG sidecar "
+        f"(left out as `sidecar of ...`), 1,000 per folder: {2 * a.objects:,} files. Each code version "
+        "runs in its own process (the baseline's `orgdata/` extracted with `git archive`). *plan*: "
+        "discovery, the plan, `plan.json` and the empty manifest — what `orgdata render` does before "
+        f"its first object. *commit*: {a.commits} shard commits of 1,000 objects each (every object staged "
+        "as an `input` failure, then `finalize_shard`, the manifest's read-modify-write under its lock). "
+        "Peak RSS is the process's `ru_maxrss`."))
+    rows, res = [], {}
+    for name, src in versions:
+        out = work / f"ds-{name.split()[0]}"
+        shutil.rmtree(out, ignore_errors=True)
+        p = _child(src, "--phase", "plan", "--corpus", str(corpus), "--out", str(out))
+        c = _child(src, "--phase", "commit", "--out", str(out), "--commits", str(a.commits))
+        res[name] = (p, c)
+        rows.append([name, f"{p['discover_s']:.1f}", f"{p['plan_s']:.1f}", f"{p['peak_mb']:.0f}",
+                     f"{p['plan_bytes'] / 1e6:.1f}", f"{p['manifest_bytes'] / 1e6:.2f}",
+                     f"{1000 * c['commit_s_mean']:.0f}", f"{1000 * c['manifest_rw_s']:.0f}",
+                     f"{c['manifest_bytes'] / 1e6:.2f}", f"{c['peak_mb']:.0f}"])
+        shutil.rmtree(out, ignore_errors=True)
+    rep.table("Plan and commit, side by side",
+              ["code", "discover s", "plan s (all)", "plan peak MB", "plan.json MB", "new manifest MB",
+               "ms / commit", "of which manifest read+write ms", f"manifest MB after {a.commits} commits",
+               "commit peak MB"], rows,
+              note=f"Corpus written in {t_corpus:.0f} s (reused when it exists). A commit also removes "
+                   "each object's staging files (the same in both versions); the manifest column is one "
+                   "read-modify-write of the manifest after the last commit.")
+    (bp, bc), (np_, nc) = res[versions[0][0]], res[versions[1][0]]
+    ratio = bc["commit_s_mean"] / nc["commit_s_mean"]
+    mratio = bc["manifest_rw_s"] / nc["manifest_rw_s"]
+    rep.summary(f"commit a shard with {np_['left_out']:,} files left out", "manifest holds counts, not the list",
+                f"{1000 * nc['commit_s_mean']:.0f} ms vs {1000 * bc['commit_s_mean']:.0f} ms per commit "
+                f"({ratio:.2f}×); manifest read+write {1000 * nc['manifest_rw_s']:.0f} ms vs "
+                f"{1000 * bc['manifest_rw_s']:.0f} ms ({mratio:.1f}×), "
+                f"{nc['manifest_bytes'] / 1e6:.2f} MB vs {bc['manifest_bytes'] / 1e6:.2f} MB",
+                met=nc["manifest_bytes"] < bc["manifest_bytes"])
+    rep.text(f"With {np_['left_out']:,} files left out, the baseline's manifest lists every one and "
+             f"rewrites them at each commit ({1000 * bc['commit_s_mean']:.0f} ms per commit, "
+             f"{bc['manifest_bytes'] / 1e6:.2f} MB after {bc['commits']} commits); this tree lists them once in "
+             f"`left_out.json` and the manifest counts them ({1000 * nc['commit_s_mean']:.0f} ms per commit, "
+             f"{nc['manifest_bytes'] / 1e6:.2f} MB). Planning: {bp['plan_s']:.1f} s and {bp['peak_mb']:.0f} MB "
+             f"peak (baseline) vs {np_['plan_s']:.1f} s and {np_['peak_mb']:.0f} MB (this tree).")
+    rep.write()
+
+
+if __name__ == "__main__":
+    main()
