@@ -67,9 +67,9 @@ def phase_plan(corpus: Path, out: Path) -> dict:
     from orgdata.dataset.store import DatasetStore
 
     spec = _spec()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     found = discover([corpus], renderer="embree")
-    t_discover = time.perf_counter() - t0
+    t_discover, c_discover = time.perf_counter() - t0, time.process_time() - c0
     plan = make_plan(found.assets, spec, 0, "embree")
     store = DatasetStore(out)
     plan = store.write_or_check_plan(plan)
@@ -77,9 +77,9 @@ def phase_plan(corpus: Path, out: Path) -> dict:
         store.ensure_manifest(plan, left_out=found.left_out)
     except TypeError:  # the baseline: inline in the manifest
         store.ensure_manifest({**plan, "left_out": [x.record() for x in found.left_out]})
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"objects": len(found.assets), "left_out": len(found.left_out), "discover_s": t_discover,
-            "plan_s": wall, "plan_bytes": store.plan_path.stat().st_size,
+            "discover_cpu_s": c_discover, "plan_s": wall, "plan_cpu_s": cpu, "plan_bytes": store.plan_path.stat().st_size,
             "manifest_bytes": store.manifest_path.stat().st_size, "peak_mb": _peak_mb()}
 
 
@@ -94,13 +94,14 @@ def phase_commit(out: Path, commits: int) -> dict:
     store = DatasetStore(out)
     plan = store.read_plan()
     num_shards = plan["num_shards"] if isinstance(plan, dict) else plan.num_shards
-    times = []
+    times, cpus = [], []
     for s in range(min(commits, num_shards)):
         for e in store.shard_members(plan, s):
             store.stage_failure(e.object_id, e.source, "bench", None, "input")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         assert store.finalize_shard(plan, s, 16)
         times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     # the manifest's own share of a commit: one read-modify-write as finalize_shard does it
     t0 = time.perf_counter()
     m = store.read_manifest()
@@ -108,6 +109,7 @@ def phase_commit(out: Path, commits: int) -> dict:
     write_json(store.manifest_path, m, store.tmp_dir)
     t_manifest = time.perf_counter() - t0
     return {"commits": len(times), "commit_s_mean": sum(times) / len(times), "commit_s_last": times[-1],
+            "commit_cpu_s_mean": sum(cpus) / len(cpus),
             "manifest_rw_s": t_manifest,
             "manifest_bytes": store.manifest_path.stat().st_size, "peak_mb": _peak_mb()}
 
@@ -172,18 +174,21 @@ def main() -> None:
         p = _child(src, "--phase", "plan", "--corpus", str(corpus), "--out", str(out))
         c = _child(src, "--phase", "commit", "--out", str(out), "--commits", str(a.commits))
         res[name] = (p, c)
-        rows.append([name, f"{p['discover_s']:.1f}", f"{p['plan_s']:.1f}", f"{p['peak_mb']:.0f}",
+        rows.append([name, f"{p['discover_s']:.1f} ({p['discover_cpu_s']:.1f})",
+                     f"{p['plan_s']:.1f} ({p['plan_cpu_s']:.1f})", f"{p['peak_mb']:.0f}",
                      f"{p['plan_bytes'] / 1e6:.1f}", f"{p['manifest_bytes'] / 1e6:.2f}",
-                     f"{1000 * c['commit_s_mean']:.0f}", f"{1000 * c['manifest_rw_s']:.0f}",
+                     f"{1000 * c['commit_s_mean']:.0f} ({1000 * c['commit_cpu_s_mean']:.0f})",
+                     f"{1000 * c['manifest_rw_s']:.0f}",
                      f"{c['manifest_bytes'] / 1e6:.2f}", f"{c['peak_mb']:.0f}"])
         shutil.rmtree(out, ignore_errors=True)
     rep.table("Plan and commit, side by side",
-              ["code", "discover s", "plan s (all)", "plan peak MB", "plan.json MB", "new manifest MB",
-               "ms / commit", "of which manifest read+write ms", f"manifest MB after {a.commits} commits",
+              ["code", "discover s (CPU s)", "plan s, all (CPU s)", "plan peak MB", "plan.json MB",
+               "new manifest MB", "ms / commit (CPU ms)", "of which manifest read+write ms", f"manifest MB after {a.commits} commits",
                "commit peak MB"], rows,
               note=f"Corpus written in {t_corpus:.0f} s (reused when it exists). A commit also removes "
                    "each object's staging files (the same in both versions); the manifest column is one "
-                   "read-modify-write of the manifest after the last commit.")
+                   "read-modify-write of the manifest after the last commit. Wall times on a shared "
+                   "2-core machine; the CPU times (this process) are the load-independent cost.")
     (bp, bc), (np_, nc) = res[versions[0][0]], res[versions[1][0]]
     ratio = bc["commit_s_mean"] / nc["commit_s_mean"]
     mratio = bc["manifest_rw_s"] / nc["manifest_rw_s"]
@@ -197,8 +202,9 @@ def main() -> None:
              f"rewrites them at each commit ({1000 * bc['commit_s_mean']:.0f} ms per commit, "
              f"{bc['manifest_bytes'] / 1e6:.2f} MB after {bc['commits']} commits); this tree lists them once in "
              f"`left_out.json` and the manifest counts them ({1000 * nc['commit_s_mean']:.0f} ms per commit, "
-             f"{nc['manifest_bytes'] / 1e6:.2f} MB). Planning: {bp['plan_s']:.1f} s and {bp['peak_mb']:.0f} MB "
-             f"peak (baseline) vs {np_['plan_s']:.1f} s and {np_['peak_mb']:.0f} MB (this tree).")
+             f"{nc['manifest_bytes'] / 1e6:.2f} MB). Planning (an OBJ corpus: no header to read in either "
+             f"version): {bp['plan_cpu_s']:.1f} CPU s and {bp['peak_mb']:.0f} MB peak (baseline) vs "
+             f"{np_['plan_cpu_s']:.1f} CPU s and {np_['peak_mb']:.0f} MB (this tree).")
     rep.write()
 
 
