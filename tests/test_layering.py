@@ -28,7 +28,6 @@ LAYER = {room: i for i, rooms in enumerate(LAYERS) for room in rooms}
 
 #: Circles the issue 26 work removes on other branches; each entry is to be deleted with its fix.
 KNOWN_CIRCLES = [
-    {"orgdata.model.stream", "orgdata.model.train"},
 ]
 
 

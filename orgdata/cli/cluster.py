@@ -37,16 +37,15 @@ def plan(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, see
     store = open_store(out)  # an s3:// --out: the plan goes to the bucket (docs/storage.md)
     try:
         p = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
-        store.ensure_manifest({**p, "left_out": [x.record() for x in left_out]})
+        store.ensure_manifest(p, left_out=left_out)
     except (PlanMismatch, ManifestDamaged) as e:
         raise UsageProblem(say(e)) from None
     except RemoteUnavailable as e:
         raise SetupFailed(say(e)) from None
-    n = p["num_shards"]
+    n = p.num_shards
     click.echo(f"plan written to {join(store.location, 'plan.json')}")
-    click.echo(f"  objects {len(p['objects'])}, views/object {p['views']}, "
-               f"rows {len(p['objects']) * p['views']}")
-    click.echo(f"  shards {n} ({p['objects_per_shard']} objects each, the last may hold fewer)")
+    click.echo(f"  objects {len(p.objects)}, views/object {p.views}, rows {len(p.objects) * p.views}")
+    click.echo(f"  shards {n} ({p.objects_per_shard} objects each, the last may hold fewer)")
     if left_out:
         from ..meshes import left_out_lines
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from ..dataset.store import atomic_write_bytes
+from ..fileio import atomic_write_bytes
 from ..errors import ParameterError
 from ..geometry.camera import Camera
 from ..shadow import Light, ShadowInput, Slab, build_slab, composite, hard_shadow, soft_shadow

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from .store import DatasetStore, ManifestDamaged, atomic_write_bytes, atomic_write_json, sha256_file
+from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
+from .records import Failure, FailureClass, Plan
+from .store import DatasetStore, ManifestDamaged
 
 __all__ = ["repair_dataset", "RepairReport"]
 
@@ -90,7 +92,7 @@ def repair_dataset(root: str | Path, verify: bool = False) -> RepairReport:
         except ManifestDamaged:
             manifest, damaged = {}, True
         if manifest:
-            for problem in store.check_committed(plan, set(range(plan["num_shards"])), verify=verify):
+            for problem in store.check_committed(plan, set(range(plan.num_shards)), verify=verify):
                 rep.fixed.append(f"{problem}: taken out of the manifest, its objects are rendered again")
         else:
             _rebuild(store, plan, verify, damaged, rep)
@@ -102,13 +104,13 @@ def repair_dataset(root: str | Path, verify: bool = False) -> RepairReport:
     return rep
 
 
-def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: RepairReport) -> None:
+def _rebuild(store: DatasetStore, plan: Plan, verify: bool, damaged: bool, rep: RepairReport) -> None:
     rep.rebuilt = True
     if damaged:
         kept = _move_aside(store, store.manifest_path)
         rep.fixed.append(f"the damaged manifest.json was moved to {kept.relative_to(store.root)}")
     m = store._new_manifest(plan)
-    views = int(plan["views"])
+    views = plan.views
     for path in store.shard_files():
         index = _shard_index(path)
         members = store.shard_members(plan, index) if index is not None else []
@@ -130,7 +132,7 @@ def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: 
         have: dict[str, set[int]] = {}
         for o, v in zip(ids, vs):
             have.setdefault(o, set()).add(int(v))
-        wrong = (hashes - {plan["spec_hash"]} or set(have) - set(member_ids)
+        wrong = (hashes - {plan.spec_hash} or set(have) - set(member_ids)
                  or any(v != set(range(views)) for v in have.values()) or len(ids) != views * len(have))
         if wrong:
             kept = _move_aside(store, path)
@@ -152,13 +154,13 @@ def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: 
         for oid in (o for o in member_ids if o not in have):  # a failure the lost manifest recorded
             if store.is_staged(oid):
                 continue
-            m["retrying"][oid] = {"object_id": oid, "reason": "failure record lost with manifest.json",
-                                  "class": "internal", "attempts": 0}
+            m["retrying"][oid] = Failure(oid, reason="failure record lost with manifest.json",
+                                         failure_class=FailureClass.INTERNAL, attempts=0).to_json()
             atomic_write_bytes(store.retry_marker_path(oid), b"", store.tmp_dir)
     m["shards"].sort(key=lambda s: s["index"])
     m["objects_done"] = sorted(set(m["objects_done"]))
     committed = {s["index"] for s in m["shards"]}
-    absent = [i for i in range(plan["num_shards"]) if i not in committed]
+    absent = [i for i in range(plan.num_shards) if i not in committed]
     reopened = sorted(m["retrying"])
     if reopened:
         rep.lost.append(f"the failure records of {len(reopened)} objects of committed shards (e.g. "
@@ -169,6 +171,8 @@ def _rebuild(store: DatasetStore, plan: dict, verify: bool, damaged: bool, rep: 
                         "the next render renders their objects")
     rep.lost.append("the import warnings (missing textures, references not followed) of committed "
                     "objects, and the manifest's creation time")
+    if not store.left_out_path.is_file():  # (the side file, when there is one, is kept as it is)
+        rep.lost.append("the list of files left out (an older dataset kept it in manifest.json only)")
     m["complete"] = not absent and not m["retrying"]
     m["repaired"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     atomic_write_json(store.manifest_path, m, store.tmp_dir)

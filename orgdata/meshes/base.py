@@ -102,9 +102,19 @@ class PreparedInput:
     meters_per_unit: float | None = None
 
 
-def fixed_fact(value):
+@dataclass(frozen=True)
+class FixedFact:
+    """A file fact that the format fixes for every file, answered without reading the file."""
+
+    value: object
+
+    def __call__(self, path: Path):
+        return self.value
+
+
+def fixed_fact(value) -> FixedFact:
     """A file fact that the format fixes for every file (or None: the file does not say)."""
-    return lambda path: value
+    return FixedFact(value)
 
 
 #: Every renderer (``orgdata.pipeline.renderers``) reads the format.
@@ -165,3 +175,9 @@ class MeshFormat:
     importer_up_axis: Callable[[Path], str] | None = None
     #: A container of one mesh member (:class:`Container`), else None.
     container: Container | None = None
+
+    @property
+    def up_axis_in_file(self) -> bool:
+        """:attr:`up_axis` reads the file (a header: FBX, USD, Collada, a zip's member), rather
+        than answering for the format; planning leaves that read to the worker."""
+        return not isinstance(self.up_axis, FixedFact)

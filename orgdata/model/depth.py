@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..dataset import format as fmt
-from ..dataset.store import atomic_write_json
+from ..fileio import atomic_write_json
 from ..dataset.viewfiles import MAP_SUFFIXES, write_map
 from ..errors import ParameterError
 from .data import ShardDataset

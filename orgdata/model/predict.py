@@ -23,8 +23,8 @@ import torch
 from PIL import Image
 
 from ..dataset import format as fmt
-from ..dataset.store import sha256_file
 from ..errors import InputError, ParameterError
+from ..fileio import sha256_file
 from .infer import forward_letterboxed, resolve_device
 from .targets import decode_outputs
 from .train import latest_checkpoint, load_checkpoint

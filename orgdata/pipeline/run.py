@@ -15,6 +15,7 @@ from concurrent.futures import CancelledError
 from dataclasses import dataclass, field
 from typing import Callable
 
+from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
 from ..errors import FAILURE_CLASSES, SetupError
@@ -27,9 +28,12 @@ from .interrupt import RunInterrupted, StopRequest, end_run_processes
 from .renderer import check_device
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 
-__all__ = ["make_plan", "render_dataset", "RenderSummary", "BACKENDS", "slice_shards"]
+__all__ = ["make_plan", "render_dataset", "render", "RenderRequest", "RenderSummary", "BACKENDS",
+           "DEFAULT_RENDERER", "slice_shards"]
 
 BACKENDS = ("loky", "dask", "ray")
+#: The renderer of a run that names none (``orgdata render`` without ``--renderer``).
+DEFAULT_RENDERER = "blender"
 #: Bytes per pixel of a stored view (PNG + EXR), to size shards before anything is rendered.
 _EST_BYTES_PER_PIXEL = 3.0
 #: A worker crash is retried in isolation; an object that crashes its worker this often is quarantined.
@@ -40,20 +44,16 @@ _THREAD_CAPS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _TMP_PREFIXES = ("orgdata_blender_", "orgdata_embree_", "orgdata_run_")
 
 
-def make_plan(assets: list[Asset], spec: RenderSpec, seed: int, renderer: str = "blender") -> dict:
+def make_plan(assets: list[Asset], spec: RenderSpec, seed: int, renderer: str = DEFAULT_RENDERER) -> Plan:
     """Deterministic plan: objects sorted by id, consecutive runs of them per shard, the shard
     size derived from the spec only (so every machine computes the same plan)."""
     assets = sorted(assets, key=lambda a: a.object_id)
     view_bytes = spec.image.width * spec.image.height * _EST_BYTES_PER_PIXEL
     per_shard = max(1, int(spec.job.shard_max_bytes // (view_bytes * spec.job.views)))
-    # The up axis changes the rows (identity); it is listed only where it is not the default
-    # `y`, so plans of folders made before it existed stay valid.
-    objects = [[a.object_id, a.source, i // per_shard] + ([a.up_axis] if a.up_axis != "y" else [])
-               for i, a in enumerate(assets)]
+    objects = [PlanObject(a.object_id, a.source, i // per_shard, a.up_axis) for i, a in enumerate(assets)]
     num_shards = (len(assets) + per_shard - 1) // per_shard
-    return {"spec": spec.to_dict(), "spec_hash": spec.hash, "seed": int(seed),
-            "views": spec.job.views, "renderer": renderer, "objects_per_shard": per_shard,
-            "num_shards": num_shards, "objects": objects}
+    return Plan(spec=spec.to_dict(), spec_hash=spec.hash, seed=int(seed), views=spec.job.views,
+                renderer=renderer, objects_per_shard=per_shard, num_shards=num_shards, objects=objects)
 
 
 @dataclass
@@ -71,6 +71,7 @@ class RenderSummary:
     #: This slice's objects are all accounted for (done or failed) and its shards committed.
     complete: bool = False
     device_note: str = ""
+    #: this slice's failure records as the manifest holds them (:class:`~orgdata.dataset.records.Failure`'s JSON)
     failures: list = field(default_factory=list)
     results: list = field(default_factory=list)
     #: Files under the inputs that are not objects (:class:`orgdata.meshes.LeftOut`).
@@ -80,11 +81,12 @@ class RenderSummary:
     def images_per_min(self) -> float:
         return 60.0 * self.views / self.wall_s if self.wall_s > 0 else 0.0
 
+    def failure_records(self) -> list[Failure]:
+        """:attr:`failures` (the manifest's records of this slice) as typed records."""
+        return [Failure.from_json(f) for f in self.failures]
+
     def failures_by_class(self) -> dict[str, int]:
-        out = {c: 0 for c in FAILURE_CLASSES}
-        for f in self.failures:
-            out[f.get("class", "internal")] = out.get(f.get("class", "internal"), 0) + 1
-        return out
+        return failures_by_class(self.failures)
 
     def warnings_by_kind(self) -> dict[str, int]:
         """``{kind: objects}`` over the objects rendered now (orgdata.errors.WARNING_KINDS)."""
@@ -99,7 +101,7 @@ class RenderSummary:
         errors, never reaches a summary.)"""
         if not self.complete:
             return 1
-        return 0 if all(f.get("class", "internal") == "input" for f in self.failures) else 1
+        return 0 if all(f.failure_class is FailureClass.INPUT for f in self.failure_records()) else 1
 
     def table(self) -> str:
         by = self.failures_by_class()
@@ -119,15 +121,14 @@ class RenderSummary:
             rows.append(("renderer", self.device_note))
         w = max(len(r[0]) for r in rows)
         lines = [f"  {k:<{w}}  {v}" for k, v in rows]
-        for f in self.failures[:20]:
-            lines.append(f"  FAILED [{f.get('class', 'internal')}] {f['object_id']}: {f['reason']}"
-                         f"  (log: {f.get('log')})")
+        for f in self.failure_records()[:20]:
+            lines.append(f"  FAILED [{f.cls}] {f.object_id}: {f.reason}  (log: {f.log})")
         if len(self.failures) > 20:
             lines.append(f"  ... {len(self.failures) - 20} more failures in manifest.json")
         if self.left_out:
             from ..meshes import left_out_lines
 
-            lines.append(f"  left out (not objects): {len(self.left_out)} files, listed in manifest.json")
+            lines.append(f"  left out (not objects): {len(self.left_out)} files, listed in {LEFT_OUT_FILE}")
             lines += [f"    {line}" for line in left_out_lines(self.left_out)]
         return "\n".join(lines)
 
@@ -214,34 +215,79 @@ def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: 
     return probe(renderer, spec_dict, workers, backend, address)
 
 
-def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 1,
-                   limit: int | None = None, device: str | None = None, renderer: str = "blender",
-                   backend: str = "loky", address: str | None = None,
-                   slice_index: int | None = None, num_slices: int | None = None,
-                   progress: bool = True, assets: list[Asset] | None = None,
-                   retry_failed: tuple[str, ...] | None = None,
-                   echo: Callable[[str], None] | None = None, left_out: list | None = None,
-                   verify: bool = False, break_lock: bool = False,
-                   stage=None) -> RenderSummary:
-    """Render every object under ``inputs`` into dataset ``out``; resumes what is there.
+@dataclass(frozen=True)
+class RenderRequest:
+    """Everything one render run is asked to do; built once (by ``orgdata render``, or by
+    :func:`render_dataset` from its keywords) and read by every step of the run.
 
     ``out`` is a folder or an ``s3://bucket/prefix``; the latter is rendered through the local
-    staging folder ``stage`` (default: :func:`orgdata.dataset.staged.default_stage_dir`), and
-    a failure of object storage is :class:`~orgdata.dataset.staged.RemoteUnavailable`, a setup
-    error (see :mod:`orgdata.dataset.staged`).
-
+    staging folder ``stage`` (default: :func:`orgdata.dataset.staged.default_stage_dir`).
     ``device`` overrides the spec's ``render.device`` (an execution setting: it never changes
     the dataset's identity). ``retry_failed``: failure classes to attempt again (see
-    :data:`orgdata.errors.FAILURE_CLASSES`). ``echo`` receives one-line notes (the device, a
-    lock taken over, shards found damaged, too little free space). ``left_out``: the files
-    discovery left out (with ``assets``; found here otherwise), listed in the summary and kept
-    in the manifest. ``verify``: also check the sha256 of every committed shard of this slice
-    (its size is always checked). ``break_lock``: break another host's lock whose heartbeat is
-    older than :data:`~orgdata.dataset.store.LOCK_STALE_S`.
+    :class:`orgdata.dataset.records.FailureClass`). ``echo`` receives one-line notes (the
+    device, a lock taken over, shards found damaged, too little free space; None: Python
+    warnings). ``assets``/``left_out``: the objects and the files discovery left out (found
+    under ``inputs`` when ``assets`` is None), the latter listed in the summary and in
+    ``left_out.json``. ``verify``: also check the sha256 of every committed shard of this
+    slice (its size is always checked). ``break_lock``: break another host's lock whose
+    heartbeat is older than :data:`~orgdata.dataset.store.LOCK_STALE_S`."""
+
+    inputs: tuple = ()
+    out: str = ""
+    spec: RenderSpec | None = None
+    seed: int = 0
+    workers: int = 1
+    limit: int | None = None
+    device: str | None = None
+    renderer: str = DEFAULT_RENDERER
+    backend: str = "loky"
+    address: str | None = None
+    slice_index: int | None = None
+    num_slices: int | None = None
+    progress: bool = True
+    assets: tuple | None = None
+    retry_failed: tuple[str, ...] | None = None
+    echo: Callable[[str], None] | None = None
+    left_out: tuple | None = None
+    verify: bool = False
+    break_lock: bool = False
+    stage: str | None = None
+
+    def run_spec(self) -> RenderSpec:
+        """The spec with this run's ``device`` applied."""
+        return self.spec if self.device is None else self.spec.with_overrides(device=self.device)
+
+    def check(self) -> None:
+        """``ValueError`` naming the first bad argument (before anything is written)."""
+        if self.spec is None:
+            raise ValueError("a render request needs a spec")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {self.backend!r} (choose from {', '.join(BACKENDS)})")
+        check_device(self.renderer, self.run_spec().render.device)
+        if self.workers < 1:
+            raise ValueError(f"workers must be ≥ 1, got {self.workers}")
+        if self.limit is not None and self.limit < 1:
+            raise ValueError(f"limit must be ≥ 1, got {self.limit}")
+        unknown = set(self.retry_failed or ()) - set(FAILURE_CLASSES)
+        if unknown:
+            raise ValueError(f"unknown failure classes {sorted(unknown)} (choose from {', '.join(FAILURE_CLASSES)})")
+
+
+def render_dataset(inputs, out, spec: RenderSpec, **options) -> RenderSummary:
+    """Render every object under ``inputs`` into dataset ``out``; resumes what is there.
+    ``options`` are the other fields of :class:`RenderRequest` (``seed``, ``workers``,
+    ``renderer``, ...), at its defaults when not given; see :func:`render`."""
+    inputs = (inputs,) if isinstance(inputs, (str, os.PathLike)) else tuple(inputs)
+    return render(RenderRequest(inputs=inputs, out=out, spec=spec, **options))
+
+
+def render(req: RenderRequest) -> RenderSummary:
+    """Run the render ``req`` asks for; resumes what is in ``req.out``.
 
     Raises :class:`~orgdata.errors.SetupError` (nothing recorded against any object) when the
     renderer cannot start or refuses the spec, or the output or temp folder cannot be written
-    (:class:`~orgdata.pipeline.environment.EnvironmentProblem`);
+    (:class:`~orgdata.pipeline.environment.EnvironmentProblem`), or object storage fails
+    (:class:`~orgdata.dataset.staged.RemoteUnavailable`);
     :class:`~orgdata.dataset.store.PlanMismatch` when ``out`` holds another dataset;
     :class:`~orgdata.dataset.store.DatasetLocked` when another run renders these shards;
     :class:`~orgdata.dataset.store.ManifestDamaged`; ``ValueError`` for bad arguments; and
@@ -249,48 +295,34 @@ def render_dataset(inputs, out, spec: RenderSpec, seed: int = 0, workers: int = 
     SIGHUP), once every worker is ended and what was complete is committed."""
     stop = StopRequest()
     with catch_signals(stop):
-        return _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, address,
-                       slice_index, num_slices, progress, assets, retry_failed, echo, left_out,
-                       verify, break_lock, stop, stage)
+        return _render(req, stop)
 
 
-def _render(inputs, out, spec, seed, workers, limit, device, renderer, backend, address,
-            slice_index, num_slices, progress, assets, retry_failed, echo, left_out, verify,
-            break_lock, stop: StopRequest, stage=None) -> RenderSummary:
+def _render(req: RenderRequest, stop: StopRequest) -> RenderSummary:
     t_start = time.perf_counter()
-    say = echo if echo is not None else (lambda m: warnings.warn(m, stacklevel=3))
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
-    if device is not None:
-        spec = spec.with_overrides(device=device)
-    check_device(renderer, spec.render.device)
-    if workers < 1:
-        raise ValueError(f"workers must be ≥ 1, got {workers}")
-    if limit is not None and limit < 1:
-        raise ValueError(f"limit must be ≥ 1, got {limit}")
-    retry_classes = set(retry_failed or ())
-    unknown = retry_classes - set(FAILURE_CLASSES)
-    if unknown:
-        raise ValueError(f"unknown failure classes {sorted(unknown)} (choose from {', '.join(FAILURE_CLASSES)})")
+    say = req.echo if req.echo is not None else (lambda m: warnings.warn(m, stacklevel=3))
+    req.check()
+    spec = req.run_spec()
+    assets, left_out = req.assets, req.left_out
     if assets is None:
-        found = discover(inputs, renderer=renderer)
+        found = discover(req.inputs, renderer=req.renderer, read_headers=False)
         assets, left_out = found.assets, found.left_out
-    if limit is not None:
-        assets = assets[:limit]
-    store = open_store(out, stage)
+    assets = list(assets)
+    if req.limit is not None:
+        assets = assets[:req.limit]
+    store = open_store(req.out, req.stage)
     try:
-        plan = store.write_or_check_plan(make_plan(assets, spec, seed, renderer))
-        my_shards = set(slice_shards(plan["num_shards"], slice_index, num_slices))
-        lock = store.run_lock(plan, slice_index, num_slices, break_lock=break_lock)
+        plan = store.write_or_check_plan(make_plan(assets, spec, req.seed, req.renderer))
+        my_shards = set(slice_shards(plan.num_shards, req.slice_index, req.num_slices))
+        lock = store.run_lock(plan, req.slice_index, req.num_slices, break_lock=req.break_lock)
     except OSError as e:
         _raise_if_environment(e, store)
         raise
-    ctx = _RunState(store=store, plan=plan, my_shards=my_shards, backend=backend, spec=spec)
+    ctx = _RunState(store=store, plan=plan, my_shards=my_shards, backend=req.backend, spec=spec)
     try:
         for note in lock.notes:
             say(f"render: {note}")
-        return _render_locked(ctx, assets, left_out, spec, workers, renderer, backend, address,
-                              progress, retry_classes, echo, say, verify, stop, t_start)
+        return _render_locked(ctx, req, assets, list(left_out or []), say, stop, t_start)
     except RunInterrupted as e:
         raise _abort(ctx, e.signum) from None
     except (RemoteUnavailable, DatasetLocked):
@@ -315,7 +347,7 @@ class _RunState:
     """What the abort path needs to end a run cleanly (see :func:`_abort`)."""
 
     store: DatasetStore
-    plan: dict
+    plan: Plan
     my_shards: set
     backend: str
     spec: RenderSpec
@@ -340,7 +372,7 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
         ctx.bar.close()
         ctx.bar = None
     killed = set(end_run_processes(ctx.backend)) if ctx.started_pool else set()
-    from ..dataset.store import atomic_write_json
+    from ..fileio import atomic_write_json
 
     with contextlib.suppress(OSError):
         for e in (x for s in sorted(ctx.my_shards) for x in store.shard_members(plan, s)):
@@ -375,18 +407,19 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
     return RunInterrupted(signum, done=done, planned=planned, shards=committed)
 
 
-def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, backend, address,
-                   progress, retry_classes, echo, say, verify, stop: StopRequest,
-                   t_start) -> RenderSummary:
-    store, plan, my_shards = ctx.store, ctx.plan, ctx.my_shards
-    store.ensure_manifest({**plan, "left_out": [x.record() for x in left_out or []]})
+def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left_out: list, say,
+                   stop: StopRequest, t_start: float) -> RenderSummary:
+    store, plan, my_shards, spec = ctx.store, ctx.plan, ctx.my_shards, ctx.spec
+    workers, renderer, backend, address = req.workers, req.renderer, req.backend, req.address
+    retry_classes = set(req.retry_failed or ())
+    store.ensure_manifest(plan, left_out=left_out)
     entries = [e for e in store.entries(plan) if e.shard in my_shards]
-    summary = RenderSummary(out=store.location, planned=len(entries), left_out=list(left_out or []))
+    summary = RenderSummary(out=store.location, planned=len(entries), left_out=left_out)
     for prefix in _TMP_PREFIXES:  # scratch folders of workers that died on this host
         sweep_stale(prefix)
     # Completeness is checked, not remembered: a committed shard that is gone or damaged is
     # rendered again (identical rows); shards of other slices are only reported.
-    for problem in store.check_committed(plan, my_shards, verify=verify):
+    for problem in store.check_committed(plan, my_shards, verify=req.verify):
         say(f"render: {problem}: its objects are rendered again")
     _report_other_slices(store, plan, my_shards, say)
     if retry_classes:
@@ -428,10 +461,10 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
         if not probe_result.ok:
             raise SetupError(probe_result.message)
         summary.device_note = probe_result.device_note
-        if echo is not None:
-            echo(f"render: {probe_result.device_note}")
+        if req.echo is not None:
+            req.echo(f"render: {probe_result.device_note}")
 
-    if progress and todo:
+    if req.progress and todo:
         from tqdm.auto import tqdm
 
         ctx.bar = tqdm(total=len(entries), initial=summary.skipped, unit="obj", desc="render",
@@ -461,9 +494,9 @@ def _render_locked(ctx: _RunState, assets, left_out, spec, workers, renderer, ba
     def task(e):
         a = asset_of.get(e.object_id)
         meta = dataclasses.asdict(a.meta) if a is not None else None
-        return ObjectTask(str(store.root), e.object_id, e.source, task_spec, plan["seed"], renderer,
+        return ObjectTask(str(store.root), e.object_id, e.source, task_spec, plan.seed, renderer,
                           up_axis=e.up_axis, meta=meta, problem=a.problem if a is not None else "",
-                          spec_hash=plan["spec_hash"])
+                          spec_hash=plan.spec_hash)
 
     isolate: set[str] = set()
     pending = list(todo)
@@ -532,7 +565,7 @@ def _is_env_reason(reason: str) -> bool:
     return "This is the machine, not an object" in reason
 
 
-def _report_other_slices(store: DatasetStore, plan: dict, my_shards: set, say) -> None:
+def _report_other_slices(store: DatasetStore, plan: Plan, my_shards: set, say) -> None:
     """Committed shards of other slices whose file is gone: said, not touched (their slice's own
     run renders them again)."""
     manifest = store.read_manifest()
@@ -549,8 +582,8 @@ def _warn_free_space(store: DatasetStore, spec: RenderSpec, objects: int, say) -
     (views × bytes per view of the spec, as estimated for the shard size). A staging folder
     holds the open shards' objects and a shard waiting for its upload, not the dataset."""
     if isinstance(store, StagedStore):
-        plan = store.read_plan() or {}
-        objects = min(objects, 2 * int(plan.get("objects_per_shard", objects)))
+        plan = store.read_plan()
+        objects = min(objects, 2 * (plan.objects_per_shard if plan is not None else objects))
     need = objects * spec.job.views * spec.image.width * spec.image.height * _EST_BYTES_PER_PIXEL
     free = free_bytes(store.root)
     if free is not None and free < need:
@@ -579,7 +612,7 @@ def _attribute_crashes(store: DatasetStore, group, isolated: bool, isolate: set[
     Objects that timed out fail at once (``timeout``). In a shared pool the culprit is unknown,
     so every object that was running goes to isolation (alone, one worker); in isolation a crash
     counts, and ``MAX_CRASHES`` of them quarantine the object as a ``crash`` failure."""
-    from ..dataset.store import atomic_write_json
+    from ..fileio import atomic_write_json
 
     for e in group:
         if store.is_staged(e.object_id):

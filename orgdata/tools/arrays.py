@@ -33,7 +33,7 @@ from tqdm import tqdm
 from ..dataset.format import conform, labels_of, OPTIONAL_CHANNELS, SCHEMA
 from ..dataset.hf import with_features
 from ..dataset.reader import require_dataset
-from ..dataset.store import atomic_path, atomic_write_json, sha256_file
+from ..fileio import atomic_path, atomic_write_json, sha256_file
 
 __all__ = ["ARRAY_LAYOUT", "ZSTD_LEVEL", "ArraysReport", "arrays_schema", "check_out_dir", "export_arrays",
            "map_type", "to_arrays"]

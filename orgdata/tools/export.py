@@ -24,7 +24,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from ..dataset.format import camera_of, decode_png, encode_labels, labels_of, labels_version, rgb_png_of
-from ..dataset.store import atomic_write_bytes
+from ..fileio import atomic_write_bytes
 from ..dataset.viewfiles import view_stem
 
 __all__ = ["export_view", "channel_image", "export_images"]

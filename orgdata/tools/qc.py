@@ -45,7 +45,7 @@ from ..dataset.format import warning_kind
 from ..dataset.licenses import license_matches
 from ..dataset.reader import Dataset
 from ..dataset.splits import DEFAULT_FRACTIONS, SPLITS, object_splits
-from ..dataset.store import atomic_write_bytes
+from ..fileio import atomic_write_bytes
 
 __all__ = ["Rule", "QCConfig", "load_rules", "default_rules_text", "run_qc", "QCReport", "QCError"]
 
