@@ -1,9 +1,129 @@
-"""Shared fixtures (keep them small and generic)."""
+"""Shared fixtures and suite rules. Use these rather than building your own copy in a test file,
+and never import a fixture from another test file (it would start its own copy there).
+
+Fixtures (session-scoped ones are built once per pytest process, i.e. once per xdist worker;
+those marked *shared* once per whole run, across workers, through ``_support.build_once``):
+
+- ``embree_dataset`` (session, shared): a finished 64² dataset, 4 procedural objects
+  (``_support.SHAPES``: box, cylinder, tower, sphere) × 2 views, Embree renderer, spec ``test``.
+  Read only; ``embree_dataset_copy`` (function) is a private copy to corrupt.
+- ``quickstart`` (session, shared): the README quick start's outputs, ``my-dataset/`` (the demo
+  assets plus 14 procedural shapes, spec ``test``, Embree, 2 views; every split has objects),
+  ``run/`` (the tiny network trained 4 steps on it) and ``pred/`` (a prediction folder of
+  ``my-dataset`` holding its ground-truth labels). Read only. The docs and install tests use it.
+- ``blender_session`` (session): one CPU :class:`orgdata.blender.BlenderSession` per worker.
+- ``s3`` (module): the AWS environment pointing at one moto S3 server per worker (``s3_server``,
+  session) with bucket ``_support.BUCKET``; yields a pyarrow S3 filesystem. The environment is
+  restored after the module; keys written by one module stay in the bucket (use your own prefix).
+- ``one_torch_thread`` (module): one torch intra-op thread for a module.
+
+Helpers (``from _support import ...``): ``write_spec(path, shard_max_bytes=60000)`` /
+``spec_text(...)`` (a built-in spec with some settings changed), ``write_shapes(folder)``
+(procedural OBJ assets), ``build_once(tmp_path_factory, name, build)`` (a costly folder built once
+per run, shared by xdist workers), ``BUCKET``.
+
+Rules enforced here:
+
+- Markers tell the truth: a test that uses a fixture needing Blender gets the ``blender`` marker.
+- Under ``CI=true`` every extra is installed, so a test or module skipped because an import is
+  missing (``pytest.importorskip``) fails instead of passing as "skipped" (:func:`required_skip`).
+- ``make test-fast`` (``-m "not slow"``) is the inner loop; ``make test`` runs everything.
+"""
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+
+from _support import BUCKET, build_once, write_shapes
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytest_plugins = ["pytester"]  # tests/test_suite_rules.py runs the rules above on a small suite
+
+# --- the CI rule: a missing required part is a failure, not a skip -------------------------------
+
+#: The start of pytest.importorskip's skip reason.
+IMPORT_SKIP = "could not import "
+
+
+def required_skip(reason: str, environ=os.environ) -> bool:
+    """True when a skip with ``reason`` must fail the run: under ``CI=true`` (CI installs every
+    extra, ``make install``) a skip for a module that cannot be imported means a broken install,
+    which would otherwise hide whole areas of the suite behind one line of "skipped"."""
+    return environ.get("CI", "").lower() == "true" and IMPORT_SKIP in str(reason)
+
+
+def _skip_reason(longrepr) -> str:
+    if isinstance(longrepr, tuple) and len(longrepr) == 3:
+        return str(longrepr[2])
+    return str(longrepr)
+
+
+def _fail_required_skip(rep) -> None:
+    if rep.skipped and not hasattr(rep, "wasxfail") and required_skip(_skip_reason(rep.longrepr)):
+        rep.outcome = "failed"
+        rep.longrepr = (f"CI=true: {_skip_reason(rep.longrepr)} - a required part of the install is "
+                        "missing (make install puts every extra in; run outside CI to skip it)")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_required_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_required_skip(outcome.get_result())
+
+
+# --- markers, xdist groups and order ------------------------------------------------------------
+
+#: Fixtures that run Blender: a test using one is a ``blender`` test whatever its file says.
+BLENDER_FIXTURES = {"blender_session"}
+
+#: Files whose tests may run on different xdist workers at once: their costly fixtures are
+#: session-wide and shared (``build_once``) or per test. Every other file runs on one worker
+#: (``xdist_group`` = its name), so its module-scoped fixtures are built once.
+SPLIT_FILES = {"test_docs.py"}
+
+#: The slowest files first (measured with ``--durations``), so that no long file starts last
+#: and keeps one worker busy after the others finish (``--no-loadscope-reorder`` keeps this order).
+SLOW_FIRST = ["test_docs.py", "test_installs.py"]
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if BLENDER_FIXTURES & set(getattr(item, "fixturenames", ())) and not item.get_closest_marker("blender"):
+            item.add_marker(pytest.mark.blender)
+        if item.get_closest_marker("xdist_group"):
+            continue
+        if item.get_closest_marker("cluster"):
+            # Local Dask/Ray clusters two at a time would fight for the same cores and Ray's
+            # per-machine session folder: one worker runs them all.
+            item.add_marker(pytest.mark.xdist_group("cluster"))
+        elif item.path.name not in SPLIT_FILES:
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda it: rank.get(it.path.name, len(rank)))  # stable: files stay whole
+
+
+# --- fixtures -----------------------------------------------------------------------------------
+
+def _build_embree_dataset(base):
+    from orgdata.pipeline.run import render_dataset
+    from orgdata.spec import load_spec
+
+    write_shapes(base / "assets")
+    summary = render_dataset([base / "assets"], base / "ds", load_spec("test"), seed=0, workers=1,
+                             renderer="embree", progress=False)
+    assert summary.failed == 0 and summary.views == 8
 
 
 @pytest.fixture(scope="session")
@@ -11,23 +131,45 @@ def embree_dataset(tmp_path_factory):
     """A finished 64² dataset (4 procedural objects × 2 views, embree renderer, spec ``test``).
 
     Session-scoped and shared: copy it (``shutil.copytree``) before changing anything."""
-    import trimesh
+    return build_once(tmp_path_factory, "embree_dataset", _build_embree_dataset) / "ds"
 
+
+def _build_quickstart(base):
+    from orgdata.dataset.reader import Dataset
+    from orgdata.dataset.splits import split_of
+    from orgdata.geometry.shapes import write_procedural_assets
     from orgdata.pipeline.run import render_dataset
     from orgdata.spec import load_spec
+    from orgdata.tools.predictions import PredictionFolder
 
-    base = tmp_path_factory.mktemp("embree_dataset")
-    assets = base / "assets"
-    assets.mkdir()
-    trimesh.creation.box(extents=(1.0, 0.6, 0.4)).export(assets / "box.obj")
-    trimesh.creation.cylinder(radius=0.3, height=1.0, sections=32).export(assets / "cylinder.obj")
-    trimesh.creation.box(extents=(0.3, 0.3, 1.0)).export(assets / "tower.obj")
-    trimesh.creation.icosphere(subdivisions=2, radius=0.5).export(assets / "sphere.obj")
-    out = base / "ds"
-    summary = render_dataset([assets], out, load_spec("test"), seed=0, workers=1,
-                             renderer="embree", progress=False)
-    assert summary.failed == 0 and summary.views == 8
-    return out
+    meshes = base / "meshes"
+    shutil.copytree(ROOT / "orgdata" / "assets" / "demo", meshes)
+    write_procedural_assets(meshes / "shapes", 14, seed=3)
+    out = base / "out"
+    ds = out / "my-dataset"
+    s = render_dataset([meshes], ds, load_spec("test").with_overrides(views=2), renderer="embree",
+                       progress=False)
+    assert s.exit_code == 0
+    d = Dataset(ds)
+    objs = sorted({o for o, _ in d.keys()})
+    assert {split_of(o) for o in objs} == {"train", "val", "test"}  # every split has objects
+    r = subprocess.run([sys.executable, "-m", "orgdata", "train", "--data", str(ds), "--config", "tiny",
+                        "--out", str(out / "run"), "--steps", "4"],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout + r.stderr
+    folder = PredictionFolder(out / "pred", {"path": "ground truth", "sha256": "0" * 64, "step": 0}, 64)
+    keys = d.keys()
+    with folder.writing(keys):
+        for k in keys:
+            row = d.get(*k)
+            folder.add(k, row.source, row.rgba, row.labels, pictures=False)
+
+
+@pytest.fixture(scope="session")
+def quickstart(tmp_path_factory) -> Path:
+    """The README quick start's outputs (``my-dataset/``, ``run/``, ``pred/``; module docstring),
+    made once per run."""
+    return build_once(tmp_path_factory, "quickstart", _build_quickstart) / "out"
 
 
 @pytest.fixture
@@ -51,12 +193,56 @@ def one_torch_thread():
     torch.set_num_threads(n)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def blender_session(tmp_path_factory):
-    """One CPU BlenderSession per test module, its log in a temporary folder."""
+    """One CPU BlenderSession per test process (xdist worker), its log in a temporary folder."""
     pytest.importorskip("bpy")
     from orgdata.blender import BlenderSession
 
     s = BlenderSession(device="cpu", log_path=str(tmp_path_factory.mktemp("blog") / "blender.log"))
     yield s
     s.close()
+
+
+@pytest.fixture(scope="session")
+def s3_server(tmp_path_factory):
+    """A moto S3 server on 127.0.0.1 (a free port) with bucket :data:`BUCKET`, for this process:
+    ``{"AWS_...": value}``, the environment that points at it."""
+    moto_server = pytest.importorskip("moto.server")
+    srv = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    srv.start()
+    host, port = srv.get_host_and_port()
+    home = tmp_path_factory.mktemp("aws-home")
+    env = {"AWS_ENDPOINT_URL": f"http://{host}:{port}", "AWS_ACCESS_KEY_ID": "testing",
+           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
+           "AWS_CONFIG_FILE": str(home / "config"), "AWS_SHARED_CREDENTIALS_FILE": str(home / "credentials")}
+    import boto3  # (moto's own dependency) creates the bucket
+
+    boto3.client("s3", endpoint_url=env["AWS_ENDPOINT_URL"], aws_access_key_id="testing",
+                 aws_secret_access_key="testing", region_name="us-east-1").create_bucket(Bucket=BUCKET)
+    try:
+        yield env
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def s3(s3_server):
+    """The AWS environment of :func:`s3_server` for one module (restored after); yields the
+    pyarrow filesystem of ``s3://`` :data:`BUCKET`."""
+    from orgdata.dataset import remote
+
+    cleared = ("AWS_ENDPOINT_URL_S3", "AWS_PROFILE")
+    saved = {k: os.environ.get(k) for k in list(s3_server) + list(cleared)}
+    os.environ.update(s3_server)
+    for k in cleared:
+        os.environ.pop(k, None)
+    try:
+        fs, _ = remote.open_location(f"s3://{BUCKET}")
+        yield fs
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v

@@ -29,12 +29,10 @@ SPEC = load_spec("test")
 SIZE = 256
 
 
-@pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    log = tmp_path_factory.mktemp("blog") / "blender.log"
-    s = BlenderSession(device="cpu", log_path=str(log))
-    yield s
-    s.close()
+@pytest.fixture
+def session(blender_session):
+    """conftest's Blender session (one per test process)."""
+    return blender_session
 
 
 def _sphere(tris: np.ndarray):

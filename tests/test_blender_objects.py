@@ -13,7 +13,7 @@ bpy = pytest.importorskip("bpy")
 trimesh = pytest.importorskip("trimesh")
 from scipy.ndimage import binary_erosion  # noqa: E402
 
-from orgdata.blender import AssetError, BlenderSession  # noqa: E402
+from orgdata.blender import AssetError  # noqa: E402
 from orgdata.geometry.camera import Camera  # noqa: E402
 from orgdata.geometry.exposure import srgb_decode  # noqa: E402
 from orgdata.geometry.tracer import Tracer  # noqa: E402
@@ -27,11 +27,10 @@ FACE_COLORS = np.array([[210, 40, 40], [40, 190, 40], [40, 60, 220], [220, 200, 
                         [30, 200, 210]], dtype=np.uint8)
 
 
-@pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    s = BlenderSession(device="cpu", log_path=str(tmp_path_factory.mktemp("log") / "b.log"))
-    yield s
-    s.close()
+@pytest.fixture
+def session(blender_session):
+    """conftest's Blender session (one per test process)."""
+    return blender_session
 
 
 def _coloured_box(tmp_path: Path):

@@ -123,40 +123,6 @@ def _sandbox(base: Path, quickstart: Path | None, meshes: Path | None = None) ->
     return {"/data/": f"{base}/data/", "/scratch/": f"{base}/scratch/", "/shared/": f"{base}/shared/"}
 
 
-@pytest.fixture(scope="session")
-def quickstart(tmp_path_factory) -> Path:
-    """The README quick start's outputs (module docstring), made once per session."""
-    from orgdata.dataset.reader import Dataset
-    from orgdata.dataset.splits import split_of
-    from orgdata.geometry.shapes import write_procedural_assets
-    from orgdata.pipeline.run import render_dataset
-    from orgdata.spec import load_spec
-    from orgdata.tools.predictions import PredictionFolder
-
-    base = tmp_path_factory.mktemp("quickstart")
-    meshes = base / "meshes"
-    shutil.copytree(ROOT / "orgdata" / "assets" / "demo", meshes)
-    write_procedural_assets(meshes / "shapes", 14, seed=3)
-    ds = base / "out" / "my-dataset"
-    s = render_dataset([meshes], ds, load_spec("test").with_overrides(views=2), renderer="embree",
-                       progress=False)
-    assert s.exit_code == 0
-    d = Dataset(ds)
-    objs = sorted({o for o, _ in d.keys()})
-    assert {split_of(o) for o in objs} == {"train", "val", "test"}  # every split has objects
-    r = subprocess.run([sys.executable, "-m", "orgdata", "train", "--data", str(ds), "--config", "tiny",
-                        "--out", str(base / "out" / "run"), "--steps", "4"],
-                       capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stdout + r.stderr
-    folder = PredictionFolder(base / "out" / "pred", {"path": "ground truth", "sha256": "0" * 64, "step": 0}, 64)
-    keys = d.keys()
-    with folder.writing(keys):
-        for k in keys:
-            row = d.get(*k)
-            folder.add(k, row.source, row.rgba, row.labels, pictures=False)
-    return base / "out"
-
-
 def _rewrite(body: str, paths: dict[str, str]) -> str:
     for a, b in paths.items():
         body = re.sub(rf"(?<![\w./]){re.escape(a)}", b, body)

@@ -22,8 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
-
-from test_packaging import clean_copy
+from _support import clean_copy
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,6 +45,8 @@ def interpreter(version: str) -> str | None:
 TORCH = "torch==2.13.0"
 #: The lowest transformers the train extra accepts (pyproject.toml: transformers>=4.45).
 TRANSFORMERS_LOW = "4.45.2"
+#: A row of the quick-start dataset (the demo's textured cow).
+ROW = "spot/spot.obj:0"
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -99,24 +100,17 @@ def _versions(venv: Path, *mods: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    """A small embree dataset from the main environment (licensed test meshes and procedural
-    shapes, 1 view each; its test split is not empty)."""
+def dataset(quickstart):
+    """A small embree dataset from the main environment: conftest's README quick-start dataset
+    (the demo assets and procedural shapes, 2 views each; every split has objects)."""
+    return quickstart / "my-dataset"
+
+
+def _test_views(ds) -> int:
     from orgdata.dataset.reader import Dataset
     from orgdata.dataset.splits import split_of
-    from orgdata.geometry.shapes import write_procedural_assets
-    from orgdata.pipeline.run import render_dataset
-    from orgdata.spec import load_spec
 
-    base = tmp_path_factory.mktemp("installs_ds")
-    meshes = base / "meshes"
-    shutil.copytree(ROOT / "tests" / "assets", meshes)
-    write_procedural_assets(meshes / "shapes", 14, seed=3)
-    ds = base / "ds"
-    s = render_dataset([meshes], ds, load_spec("test").with_overrides(views=1), renderer="embree", progress=False)
-    assert s.exit_code == 0
-    assert any(split_of(o) == "test" for o, _ in Dataset(ds).keys())
-    return ds
+    return sum(split_of(o) == "test" for o, _ in Dataset(ds).keys())
 
 
 def _orgdata(venv: Path, *args, cwd):
@@ -142,7 +136,9 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     r = _orgdata(venv, "predict", "--checkpoint", "run", "--dataset", dataset, "--split", "test", "--out", "pred",
                  "--quiet", "--no-pictures", cwd=tmp_path)
     # a 2-step net may recover no camera for a view: that view is a failure (exit 1), the run goes on
-    m = re.search(r"predicted 2 view\(s\) into pred: (\d+) ok, (\d+) failed", r.stdout)
+    n = _test_views(dataset)
+    assert n > 0
+    m = re.search(rf"predicted {n} view\(s\) into pred: (\d+) ok, (\d+) failed", r.stdout)
     assert m and r.returncode == (1 if int(m[2]) else 0), r.stdout + r.stderr[-3000:]
     assert "Traceback" not in r.stderr
     r = _orgdata(venv, "eval", "pred", dataset, "--split", "test", "--quiet", "--json", cwd=tmp_path)
@@ -171,13 +167,13 @@ def test_analysis_env_py312_numpy2_without_bpy_or_torch(envs, dataset, tmp_path)
         "validate": ["validate", dataset],
         "stats": ["stats", dataset, "--out-dir", "stats"],
         "qc": ["qc", dataset, "--out", "index.parquet"],
-        "reconstruct": ["reconstruct", dataset, "--row", "spot.obj:0", "--out", "rec"],
-        "shadow": ["shadow", dataset, "--row", "spot.obj:0", "--light-azimuth", "30", "--light-elevation", "40",
+        "reconstruct": ["reconstruct", dataset, "--row", ROW, "--out", "rec"],
+        "shadow": ["shadow", dataset, "--row", ROW, "--light-azimuth", "30", "--light-elevation", "40",
                    "--out", "shadow.png"],
-        "compose": ["compose", dataset, "--row", "spot.obj:0", "--background", "photo.png", "--horizon",
+        "compose": ["compose", dataset, "--row", ROW, "--background", "photo.png", "--horizon",
                     "0%,30%,100%,30%", "--vfov", "50", "--at", "50%,85%", "--height-px", "30%",
                     "--light-azimuth", "30", "--light-elevation", "40", "--out", "comp.png"],
-        "export": ["export", dataset, "--row", "spot.obj:0", "--out", "exp"],
+        "export": ["export", dataset, "--row", ROW, "--out", "exp"],
         "export images": ["export", dataset, "--images", "imgs", "--split", "test"],
     }
     for name, args in runs.items():

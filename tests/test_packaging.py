@@ -4,7 +4,6 @@ with a built-in spec from any directory. An editable install finds the same spec
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 import sysconfig
@@ -12,20 +11,10 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from _support import clean_copy
 
 ROOT = Path(__file__).resolve().parents[1]
 NO_PYTHONPATH = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-
-
-def clean_copy(dst: Path) -> Path:
-    """The tracked (and not ignored) files of the checkout, copied to ``dst``."""
-    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
-                           cwd=ROOT, capture_output=True, check=True).stdout.decode().split("\0")
-    for f in filter(None, files):
-        if (ROOT / f).is_file():
-            (dst / f).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / f, dst / f)
-    return dst
 
 
 def venv_with_deps(venv: Path) -> Path:

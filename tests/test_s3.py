@@ -14,38 +14,9 @@ import pytest
 
 from orgdata.dataset import remote
 
-moto_server = pytest.importorskip("moto.server")
+pytest.importorskip("moto.server")
 
-BUCKET = "orgdata-test"
-
-
-@pytest.fixture(scope="module")
-def s3(tmp_path_factory):
-    """A moto S3 server on 127.0.0.1 and the AWS environment that points at it (restored after)."""
-    srv = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-    srv.start()
-    host, port = srv.get_host_and_port()
-    home = tmp_path_factory.mktemp("aws-home")
-    env = {"AWS_ENDPOINT_URL": f"http://{host}:{port}", "AWS_ACCESS_KEY_ID": "testing",
-           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
-           "AWS_CONFIG_FILE": str(home / "config"), "AWS_SHARED_CREDENTIALS_FILE": str(home / "credentials")}
-    saved = {k: os.environ.get(k) for k in list(env) + ["AWS_ENDPOINT_URL_S3", "AWS_PROFILE"]}
-    os.environ.update(env)
-    for k in ("AWS_ENDPOINT_URL_S3", "AWS_PROFILE"):
-        os.environ.pop(k, None)
-    import boto3  # (moto's own dependency) creates the bucket
-
-    boto3.client("s3", endpoint_url=env["AWS_ENDPOINT_URL"]).create_bucket(Bucket=BUCKET)
-    fs, _ = remote.open_location(f"s3://{BUCKET}")
-    try:
-        yield fs
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        srv.stop()
+from _support import BUCKET  # noqa: E402  (the bucket of conftest's s3 fixture)
 
 
 def _upload(fs, local: Path, prefix: str) -> str:

@@ -1,5 +1,5 @@
 """Rendering into object storage (orgdata.dataset.staged) against a real S3-compatible server on
-127.0.0.1 (moto's server mode, the fixture of test_s3.py): a render killed with SIGKILL mid-run
+127.0.0.1 (moto's server mode, conftest's s3 fixture): a render killed with SIGKILL mid-run
 and resumed, a reader listing and reading the bucket while it runs, validate and the other tools
 on s3://, training from the result; S3 failures as setup errors; the bucket's run lock."""
 import hashlib
@@ -20,7 +20,7 @@ from click.testing import CliRunner
 from orgdata.cli import main
 from orgdata.geometry.shapes import write_procedural_assets
 
-from test_s3 import BUCKET, s3  # noqa: F401  (the moto server fixture)
+from _support import BUCKET, write_spec  # BUCKET: the bucket of conftest's s3 fixture
 
 OBJECTS = 14
 VIEWS = 2
@@ -33,12 +33,8 @@ def work(tmp_path_factory):
     saved = os.environ.get("ORGDATA_CACHE_DIR")
     os.environ["ORGDATA_CACHE_DIR"] = str(d / "shard-cache")  # the tools' views and copies
     write_procedural_assets(d / "assets", OBJECTS, seed=3)
-    r = subprocess.run([sys.executable, "-m", "orgdata", "spec", "test"], capture_output=True, text=True,
-                       check=True)
     per_view = 64 * 64 * 3  # pipeline.run's estimate of a 64² view
-    text = r.stdout.replace("shard_max_bytes = 536870912", f"shard_max_bytes = {per_view * VIEWS * 2}")
-    assert text != r.stdout
-    (d / "spec.toml").write_text(text)
+    write_spec(d / "spec.toml", shard_max_bytes=per_view * VIEWS * 2)
     yield d
     if saved is None:
         os.environ.pop("ORGDATA_CACHE_DIR", None)

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 pytest.importorskip("pxr")
 
-from test_blender import SPEC, _check_alignment, _reason, session  # noqa: E402,F401 - session: a fixture
+from test_blender import SPEC, _check_alignment, _reason  # noqa: E402
 from test_containment import _OpenWatch  # noqa: E402
 
 from orgdata.blender import AssetError  # noqa: E402
@@ -28,6 +28,12 @@ from orgdata.meshes.preflight import triangle_lower_bound  # noqa: E402
 
 ASSETS = Path(__file__).parent / "assets"
 SIZE = 128
+
+
+@pytest.fixture
+def session(blender_session):
+    """conftest's Blender session (one per test process)."""
+    return blender_session
 
 
 def _usdc_from_package(tmp_path: Path) -> Path:
