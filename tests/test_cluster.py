@@ -19,12 +19,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import trimesh
+from _support import write_spec
 
 from orgdata.dataset.merge import merge_dataset
 from orgdata.dataset.store import DatasetStore
 from orgdata.meshes import discover_assets
 from orgdata.pipeline.run import make_plan, render_dataset, slice_shards
-from orgdata.spec import builtin_spec_text, load_spec
+from orgdata.spec import load_spec
 
 pytestmark = pytest.mark.cluster
 pytest.importorskip("distributed", reason="needs the cluster extra")
@@ -39,15 +40,7 @@ CAMERA_COLUMNS = ["vfov_deg", "pitch_deg", "roll_deg", "yaw_deg", "K", "R", "cam
 
 def _write_spec(path: Path) -> Path:
     """The test spec at 128², 3 views, and shards of 2 objects (6 shards for 12 objects)."""
-    base = builtin_spec_text("test")
-    lines = []
-    for ln in base.splitlines():
-        key = ln.split("=")[0].strip()
-        ln = {"width": "width = 128", "height": "height = 128", "views": f"views = {VIEWS}",
-              "shard_max_bytes": "shard_max_bytes = 300000"}.get(key, ln)
-        lines.append(ln)
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_spec(path, width=128, height=128, views=VIEWS, shard_max_bytes=300000)
 
 
 def _write_meshes(folder: Path, n: int) -> Path:

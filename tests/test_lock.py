@@ -14,20 +14,20 @@ import time
 from pathlib import Path
 
 import pytest
+from _support import write_spec
 
 from orgdata.dataset.store import LOCK_STALE_S, DatasetLocked, DatasetStore
 from orgdata.geometry.shapes import write_procedural_assets
 from orgdata.meshes import discover_assets
 from orgdata.pipeline.run import make_plan
-from orgdata.spec import builtin_spec_text, load_spec
+from orgdata.spec import load_spec
 
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
     d = tmp_path_factory.mktemp("lock")
     write_procedural_assets(d / "in", 4, seed=5)
-    (d / "spec.toml").write_text(builtin_spec_text("test").replace("shard_max_bytes = 536870912",
-                                                                   "shard_max_bytes = 30000"))
+    write_spec(d / "spec.toml", shard_max_bytes=30000)
     return d
 
 

@@ -13,13 +13,14 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from _support import write_spec
 
 from orgdata.dataset.reader import Dataset
 from orgdata.dataset.store import PlanMismatch, sha256_file
 from orgdata.geometry.shapes import write_procedural_assets
 from orgdata.meshes import discover_assets
 from orgdata.pipeline.run import make_plan, render_dataset
-from orgdata.spec import builtin_spec_text, load_spec
+from orgdata.spec import load_spec
 
 SPEC = load_spec("test")
 
@@ -190,8 +191,7 @@ def test_kill_9_at_any_moment_then_rerun_gives_the_same_rows(tmp_path):
     write_procedural_assets(src, 6, seed=2)
     spec_file = tmp_path / "spec.toml"
     # small shards so that several commits happen during the run
-    spec_file.write_text(builtin_spec_text("test")
-                         .replace("shard_max_bytes = 536870912", "shard_max_bytes = 60000"))
+    write_spec(spec_file, shard_max_bytes=60000)
     ref = tmp_path / "ref"
     cmd = [sys.executable, "-m", "orgdata.cli", "render", str(src), "--spec", str(spec_file),
            "--renderer", "embree", "--workers", "2", "--quiet", "--out"]
@@ -296,9 +296,7 @@ def test_missing_hdri_dir_is_a_setup_error_said_once(tmp_path):
 
     write_procedural_assets(tmp_path / "in", 2, seed=1)
     spec = tmp_path / "s.toml"
-    spec.write_text(builtin_spec_text("test")
-                    .replace('world = "uniform"', 'world = "hdri"')
-                    .replace('hdri_dir = ""', 'hdri_dir = "no_such_maps"'))
+    write_spec(spec, world="hdri", hdri_dir="no_such_maps")
     r = CliRunner().invoke(main, ["render", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
                                   "--renderer", "embree", "--spec", str(spec)])
     assert r.exit_code == 2, r.output

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 from _shards import shard_rows
+from _support import write_spec
 
 from orgdata.geometry.shapes import write_procedural_assets
-from orgdata.spec import builtin_spec_text
 
 BROKEN = "zz_broken.obj"  # sorts last: an `input` failure in the last shard
 
@@ -24,8 +24,7 @@ def work(tmp_path_factory):
     write_procedural_assets(d / "in", 5, seed=8)
     (d / "in" / BROKEN).write_text("v 0 0 0\nf 1 2 3\n")  # a face of missing vertices
     # 2 objects per shard: 3 shards
-    (d / "spec.toml").write_text(builtin_spec_text("test").replace("shard_max_bytes = 536870912",
-                                                                   "shard_max_bytes = 60000"))
+    write_spec(d / "spec.toml", shard_max_bytes=60000)
     return d
 
 

@@ -16,9 +16,9 @@ from pathlib import Path
 import psutil
 import pytest
 from _shards import shard_rows
+from _support import write_spec
 
 from orgdata.geometry.shapes import write_procedural_assets
-from orgdata.spec import builtin_spec_text
 
 pytestmark = pytest.mark.blender
 pytest.importorskip("bpy")
@@ -31,9 +31,7 @@ def work(tmp_path_factory):
     d = tmp_path_factory.mktemp("signals")
     write_procedural_assets(d / "in", N_OBJECTS, seed=4)
     # the test spec with small shards: several commits per run
-    text = builtin_spec_text("test").replace("shard_max_bytes = 536870912", "shard_max_bytes = 60000")
-    assert "shard_max_bytes = 60000" in text
-    (d / "spec.toml").write_text(text)
+    write_spec(d / "spec.toml", shard_max_bytes=60000)
     return d
 
 

@@ -13,8 +13,9 @@ import sys
 import time
 from pathlib import Path
 
+from _support import write_spec
+
 from orgdata.geometry.shapes import write_procedural_assets
-from orgdata.spec import builtin_spec_text
 
 SCRIPT = Path(__file__).resolve().parents[1] / "docs" / "recipes" / "slurm_array.sbatch"
 
@@ -22,7 +23,7 @@ SCRIPT = Path(__file__).resolve().parents[1] / "docs" / "recipes" / "slurm_array
 def test_signalled_array_task_requeues_itself_and_the_requeued_task_finishes(tmp_path):
     write_procedural_assets(tmp_path / "in", 12, seed=9)
     spec = tmp_path / "spec.toml"
-    spec.write_text(builtin_spec_text("test").replace("shard_max_bytes = 536870912", "shard_max_bytes = 30000"))
+    write_spec(spec, shard_max_bytes=30000)
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     calls = tmp_path / "scontrol.calls"
