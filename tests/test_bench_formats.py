@@ -18,6 +18,7 @@ from orgdata.geometry.shapes import simple_shape, write_obj
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.blender
 def test_bench_formats_reports_each_file(tmp_path):
     pytest.importorskip("bpy")
     src = tmp_path / "src"

@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
+pytestmark = pytest.mark.blender
 pytest.importorskip("bpy")
 
 from orgdata.cli import main  # noqa: E402

@@ -175,6 +175,7 @@ def test_every_key_is_type_and_range_checked(tmp_path, sec, f):
     RenderSpec()
 
 
+@pytest.mark.blender
 def test_view_transforms_match_blender():
     bpy = pytest.importorskip("bpy")
     from orgdata.spec import BLENDER_VIEW_TRANSFORMS
