@@ -5,6 +5,7 @@ traced from the background camera (real Embree, :class:`orgdata.geometry.tracer.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -505,33 +506,98 @@ def test_cli_other_refusals(files, tmp_path):
     assert files["bg"].read_bytes() == before
 
 
-def test_cli_checkpoint_background_camera(files, tmp_path):
-    """--checkpoint predicts the background's fields with the network; an (untrained) network
-    whose fields give no usable camera is a clear error and writes nothing."""
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A tiny network's run directory (one training step): its weights are rewritten below."""
     pytest.importorskip("torch")
-    from orgdata.compose import camera_from_checkpoint
     from orgdata.model._testdata import write_shards
-    from orgdata.model.predict import predict_image
-    from orgdata.model.train import TrainConfig, load_checkpoint, train
+    from orgdata.model.train import TrainConfig, train
 
-    write_shards(tmp_path / "tr", ["t-0", "t-1"], views=1, size=32, row_group_size=4)
+    d = tmp_path_factory.mktemp("tiny_run")
+    write_shards(d / "tr", ["t-0", "t-1"], views=1, size=32, row_group_size=4)
     cfg = TrainConfig(model="tiny", steps=1, batch_size=2, size=32, workers=0,
                       val_every=1000, ckpt_every=1, log_every=1, seed=1, device="cpu")
-    train(tmp_path / "tr", cfg, tmp_path / "run", progress=False)
-    net, _, _ = load_checkpoint(tmp_path / "run")
+    train(d / "tr", cfg, d / "run", progress=False)
+    return d / "run"
+
+
+def _with_weights(run, dst, edit):
+    """A copy of ``run`` at ``dst`` whose latest weights are ``edit(net)``'s; returns the network."""
+    import shutil
+
+    import torch
+    from safetensors.torch import save
+
+    from orgdata.model.train import latest_checkpoint, load_checkpoint
+
+    shutil.copytree(run, dst)
+    net, _, _ = load_checkpoint(dst)
+    with torch.no_grad():
+        edit(net)
+    Path(latest_checkpoint(dst)["weights"]).write_bytes(save(
+        {k: t.detach().contiguous() for k, t in net.state_dict().items()}, metadata={"step": "1", "objective": "org"}))
+    return net
+
+
+def _constant_fields(net):
+    """Every output a constant: latitude 0 and up (0, -1) at every pixel."""
+    head = net.head[-1]
+    head.weight.zero_()
+    head.bias.copy_(head.bias.new_tensor([0.0, 0.0, 0.5, -1.0, 0.0]))
+
+
+def _green_is_latitude(net):
+    """The picture's green channel passed through the stem and head as the latitude output (the
+    encoder's path zeroed) and up (0, -1): on the photo (green rising downwards) a latitude that
+    falls from about +0.22 rad at the top row to -0.22 at the bottom, a pitch-0 camera's."""
+    for conv, bn, _ in net.stem:
+        conv.weight.zero_()
+        conv.weight[1, 1, 1, 1] = 1.0
+        bn.running_mean.zero_(), bn.running_var.fill_(1.0), bn.weight.fill_(1.0), bn.bias.zero_()
+        bn.bias[1] = 10.0  # positive through the ReLU
+    net.to_stem.weight.zero_()
+    net.to_stem.bias.zero_()
+    h1, _, h2 = net.head
+    h1.weight.zero_(), h1.bias.zero_(), h2.weight.zero_(), h2.bias.zero_()
+    h1.weight[1, 1, 1, 1] = 1.0
+    h2.weight[2, 1, 0, 0], h2.bias[2], h2.bias[3] = -0.22, 4.987, -1.0
+
+
+def test_cli_checkpoint_background_camera(files, tiny_run, tmp_path):
+    """--checkpoint predicts the background's fields with the network and recovers the camera
+    from them: the same camera as the recovery on the network's own prediction of the photo."""
+    from orgdata.compose import camera_from_checkpoint
+    from orgdata.model.predict import predict_image
+
+    net = _with_weights(tiny_run, tmp_path / "run", _green_is_latitude)
     rgba = np.concatenate([files["photo"], np.full(files["photo"].shape[:2] + (1,), 255, np.uint8)], -1)
     lab = predict_image(net, rgba, 32)
-    try:
-        expect = camera_from_fields(lab["latitude"], lab["up_x"], lab["up_y"])
-    except ValueError as e:
-        expect = e
-    if isinstance(expect, ValueError):
-        with pytest.raises(ValueError, match="no usable camera|no camera"):
-            camera_from_checkpoint(files["photo"], tmp_path / "run")
-        r = run_cli(files["ds"], "--row", "box:0", "--background", files["bg"], "--checkpoint",
-                    tmp_path / "run", "--at", "80,90", "--out", tmp_path / "out.png", "--debug",
-                    tmp_path / "dbg")
-        _assert_refused(r, tmp_path, "photo.png", "camera")
-    else:
-        got = camera_from_checkpoint(files["photo"], tmp_path / "run")
-        assert np.allclose(got.camera.R, expect.camera.R) and np.allclose(got.camera.K, expect.camera.K)
+    lat = lab["latitude"][:, 80]
+    assert lat[0] > 0.15 and lat[-1] < -0.15 and np.all(np.diff(lat) <= 1e-6)  # the construction holds
+    expect = camera_from_fields(lab["latitude"], lab["up_x"], lab["up_y"])
+    got = camera_from_checkpoint(files["photo"], tmp_path / "run")
+    assert np.allclose(got.camera.R, expect.camera.R) and np.allclose(got.camera.K, expect.camera.K)
+    r = run_cli(files["ds"], "--row", "box:0", "--background", files["bg"], "--checkpoint",
+                tmp_path / "run", "--at", "80,110", "--out", tmp_path / "out.png")
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "out.png").exists()
+
+
+def test_cli_checkpoint_without_a_usable_camera_is_refused(files, tiny_run, tmp_path):
+    """A network whose fields give no usable camera (every pixel the same latitude): a clear error
+    and nothing written."""
+    from orgdata.compose import camera_from_checkpoint
+    from orgdata.model.predict import predict_image
+
+    net = _with_weights(tiny_run, tmp_path / "run", _constant_fields)
+    rgba = np.concatenate([files["photo"], np.full(files["photo"].shape[:2] + (1,), 255, np.uint8)], -1)
+    lab = predict_image(net, rgba, 32)
+    assert np.ptp(lab["latitude"]) == 0 and np.all(lab["up_y"] == -1)  # the construction holds
+    with pytest.raises(ValueError, match="no usable camera|no camera"):
+        camera_from_fields(lab["latitude"], lab["up_x"], lab["up_y"])
+    with pytest.raises(ValueError, match="no usable camera|no camera"):
+        camera_from_checkpoint(files["photo"], tmp_path / "run")
+    r = run_cli(files["ds"], "--row", "box:0", "--background", files["bg"], "--checkpoint",
+                tmp_path / "run", "--at", "80,90", "--out", tmp_path / "out.png", "--debug",
+                tmp_path / "dbg")
+    _assert_refused(r, tmp_path, "photo.png", "camera")
