@@ -4,12 +4,16 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
+# The suite runs on every core (pytest-xdist; PYTEST_WORKERS=0: in one process). conftest.py keeps
+# each test file on one worker (its module fixtures are built once) unless it lists it as safe to split.
+PYTEST_WORKERS ?= auto
+PYTEST_PARALLEL := -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 DEMO_OUT ?= demo-out
 # The train extra takes a torch range; this build goes in first so pip keeps it (the CPU wheel
 # here; on a GPU machine: TORCH='torch' or your CUDA build).
 TORCH ?= torch==2.13.0
 
-.PHONY: install test demo bench clean
+.PHONY: install test test-fast demo bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -23,7 +27,11 @@ $(STAMP): $(BIN)/python pyproject.toml
 install: $(STAMP)
 
 test: install
-	$(BIN)/python -m pytest -q -ra $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -ra $(PYTEST_PARALLEL) $(PYTEST_ARGS)
+
+# The inner loop: every test not marked slow. CI (.ci/run) runs `make test`, the whole suite.
+test-fast: install
+	$(BIN)/python -m pytest -q -ra $(PYTEST_PARALLEL) -m "not slow" $(PYTEST_ARGS)
 
 demo: install
 	$(BIN)/orgdata render orgdata/assets/demo --out $(DEMO_OUT) --spec preview --views 2 --seed 0

@@ -1,7 +1,7 @@
 """Benchmark results are data: every ``benchmarks/bench_*.py`` records through ``benchmarks/_report.py``,
-every ``docs/benchmarks/*.json`` is a complete result, and docs/benchmarks.md is rendered from them.
-
-docs/benchmarks.md's freshness itself is not asserted here (it is regenerated after merging)."""
+every ``docs/benchmarks/*.json`` is a complete result, docs/benchmarks.md is rendered from them,
+and the page in the checkout is exactly what the generator writes from the JSON files there
+(:func:`test_benchmarks_page_is_generated_from_the_results`)."""
 from __future__ import annotations
 
 import ast
