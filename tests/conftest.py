@@ -93,9 +93,28 @@ BLENDER_FIXTURES = {"blender_session"}
 #: (``xdist_group`` = its name), so its module-scoped fixtures are built once.
 SPLIT_FILES = {"test_docs.py"}
 
-#: The slowest files first (measured with ``--durations``), so that no long file starts last
-#: and keeps one worker busy after the others finish (``--no-loadscope-reorder`` keeps this order).
-SLOW_FIRST = ["test_docs.py", "test_installs.py"]
+#: The slowest files first (``--durations``, 2 cores), so that no long file starts last and keeps
+#: one worker busy after the others finish (``--no-loadscope-reorder`` keeps this order). An entry
+#: is a file name, or a test id's start inside a file of :data:`SPLIT_FILES` (those move alone).
+SLOW_FIRST = [
+    "test_installs.py",  # two venvs built side by side: the longest single group
+    "test_docs.py::test_doc_commands_run_as_written[docs/format.md]",
+    "test_docs.py::test_doc_commands_run_as_written[README.md]",
+    "test_docs.py::test_make_demo",
+    "test_docs.py::test_cluster_doc_plan_numbers_come_from_the_code",
+    "test_docs.py::test_doc_commands_run_as_written[docs/cluster.md]",
+    "test_pipeline.py", "test_model_ddp.py", "test_cluster.py", "test_signals_engines.py",
+    "test_s3_write.py", "test_seams.py", "test_model_train.py", "test_train_signals.py",
+    "test_repair.py", "test_signals.py", "test_lock.py", "test_e2e_objaverse.py", "test_memcap.py",
+]
+
+
+def _slow_rank(item) -> int:
+    tid = f"{item.path.name}::{item.name}"
+    for i, entry in enumerate(SLOW_FIRST):
+        if tid == entry or tid.startswith(entry if "::" in entry else entry + "::"):
+            return i
+    return len(SLOW_FIRST)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -110,8 +129,7 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.xdist_group("cluster"))
         elif item.path.name not in SPLIT_FILES:
             item.add_marker(pytest.mark.xdist_group(item.path.name))
-    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-    items.sort(key=lambda it: rank.get(it.path.name, len(rank)))  # stable: files stay whole
+    items.sort(key=_slow_rank)  # stable: a grouped file stays whole and in order
 
 
 # --- fixtures -----------------------------------------------------------------------------------

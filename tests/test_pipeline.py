@@ -186,6 +186,7 @@ def test_a_pool_that_breaks_while_tasks_are_submitted_loses_nothing(assets, tmp_
     assert (s.done, s.failed, s.complete) == (4, 0, True), s.failures
 
 
+@pytest.mark.slow
 def test_kill_9_at_any_moment_then_rerun_gives_the_same_rows(tmp_path):
     src = tmp_path / "in"
     write_procedural_assets(src, 6, seed=2)
