@@ -16,8 +16,14 @@ import pytest
 pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
-from test_blender import SPEC, session  # noqa: E402,F401 - session: a fixture
+from test_blender import SPEC  # noqa: E402
 from test_usd_blend import _view  # noqa: E402
+
+
+@pytest.fixture
+def session(blender_session):
+    """conftest's Blender session (one per test process)."""
+    return blender_session
 
 from orgdata.blender import AssetError  # noqa: E402
 from orgdata.geometry.tracer import Tracer  # noqa: E402

@@ -150,7 +150,7 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     assert low.returncode == 0, low.stdout[-2000:] + low.stderr[-2000:]
     assert _versions(venv, "transformers")["transformers"] == TRANSFORMERS_LOW
     r = _orgdata(venv, "train", "--data", dataset, "--config", "tiny", "--out", "run_low", "--steps", "2",
-                 "--size", "32", cwd=tmp_path)
+                 "--size", "32", "--json", cwd=tmp_path)
     assert r.returncode == 0 and json.loads(r.stdout.splitlines()[-1])["step"] == 2, r.stderr[-3000:]
 
 

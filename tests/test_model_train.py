@@ -118,7 +118,7 @@ def test_resume_refuses_changed_schedule_unless_forced(shards, tmp_path):
     msg = str(e.value)
     for diff in ("steps: 4 (run) → 8 (now)", "lr: 0.0005 (run) → 0.001 (now)",
                  "batch_size: 2 (run) → 4 (now)", "lr_decay_at: [0.5, 0.6666666666666666, "
-                 "0.8333333333333334] (run) → [0.5] (now)", "--force"):
+                 "0.8333333333333334] (run) → [0.5] (now)", "Pass force to resume"):
         assert diff in msg, (diff, msg)
     assert "ckpt_every" not in msg  # cadence keys are free
     assert (run / "config.json").read_text() == before and latest_checkpoint(run)["step"] == 2
@@ -131,6 +131,7 @@ def test_resume_refuses_changed_schedule_unless_forced(shards, tmp_path):
     args[args.index("tiny")] = str(cfg_path)
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 2 and "steps: 4 (run) → 5 (now)" in r.output, r.output
+    assert "Pass --force to resume" in r.output, r.output  # the library's parameter in CLI words
     r = CliRunner().invoke(main, args + ["--force"])
     assert r.exit_code == 0, r.output
     assert latest_checkpoint(run)["step"] == 5

@@ -7,7 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 from orgdata.cli import main
-from test_s3 import _upload, s3  # noqa: F401  (the moto server fixture)
+from test_s3 import _upload  # the moto server fixture `s3` is conftest.py's
 
 
 @pytest.fixture(scope="module")

@@ -106,7 +106,7 @@ def test_hash_stable_and_sensitive(tmp_path):
     assert c.hash == a.hash
     assert a.with_overrides(device="gpu").hash == a.with_overrides(device="cpu").hash == a.hash
     assert EXECUTION_KEYS == {"render.device", "job.timeout_s", "job.worker_max_objects", "job.worker_max_rss_mb",
-                              "job.max_triangles", "job.max_texture_px"}
+                              "job.max_triangles", "job.max_texture_px", "job.sandbox"}
     # ... but every render-relevant value does.
     changed = [
         BASE.replace("height = 48", "height = 50"),

@@ -24,7 +24,7 @@ import pytest
 
 from orgdata.dataset import format as fmt
 
-from test_s3 import _upload, s3  # noqa: E402,F401  (the moto S3 server fixture)
+from test_s3 import _upload  # noqa: E402  (the moto S3 server fixture `s3` is conftest.py's)
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ORGDATA = [sys.executable, "-m", "orgdata"]
