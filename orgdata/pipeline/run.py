@@ -144,6 +144,10 @@ def _loky_executor(workers: int):
     # Dask, whose nanny sets the same; docs/benchmarks.md#cluster).
     for k in _THREAD_CAPS:
         env[k] = os.environ.get(k, "1")
+    # pyarrow 25's default pool (mimalloc) reserves arenas that RLIMIT_DATA counts, so a worker
+    # under job.worker_max_rss_mb refused small objects after a large one (tests/test_memcap.py);
+    # the system allocator keeps the cap about the object. A user's own choice stays.
+    env["ARROW_DEFAULT_MEMORY_POOL"] = os.environ.get("ARROW_DEFAULT_MEMORY_POOL", "system")
     # loky says "A worker stopped ... memory leak" whenever a process retires with tasks queued:
     # that is our own recycling (worker_max_objects / worker_max_rss_mb) or its idle timeout,
     # never a lost task (a real death raises TerminatedWorkerError), so it would only alarm users.
