@@ -361,3 +361,18 @@ print(len(open("/etc/passwd").read()) > 0)
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "True", r.stderr
+
+
+def test_a_finished_run_leaves_no_policy_for_later_processes(tmp_path, one_box):
+    """The policy reaches the run's own workers only: once ``render_dataset`` returns, nothing
+    the driver starts later (a ``dask worker``, a tool's subprocess) inherits it and confines
+    itself to an old run's folders (a later Dask run here was refused its own output)."""
+    from orgdata.pipeline.run import render_dataset
+
+    s = render_dataset([one_box], tmp_path / "ds", load_spec("test"), renderer="embree", progress=False)
+    assert s.failed == 0 and s.done == 1
+    left = sorted(k for k in os.environ if k.startswith(policy.ENV))
+    assert not left, left
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.environ.get('ORGDATA_SANDBOX', ''))"],
+                           capture_output=True, text=True, timeout=60)
+    assert child.stdout.strip() == ""

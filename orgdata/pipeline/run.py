@@ -22,6 +22,7 @@ from ..errors import FAILURE_CLASSES, SetupError
 from ..meshes import Asset, discover
 from ..signals import catch as catch_signals, ignore_in_worker
 from ..spec import RenderSpec
+from ..sandbox.policy import arrange, withdraw
 from ..tempdirs import pid_alive, sweep_stale
 from .environment import EnvironmentProblem, describe, environment_errno, free_bytes, human_bytes
 from .interrupt import RunInterrupted, StopRequest, end_run_processes
@@ -343,6 +344,7 @@ def _render(req: RenderRequest, stop: StopRequest) -> RenderSummary:
     finally:
         if ctx.bar is not None:
             ctx.bar.close()
+        withdraw()  # the workers have their policy; nothing started later inherits it
         lock.release()
 
 
@@ -455,8 +457,6 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
 
     setup_error: list[str] = []
     if todo:  # the workers' containment (docs/render.md), decided before any worker starts
-        from ..sandbox.policy import arrange
-
         arrange(spec.job.sandbox, backend, [e.source for e in todo], [store.root],
                 [spec.lights.hdri_dir] if spec.lights.hdri_dir else [], say=say)
     if todo:

@@ -117,8 +117,7 @@ def arrange(mode: str, backend: str, sources, write, read=(), say=None) -> str:
     be had. ``off``: nothing."""
     if mode not in MODES:
         raise SetupError(f"job.sandbox must be one of {', '.join(MODES)}, got {mode!r}")
-    for k in (ENV, _MAIN_DIR_ENV, _DRIVER_ENV):
-        os.environ.pop(k, None)
+    withdraw()
     if mode == "off":
         return ""
     why = ""
@@ -143,6 +142,14 @@ def arrange(mode: str, backend: str, sources, write, read=(), say=None) -> str:
     main = getattr(sys.modules.get("__main__"), "__file__", None)
     os.environ[_MAIN_DIR_ENV] = os.path.dirname(os.path.abspath(main)) if main else os.getcwd()
     return ""
+
+
+def withdraw() -> None:
+    """Take the run's containment back out of this driver's environment once the run ends, so
+    that no later process it starts (a Dask worker, a tool's subprocess) confines itself to an
+    old run's folders."""
+    for k in (ENV, _MAIN_DIR_ENV, _DRIVER_ENV):
+        os.environ.pop(k, None)
 
 
 def _run_scratch() -> Path:
