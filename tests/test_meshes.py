@@ -623,6 +623,7 @@ def test_meshes_package_has_no_import_cycle():
             visit(m, [])
 
 
+@pytest.mark.blender
 def test_every_registry_kind_has_its_importer_and_no_other_guess():
     """The Blender importer table covers every kind the registry gives the blender renderer (a
     converted format's is glTF; a container's is its member's); a kind it lacks is an explicit

@@ -24,7 +24,8 @@ from ..signals import catch as catch_signals, ignore_in_worker
 from ..spec import RenderSpec
 from ..sandbox.policy import arrange, withdraw
 from ..tempdirs import pid_alive, sweep_stale
-from .environment import EnvironmentProblem, describe, environment_errno, free_bytes, human_bytes
+from .environment import (EnvironmentProblem, describe, environment_errno, free_bytes, human_bytes,
+                          probe_writable, temp_folder)
 from .interrupt import RunInterrupted, StopRequest, end_run_processes
 from .renderer import check_device
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
@@ -463,6 +464,10 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
         ctx.started_pool = True
         probe_result = _probe(renderer, task_spec, workers, backend, address)
         if not probe_result.ok:
+            full = probe_writable([store.tmp_dir, temp_folder()])
+            if full is not None:  # Blender's own writes carry no errno: name the folder, not the symptom
+                code, folder = full
+                raise EnvironmentProblem(describe(OSError(code, os.strerror(code), folder), store.root, code))
             raise SetupError(probe_result.message)
         summary.device_note = probe_result.device_note
         if req.echo is not None:

@@ -23,7 +23,7 @@ from ..errors import InputError, SetupError
 from ..meshes import AUTO_UP_AXIS, Limits, resolve_up_axis
 from ..sandbox.policy import denied_path, sandbox_reason
 from ..spec import spec_from_dict
-from .environment import describe, environment_failure, free_bytes, human_bytes, probe_writable, temp_folder
+from .environment import describe, environment_failure
 
 __all__ = ["ObjectTask", "ObjectResult", "ProbeResult", "render_object", "probe_renderer",
            "TIMEOUT_EXIT_CODE"]
@@ -114,13 +114,6 @@ def probe_renderer(renderer: str, spec: dict) -> ProbeResult:
         r.check(s)
         return ProbeResult(True, device_note=r.device_note)
     except SetupError as e:
-        full = probe_writable([temp_folder()])
-        if full is not None:  # Blender's own writes carry no errno: say the folder, not the symptom
-            code, folder = full
-            return ProbeResult(False, message=f"{os.strerror(code)}: {folder} (the temp folder, "
-                                              f"{human_bytes(free_bytes(folder))} free). This is the "
-                                              "machine, not an object: free space or set TMPDIR, then "
-                                              "rerun the same command")
         return ProbeResult(False, message=e.template)
     except Exception as e:  # noqa: BLE001 - anything here stops the run, so say what it was
         return ProbeResult(False, message=f"{type(e).__name__}: {e}")
