@@ -37,7 +37,7 @@ from ..meshes.refs import sanitiser_off
 
 __all__ = ["EvaluatedScene", "judge_scene", "check_file_readers", "image_files", "realise_instances",
            "render_visible", "renderable_meshes", "evaluated_geometry", "RENDERABLE", "MAX_INSTANCES",
-           "FILE_NODE_PREFIX"]
+           "FILE_NODE_PREFIX", "FILE_DATABLOCKS", "datablock_path"]
 
 #: Object types that Cycles can render; anything of these types we do not keep is deleted.
 RENDERABLE = {"MESH", "CURVE", "CURVES", "SURFACE", "META", "FONT", "POINTCLOUD", "VOLUME",
@@ -49,7 +49,7 @@ MAX_INSTANCES = 100_000
 #: CSV, Text, VDB in Blender 5).
 FILE_NODE_PREFIX = "GeometryNodeImport"
 #: Datablock collections whose ``filepath`` Blender reads (images are judged on their own).
-_FILE_DATABLOCKS = (("volumes", "volume file"), ("cache_files", "cache file"), ("sounds", "sound"),
+FILE_DATABLOCKS = (("volumes", "volume file"), ("cache_files", "cache file"), ("sounds", "sound"),
                     ("fonts", "font"), ("movieclips", "movie clip"), ("libraries", "linked library"))
 
 
@@ -106,7 +106,7 @@ def _inside(path: str, allowed: list[Path]) -> bool:
     return False
 
 
-def _abspath(raw: str, owner) -> str:
+def datablock_path(raw: str, owner) -> str:
     """The file Blender reads for ``raw`` of datablock ``owner``: ``//`` relative to the
     library the datablock comes from (a linked one's own file), else to the main file."""
     import bpy
@@ -129,7 +129,7 @@ def image_files(img) -> list[str]:
     raw = img.filepath
     if not raw.strip():
         return []
-    base = _abspath(raw, img)
+    base = datablock_path(raw, img)
     if img.source == "TILED":
         return [_udim_tile_name(base, t.number) for t in img.tiles]
     return [base]
@@ -140,7 +140,7 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> No
     ``allowed``: Geometry-Nodes import nodes (their ``Path``: a literal value, or a group input
     given by the object's modifier; any other computed path is refused, since what it names
     cannot be judged), IES/OSL nodes with an external file, and the datablocks of
-    :data:`_FILE_DATABLOCKS`. Run right after import, before anything is evaluated.
+    :data:`FILE_DATABLOCKS`. Run right after import, before anything is evaluated.
 
     An import node's ``//`` path names a file beside the *original* main file, which pre-flight's
     sanitised copy (in the import folder ``allowed[0]``; appending rebases the path onto it) does
@@ -155,7 +155,7 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> No
         """None: fine as it is; a path: what to read instead; raises when outside."""
         if not raw or not raw.strip() or raw.startswith("<builtin>"):
             return None
-        path = _abspath(raw, owner)
+        path = datablock_path(raw, owner)
         if _inside(path, allowed) and (not redirect or os.path.isfile(path)):
             return None
         if redirect and asset_dir is not None and getattr(owner, "library", None) is None:
@@ -199,7 +199,7 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> No
                                  "what it reads cannot be judged, refused")
             elif node.bl_idname in ("ShaderNodeTexIES", "ShaderNodeScript") and getattr(node, "mode", "") == "EXTERNAL":
                 judge(node.filepath, nt, what, redirect=False)
-    for attr, what in _FILE_DATABLOCKS:
+    for attr, what in FILE_DATABLOCKS:
         for d in getattr(bpy.data, attr, ()):
             if getattr(d, "packed_file", None) is not None:
                 continue

@@ -10,38 +10,34 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["scene_file_paths", "log_paths"]
+from .evaluated import FILE_DATABLOCKS, FILE_NODE_PREFIX, datablock_path, image_files
 
-#: Data-block collections whose items name a file in ``filepath``.
-_FILE_BLOCKS = {"images": "image", "libraries": "library", "cache_files": "cache file",
-                "volumes": "volume", "sounds": "sound", "fonts": "font", "movieclips": "movie clip"}
+__all__ = ["scene_file_paths", "log_paths"]
 
 
 def scene_file_paths() -> list[tuple[str, str]]:
     """``(what, absolute path)`` of every file the current Blender data names (packed and
-    generated data excluded)."""
+    generated data excluded), enumerated as the post-import judge does
+    (:mod:`orgdata.blender.evaluated`): images with their tiles, the file-reading data-blocks,
+    and the literal ``Path`` of every Geometry Nodes *Import* node."""
     import bpy
 
-    out = []
-    for coll, what in _FILE_BLOCKS.items():
+    out = [(f"image {img.name!r}", f) for img in bpy.data.images for f in image_files(img)]
+    for coll, what in FILE_DATABLOCKS:
         for block in getattr(bpy.data, coll, ()):
             raw = getattr(block, "filepath", "") or ""
-            if not raw.strip() or raw == "<builtin>" or getattr(block, "packed_file", None) is not None:
+            if not raw.strip() or raw.startswith("<builtin>") or getattr(block, "packed_file", None) is not None:
                 continue
-            if coll == "images" and block.source not in ("FILE", "SEQUENCE", "MOVIE", "TILED"):
-                continue
-            lib = getattr(block, "library", None)
-            out.append((f"{what} {block.name!r}",
-                        bpy.path.abspath(raw, library=lib) if lib else bpy.path.abspath(raw)))
+            out.append((f"{what} {block.name!r}", datablock_path(raw, block)))
     for ng in bpy.data.node_groups:
         for node in ng.nodes:
-            if not node.bl_idname.startswith("GeometryNodeImport"):
+            if not node.bl_idname.startswith(FILE_NODE_PREFIX):
                 continue
             sock = node.inputs.get("Path")
             path = getattr(sock, "default_value", "") if sock is not None else ""
             if path and path.strip():
-                kind = node.bl_idname[len("GeometryNodeImport"):]
-                out.append((f"Geometry Nodes Import {kind} node", bpy.path.abspath(path, library=ng.library)))
+                kind = node.bl_idname[len(FILE_NODE_PREFIX):]
+                out.append((f"Geometry Nodes Import {kind} node", datablock_path(path, ng)))
     return out
 
 
