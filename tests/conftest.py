@@ -28,13 +28,20 @@ Rules enforced here:
 - Under ``CI=true`` every extra is installed, so a test or module skipped because an import is
   missing (``pytest.importorskip``) fails instead of passing as "skipped" (:func:`required_skip`).
 - ``make test-fast`` (``-m "not slow"``) is the inner loop; ``make test`` runs everything.
+
+To rebalance :data:`SLOW_FIRST`, run with ``PYTEST_TIMELINE=FILE``: each test process appends one
+JSON line per test to FILE (worker, test id, start and end time, CPU seconds of the process and of
+its finished children), which shows the CPU each test costs and when each worker sat idle.
 """
 from __future__ import annotations
 
+import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -81,6 +88,25 @@ def pytest_runtest_makereport(item, call):
 def pytest_make_collect_report(collector):
     outcome = yield
     _fail_required_skip(outcome.get_result())
+
+
+# --- a timeline of the run, for balancing (PYTEST_TIMELINE) -----------------------------------
+
+def _cpu_s() -> float:
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    path = os.environ.get("PYTEST_TIMELINE")
+    t0, c0 = time.time(), _cpu_s()
+    yield
+    if path:
+        line = {"worker": os.environ.get("PYTEST_XDIST_WORKER", "main"), "test": item.nodeid,
+                "start": round(t0, 3), "end": round(time.time(), 3), "cpu_s": round(_cpu_s() - c0, 3)}
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(line) + "\n")
 
 
 # --- markers, xdist groups and order ------------------------------------------------------------

@@ -7,8 +7,10 @@
   reconstruct, shadow, compose and export on it, and `render` says in one line why Blender is
   not there (exit 2) while ``--renderer embree`` renders.
 
-Both environments are built from a clean copy of the checkout with ``pip install DIR[extras]``
-(non-editable), side by side; the install times are printed (``pytest -s``) for the docs."""
+Both environments install the wheel that ``pip wheel`` builds once from a clean copy of the
+checkout (``pip install WHEEL[extras]``, non-editable: what a registry serves), side by side; the
+install times are printed (``pytest -s``) for the docs. pip runs with ``--no-compile``: byte-compiling
+torch, scipy and pyarrow was half of the install's CPU time, and Python compiles what it imports."""
 from __future__ import annotations
 
 import json
@@ -57,11 +59,21 @@ def _run(args, **kw):
 
 def _make_venv(python: str, where: Path, steps: list[list[str]]) -> subprocess.Popen:
     """Start creating a venv at ``where`` and running ``pip install`` steps in it (a shell chain)."""
-    pip = f"{where}/bin/python -m pip install -q --no-input"
+    pip = f"{where}/bin/python -m pip install -q --no-input --no-compile"
     chain = [f"{python} -m venv {where}"] + [f"{pip} {' '.join(s)}" for s in steps]
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # a checkout there reads as installed
     return subprocess.Popen(["bash", "-c", " && ".join(chain)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=env)
+
+
+def _wheel(src: Path, out: Path) -> Path:
+    """The orgdata wheel of checkout copy ``src``, built once for both environments."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    r = _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-input", "--no-deps", "-w", out, src], env=env,
+             timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    (wheel,) = out.glob("orgdata-*.whl")
+    return wheel
 
 
 @pytest.fixture(scope="module")
@@ -71,9 +83,10 @@ def envs(tmp_path_factory):
     base = tmp_path_factory.mktemp("installs")
     src = clean_copy(base / "src")
     t0 = time.monotonic()
+    wheel = _wheel(src, base / "wheel")
     jobs = {
-        "py311": _make_venv(py311, base / "py311", [[TORCH], ["'numpy>=2'", f"'{src}[train]'"]]),
-        "py312": _make_venv(py312, base / "py312", [["'numpy>=2'", f"'{src}'"]]),
+        "py311": _make_venv(py311, base / "py311", [[TORCH], ["'numpy>=2'", f"'{wheel}[train]'"]]),
+        "py312": _make_venv(py312, base / "py312", [["'numpy>=2'", f"'{wheel}'"]]),
     }
     took, logs = {}, {}
     threads = [threading.Thread(target=lambda n=n, p=p: (logs.__setitem__(n, p.communicate(timeout=1500)[0]),
@@ -145,7 +158,8 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     assert r.returncode == (1 if int(m[2]) else 0), r.stderr[-3000:]  # 1: a method missed views
     assert "Traceback" not in r.stderr
     # the low end of the transformers range trains too (torch's low end is a CUDA download on PyPI)
-    low = _run([venv / "bin" / "python", "-m", "pip", "install", "-q", "--no-input", f"transformers=={TRANSFORMERS_LOW}"],
+    low = _run([venv / "bin" / "python", "-m", "pip", "install", "-q", "--no-input", "--no-compile",
+                f"transformers=={TRANSFORMERS_LOW}"],
                env={k: x for k, x in os.environ.items() if k != "PYTHONPATH"}, timeout=900)
     assert low.returncode == 0, low.stdout[-2000:] + low.stderr[-2000:]
     assert _versions(venv, "transformers")["transformers"] == TRANSFORMERS_LOW
