@@ -119,19 +119,27 @@ BLENDER_FIXTURES = {"blender_session"}
 #: (``xdist_group`` = its name), so its module-scoped fixtures are built once.
 SPLIT_FILES = {"test_docs.py"}
 
-#: The slowest files first (``--durations``, 2 cores), so that no long file starts last and keeps
-#: one worker busy after the others finish (``--no-loadscope-reorder`` keeps this order). An entry
-#: is a file name, or a test id's start inside a file of :data:`SPLIT_FILES` (those move alone).
+#: The slowest work units first, longest first (a grouped file or group is one unit; a test of a
+#: file in :data:`SPLIT_FILES` is one unit), so that no long unit starts last and keeps one worker
+#: busy after the other has finished (``--no-loadscope-reorder`` keeps this order). The order is
+#: the per-unit sums of a 2-worker run's ``--durations`` (``PYTEST_TIMELINE`` gives all of them).
+#: An entry is a file name, or a test id's start inside a file of :data:`SPLIT_FILES`. The
+#: ``cluster`` group (test_cluster and test_signals_engines) takes the place of its first file.
 SLOW_FIRST = [
     "test_installs.py",  # two venvs built side by side: the longest single group
-    "test_docs.py::test_doc_commands_run_as_written[docs/format.md]",
+    "test_cluster.py",  # with test_signals_engines.py: the xdist group "cluster"
     "test_docs.py::test_doc_commands_run_as_written[README.md]",
+    "test_docs.py::test_doc_commands_run_as_written[docs/format.md]",
+    "test_pipeline.py", "test_train_signals.py", "test_model_ddp.py", "test_seams.py", "test_signals.py",
+    "test_sandbox.py", "test_s3_write.py", "test_view.py",
     "test_docs.py::test_make_demo",
+    "test_disk_full.py", "test_stream.py", "test_s3.py", "test_memcap.py", "test_e2e_objaverse.py",
+    "test_containment.py",
+    "test_docs.py::test_doc_commands_run_as_written[docs/compose.md]",
     "test_docs.py::test_cluster_doc_plan_numbers_come_from_the_code",
+    "test_exit_codes.py", "test_packaging.py", "test_model_train.py", "test_repair.py",
     "test_docs.py::test_doc_commands_run_as_written[docs/cluster.md]",
-    "test_pipeline.py", "test_model_ddp.py", "test_cluster.py", "test_signals_engines.py",
-    "test_s3_write.py", "test_seams.py", "test_model_train.py", "test_train_signals.py",
-    "test_repair.py", "test_signals.py", "test_lock.py", "test_e2e_objaverse.py", "test_memcap.py",
+    "test_user_view.py", "test_lock.py", "test_signals_engines.py",
 ]
 
 
