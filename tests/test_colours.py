@@ -34,14 +34,16 @@ def _box() -> trimesh.Trimesh:
 
 
 def _ascii_ply(mesh: trimesh.Trimesh, face_rgb=None, uv: bool = False, texture: str | None = None,
-               junk_rows: bool = False) -> bytes:
+               junk_rows: bool = False, vertex_rgb=None) -> bytes:
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     head = ["ply", "format ascii 1.0"] + ([f"comment TextureFile {texture}"] if texture else [])
     head += [f"element vertex {len(V)}", "property float x", "property float y", "property float z"]
     head += ["property float s", "property float t"] if uv else []
+    head += ["property uchar red", "property uchar green", "property uchar blue"] if vertex_rgb is not None else []
     head += [f"element face {len(F)}", "property list uchar int vertex_indices"]
     head += ["property uchar red", "property uchar green", "property uchar blue"] if face_rgb is not None else []
-    rows = [" ".join(f"{x:.6f}" for x in v) + (f" {v[0] + 0.5:.6f} {v[1] + 0.5:.6f}" if uv else "") for v in V]
+    rows = [" ".join(f"{x:.6f}" for x in v) + (f" {v[0] + 0.5:.6f} {v[1] + 0.5:.6f}" if uv else "")
+            + ("" if vertex_rgb is None else " " + " ".join(map(str, vertex_rgb))) for v in V]
     for i, f in enumerate(F):
         rows.append("3 " + " ".join(map(str, f)) + ("" if face_rgb is None else " " + " ".join(map(str, face_rgb[i]))))
     if junk_rows:  # what hand-edited and some exporters' files hold between rows
@@ -97,6 +99,36 @@ def test_ply_face_colours_render(session, tmp_path):
     assert {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]} == {RED, GREEN}
 
 
+def test_ply_vertex_and_face_colours_render_the_face_colours_and_say_so(session, tmp_path):
+    """Both on one PLY (Blender's reader would show the vertex colours and drop the face
+    colours without a word): the face colours, the more specific, are rendered, and a warning
+    says the vertex colours are not."""
+    m = _box()
+    p = tmp_path / "both.ply"
+    p.write_bytes(_ascii_ply(m, face_rgb=np.tile(RED, (len(m.faces), 1)), vertex_rgb=GREEN))
+    px, lo = _object_rgb(session, p)
+    assert _is(px, RED), px.mean(0)
+    assert lo.warnings == ["colors-unread: the PLY carries vertex and face colours: its face colours (the "
+                           "more specific) are rendered, its vertex colours not"]
+
+
+def test_ply_polygon_face_colours_are_kept_per_polygon(tmp_path):
+    """Quads and a pentagon with face colours: each polygon's triangles carry its colour."""
+    V = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0), (3, 0.5, 0)]
+    text = "\n".join(["ply", "format ascii 1.0", f"element vertex {len(V)}", "property float x", "property float y",
+                      "property float z", "element face 2", "property list uchar int vertex_indices",
+                      "property uchar red", "property uchar green", "property uchar blue", "end_header"]
+                     + [" ".join(map(str, v)) for v in V]
+                     + ["4 0 1 2 3 " + " ".join(map(str, RED)), "5 1 4 6 5 2 " + " ".join(map(str, GREEN))])
+    (tmp_path / "poly.ply").write_text(text + "\n")
+    (tmp_path / "imp").mkdir()
+    prep = prepare_input(tmp_path / "poly.ply", tmp_path / "imp")
+    g = next(iter(trimesh.load(prep.import_path, force="scene").geometry.values()))
+    assert len(g.faces) == 2 + 3
+    per_tri = np.asarray(g.visual.vertex_colors)[np.asarray(g.faces)[:, 0], :3]
+    assert [tuple(c) for c in per_tri].count(RED) == 2 and [tuple(c) for c in per_tri].count(GREEN) == 3
+
+
 def test_ply_texture_file_renders(session, tmp_path):
     from PIL import Image
 
@@ -106,6 +138,13 @@ def test_ply_texture_file_renders(session, tmp_path):
     px, lo = _object_rgb(session, p)
     assert _is(px, RED), px.mean(0)
     assert not lo.untextured and lo.warnings == []
+    # a texture and face colours on one surface: the texture shows, the face colours are said
+    (tmp_path / "tex_faces.ply").write_bytes(_ascii_ply(_box(), uv=True, texture="red.png",
+                                                        face_rgb=np.tile(GREEN, (12, 1))))
+    px, lo = _object_rgb(session, tmp_path / "tex_faces.ply")
+    assert _is(px, RED), px.mean(0)
+    assert lo.warnings == ["colors-unread: the PLY's face colours are not rendered: its TextureFile red.png "
+                           "colours the surface"]
     # a TextureFile with no texture coordinates cannot be mapped: said, not silently grey
     (tmp_path / "nouv.ply").write_bytes(_ascii_ply(_box(), texture="red.png"))
     lo = session.load_object(tmp_path / "nouv.ply")

@@ -3,12 +3,14 @@ TextureFile`` reference.
 
 Every colour a PLY carries reaches the image. Blender's PLY importer reads vertex colours
 (``red``/``green``/``blue`` on ``vertex``) and UVs, but neither face colours nor the
-``TextureFile`` image: a PLY whose colour is in those (face colours and no vertex colours; a
-``TextureFile`` inside the asset's folder with per-vertex ``s``/``t``, ``u``/``v``,
-``texture_u``/``texture_v`` or a face ``texcoord`` list) is converted to a GLB in pre-flight
-(:mod:`orgdata.meshes.convert`: face colours become per-corner vertex colours, the texture a
-glTF base-colour texture) and imported as glTF by both renderers. A ``TextureFile`` without
-texture coordinates cannot be mapped: ``texture-unmapped`` warning. ASCII data with blank or
+``TextureFile`` image: a PLY whose colour is in those (face colours; a ``TextureFile`` inside
+the asset's folder with per-vertex ``s``/``t``, ``u``/``v``, ``texture_u``/``texture_v`` or a face
+``texcoord`` list) is converted to a GLB in pre-flight (:mod:`orgdata.meshes.convert`: face
+colours become per-corner vertex colours, the texture a glTF base-colour texture) and imported
+as glTF by both renderers. One surface shows one colour source, and a colour the file carries
+that is not shown is said (``colors-unread``): face colours win over vertex colours (they are
+the more specific), a mapped texture over both. A ``TextureFile`` without texture coordinates
+cannot be mapped: ``texture-unmapped`` warning. ASCII data with blank or
 ``comment`` lines between its rows (which Blender's reader fails on with "unknown error") is
 read without them.
 """
@@ -64,13 +66,23 @@ def prepare_ply(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     if followed and not uv:
         warnings.append(warning("texture-unmapped", f"TextureFile {followed[0]}: the PLY has no texture "
                                                     "coordinates to map it with: not rendered"))
-    glb = (followed and uv) or _has_face_colours(elements)
+    textured = bool(followed and uv)
+    on_faces = _has_face_colours(elements)
+    on_vertices = bool(_props(elements, "vertex") & _COLOR_NAMES)
+    if textured and (on_faces or on_vertices):
+        which = " and ".join(n for n, y in (("vertex", on_vertices), ("face", on_faces)) if y)
+        warnings.append(warning("colors-unread", f"the PLY's {which} colours are not rendered: its TextureFile "
+                                                 f"{followed[0]} colours the surface"))
+    elif on_faces and on_vertices:
+        warnings.append(warning("colors-unread", "the PLY carries vertex and face colours: its face colours "
+                                                 "(the more specific) are rendered, its vertex colours not"))
+    glb = textured or on_faces
     if not changed and not glb:
         return PreparedInput(path, path, "ply", [])
     dst = out.main_path(path)
     dst.write_bytes(header + body)
     if glb:
-        return _ply_as_glb(dst, path, out, limits, warnings)
+        return _ply_as_glb(dst, path, out, limits, warnings, face_colours=on_faces and not textured)
     return PreparedInput(path, dst, "ply", warnings)
 
 
@@ -91,8 +103,9 @@ def _props(elements, name: str) -> set[str]:
 
 
 def _has_face_colours(elements) -> bool:
-    """Colours on ``face`` and none on ``vertex`` (vertex colours are Blender's own and win)."""
-    return bool(_props(elements, "face") & _COLOR_NAMES) and not (_props(elements, "vertex") & _COLOR_NAMES)
+    """Colours on ``face`` (which Blender's reader drops: they are rendered through the GLB, and
+    win over vertex colours, being the more specific)."""
+    return bool(_props(elements, "face") & _COLOR_NAMES)
 
 
 _UV_PAIRS = (("s", "t"), ("u", "v"), ("texture_u", "texture_v"), ("texture_s", "texture_t"))
@@ -119,27 +132,60 @@ def _ascii_rows_only(header: bytes, body: bytes) -> bytes | None:
     return start + b"\n".join(keep) + b"\n"
 
 
-def _ply_as_glb(ply: Path, source: Path, out: ImportDir, limits: Limits, warnings: list[str]) -> PreparedInput:
+def _ply_as_glb(ply: Path, source: Path, out: ImportDir, limits: Limits, warnings: list[str],
+                face_colours: bool = False) -> PreparedInput:
     """The sanitised PLY ``ply`` (in the import folder; its ``TextureFile`` a checked copy
-    there) as a GLB whose colours are the PLY's: its texture, else its face colours as
-    per-corner vertex colours."""
+    there) as a GLB whose colours are the PLY's: its texture, or (``face_colours``) its face
+    colours as per-corner vertex colours, whatever vertex colours it also has."""
     import trimesh
+    from trimesh.exchange.ply import load_ply
 
     from .convert import ContainedResolver, write_glb
 
     try:
-        mesh = trimesh.load(str(ply), file_type="ply", resolver=ContainedResolver(out.root), process=False)
+        if face_colours:
+            with open(ply, "rb") as f:
+                kw = load_ply(f, resolver=ContainedResolver(out.root), prefer_color="face")
+            V, polys, fc = np.asarray(kw.get("vertices", ())), kw.get("faces"), kw.get("face_colors")
+            if polys is not None and fc is not None and len(polys) != len(fc):
+                # polygons of mixed sizes, already triangulated: their colours go by the file's own
+                raw = ((kw.get("metadata") or {}).get("_ply_raw") or {}).get("face", {}).get("data", {})
+                polys = next((raw[k] for k in ("vertex_indices", "vertex_index") if k in raw), polys)
+            mesh = None
+            if polys is not None and fc is not None and len(polys) and len(fc) == len(polys):
+                T, of = _fan(polys)
+                fc = np.asarray(fc, dtype=np.uint8)
+                fc = np.c_[fc, np.full(len(fc), 255, np.uint8)] if fc.shape[1] == 3 else fc
+                if len(T) and int(T.max()) < len(V):
+                    mesh = trimesh.Trimesh(V[T.ravel()], np.arange(3 * len(T)).reshape(-1, 3),
+                                           vertex_colors=np.repeat(fc[of], 3, axis=0), process=False)
+        else:
+            mesh = trimesh.load(str(ply), file_type="ply", resolver=ContainedResolver(out.root), process=False)
     except Exception as e:  # noqa: BLE001 - trimesh's reader on a file Blender's would have read
         raise AssetError(f"PLY conversion failed: {type(e).__name__}: {' '.join(str(e).split())[:160]}",
                          source) from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise AssetError("zero triangles (no faces)", source)
-    if mesh.visual.kind == "face":
-        fc = np.asarray(mesh.visual.face_colors, dtype=np.uint8)
-        T = np.asarray(mesh.faces)
-        mesh = trimesh.Trimesh(np.asarray(mesh.vertices)[T.ravel()], np.arange(3 * len(T)).reshape(-1, 3),
-                               vertex_colors=np.repeat(fc, 3, axis=0), process=False)
     return write_glb(trimesh.Scene(mesh), out, source, out.up_axis or "y", limits, warnings)
+
+
+def _fan(polys) -> tuple[np.ndarray, np.ndarray]:
+    """Polygons (an ``(n, k)`` array or a list of index lists) as fan triangles ``(m, 3)`` and,
+    per triangle, the index of its polygon ``(m,)`` (a polygon of fewer than 3 corners gives none)."""
+    if isinstance(polys, np.ndarray) and polys.ndim == 2:
+        n, k = polys.shape
+        if k < 3:
+            return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+        j = np.arange(1, k - 1)
+        T = np.stack([np.repeat(polys[:, :1], k - 2, 1), polys[:, j], polys[:, j + 1]], axis=2).reshape(-1, 3)
+        return T.astype(np.int64), np.repeat(np.arange(n), k - 2)
+    tris, of = [], []
+    for i, p in enumerate(polys):
+        p = np.asarray(p, dtype=np.int64).ravel()
+        for j in range(1, len(p) - 1):
+            tris.append((p[0], p[j], p[j + 1]))
+            of.append(i)
+    return np.asarray(tris, np.int64).reshape(-1, 3), np.asarray(of, np.int64)
 
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
