@@ -230,12 +230,16 @@ def test_3mf_texture_renders(session, tmp_path):
                              "its triangles show their colour"]
 
 
-def test_alembic_colour_set_renders(session, tmp_path):
-    """A face-corner colour set (what Blender's and Maya's exporters write: a C4f
-    ``arbGeomParam`` of face-varying scope) reaches the image."""
+def _alembic_box(path: Path, soup: bool = False, scope: bytes = b"fvr") -> Path:
+    """A RED box through Blender's Alembic exporter (a face-corner ``C4f`` colour set); ``soup``:
+    every triangle with its own three vertices, so that the set's array is also one colour
+    per vertex; ``scope``: the set's ``geoScope`` rewritten in its metadata (same length)."""
     me = bpy.data.meshes.new("abc_box")
     m = _box()
-    me.from_pydata(np.asarray(m.vertices).tolist(), [], np.asarray(m.faces).tolist())
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    if soup:
+        V, F = V[F.ravel()], np.arange(3 * len(F)).reshape(-1, 3)
+    me.from_pydata(V.tolist(), [], F.tolist())
     col = me.color_attributes.new("Col", "BYTE_COLOR", "CORNER")
     for d in col.data:
         d.color = (*(c / 255 for c in RED), 1.0)
@@ -244,12 +248,40 @@ def test_alembic_colour_set_renders(session, tmp_path):
     sc.collection.objects.link(ob)
     try:
         with bpy.context.temp_override(scene=sc, view_layer=sc.view_layers[0]):
-            bpy.ops.wm.alembic_export(filepath=str(tmp_path / "c.abc"), selected=False, vcolors=True,
-                                      start=1, end=1)
+            bpy.ops.wm.alembic_export(filepath=str(path), selected=False, vcolors=True, start=1, end=1)
     finally:
         bpy.data.objects.remove(ob)
         bpy.data.meshes.remove(me)
         bpy.data.scenes.remove(sc)
-    px, lo = _object_rgb(session, tmp_path / "c.abc")
+    if scope != b"fvr":
+        data = path.read_bytes()
+        assert data.count(b"geoScope=fvr;interpretation=rgba") == 1
+        path.write_bytes(data.replace(b"geoScope=fvr;interpretation=rgba", b"geoScope=" + scope + b";interpretation=rgba"))
+    return path
+
+
+def test_alembic_colour_set_renders(session, tmp_path):
+    """A face-corner colour set (what Blender's and Maya's exporters write: a C4f
+    ``arbGeomParam`` of face-varying scope) reaches the image."""
+    px, lo = _object_rgb(session, _alembic_box(tmp_path / "c.abc"))
     assert _is(px, RED), px.mean(0)
-    assert lo.vertex_colors and len(lo.triangles) == 12
+    assert lo.vertex_colors and len(lo.triangles) == 12 and lo.warnings == []
+
+
+def test_alembic_vertex_scope_colour_set_renders(session, tmp_path):
+    """A colour set of vertex scope (one colour per vertex, what Houdini and point caches
+    write) reaches the image: the same box, its set declared ``vtx``."""
+    px, lo = _object_rgb(session, _alembic_box(tmp_path / "v.abc", soup=True, scope=b"vtx"))
+    assert _is(px, RED), px.mean(0)
+    assert lo.vertex_colors and lo.warnings == []
+
+
+def test_alembic_uniform_scope_colour_set_is_said(session, tmp_path):
+    """A colour set of uniform (per-face) scope: Blender's importer would look its colours up
+    by vertex index (scrambled, or past the array): left out, and said."""
+    p = _alembic_box(tmp_path / "u.abc", soup=True, scope=b"uni")
+    lo = session.load_object(p)
+    assert not lo.vertex_colors and len(lo.triangles) == 12
+    assert lo.warnings == ["colors-unread: Alembic colour set of uniform (per-face) scope: Blender's Alembic "
+                           "importer maps face-varying and vertex colour sets only (it would scramble these): "
+                           "not rendered"]
