@@ -95,6 +95,7 @@ WARNING_KINDS = {
     "reference-outside": "a reference outside the asset's folder, not followed",
     "vertex-colors": "vertex colours dropped or clamped (NaN or out of range)",
     "animation-dropped": "a malformed animation removed before import (its meshes render as without it)",
+    "gltf-repaired": "a glTF member of the wrong JSON type (a name, a material factor, an extension) removed: its default applies",
     "script-blocked": "Python in the file (a driver expression) removed, never run: the stored value shows",
 }
 

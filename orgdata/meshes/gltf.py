@@ -329,6 +329,8 @@ def _check_primitives(gj: dict, acc: _Accessors, path: Path, warnings: list[str]
                 if idx.size and int(idx.max()) >= n_vert:
                     raise AssetError(f"mesh {m}: index {int(idx.max())} out of range (accessor {ii}; "
                                      f"the primitive has {n_vert} vertices)", path)
+            if prim.get("mode") in (5, 6):
+                changed |= _as_triangle_list(gj, prim, acc, n_vert, m, path)
             for key in [k for k in attrs if k.startswith("COLOR_")]:
                 ci = _accessor_index(prim, key, len(acc.specs), key, path)
                 if acc.specs[ci].get("componentType") == 5126 and _has_data(acc.specs[ci], acc) and not np.isfinite(acc.array(ci)).all():
@@ -336,6 +338,123 @@ def _check_primitives(gj: dict, acc: _Accessors, path: Path, warnings: list[str]
                     changed = True
                     warnings.append(warning("vertex-colors", f"mesh {m}: {key} holds NaN/inf: vertex colours dropped"))
     return changed
+
+
+def _as_triangle_list(gj: dict, prim: dict, acc: _Accessors, n_vert: int, m: int, path: Path) -> bool:
+    """A TRIANGLE_STRIP (mode 5) or TRIANGLE_FAN (mode 6) primitive rewritten as a triangle list
+    (mode 4) over the same vertices, so that both renderers import the same triangles (trimesh
+    imports no fans). Its indices go to a new data-URI buffer; triangle ``i`` of a strip is
+    ``(v[i], v[i + 1 + i % 2], v[i + 2 - i % 2])``, of a fan ``(v[0], v[i + 1], v[i + 2])`` (the
+    specification's winding). Returns whether the JSON changed."""
+    what = {5: "TRIANGLE_STRIP", 6: "TRIANGLE_FAN"}[prim["mode"]]
+    if "indices" in prim:
+        ii = prim["indices"]
+        if not _has_data(acc.specs[ii], acc):
+            return False  # meshopt-compressed: the importer decodes it
+        v = acc.array(ii)[:, 0].astype(np.uint32)
+    else:
+        v = np.arange(n_vert, dtype=np.uint32)
+    if len(v) < 3:
+        raise AssetError(f"mesh {m}: a {what} primitive has {len(v)} vertices, fewer than 3", path)
+    i = np.arange(len(v) - 2)
+    if prim["mode"] == 5:
+        tri = np.stack([v[i], v[i + 1 + i % 2], v[i + 2 - i % 2]], axis=1)
+    else:
+        tri = np.stack([np.full(len(i), v[0]), v[i + 1], v[i + 2]], axis=1)
+    tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
+    if len(tri) == 0:
+        raise AssetError(f"mesh {m}: a {what} primitive holds only degenerate triangles", path)
+    raw = tri.astype("<u4").tobytes()
+    gj.setdefault("buffers", []).append({"byteLength": len(raw), "uri": "data:application/octet-stream;base64,"
+                                         + base64.b64encode(raw).decode("ascii")})
+    gj.setdefault("bufferViews", []).append({"buffer": len(gj["buffers"]) - 1, "byteLength": len(raw)})
+    gj.setdefault("accessors", []).append({"bufferView": len(gj["bufferViews"]) - 1, "componentType": 5125,
+                                           "count": int(tri.size), "type": "SCALAR"})
+    prim["indices"], prim["mode"] = len(gj["accessors"]) - 1, 4
+    return True
+
+
+#: Members Blender's glTF reader asserts the type of wherever they appear (its parser fails the
+#: whole file on one), which trimesh ignores: a wrong-typed one is removed (the default applies).
+_NUMBER_MEMBERS = ("scale", "strength", "metallicFactor", "roughnessFactor", "alphaCutoff",
+                   "emissiveStrength", "ior", "transmissionFactor", "clearcoatFactor")
+
+
+def _drop_wrong_types(node, where: str, warnings: list[str]) -> bool:
+    """Remove members whose JSON type breaks the specification where only presentation depends
+    on them: a ``name`` that is not a string, an ``extensions`` entry that is not an object, a
+    material factor that is not a number. One ``gltf-repaired`` warning per member kind. Returns
+    whether anything was removed."""
+    found: dict[str, str] = {}
+
+    def walk(n, at: str) -> None:
+        if isinstance(n, dict):
+            for k in list(n):
+                v = n[k]
+                bad = ((k == "name" and not isinstance(v, str))
+                       or (k == "extensions" and not isinstance(v, dict))
+                       or (k in _NUMBER_MEMBERS and (isinstance(v, bool) or not isinstance(v, (int, float)))
+                           and not (k == "scale" and isinstance(v, list))))  # a node's scale is a vector
+                if bad:
+                    found.setdefault(k, f"{at}.{k} is not of the JSON type the glTF specification gives it")
+                    del n[k]
+                elif k == "extensions":
+                    for e in [e for e, x in v.items() if not isinstance(x, dict)]:
+                        found.setdefault(f"extensions.{e}", f"{at}.extensions.{e} is not an object")
+                        del v[e]
+                elif k != "extras":
+                    walk(v, f"{at}.{k}")
+        elif isinstance(n, list):
+            for j, x in enumerate(n):
+                walk(x, f"{at}[{j}]")
+
+    walk(node, where)
+
+    def textures(n, at: str) -> None:  # a texture reference left without its index is dropped whole
+        if isinstance(n, dict):
+            for k in list(n):
+                v = n[k]
+                if k.endswith("Texture") and isinstance(v, dict) and not isinstance(v.get("index"), int):
+                    found.setdefault(k, f"{at}.{k} has no texture index left")
+                    del n[k]
+                elif k != "extras":
+                    textures(v, f"{at}.{k}")
+        elif isinstance(n, list):
+            for j, x in enumerate(n):
+                textures(x, f"{at}[{j}]")
+
+    if found:
+        textures(node.get("materials"), f"{where}.materials")
+    for why in found.values():
+        warnings.append(warning("gltf-repaired", f"{why}: removed (its default applies)"))
+    return bool(found)
+
+
+#: The extensions Blender 5.0's glTF importer reads (its ``extensions_managed``): it refuses a
+#: file whose ``extensionsRequired`` names another, and the specification says a reader must.
+IMPORTER_EXTENSIONS = frozenset({
+    "KHR_materials_pbrSpecularGlossiness", "KHR_lights_punctual", "KHR_materials_unlit", "KHR_texture_transform",
+    "KHR_materials_clearcoat", "KHR_mesh_quantization", "EXT_mesh_gpu_instancing", "KHR_draco_mesh_compression",
+    "KHR_materials_variants", "KHR_materials_emissive_strength", "KHR_materials_transmission",
+    "KHR_materials_specular", "KHR_materials_sheen", "KHR_materials_ior", "KHR_animation_pointer",
+    "KHR_materials_volume", "EXT_texture_webp", "KHR_materials_anisotropy"})
+
+
+def _check_required_extensions(gj: dict, path: Path) -> None:
+    """An ``extensionsRequired`` entry the importer does not read fails the file, for both
+    renderers (trimesh would render it, ignoring what the extension means)."""
+    req = gj.get("extensionsRequired")
+    if req is None:
+        return
+    if not isinstance(req, list) or not all(isinstance(e, str) for e in req):
+        raise ValueError("'extensionsRequired' is not a list of names")
+    used = gj.get("extensionsUsed")
+    for e in req:
+        if e not in IMPORTER_EXTENSIONS:
+            raise AssetError(f"requires glTF extension {e} (extensionsRequired), which Blender's glTF "
+                             "importer does not read", path)
+        if not isinstance(used, list) or e not in used:
+            raise AssetError(f"glTF extensionsRequired names {e}, which extensionsUsed lacks", path)
 
 
 #: Deepest node hierarchy a glTF may have: Blender's importer recurses per level (and fails
@@ -555,9 +674,11 @@ def prepare_gltf(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
         buffers = _Buffers(gj, path, bin_chunk, out)
         acc = _Accessors(gj, path, buffers, limits)
         _check_nodes(gj, path)
+        _check_required_extensions(gj, path)
         changed = _check_primitives(gj, acc, path, warnings)
         changed |= _check_images(gj, path, buffers, acc, out, limits, warnings)
         changed |= _check_animations(gj, warnings)
+        changed |= _drop_wrong_types({k: v for k, v in gj.items() if k not in ("buffers", "extras")}, "glTF", warnings)
         rest = {k: v for k, v in gj.items() if k not in ("buffers", "images")}
         changed |= _other_uris(rest, "glTF", warnings)
     except (KeyError, TypeError, ValueError, IndexError, OverflowError, RecursionError, struct.error) as e:

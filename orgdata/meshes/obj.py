@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+import warnings as _warnings
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,9 @@ _OBJ_VERTEX = re.compile(rb"^[ \t]*v[ \t]", re.M)
 # `v x y z r g b`: the coordinates and the three colour fields.
 _OBJ_COLOR_V = re.compile(rb"^([ \t]*v[ \t]+\S+[ \t]+\S+[ \t]+\S+)[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)[ \t]*(?=\r?$)",
                           re.M)
+# `f` lines' bodies, and in them each corner's vertex index (the number before any `/`).
+_OBJ_FACE = re.compile(rb"^[ \t]*f[ \t]+([^\r\n]*)", re.M)
+_OBJ_CORNER = re.compile(rb"(?<![^ \t])[-+]?\d+")
 _MTLLIB = re.compile(rb"^[ \t]*mtllib\b", re.M | re.I)
 _MTLLIB_LINE = re.compile(rb"^[ \t]*mtllib(?:[ \t]+([^\r\n]*)|(?=\r?$))", re.M | re.I)
 # MTL texture statements; the file name is what is left after the options.
@@ -90,6 +94,7 @@ def prepare_obj(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     if m:
         line = data[:m.start()].count(b"\n") + 1
         raise AssetError(f"NaN/inf vertex coordinates (line {line})", path)
+    _check_face_indices(data, path)
     warnings: list[str] = []
     fixed = _fix_vertex_colors(data, warnings)
     data = data if fixed is None else fixed
@@ -121,6 +126,41 @@ def prepare_obj(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     dst = out.main_path(path)
     dst.write_bytes(data)
     return PreparedInput(path, dst, "obj", warnings)
+
+
+def _check_face_indices(data: bytes, path: Path) -> None:
+    """Raise :class:`AssetError` when a face corner names a vertex the file does not have:
+    index 0, or past the ``v`` lines counted from either end (OBJ indices start at 1; negative
+    ones count back from the last vertex). Blender's importer would drop such a face and trimesh
+    wrap or fail on it: one verdict for both renderers, as for glTF and OFF."""
+    bodies = _OBJ_FACE.findall(data) if b"f" in data else []
+    if not bodies:
+        return
+    joined = b" ".join(bodies)
+    corners = len(joined.split())
+    slashes, empty = joined.count(b"/"), joined.count(b"//")
+    idx = None
+    if corners and slashes % corners == 0 and slashes <= 2 * corners and empty in (0, corners):
+        # every corner written the same way (`v`, `v/t`, `v/t/n` or `v//n`): parse all numbers at once
+        k = slashes // corners + 1
+        with _warnings.catch_warnings():  # text that is not all integers parses short: caught below
+            _warnings.simplefilter("ignore")
+            nums = np.fromstring(joined.replace(b"//", b"/0/").replace(b"/", b" ").decode("ascii", "replace"),
+                                 dtype=np.int64, sep=" ")
+        if len(nums) == k * corners:
+            idx = nums[::k]
+    if idx is None:  # mixed corner forms: each corner's first number
+        idx = np.array(_OBJ_CORNER.findall(joined) or [b"1"]).astype(np.int64)
+    lo, hi = int(idx.min()), int(idx.max())
+    if lo != 0 and not (idx == 0).any():
+        nv = data.count(b"\nv ") + data.count(b"\nv\t") + int(data.startswith((b"v ", b"v\t")))
+        if hi <= nv and -lo <= nv:
+            return
+    nv = len(_OBJ_VERTEX.findall(data))  # exact (indented `v` lines too) before failing the file
+    bad = (idx == 0) | (idx > nv) | (idx < -nv)
+    if bad.any():
+        raise AssetError(f"face index {int(idx[np.argmax(bad)])} out of range (the OBJ has {nv} vertices, "
+                         "numbered from 1)", path)
 
 
 def _copy_mtl(folder: Path, mtl: Path, out: ImportDir, limits: Limits, warnings: list[str],

@@ -271,12 +271,32 @@ def _fix_ply_colors(header: bytes, body: bytes, warnings: list[str]) -> tuple[by
     return header, start + payload
 
 
+_STL_NONFINITE = re.compile(rb"^[ \t]*vertex[ \t]+(?:\S+[ \t]+){0,2}[-+]?(?:nan|inf)", re.I | re.M)
+_STL_FACET = np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+
+
 def prepare_stl(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     with open(path, "rb") as f:
         head = f.read(84)
     if len(head) < 84 and not head.lstrip().lower().startswith(b"solid"):
         raise AssetError("not a valid STL file (too short)", path)
+    _check_stl_finite(path, head)
     return PreparedInput(path, path, "stl", [])
+
+
+def _check_stl_finite(path: Path, head: bytes) -> None:
+    """NaN/inf vertex coordinates fail the file (Blender's reader keeps them, trimesh drops the
+    facet: the labels would be NaN in one renderer, the file empty in the other)."""
+    size = path.stat().st_size
+    if len(head) == 84 and 84 + 50 * struct.unpack_from("<I", head, 80)[0] == size:
+        facets = np.fromfile(path, dtype=_STL_FACET, offset=84)
+        bad = not np.isfinite(facets["v"]).all()
+    else:
+        data = path.read_bytes()
+        low = data.lower()
+        bad = (b"nan" in low or b"inf" in low) and _STL_NONFINITE.search(data) is not None
+    if bad:
+        raise AssetError("NaN/inf vertex coordinates", path)
 
 
 def stl_triangles(path: Path) -> int:
