@@ -18,6 +18,7 @@ format) make a cheap run.
 
     .venv/bin/python benchmarks/bench_formats.py [--folder DIR | --git-dir GIT --tree test/models]
         [--formats .obj,.glb] [--limit N] [--workers 2] [--size 128] [--timeout 60] [--work DIR]
+        [--name formats_NAME]   # another folder's result file beside the default one
 """
 from __future__ import annotations
 
@@ -141,6 +142,8 @@ def main() -> int:
     ap.add_argument("--size", type=int, default=128, help="image side, pixels")
     ap.add_argument("--samples", type=int, default=8)
     ap.add_argument("--timeout", type=float, default=60.0, help="per-object timeout, seconds")
+    ap.add_argument("--name", default="formats",
+                    help="result name: docs/benchmarks/NAME.json (one per model folder)")
     ap.add_argument("--work", type=Path, default=None,
                     help="working folder, kept and reused (resume); default: a temporary one, removed")
     args = ap.parse_args()
@@ -151,7 +154,10 @@ def main() -> int:
     if unknown:
         raise SystemExit(f"--formats: {', '.join(unknown)} not in the registry ({', '.join(SUPPORTED_SUFFIXES)})")
     # made first: its start time and load average are the run's
-    rep = Report("formats", "Formats: one view of every file of a third-party model folder",
+    title = "Formats: one view of every file of a third-party model folder"
+    if args.name != "formats":
+        title += f" ({args.folder or args.git_dir.parent.name.replace('+', '/')}{'' if args.folder else ' ' + args.tree})"
+    rep = Report(args.name, title,
                  description=__doc__.split("\n\n    .venv")[0])
     work = args.work or Path(tempfile.mkdtemp(prefix="bench-formats-"))
     work.mkdir(parents=True, exist_ok=True)
