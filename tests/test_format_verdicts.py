@@ -78,6 +78,9 @@ def _cases() -> dict[str, tuple[str, str]]:
         "obj_slashes.obj": (v + "vt 0 0\nf 1/1 2/1 3/1\nf -1/1 -2/1 -3/1\n", "ok"),
         "stl_nan.stl": ("solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex nan 0 0\nvertex 0 1 0\n"
                         "endloop\nendfacet\nendsolid x\n", "NaN/inf vertex coordinates"),
+        # sound: the counts glued to the keyword, after blanks and before a comment (trimesh's whitespace.off)
+        "off_glued_counts.off": ("\t   OFF4 4 6 # tetrahedron\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n"
+                                 "3 0 2 1\n3 0 1 3\n3 1 2 3\n3 0 3 2\n", "ok"),
         "off_index_out_of_range.off": ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 5\n", "face index out of range"),
     }
 

@@ -26,6 +26,9 @@ __all__ = ["prepare_off", "off_triangles", "read_off"]
 
 _KEYWORD = re.compile(r"^(ST)?(C)?(N)?(4)?(n)?OFF$")
 _HEAD = 4096
+#: The keyword with the vertex count glued to it (``OFF8 6 12``: trimesh's and Geomview-era
+#: writers' files read so).
+_GLUED = re.compile(r"^((?:ST)?C?N?4?n?OFF)(\d+)$")
 
 
 def _lines(text: str) -> list[str]:
@@ -102,6 +105,9 @@ def read_off(data: bytes, path: Path, notes: list[str] | None = None
     if not lines:
         raise AssetError("not a valid OFF file (no header)", path)
     first = lines[0].split()
+    glued = _GLUED.match(first[0]) if first else None
+    if glued:
+        first = [glued.group(1), glued.group(2)] + first[1:]
     flags, i = _header(first, path)
     if i == 1 and len(first) >= 3:  # "OFF nv nf ne" on one line
         lines = [first[0], " ".join(first[1:])] + lines[1:]
