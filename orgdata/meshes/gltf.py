@@ -380,51 +380,48 @@ _NUMBER_MEMBERS = ("scale", "strength", "metallicFactor", "roughnessFactor", "al
                    "emissiveStrength", "ior", "transmissionFactor", "clearcoatFactor")
 
 
-def _drop_wrong_types(node, where: str, warnings: list[str]) -> bool:
+def _wrong_type(parent: str, k: str, v) -> str | None:
+    """Why member ``k`` (of an object under key ``parent``) breaks its JSON type, or None."""
+    if parent == "extensions":
+        return None if isinstance(v, dict) else "is not an object"
+    bad = ((k == "name" and not isinstance(v, str))
+           or (k == "extensions" and not isinstance(v, dict))
+           or (k in _NUMBER_MEMBERS and (isinstance(v, bool) or not isinstance(v, (int, float)))
+               and not (k == "scale" and isinstance(v, list))))  # a node's scale is a vector
+    return "is not of the JSON type the glTF specification gives it" if bad else None
+
+
+def _texture_without_index(parent: str, k: str, v) -> str | None:
+    """A texture reference whose ``index`` is gone (or never was an integer)."""
+    bad = k.endswith("Texture") and isinstance(v, dict) and not isinstance(v.get("index"), int)
+    return "has no texture index left" if bad else None
+
+
+def _prune(n, at: str, parent: str, judge, found: dict[str, str]) -> None:
+    """Remove from the JSON tree ``n`` every member ``judge(parent, key, value)`` gives a reason
+    for (the first per member name recorded in ``found``); look into the others, not ``extras``."""
+    if isinstance(n, dict):
+        for k in list(n):
+            why = judge(parent, k, n[k])
+            if why:
+                found.setdefault(f"extensions.{k}" if parent == "extensions" else k, f"{at}.{k} {why}")
+                del n[k]
+            elif k != "extras":
+                _prune(n[k], f"{at}.{k}", k, judge, found)
+    elif isinstance(n, list):
+        for j, x in enumerate(n):
+            _prune(x, f"{at}[{j}]", parent, judge, found)
+
+
+def _drop_wrong_types(node: dict, where: str, warnings: list[str]) -> bool:
     """Remove members whose JSON type breaks the specification where only presentation depends
     on them: a ``name`` that is not a string, an ``extensions`` entry that is not an object, a
-    material factor that is not a number. One ``gltf-repaired`` warning per member kind. Returns
-    whether anything was removed."""
+    material factor that is not a number (and a texture reference so left without its index).
+    One ``gltf-repaired`` warning per member name. Returns whether anything was removed."""
     found: dict[str, str] = {}
-
-    def walk(n, at: str) -> None:
-        if isinstance(n, dict):
-            for k in list(n):
-                v = n[k]
-                bad = ((k == "name" and not isinstance(v, str))
-                       or (k == "extensions" and not isinstance(v, dict))
-                       or (k in _NUMBER_MEMBERS and (isinstance(v, bool) or not isinstance(v, (int, float)))
-                           and not (k == "scale" and isinstance(v, list))))  # a node's scale is a vector
-                if bad:
-                    found.setdefault(k, f"{at}.{k} is not of the JSON type the glTF specification gives it")
-                    del n[k]
-                elif k == "extensions":
-                    for e in [e for e, x in v.items() if not isinstance(x, dict)]:
-                        found.setdefault(f"extensions.{e}", f"{at}.extensions.{e} is not an object")
-                        del v[e]
-                elif k != "extras":
-                    walk(v, f"{at}.{k}")
-        elif isinstance(n, list):
-            for j, x in enumerate(n):
-                walk(x, f"{at}[{j}]")
-
-    walk(node, where)
-
-    def textures(n, at: str) -> None:  # a texture reference left without its index is dropped whole
-        if isinstance(n, dict):
-            for k in list(n):
-                v = n[k]
-                if k.endswith("Texture") and isinstance(v, dict) and not isinstance(v.get("index"), int):
-                    found.setdefault(k, f"{at}.{k} has no texture index left")
-                    del n[k]
-                elif k != "extras":
-                    textures(v, f"{at}.{k}")
-        elif isinstance(n, list):
-            for j, x in enumerate(n):
-                textures(x, f"{at}[{j}]")
-
+    _prune(node, where, "", _wrong_type, found)
     if found:
-        textures(node.get("materials"), f"{where}.materials")
+        _prune(node.get("materials"), f"{where}.materials", "materials", _texture_without_index, found)
     for why in found.values():
         warnings.append(warning("gltf-repaired", f"{why}: removed (its default applies)"))
     return bool(found)
