@@ -78,11 +78,22 @@ def _cases() -> dict[str, tuple[str, str]]:
         "obj_slashes.obj": (v + "vt 0 0\nf 1/1 2/1 3/1\nf -1/1 -2/1 -3/1\n", "ok"),
         "stl_nan.stl": ("solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex nan 0 0\nvertex 0 1 0\n"
                         "endloop\nendfacet\nendsolid x\n", "NaN/inf vertex coordinates"),
+        "ply_one_bad_face.ply": (_ply("3 0 1 2\n3 0 1 3\n3 1 2 9\n"), "face 2 names vertex 9, outside"),
+        "ply_negative_index.ply": (_ply("3 0 1 2\n3 0 1 -1\n"), "face 1 names vertex -1, outside"),
+        "ply_quads.ply": (_ply("4 0 1 2 3\n4 0 1 3 2\n"), "ok"),
         # sound: the counts glued to the keyword, after blanks and before a comment (trimesh's whitespace.off)
         "off_glued_counts.off": ("\t   OFF4 4 6 # tetrahedron\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n"
                                  "3 0 2 1\n3 0 1 3\n3 1 2 3\n3 0 3 2\n", "ok"),
         "off_index_out_of_range.off": ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 5\n", "face index out of range"),
     }
+
+
+def _ply(faces: str) -> str:
+    """An ASCII PLY of four vertices and the given face rows."""
+    n = faces.count("\n")
+    return ("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+            f"element face {n}\nproperty list uchar int vertex_indices\nend_header\n"
+            "0 0 0\n1 0 0\n0 1 0\n0 0 1\n" + faces)
 
 
 def _verdict(load, path: Path) -> tuple[str, int | str]:
@@ -101,6 +112,12 @@ def bad_files(tmp_path_factory) -> dict[str, tuple[Path, str]]:
         out[name] = (d / name, want)
     stl = b"\0" * 80 + struct.pack("<I", 1) + struct.pack("<12fH", 0, 0, 1, 0, 0, 0, float("inf"), 0, 0, 0, 1, 0, 0)
     (d / "stl_binary_inf.stl").write_bytes(stl)
+    face = struct.pack("<B3i", 3, 0, 1, 2) + struct.pack("<B3i", 3, 0, 2, 4)
+    ply = (b"ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+           b"property float z\nelement face 2\nproperty list uchar int vertex_indices\nend_header\n"
+           + np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], "<f4").tobytes() + face)
+    (d / "ply_binary_bad_face.ply").write_bytes(ply)
+    out["ply_binary_bad_face.ply"] = (d / "ply_binary_bad_face.ply", "face 1 names vertex 4, outside")
     out["stl_binary_inf.stl"] = (d / "stl_binary_inf.stl", "NaN/inf vertex coordinates")
     return out
 

@@ -45,6 +45,7 @@ def prepare_ply(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
     changed = clean is not None
     if changed:
         body = clean
+    _check_face_indices(header, body, path)
     fixed = _fix_ply_colors(header, body, warnings)
     if fixed is not None:
         header, body = fixed
@@ -209,6 +210,85 @@ def _vertex_props(header: bytes) -> tuple[str, int, list[tuple[str, str]]] | Non
     if not elems or elems[0][0] != "vertex" or elems[0][1] <= 0 or None in elems[0][2]:
         return None
     return fmt, elems[0][1], elems[0][2]
+
+
+def _face_layout(header: bytes):
+    """(format, vertex count, face count, face row dtype, vertex row size) when the file is
+    ``vertex`` (scalar properties) then ``face`` whose first property is its index list and the
+    others scalars; None for any other layout (not checked here)."""
+    lay = _vertex_props(header)
+    if lay is None:
+        return None
+    fmt, nv, vprops = lay
+    elems = []
+    for line in header.decode("ascii", errors="replace").splitlines():
+        t = line.split()
+        if len(t) >= 3 and t[0] == "element":
+            elems.append((t[1], int(t[2]) if t[2].isdigit() else -1, []))
+        elif len(t) >= 3 and t[0] == "property" and elems:
+            elems[-1][2].append(t[1:])
+    if len(elems) < 2 or elems[1][0] != "face" or elems[1][1] <= 0:
+        return None
+    fprops = elems[1][2]
+    if not fprops or fprops[0][0] != "list" or len(fprops[0]) != 4 or any(p[0] == "list" for p in fprops[1:]):
+        return None
+    if fprops[0][1] not in _PLY_TYPES or fprops[0][2] not in _PLY_TYPES or any(p[0] not in _PLY_TYPES for p in fprops[1:]):
+        return None
+    order = ">" if fmt == "binary_big_endian" else "<"
+    vsize = sum(np.dtype(_PLY_TYPES[t]).itemsize for _, t in vprops)
+    return fmt, nv, elems[1][1], (order, fprops), vsize
+
+
+def _check_face_indices(header: bytes, body: bytes, path: Path) -> None:
+    """Raise :class:`AssetError` when a face names a vertex the file lacks (Blender's reader
+    drops the face, trimesh fails the file: one verdict for both, as for OBJ, OFF and glTF).
+    Checked where the layout is the one exporters write and every face has the same corner
+    count; other files are left to the importers."""
+    lay = _face_layout(header)
+    if lay is None:
+        return
+    fmt, nv, nf, (order, fprops), vsize = lay
+    nl = body.find(b"\n")
+    payload = body[nl + 1:]
+    if fmt == "ascii":
+        rows = payload.split(b"\n", nv + nf)
+        if len(rows) < nv + nf:
+            return
+        first = rows[nv].split()
+        if not first or not first[0].isdigit():
+            return
+        k = int(first[0])
+        width = len(first)
+        try:
+            F = np.array([r.split() for r in rows[nv:nv + nf]], dtype=np.float64)
+        except ValueError:
+            return  # ragged (mixed corner counts) or not numbers
+        if F.ndim != 2 or F.shape[1] != width or not (F[:, 0] == k).all():
+            return
+        idx = F[:, 1:1 + k]
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        ct, it = _PLY_TYPES[fprops[0][1]], _PLY_TYPES[fprops[0][2]]
+        start = nv * vsize
+        if len(payload) < start + np.dtype(ct).itemsize:
+            return
+        k = int(np.frombuffer(payload, order + ct, 1, start)[0])
+        if k < 3:
+            return
+        dt = np.dtype([("n", order + ct), ("i", order + it, (k,))]
+                      + [(f"p{j}", order + _PLY_TYPES[p[0]]) for j, p in enumerate(fprops[1:])])
+        if len(payload) < start + nf * dt.itemsize:
+            return
+        rec = np.frombuffer(payload, dt, nf, start)
+        if not (rec["n"] == k).all():
+            return
+        idx = rec["i"]
+    else:
+        return
+    bad = (idx < 0) | (idx >= nv)
+    if bad.any():
+        f = int(np.argmax(bad.any(axis=1)))
+        raise AssetError(f"face {f} names vertex {int(idx[bad][0])}, outside the file's {nv} vertices "
+                         f"(0..{nv - 1})", path)
 
 
 def _fix_ply_colors(header: bytes, body: bytes, warnings: list[str]) -> tuple[bytes, bytes] | None:
