@@ -81,6 +81,8 @@ def _cases() -> dict[str, tuple[str, str]]:
         "ply_one_bad_face.ply": (_ply("3 0 1 2\n3 0 1 3\n3 1 2 9\n"), "face 2 names vertex 9, outside"),
         "ply_negative_index.ply": (_ply("3 0 1 2\n3 0 1 -1\n"), "face 1 names vertex -1, outside"),
         "ply_quads.ply": (_ply("4 0 1 2 3\n4 0 1 3 2\n"), "ok"),
+        "ply_fewer_rows.ply": (_ply("3 0 1 2\n3 0 1 3\n").replace("element face 2", "element face 5"),
+                               "truncated PLY file (6 data rows, the header declares 4 vertices and 5 faces)"),
         # sound: the counts glued to the keyword, after blanks and before a comment (trimesh's whitespace.off)
         "off_glued_counts.off": ("\t   OFF4 4 6 # tetrahedron\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n"
                                  "3 0 2 1\n3 0 1 3\n3 1 2 3\n3 0 3 2\n", "ok"),

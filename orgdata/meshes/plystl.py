@@ -252,8 +252,10 @@ def _check_face_indices(header: bytes, body: bytes, path: Path) -> None:
     payload = body[nl + 1:]
     if fmt == "ascii":
         rows = payload.split(b"\n", nv + nf)
-        if len(rows) < nv + nf:
-            return
+        have = sum(1 for r in rows[:nv + nf] if r.strip())
+        if have < nv + nf:  # Blender's reader fails ("unknown error"), trimesh reads what is there
+            raise AssetError(f"truncated PLY file ({have} data rows, the header declares {nv} vertices "
+                             f"and {nf} faces)", path)
         first = rows[nv].split()
         if not first or not first[0].isdigit():
             return
