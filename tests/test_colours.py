@@ -34,14 +34,16 @@ def _box() -> trimesh.Trimesh:
 
 
 def _ascii_ply(mesh: trimesh.Trimesh, face_rgb=None, uv: bool = False, texture: str | None = None,
-               junk_rows: bool = False) -> bytes:
+               junk_rows: bool = False, vertex_rgb=None) -> bytes:
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     head = ["ply", "format ascii 1.0"] + ([f"comment TextureFile {texture}"] if texture else [])
     head += [f"element vertex {len(V)}", "property float x", "property float y", "property float z"]
     head += ["property float s", "property float t"] if uv else []
+    head += ["property uchar red", "property uchar green", "property uchar blue"] if vertex_rgb is not None else []
     head += [f"element face {len(F)}", "property list uchar int vertex_indices"]
     head += ["property uchar red", "property uchar green", "property uchar blue"] if face_rgb is not None else []
-    rows = [" ".join(f"{x:.6f}" for x in v) + (f" {v[0] + 0.5:.6f} {v[1] + 0.5:.6f}" if uv else "") for v in V]
+    rows = [" ".join(f"{x:.6f}" for x in v) + (f" {v[0] + 0.5:.6f} {v[1] + 0.5:.6f}" if uv else "")
+            + ("" if vertex_rgb is None else " " + " ".join(map(str, vertex_rgb))) for v in V]
     for i, f in enumerate(F):
         rows.append("3 " + " ".join(map(str, f)) + ("" if face_rgb is None else " " + " ".join(map(str, face_rgb[i]))))
     if junk_rows:  # what hand-edited and some exporters' files hold between rows
@@ -97,6 +99,36 @@ def test_ply_face_colours_render(session, tmp_path):
     assert {tuple(c) for c in np.asarray(g.visual.vertex_colors)[:, :3]} == {RED, GREEN}
 
 
+def test_ply_vertex_and_face_colours_render_the_face_colours_and_say_so(session, tmp_path):
+    """Both on one PLY (Blender's reader would show the vertex colours and drop the face
+    colours without a word): the face colours, the more specific, are rendered, and a warning
+    says the vertex colours are not."""
+    m = _box()
+    p = tmp_path / "both.ply"
+    p.write_bytes(_ascii_ply(m, face_rgb=np.tile(RED, (len(m.faces), 1)), vertex_rgb=GREEN))
+    px, lo = _object_rgb(session, p)
+    assert _is(px, RED), px.mean(0)
+    assert lo.warnings == ["colors-unread: the PLY carries vertex and face colours: its face colours (the "
+                           "more specific) are rendered, its vertex colours not"]
+
+
+def test_ply_polygon_face_colours_are_kept_per_polygon(tmp_path):
+    """Quads and a pentagon with face colours: each polygon's triangles carry its colour."""
+    V = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0), (3, 0.5, 0)]
+    text = "\n".join(["ply", "format ascii 1.0", f"element vertex {len(V)}", "property float x", "property float y",
+                      "property float z", "element face 2", "property list uchar int vertex_indices",
+                      "property uchar red", "property uchar green", "property uchar blue", "end_header"]
+                     + [" ".join(map(str, v)) for v in V]
+                     + ["4 0 1 2 3 " + " ".join(map(str, RED)), "5 1 4 6 5 2 " + " ".join(map(str, GREEN))])
+    (tmp_path / "poly.ply").write_text(text + "\n")
+    (tmp_path / "imp").mkdir()
+    prep = prepare_input(tmp_path / "poly.ply", tmp_path / "imp")
+    g = next(iter(trimesh.load(prep.import_path, force="scene").geometry.values()))
+    assert len(g.faces) == 2 + 3
+    per_tri = np.asarray(g.visual.vertex_colors)[np.asarray(g.faces)[:, 0], :3]
+    assert [tuple(c) for c in per_tri].count(RED) == 2 and [tuple(c) for c in per_tri].count(GREEN) == 3
+
+
 def test_ply_texture_file_renders(session, tmp_path):
     from PIL import Image
 
@@ -106,6 +138,13 @@ def test_ply_texture_file_renders(session, tmp_path):
     px, lo = _object_rgb(session, p)
     assert _is(px, RED), px.mean(0)
     assert not lo.untextured and lo.warnings == []
+    # a texture and face colours on one surface: the texture shows, the face colours are said
+    (tmp_path / "tex_faces.ply").write_bytes(_ascii_ply(_box(), uv=True, texture="red.png",
+                                                        face_rgb=np.tile(GREEN, (12, 1))))
+    px, lo = _object_rgb(session, tmp_path / "tex_faces.ply")
+    assert _is(px, RED), px.mean(0)
+    assert lo.warnings == ["colors-unread: the PLY's face colours are not rendered: its TextureFile red.png "
+                           "colours the surface"]
     # a TextureFile with no texture coordinates cannot be mapped: said, not silently grey
     (tmp_path / "nouv.ply").write_bytes(_ascii_ply(_box(), texture="red.png"))
     lo = session.load_object(tmp_path / "nouv.ply")
@@ -191,12 +230,16 @@ def test_3mf_texture_renders(session, tmp_path):
                              "its triangles show their colour"]
 
 
-def test_alembic_colour_set_renders(session, tmp_path):
-    """A face-corner colour set (what Blender's and Maya's exporters write: a C4f
-    ``arbGeomParam`` of face-varying scope) reaches the image."""
+def _alembic_box(path: Path, soup: bool = False, scope: bytes = b"fvr") -> Path:
+    """A RED box through Blender's Alembic exporter (a face-corner ``C4f`` colour set); ``soup``:
+    every triangle with its own three vertices, so that the set's array is also one colour
+    per vertex; ``scope``: the set's ``geoScope`` rewritten in its metadata (same length)."""
     me = bpy.data.meshes.new("abc_box")
     m = _box()
-    me.from_pydata(np.asarray(m.vertices).tolist(), [], np.asarray(m.faces).tolist())
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    if soup:
+        V, F = V[F.ravel()], np.arange(3 * len(F)).reshape(-1, 3)
+    me.from_pydata(V.tolist(), [], F.tolist())
     col = me.color_attributes.new("Col", "BYTE_COLOR", "CORNER")
     for d in col.data:
         d.color = (*(c / 255 for c in RED), 1.0)
@@ -205,12 +248,40 @@ def test_alembic_colour_set_renders(session, tmp_path):
     sc.collection.objects.link(ob)
     try:
         with bpy.context.temp_override(scene=sc, view_layer=sc.view_layers[0]):
-            bpy.ops.wm.alembic_export(filepath=str(tmp_path / "c.abc"), selected=False, vcolors=True,
-                                      start=1, end=1)
+            bpy.ops.wm.alembic_export(filepath=str(path), selected=False, vcolors=True, start=1, end=1)
     finally:
         bpy.data.objects.remove(ob)
         bpy.data.meshes.remove(me)
         bpy.data.scenes.remove(sc)
-    px, lo = _object_rgb(session, tmp_path / "c.abc")
+    if scope != b"fvr":
+        data = path.read_bytes()
+        assert data.count(b"geoScope=fvr;interpretation=rgba") == 1
+        path.write_bytes(data.replace(b"geoScope=fvr;interpretation=rgba", b"geoScope=" + scope + b";interpretation=rgba"))
+    return path
+
+
+def test_alembic_colour_set_renders(session, tmp_path):
+    """A face-corner colour set (what Blender's and Maya's exporters write: a C4f
+    ``arbGeomParam`` of face-varying scope) reaches the image."""
+    px, lo = _object_rgb(session, _alembic_box(tmp_path / "c.abc"))
     assert _is(px, RED), px.mean(0)
-    assert lo.vertex_colors and len(lo.triangles) == 12
+    assert lo.vertex_colors and len(lo.triangles) == 12 and lo.warnings == []
+
+
+def test_alembic_vertex_scope_colour_set_renders(session, tmp_path):
+    """A colour set of vertex scope (one colour per vertex, what Houdini and point caches
+    write) reaches the image: the same box, its set declared ``vtx``."""
+    px, lo = _object_rgb(session, _alembic_box(tmp_path / "v.abc", soup=True, scope=b"vtx"))
+    assert _is(px, RED), px.mean(0)
+    assert lo.vertex_colors and lo.warnings == []
+
+
+def test_alembic_uniform_scope_colour_set_is_said(session, tmp_path):
+    """A colour set of uniform (per-face) scope: Blender's importer would look its colours up
+    by vertex index (scrambled, or past the array): left out, and said."""
+    p = _alembic_box(tmp_path / "u.abc", soup=True, scope=b"uni")
+    lo = session.load_object(p)
+    assert not lo.vertex_colors and len(lo.triangles) == 12
+    assert lo.warnings == ["colors-unread: Alembic colour set of uniform (per-face) scope: Blender's Alembic "
+                           "importer maps face-varying and vertex colour sets only (it would scramble these): "
+                           "not rendered"]
