@@ -354,6 +354,121 @@ def importance_sweep(session, items, maps, out: Path, size: int, ref_spp: int) -
     rep.write()
 
 
+#: Issue 27: the paper spec's setting before it (32 spp + OIDN, prefilter NONE, whole frame,
+#: contact shadows at half size) and the candidates, measured side by side by ``--speed``.
+PAPER_BEFORE = dict(samples=32, denoise=True, denoise_prefilter="NONE", denoise_quality="HIGH",
+                    adaptive_threshold=0.0, max_bounces=6, light_tree=True, caustics=True, crop_to_object=False)
+SPEED_CANDIDATES = [
+    ("32 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "crop_to_object": True}),
+    ("48 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "samples": 48, "crop_to_object": True}),
+    ("48 spp + OIDN (NONE), cropped, light tree off",
+     {**PAPER_BEFORE, "samples": 48, "crop_to_object": True, "light_tree": False}),
+    ("64 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "samples": 64, "crop_to_object": True}),
+    ("64 spp + OIDN (NONE), cropped, light tree off",
+     {**PAPER_BEFORE, "samples": 64, "crop_to_object": True, "light_tree": False}),
+]
+#: (label, shadow_samples, shadow_scale) of the contact-shadow render: before, and candidates.
+SHADOW_BEFORE = ("half size, 8 spp, denoised (before)", 8, 0.5)
+SHADOW_CANDIDATES = [("quarter size, 8 spp, denoised", 8, 0.25), ("quarter size, 16 spp, denoised", 16, 0.25)]
+#: Assets the spec was not tuned on (issue 27): the thin sword and the open hand.
+HELD_OUT = ["hand_lowres.obj", "sword.obj"]
+
+
+def _matte_agreement(a: np.ndarray, b: np.ndarray) -> dict:
+    """How shadow matte ``b`` agrees with ``a`` (both (H, W) in [0, 1]): mean and 99th-percentile
+    absolute difference, IoU of the > 0.2 and > 0.5 regions, and the ratio of total shadow."""
+    d = np.abs(a - b)
+    iou = lambda t: float(((a > t) & (b > t)).sum() / max(((a > t) | (b > t)).sum(), 1))  # noqa: E731
+    return {"mean_abs": float(d.mean()), "p99_abs": float(np.quantile(d, 0.99)), "iou_02": iou(0.2),
+            "iou_05": iou(0.5), "mass_ratio": float(b.sum() / max(a.sum(), 1e-9))}
+
+
+def speed_study(session, items, maps, out: Path, size: int, ref_spp: int) -> None:
+    """Issue 27, side by side per asset in one warm session: the paper setting before (whole
+    frame) vs the candidates (Cycles renders only the object's pixel rectangle, more samples,
+    light tree), object PSNR/SSIM against the cached 1024-spp reference and against the
+    converged image (the reference's own noise estimated from a plain 128-spp render, as in the
+    main study), CPU seconds per render; and the contact-shadow render before (half size, 8 spp)
+    vs cheaper ones: CPU seconds and the matte's agreement with the one before. Writes
+    docs/benchmarks/quality_speed.json."""
+    import bpy
+
+    from orgdata.blender import rendering
+
+    settings = [("before", "32 spp + OIDN (NONE), whole frame (paper before)", PAPER_BEFORE)]
+    settings += [("candidate", lab, kw) for lab, kw in SPEED_CANDIDATES]
+    rows, shadow_rows, t0 = [], [], time.perf_counter()
+    for name, path, textured in items:
+        sc, hdri, ref, info = load_scene(session, name, path, textured, size, maps, out, ref_spp)
+        raw = RenderSettings(**{**PAPER_BEFORE, "samples": 128, "denoise": False, "crop_to_object": True,
+                                "device": "cpu"})
+        o, _, _ = timed_render(session, sc, raw, hdri)
+        floor = 10 ** (-psnr(ref, o.rgba) / 10) * 128 / (ref_spp + 128)
+        alpha0 = None
+        for group, label, kw in settings:
+            st = RenderSettings(**{**kw, "device": "cpu"})
+            o, w, c = timed_render(session, sc, st, hdri)
+            p, s = psnr(ref, o.rgba), ssim(ref, o.rgba)
+            pt = float(10 * np.log10(1 / max(10 ** (-p / 10) - floor, 1e-12)))
+            a = o.rgba[..., 3] > 0
+            alpha0 = a if alpha0 is None else alpha0
+            iou = float((a & alpha0).sum() / max((a | alpha0).sum(), 1))
+            rows.append({"asset": name, "held_out": name in HELD_OUT, "group": group, "label": label,
+                         "settings": kw, "cpu_s": c, "wall_s": w, "psnr": p, "psnr_true": pt, "ssim": s,
+                         "alpha_iou_vs_before": iou})
+            print(f"   {name} {label}: {c:.2f} CPU s, {p:.2f} / {pt:.2f} dB, SSIM {s:.4f}, alpha IoU {iou:.4f}",
+                  flush=True)
+        scene = bpy.context.scene
+        mattes = {}
+        for label, spp, scale in [SHADOW_BEFORE] + SHADOW_CANDIDATES:
+            st = RenderSettings(**{**PAPER_BEFORE, "device": "cpu", "contact_shadows": True, "shadow_samples": spp,
+                                   "shadow_scale": scale})
+            c0 = _cpu()
+            m = rendering.render_contact_shadow(scene, st, o.rgba, session._env())
+            mattes[label] = m
+            agree = _matte_agreement(mattes[SHADOW_BEFORE[0]], m)
+            shadow_rows.append({"asset": name, "label": label, "cpu_s": _cpu() - c0, **agree})
+            print(f"   {name} shadow {label}: {shadow_rows[-1]['cpu_s']:.2f} CPU s, {agree}", flush=True)
+    rep = Report("quality_speed", f"Issue 27: half the CPU per paper view, every asset ≥ {GOAL_PSNR:.0f} dB ({size}²)",
+                 description=" ".join(speed_study.__doc__.split()))
+    labels = [lab for _, lab, _ in settings]
+    names = list(dict.fromkeys(r["asset"] for r in rows))
+    agg = []
+    before_cpu = float(np.mean([r["cpu_s"] for r in rows if r["group"] == "before"]))
+    for lab in labels:
+        sel = [r for r in rows if r["label"] == lab]
+        cpu = float(np.mean([r["cpu_s"] for r in sel]))
+        agg.append([lab, cpu, cpu / before_cpu, min(r["psnr_true"] for r in sel),
+                    min(r["psnr_true"] for r in sel if not r["held_out"]) if any(not r["held_out"] for r in sel) else float("nan"),
+                    min(r["ssim"] for r in sel), min(r["alpha_iou_vs_before"] for r in sel)])
+    rep.table("Main render (mean CPU s per view over the assets; min = worst asset)",
+              ["setting", "CPU s/view", "× before", "PSNR vs converged, min dB (all)",
+               "PSNR vs converged, min dB (bench assets)", "SSIM min", "alpha IoU vs before, min"], agg)
+    per = [[lab] + [f"{r['psnr']:.1f} / {r['psnr_true']:.1f} ({r['cpu_s']:.1f} s)"
+                    for n in names for r in rows if r["asset"] == n and r["label"] == lab] for lab in labels]
+    rep.table("Per asset: PSNR vs reference / vs converged (dB), CPU s", ["setting"] + names, per)
+    sl = [lab for lab, _, _ in [SHADOW_BEFORE] + SHADOW_CANDIDATES]
+    sagg = []
+    for lab in sl:
+        sel = [r for r in shadow_rows if r["label"] == lab]
+        sagg.append([lab, float(np.mean([r["cpu_s"] for r in sel])), max(r["mean_abs"] for r in sel),
+                     max(r["p99_abs"] for r in sel), min(r["iou_02"] for r in sel), min(r["iou_05"] for r in sel),
+                     min(r["mass_ratio"] for r in sel), max(r["mass_ratio"] for r in sel)])
+    rep.table("Contact-shadow render vs the one before (worst asset)",
+              ["shadow render", "CPU s/view", "mean |Δ| max", "p99 |Δ| max", "IoU > 0.2 min", "IoU > 0.5 min",
+               "shadow mass ratio min", "max"], sagg)
+    rep.table("Contact shadow per asset", ["asset", "shadow render", "CPU s", "mean |Δ|", "p99 |Δ|", "IoU > 0.2",
+                                           "IoU > 0.5", "mass ratio"],
+              [[r["asset"], r["label"], r["cpu_s"], r["mean_abs"], r["p99_abs"], r["iou_02"], r["iou_05"],
+                r["mass_ratio"]] for r in shadow_rows])
+    rep.text(f"{len(names)} assets ({', '.join(names)}; held out: {', '.join(HELD_OUT)}); run time "
+             f"{time.perf_counter() - t0:.0f} s, load average at the end {os.getloadavg()[0]:.1f} on "
+             f"{os.cpu_count()} CPUs (shared: CPU seconds are the comparison, wall times are not).")
+    rep.figures["rows"] = rows
+    rep.figures["shadow_rows"] = shadow_rows
+    rep.write()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=512)
@@ -369,6 +484,9 @@ def main():
     ap.add_argument("--note", default="", help="with --reanalyse: a sentence to keep in the report")
     ap.add_argument("--importance", nargs="*", metavar="ASSET",
                     help="only the environment-light sampling sweep, on these assets (default: all)")
+    ap.add_argument("--speed", nargs="*", metavar="ASSET",
+                    help="only the issue-27 study (before vs candidates, shadow renders), on these assets "
+                         "(default: the bench assets and the held-out ones)")
     args = ap.parse_args()
     if args.reanalyse and not args.rerun:
         return reanalyse(Path(args.reanalyse), note=args.note)
@@ -408,6 +526,12 @@ def main():
         reanalyse(merged, note=f"Rendered again in a second run (`{' '.join(sys.argv[1:])}`): {', '.join(args.rerun)}.")
         if args.importance is None:
             return
+    if args.speed is not None:
+        allitems = items + [(n, asset_path(n), n in TEXTURED) for n in HELD_OUT]
+        sel = [it for it in allitems if not args.speed or it[0] in args.speed]
+        if args.speed:  # in the order given
+            sel.sort(key=lambda it: args.speed.index(it[0]))
+        return speed_study(session, sel, maps, out, size, args.ref_spp)
     if args.importance is not None:
         sel = [it for it in items if not args.importance or it[0] in args.importance]
         return importance_sweep(session, sel, maps, out, size, args.ref_spp)

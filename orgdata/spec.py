@@ -112,6 +112,11 @@ class RenderSettings:
     #: Cycles adaptive sampling noise threshold; 0 = off (every pixel gets ``samples``).
     adaptive_threshold: float = _key(0.0, lo=0.0, hi=1.0)
     light_tree: bool = _key(True)
+    #: Cycles renders only the pixel rectangle that holds the object's projected vertices (a
+    #: border render, 2 px margin; the rest of the frame is transparent, as without it): the
+    #: empty background costs neither samples nor denoising. The whole frame when a vertex is
+    #: behind the camera. Off: the whole frame always (the old behaviour).
+    crop_to_object: bool = _key(False)
     #: Reflective and refractive caustics.
     caustics: bool = _key(True)
     #: Render the object's contact shadow on the ground (a Cycles shadow catcher at z = 0) into

@@ -444,9 +444,11 @@ def test_check_refuses_settings_blender_rejects(session):
 
 # --- issue 13: every new render option keeps alpha/mask and depth aligned ---------------------
 #: Every option of the new paper spec at once: adaptive sampling, OIDN with the FAST prefilter,
-#: contact shadows (a second render), light tree off and caustics off (the other values).
+#: contact shadows (a second render), light tree off, caustics off and the render cropped to the
+#: object's pixel rectangle (the other values).
 NEW_OPTIONS = dict(adaptive_threshold=0.05, denoise=True, denoise_prefilter="FAST", denoise_quality="BALANCED",
-                   contact_shadows=True, shadow_samples=4, light_tree=False, caustics=False, max_bounces=4)
+                   contact_shadows=True, shadow_samples=4, light_tree=False, caustics=False, max_bounces=4,
+                   crop_to_object=True)
 
 
 def _forest(rotation=30.0):
@@ -572,3 +574,50 @@ def test_bounce_limits_do_not_carry_over_between_views(session, tmp_path):
     b = session.render_view(sv.camera, lights, world, six).rgba
     assert bpy.context.scene.cycles.diffuse_bounces == 4 and bpy.context.scene.cycles.transmission_bounces == 6
     assert np.array_equal(a, b)
+
+
+# --- issue 27: the render cropped to the object's rectangle ---------------------------------
+def test_crop_to_object_renders_the_same_object_pixels(session, tmp_path):
+    """``crop_to_object``: Cycles renders only the rectangle of the object's projected vertices.
+    Without the denoiser the pixels are the whole-frame render's, bit for bit (Cycles seeds each
+    pixel by its position); outside the rectangle everything is transparent and the depth is
+    NaN (background), and the rectangle holds every pixel of the traced mask. With the denoiser
+    the alpha stays identical and the colour within a few levels (OIDN sees less of the frame;
+    at 8 spp here ~2 levels mean, at 512² and 32 spp its quality against the converged image is
+    bench_quality's ``--speed`` study). The shadow render after a
+    cropped one still covers the whole frame."""
+    from orgdata.geometry.camera import image_bbox_px
+
+    path, _ = _procedural(tmp_path, "box.obj")
+    lo = session.load_object(path)
+    c, r = _sphere(lo.triangles)
+    sv = sample_view(SPEC.camera, 96, 80, 3, "crop", 0, c, r)
+    lights, world = sample_lights(SPEC.lights, 3, "crop", 0, c, r)
+    st = dataclasses.replace(SPEC.render, samples=8, denoise=False, device="cpu")
+    whole = session.render_view(sv.camera, lights, world, st, want_depth=True, hdri=_forest())
+    crop = session.render_view(sv.camera, lights, world, dataclasses.replace(st, crop_to_object=True),
+                               want_depth=True, hdri=_forest())
+    box = image_bbox_px(sv.camera, lo.triangles)
+    x0, y0, x1, y1 = box
+    assert 0 < (x1 - x0) * (y1 - y0) < 0.8 * 96 * 80  # a real crop: the test is not vacuous
+    assert np.array_equal(crop.rgba, whole.rgba)
+    assert np.array_equal(np.isnan(crop.depth), np.isnan(whole.depth))
+    np.testing.assert_allclose(crop.depth[~np.isnan(crop.depth)], whole.depth[~np.isnan(whole.depth)])
+    mask = Tracer(lo.triangles).trace(sv.camera).mask
+    inside = np.zeros(mask.shape, bool)
+    inside[y0:y1, x0:x1] = True
+    assert mask.sum() > 100 and not (mask & ~inside).any()
+    den = dataclasses.replace(st, denoise=True, denoise_prefilter="NONE")
+    a = session.render_view(sv.camera, lights, world, den, hdri=_forest()).rgba
+    b = session.render_view(sv.camera, lights, world, dataclasses.replace(den, crop_to_object=True),
+                            hdri=_forest()).rgba
+    assert np.array_equal(a[..., 3], b[..., 3])
+    d = np.abs(a[..., :3].astype(int) - b[..., :3].astype(int))[a[..., 3] > 0]
+    print(f"denoised: mean |RGB| difference {d.mean():.3f}, max {d.max()}")
+    assert d.mean() < 3.0
+    sh = dataclasses.replace(st, samples=4, contact_shadows=True, shadow_samples=4)
+    s_whole = session.render_view(sv.camera, lights, world, sh, hdri=_forest()).shadow_alpha
+    s_crop = session.render_view(sv.camera, lights, world, dataclasses.replace(sh, crop_to_object=True),
+                                 hdri=_forest()).shadow_alpha
+    assert (s_whole[~inside] > 0.05).sum() > 20  # the shadow reaches outside the object's rectangle
+    np.testing.assert_allclose(s_crop, s_whole, atol=1e-6)

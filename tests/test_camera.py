@@ -176,3 +176,23 @@ def test_flip_mirrors():
     # Off-centre principal point mirrors to W-1-cx.
     cc = cam.cropped(3, 0, 100, 96).flipped()
     assert abs(cc.principal_point[0] - (100 - 1 - (cam.principal_point[0] - 3))) < 1e-12
+
+
+def test_image_bbox_px_holds_every_projected_point():
+    """``image_bbox_px``: the pixel rectangle of a point set's image (2 px margin, clipped),
+    None when a point is behind the camera."""
+    from orgdata.geometry.camera import image_bbox_px
+
+    cam = Camera.look_at(120, 90, 50.0, position=(0.0, -4.0, 1.0), target=(0.0, 0.0, 0.5))
+    rng = np.random.default_rng(0)
+    P = rng.uniform(-0.3, 0.3, (500, 3)) + [0.0, 0.0, 0.5]
+    uv, _ = cam.project(P)
+    x0, y0, x1, y1 = image_bbox_px(cam, P, margin_px=0)
+    px = np.floor(uv + 0.5).astype(int)  # the pixel whose square holds each image point
+    assert (px[:, 0] >= x0).all() and (px[:, 0] < x1).all() and (px[:, 1] >= y0).all() and (px[:, 1] < y1).all()
+    assert px[:, 0].min() == x0 and px[:, 0].max() == x1 - 1 and px[:, 1].min() == y0 and px[:, 1].max() == y1 - 1
+    assert image_bbox_px(cam, P, margin_px=2) == (x0 - 2, y0 - 2, x1 + 2, y1 + 2)
+    behind = np.vstack([P, [[0.0, -6.0, 1.0]]])  # one point behind the camera
+    assert image_bbox_px(cam, behind) is None
+    huge = np.array([[-50.0, 10.0, -50.0], [50.0, 10.0, 50.0]])  # in front, far outside the frame
+    assert image_bbox_px(cam, huge) == (0, 0, 120, 90)

@@ -19,7 +19,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..spec import ExposureSpec, RenderSettings
 
 __all__ = ["RenderEnv", "RenderOutput", "blender_camera_matrix", "render_view", "setup_render",
-           "setup_camera", "setup_lights", "exposure_gain", "render_contact_shadow", "light_level_of",
+           "setup_camera", "setup_lights", "set_border", "exposure_gain", "render_contact_shadow", "light_level_of",
            "save_passes"]
 
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
@@ -246,11 +246,28 @@ def setup_lights(scene, lights, world_strength: float) -> None:
     bg.inputs["Strength"].default_value = float(world_strength)
 
 
+def set_border(scene, box: tuple[int, int, int, int] | None) -> None:
+    """Render only the pixel rectangle ``box`` = ``(x0, y0, x1, y1)`` (row 0 = top, x1/y1
+    exclusive) of the full-size frame, the rest transparent (a Cycles border render, not
+    cropped); ``None``: the whole frame. Blender's border is in fractions, y from the bottom."""
+    r = scene.render
+    if box is None:
+        if r.use_border:
+            r.use_border = False
+        return
+    W, H = r.resolution_x, r.resolution_y
+    x0, y0, x1, y1 = box
+    r.use_border, r.use_crop_to_border = True, False
+    r.border_min_x, r.border_max_x = x0 / W, x1 / W
+    r.border_min_y, r.border_max_y = 1.0 - y1 / H, 1.0 - y0 / H
+
+
 def render_view(scene, camera: Camera, lights, world_strength: float, settings: RenderSettings,
                 env: RenderEnv, want_depth: bool = False, hdri=None,
-                exposure: ExposureSpec | None = None) -> RenderOutput:
+                exposure: ExposureSpec | None = None, box: tuple[int, int, int, int] | None = None) -> RenderOutput:
     """Render ``scene`` (an object loaded) from ``camera``; see
-    :meth:`~orgdata.blender.session.BlenderSession.render_view`."""
+    :meth:`~orgdata.blender.session.BlenderSession.render_view`. ``box``: the pixel rectangle
+    to render (:func:`set_border`; None: the whole frame)."""
     import bpy
 
     from . import world as _world
@@ -258,6 +275,7 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
     # CUEW/HIPEW warning per process on a machine without those drivers: into the log too.
     with capture_fds(env.log_path):
         setup_render(scene, camera, settings, want_depth, env)
+        set_border(scene, box)
         setup_camera(scene, camera)
         setup_lights(scene, lights, world_strength)
         if hdri is not None:
@@ -289,6 +307,10 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
     with Image.open(png) as im:
         rgba = np.array(im.convert("RGBA"), dtype=np.uint8)
     depth = _depth_of(passes, exr) if want_depth else None
+    if depth is not None and box is not None:  # outside the border nothing was rendered: background
+        inside = np.zeros(depth.shape, bool)
+        inside[box[1]:box[3], box[0]:box[2]] = True
+        depth[~inside] = np.nan
     level = light_level_of(passes, gain) if cycles and passes is not None else float("nan")
     shadow = None
     if cycles and settings.contact_shadows:
@@ -375,11 +397,12 @@ def render_contact_shadow(scene, settings: RenderSettings, rgba: np.ndarray, env
               and not o.name.startswith("orgdata_")]
     r, c = scene.render, scene.cycles
     saved = (r.resolution_percentage, c.samples, c.use_denoising, c.use_adaptive_sampling,
-             c.max_bounces, scene.view_layers[0].use_pass_z, c.denoising_prefilter)
+             c.max_bounces, scene.view_layers[0].use_pass_z, c.denoising_prefilter, r.use_border)
     exr = env.tmp / "shadow.exr"
     img = r.image_settings
     try:
         catcher.hide_render = False
+        r.use_border = False  # the shadow reaches beyond the object's rectangle
         for o in meshes:
             o.visible_camera = False
         r.resolution_percentage = max(1, int(round(100 * float(settings.shadow_scale))))
@@ -404,7 +427,7 @@ def render_contact_shadow(scene, settings: RenderSettings, rgba: np.ndarray, env
         for o in meshes:
             o.visible_camera = True
         (r.resolution_percentage, c.samples, c.use_denoising, c.use_adaptive_sampling,
-         c.max_bounces, scene.view_layers[0].use_pass_z, c.denoising_prefilter) = saved
+         c.max_bounces, scene.view_layers[0].use_pass_z, c.denoising_prefilter, r.use_border) = saved
     s = _read_alpha(exr)
     H, W = rgba.shape[:2]
     s = np.clip(_upsample(s, H, W), 0.0, 1.0)

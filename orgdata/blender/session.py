@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import SetupError
+from ..geometry.camera import image_bbox_px
 from ..tempdirs import process_tmpdir
 from . import rendering
 from ._bpy import capture_fds as _capture_fds
@@ -270,8 +271,11 @@ class BlenderSession:
 
         if self._loaded is None:
             raise RuntimeError("render_view: no object loaded (call load_object first)")
+        box = None
+        if settings.crop_to_object and settings.engine == "CYCLES":
+            box = image_bbox_px(camera, self._loaded.triangles)
         out = rendering.render_view(bpy.context.scene, camera, lights, world_strength, settings, self._env(),
-                                    want_depth=want_depth, hdri=hdri, exposure=exposure)
+                                    want_depth=want_depth, hdri=hdri, exposure=exposure, box=box)
         self._views_of_object += 1
         return out
 

@@ -14,6 +14,7 @@ import numpy as np
 
 __all__ = [
     "Camera",
+    "image_bbox_px",
     "focal_from_vfov",
     "vfov_from_focal",
     "intrinsics",
@@ -259,3 +260,25 @@ class Camera:
     def from_dict(cls, d: dict) -> "Camera":
         return cls(d["width"], d["height"], np.asarray(d["K"]), np.asarray(d["R"]),
                    np.asarray(d["position"]))
+
+
+def image_bbox_px(camera: "Camera", points, margin_px: int = 2) -> tuple[int, int, int, int] | None:
+    """The pixel rectangle ``(x0, y0, x1, y1)`` (x1/y1 exclusive, row 0 = top) that holds the
+    image of every world point ``points`` (..., 3) of ``camera``, widened by ``margin_px`` on
+    each side and clipped to the image; ``None`` when a point lies at or behind the camera
+    plane (its image is unbounded: render the whole frame). An empty image gives a 1-px box."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if P.size == 0:
+        return None
+    Xc = (P - camera.position) @ camera.R.T
+    z = Xc[:, 2]
+    if not (z > 1e-9).all():
+        return None
+    uv = (Xc @ camera.K.T)[:, :2] / z[:, None]
+    W, H = camera.width, camera.height
+    # pixel u covers [u - 0.5, u + 0.5] (centres at integers)
+    x0 = int(np.clip(np.floor(uv[:, 0].min() + 0.5) - margin_px, 0, W - 1))
+    y0 = int(np.clip(np.floor(uv[:, 1].min() + 0.5) - margin_px, 0, H - 1))
+    x1 = int(np.clip(np.floor(uv[:, 0].max() + 0.5) + 1 + margin_px, x0 + 1, W))
+    y1 = int(np.clip(np.floor(uv[:, 1].max() + 0.5) + 1 + margin_px, y0 + 1, H))
+    return x0, y0, x1, y1
