@@ -366,6 +366,12 @@ SPEED_CANDIDATES = [
     ("64 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "samples": 64, "crop_to_object": True}),
     ("64 spp + OIDN (NONE), cropped, light tree off",
      {**PAPER_BEFORE, "samples": 64, "crop_to_object": True, "light_tree": False}),
+    # the error of thin parts is on their rim (sword: 99 % of the squared error): adaptive
+    # sampling spends samples there
+    ("≤256 spp adaptive 0.02 + OIDN (NONE), cropped",
+     {**PAPER_BEFORE, "samples": 256, "adaptive_threshold": 0.02, "crop_to_object": True}),
+    ("≤256 spp adaptive 0.02 + OIDN (NONE), cropped, light tree off",
+     {**PAPER_BEFORE, "samples": 256, "adaptive_threshold": 0.02, "crop_to_object": True, "light_tree": False}),
 ]
 #: (label, shadow_samples, shadow_scale) of the contact-shadow render: before, and candidates.
 SHADOW_BEFORE = ("half size, 8 spp, denoised (before)", 8, 0.5)
@@ -378,12 +384,16 @@ def _matte_agreement(a: np.ndarray, b: np.ndarray) -> dict:
     """How shadow matte ``b`` agrees with ``a`` (both (H, W) in [0, 1]): mean and 99th-percentile
     absolute difference, IoU of the > 0.2 and > 0.5 regions, and the ratio of total shadow."""
     d = np.abs(a - b)
-    iou = lambda t: float(((a > t) & (b > t)).sum() / max(((a > t) | (b > t)).sum(), 1))  # noqa: E731
+    def iou(t):  # NaN where neither matte reaches t (nothing to compare)
+        union = ((a > t) | (b > t)).sum()
+        return float(((a > t) & (b > t)).sum() / union) if union else float("nan")
+
     return {"mean_abs": float(d.mean()), "p99_abs": float(np.quantile(d, 0.99)), "iou_02": iou(0.2),
             "iou_05": iou(0.5), "mass_ratio": float(b.sum() / max(a.sum(), 1e-9))}
 
 
-def speed_study(session, items, maps, out: Path, size: int, ref_spp: int) -> None:
+def speed_study(session, items, maps, out: Path, size: int, ref_spp: int, candidates=None,
+                name: str = "quality_speed", shadows: bool = True) -> None:
     """Issue 27, side by side per asset in one warm session: the paper setting before (whole
     frame) vs the candidates (Cycles renders only the object's pixel rectangle, more samples,
     light tree), object PSNR/SSIM against the cached 1024-spp reference and against the
@@ -396,7 +406,7 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int) -> Non
     from orgdata.blender import rendering
 
     settings = [("before", "32 spp + OIDN (NONE), whole frame (paper before)", PAPER_BEFORE)]
-    settings += [("candidate", lab, kw) for lab, kw in SPEED_CANDIDATES]
+    settings += [("candidate", lab, kw) for lab, kw in SPEED_CANDIDATES if not candidates or lab in candidates]
     rows, shadow_rows, t0 = [], [], time.perf_counter()
     for name, path, textured in items:
         sc, hdri, ref, info = load_scene(session, name, path, textured, size, maps, out, ref_spp)
@@ -420,7 +430,7 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int) -> Non
                   flush=True)
         scene = bpy.context.scene
         mattes = {}
-        for label, spp, scale in [SHADOW_BEFORE] + SHADOW_CANDIDATES:
+        for label, spp, scale in ([SHADOW_BEFORE] + SHADOW_CANDIDATES if shadows else []):
             st = RenderSettings(**{**PAPER_BEFORE, "device": "cpu", "contact_shadows": True, "shadow_samples": spp,
                                    "shadow_scale": scale})
             c0 = _cpu()
@@ -429,10 +439,25 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int) -> Non
             agree = _matte_agreement(mattes[SHADOW_BEFORE[0]], m)
             shadow_rows.append({"asset": name, "label": label, "cpu_s": _cpu() - c0, **agree})
             print(f"   {name} shadow {label}: {shadow_rows[-1]['cpu_s']:.2f} CPU s, {agree}", flush=True)
-    rep = Report("quality_speed", f"Issue 27: half the CPU per paper view, every asset ≥ {GOAL_PSNR:.0f} dB ({size}²)",
+    speed_report(rows, shadow_rows, size, len(items), time.perf_counter() - t0, os.getloadavg()[0], name).write()
+
+
+def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: int, run_s: float,
+                 load_end: float, name: str = "quality_speed") -> Report:
+    """The ``--speed`` study's tables from its raw rows (also ``--speed-reanalyse``)."""
+    for r in shadow_rows:  # a matte compared with itself that has no pixel above t: nothing to compare
+        for k in ("iou_02", "iou_05"):
+            if r[k] == 0.0 and r["label"] == SHADOW_BEFORE[0]:
+                r[k] = float("nan")
+                for x in shadow_rows:
+                    if x["asset"] == r["asset"]:
+                        x[k] = float("nan")
+    settings = list(dict.fromkeys((r["group"], r["label"]) for r in rows))
+    rep = Report(name, f"Issue 27: half the CPU per paper view, every asset ≥ {GOAL_PSNR:.0f} dB ({size}²)",
                  description=" ".join(speed_study.__doc__.split()))
-    labels = [lab for _, lab, _ in settings]
+    labels = [lab for _, lab in settings]
     names = list(dict.fromkeys(r["asset"] for r in rows))
+    nanmin = lambda xs: float(np.nanmin(xs)) if not np.all(np.isnan(xs)) else float("nan")  # noqa: E731
     agg = []
     before_cpu = float(np.mean([r["cpu_s"] for r in rows if r["group"] == "before"]))
     for lab in labels:
@@ -452,7 +477,8 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int) -> Non
     for lab in sl:
         sel = [r for r in shadow_rows if r["label"] == lab]
         sagg.append([lab, float(np.mean([r["cpu_s"] for r in sel])), max(r["mean_abs"] for r in sel),
-                     max(r["p99_abs"] for r in sel), min(r["iou_02"] for r in sel), min(r["iou_05"] for r in sel),
+                     max(r["p99_abs"] for r in sel), nanmin([r["iou_02"] for r in sel]),
+                     nanmin([r["iou_05"] for r in sel]),
                      min(r["mass_ratio"] for r in sel), max(r["mass_ratio"] for r in sel)])
     rep.table("Contact-shadow render vs the one before (worst asset)",
               ["shadow render", "CPU s/view", "mean |Δ| max", "p99 |Δ| max", "IoU > 0.2 min", "IoU > 0.5 min",
@@ -462,11 +488,13 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int) -> Non
               [[r["asset"], r["label"], r["cpu_s"], r["mean_abs"], r["p99_abs"], r["iou_02"], r["iou_05"],
                 r["mass_ratio"]] for r in shadow_rows])
     rep.text(f"{len(names)} assets ({', '.join(names)}; held out: {', '.join(HELD_OUT)}); run time "
-             f"{time.perf_counter() - t0:.0f} s, load average at the end {os.getloadavg()[0]:.1f} on "
-             f"{os.cpu_count()} CPUs (shared: CPU seconds are the comparison, wall times are not).")
+             f"{run_s:.0f} s, load average at the end {load_end:.1f} on "
+             f"{os.cpu_count()} CPUs (shared: CPU seconds are the comparison, wall times are not). "
+             "IoU is NaN where neither matte has a pixel above the threshold.")
     rep.figures["rows"] = rows
     rep.figures["shadow_rows"] = shadow_rows
-    rep.write()
+    rep.figures["meta"] = {"size": size, "n_items": n_items, "run_s": run_s, "load_end": load_end}
+    return rep
 
 
 def main():
@@ -487,7 +515,24 @@ def main():
     ap.add_argument("--speed", nargs="*", metavar="ASSET",
                     help="only the issue-27 study (before vs candidates, shadow renders), on these assets "
                          "(default: the bench assets and the held-out ones)")
+    ap.add_argument("--candidates", nargs="+", metavar="LABEL", help="with --speed: only these candidates")
+    ap.add_argument("--report-name", default="quality_speed", help="with --speed: the result file's name")
+    ap.add_argument("--no-shadows", action="store_true", help="with --speed: leave out the shadow renders")
+    ap.add_argument("--speed-reanalyse", metavar="JSON", help="rebuild the --speed report from its JSON")
     args = ap.parse_args()
+    if args.speed_reanalyse:
+        old = json.loads(Path(args.speed_reanalyse).read_text())
+        f = old["figures"]
+        m = f.get("meta") or {  # written by a run without the stored meta: from its prose
+            "size": int(old["title"].split("(")[-1].split("²")[0]),
+            "n_items": len({r["asset"] for r in f["rows"]}),
+            "run_s": next(float(x.group(1)) for t in old["texts"] for x in [re.search(r"run time (\d+) s", t)] if x),
+            "load_end": next(float(x.group(1)) for t in old["texts"]
+                             for x in [re.search(r"load average at the end ([\d.]+)", t)] if x)}
+        rep = speed_report(f["rows"], f["shadow_rows"], m["size"], m["n_items"], m["run_s"], m["load_end"],
+                           old["name"])
+        rep.command, rep.started, rep.machine_start = old["command"], old["started"], old["machine"]
+        return rep.write()
     if args.reanalyse and not args.rerun:
         return reanalyse(Path(args.reanalyse), note=args.note)
 
@@ -531,7 +576,8 @@ def main():
         sel = [it for it in allitems if not args.speed or it[0] in args.speed]
         if args.speed:  # in the order given
             sel.sort(key=lambda it: args.speed.index(it[0]))
-        return speed_study(session, sel, maps, out, size, args.ref_spp)
+        return speed_study(session, sel, maps, out, size, args.ref_spp, candidates=args.candidates,
+                           name=args.report_name, shadows=not args.no_shadows)
     if args.importance is not None:
         sel = [it for it in items if not args.importance or it[0] in args.importance]
         return importance_sweep(session, sel, maps, out, size, args.ref_spp)
