@@ -1,11 +1,12 @@
 """Render specs: built-ins load, bad files raise SpecError naming the file and key, stable hash."""
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import pytest
 
-from orgdata.spec import (BUILTIN_SPECS, EXECUTION_KEYS, RenderSpec, SpecError, constraint_text, iter_schema,
+from orgdata.spec import (BUILTIN_SPECS, EXECUTION_KEYS, RenderSettings, RenderSpec, SpecError, constraint_text, iter_schema,
                           load_spec, spec_diff)
 
 BASE = """\
@@ -224,3 +225,24 @@ def test_relative_folder_keys_resolve_against_the_spec_file(tmp_path, monkeypatc
     q = _write(d, f'[lights]\nhdri_dir = "{tmp_path / "abs"}"\n', "abs.toml")
     assert load_spec(q).lights.hdri_dir == str(tmp_path / "abs")
     assert load_spec("paper").lights.hdri_dir == ""
+
+
+def test_paper_settings_before_issue_27_are_spec_keys(tmp_path):
+    """The paper spec's render settings before issue 27 (whole frame, 32 spp, light tree, half-size
+    shadow render) are reproducible by spec keys, and crop_to_object is part of the identity."""
+    paper = load_spec("paper")
+    assert paper.render.crop_to_object  # what the paper spec ships
+    text = (Path(__file__).parents[1] / "render_specs" / "paper.toml").read_text()
+    old = re.sub(r"(?m)^crop_to_object = true", "crop_to_object = false", text)
+    old = re.sub(r"(?m)^samples = \d+", "samples = 32", old)
+    old = re.sub(r"(?m)^light_tree = \w+", "light_tree = true", old)
+    old = re.sub(r"(?m)^shadow_scale = [\d.]+", "shadow_scale = 0.5", old)
+    before = load_spec(_write(tmp_path, old, "before.toml")).render
+    assert (before.crop_to_object, before.samples, before.light_tree, before.shadow_scale) == (False, 32, True, 0.5)
+    assert before.denoise_prefilter == "NONE" and before.shadow_samples == 8 and before.contact_shadows
+    assert RenderSettings().crop_to_object is False  # a spec without the key renders the whole frame
+    a = load_spec(_write(tmp_path, BASE + "[render]\ncrop_to_object = true\n", "a.toml"))
+    b = load_spec(_write(tmp_path, BASE + "[render]\ncrop_to_object = false\n", "b.toml"))
+    assert a.hash != b.hash
+    with pytest.raises(Exception, match="crop_to_object"):
+        load_spec(_write(tmp_path, BASE + "[render]\ncrop_to_object = \"yes\"\n", "c.toml"))
