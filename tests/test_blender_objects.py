@@ -137,9 +137,12 @@ def test_untextured_flag(session):
     assert session.load_object(ASSETS / "penguin.obj").untextured is True
 
 
-def test_exposure_rule_scales_light_into_range(session, tmp_path):
+@pytest.mark.parametrize("denoise", [False, True])
+def test_exposure_rule_scales_light_into_range(session, tmp_path, denoise):
     """A white box under a strong sun over-exposes; the rule develops it as if every light were
-    scaled by the recorded factor, and that equals rendering with the scaled lights."""
+    scaled by the recorded factor, and that equals rendering with the scaled lights, also through
+    OIDN (the paper spec's prefilter NONE: the denoiser sees the unscaled film, which is why the
+    rule needs no pre-pass)."""
     from orgdata.dataset.quality import view_measures
     from orgdata.geometry.sampler import LightSample
 
@@ -150,7 +153,7 @@ def test_exposure_rule_scales_light_into_range(session, tmp_path):
     cam = Camera.look_at(64, 64, 40.0, (1.8, -2.2, 1.6), (0, 0, 0.5))
     mask = Tracer(lo.triangles).trace(cam).mask
     sun = [LightSample("SUN", (2, -2, 3), (-0.485, 0.485, -0.728), 6.0, 0.5)]
-    settings = dataclasses.replace(SPEC.render, samples=16)
+    settings = dataclasses.replace(SPEC.render, samples=16, denoise=denoise, denoise_prefilter="NONE")
     raw = session.render_view(cam, sun, 1.5, settings)
     exp = load_spec("test").exposure
     exp = dataclasses.replace(exp, mode="median")
@@ -166,6 +169,8 @@ def test_exposure_rule_scales_light_into_range(session, tmp_path):
     # the same image as lights and world scaled by k (linear light transport), up to noise
     scaled = session.render_view(cam, [dataclasses.replace(sun[0], energy=6.0 * k)], 1.5 * k, settings)
     diff = np.abs(scaled.rgba[mask].astype(int) - ruled.rgba[mask].astype(int))[:, :3]
+    print(f"denoise {denoise}: |ruled - scaled lights| median {np.median(diff):.0f}, 95th percentile "
+          f"{np.percentile(diff, 95):.0f}, max {diff.max()} (8-bit levels)")
     assert np.median(diff) <= 1 and np.percentile(diff, 95) <= 4
     # the median luminance now lies in range (luma of sRGB values ≈ sRGB of luminance)
     lo_t, hi_t = exp.median_luminance
