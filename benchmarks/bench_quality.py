@@ -487,6 +487,45 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
                                            "IoU > 0.5", "mass ratio"],
               [[r["asset"], r["label"], r["cpu_s"], r["mean_abs"], r["p99_abs"], r["iou_02"], r["iou_05"],
                 r["mass_ratio"]] for r in shadow_rows])
+    paper = load_spec("paper").render
+    keys = ("samples", "light_tree", "crop_to_object", "adaptive_threshold", "denoise_prefilter")
+    mine = next((lab for lab, kw in SPEED_CANDIDATES
+                 if all(getattr(RenderSettings(**kw), k) == getattr(paper, k) for k in keys)), None)
+    shadow_now = next((lab for lab, spp, sc in [SHADOW_BEFORE] + SHADOW_CANDIDATES
+                       if spp == paper.shadow_samples and sc == paper.shadow_scale), None)
+    if mine and shadow_now and shadow_rows:
+        done = [n for n in names if any(r["asset"] == n for r in shadow_rows)]
+        cpu = lambda lab, sh, n: (next(r["cpu_s"] for r in rows if r["asset"] == n and r["label"] == lab)  # noqa: E731
+                                  + next(r["cpu_s"] for r in shadow_rows if r["asset"] == n and r["label"] == sh))
+        before_lab = labels[0]
+        b = float(np.mean([cpu(before_lab, SHADOW_BEFORE[0], n) for n in done]))
+        m = float(np.mean([cpu(mine, shadow_now, n) for n in done]))
+        sel = [r for r in rows if r["label"] == mine]
+        bench = [r for r in sel if not r["held_out"]]
+        held = [r for r in sel if r["held_out"]]
+        worst = min(bench, key=lambda r: r["psnr_true"])
+        ss_b = {r["asset"]: r["ssim"] for r in rows if r["label"] == before_lab}
+        rep.summary("paper spec now, main + shadow render: CPU per view ÷ before issue 27 (quality_speed assets)",
+                    "≤ 0.5×", f"{m / b:.2f}× ({m:.2f} vs {b:.2f} CPU s; {mine}, shadow {shadow_now})", met=m / b <= 0.5)
+        rep.summary("paper spec now: worst bench asset, PSNR vs converged", f"≥ {GOAL_PSNR:.0f} dB",
+                    f"{worst['asset']} {worst['psnr_true']:.1f} dB (before: "
+                    f"{min(r['psnr_true'] for r in rows if r['label'] == before_lab and not r['held_out']):.1f} dB)",
+                    met=worst["psnr_true"] >= GOAL_PSNR)
+        if held:
+            wh = min(held, key=lambda r: r["psnr_true"])
+            rep.summary("paper spec now: worst held-out asset, PSNR vs converged", f"≥ {GOAL_PSNR:.0f} dB",
+                        f"{wh['asset']} {wh['psnr_true']:.1f} dB", met=wh["psnr_true"] >= GOAL_PSNR)
+        lower = [r["asset"] for r in sel if r["ssim"] < ss_b[r["asset"]]]
+        rep.summary("paper spec now: SSIM per asset not lower than before", "none lower",
+                    ", ".join(lower) + " lower" if lower else "none lower", met=not lower)
+        sh = [r for r in shadow_rows if r["label"] == shadow_now]
+        rep.text(f"The paper spec ships **{mine}** with the shadow render at **{shadow_now}**: main + shadow "
+                 f"{m:.2f} CPU s per view against {b:.2f} before ({m / b:.2f}×) on {len(done)} assets; worst bench "
+                 f"asset {worst['asset']} at {worst['psnr_true']:.1f} dB against the converged image. The shadow "
+                 f"matte agrees with the one before within a mean |Δ| ≤ {max(r['mean_abs'] for r in sh):.4f}, "
+                 f"99th percentile |Δ| ≤ {max(r['p99_abs'] for r in sh):.3f}, total shadow "
+                 f"{min(r['mass_ratio'] for r in sh):.3f}–{max(r['mass_ratio'] for r in sh):.3f}× (the tolerance "
+                 "this study states).")
     rep.text(f"{len(names)} assets ({', '.join(names)}; held out: {', '.join(HELD_OUT)}); run time "
              f"{run_s:.0f} s, load average at the end {load_end:.1f} on "
              f"{os.cpu_count()} CPUs (shared: CPU seconds are the comparison, wall times are not). "
