@@ -536,6 +536,41 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
     return rep
 
 
+def speed_rows_from_log(path: Path) -> tuple[list[dict], list[dict], list[str]]:
+    """The ``--speed`` study's rows from the lines a run printed (a run stopped before its end
+    writes no JSON): ``(rows, shadow_rows, complete assets)``, only assets with every setting and
+    every shadow render printed."""
+    import ast
+
+    kw = {"32 spp + OIDN (NONE), whole frame (paper before)": ("before", PAPER_BEFORE)}
+    kw.update({lab: ("candidate", k) for lab, k in SPEED_CANDIDATES})
+    names = ASSETS + ["procedural composite"] + HELD_OUT
+    rows, shadow = [], []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        name = next((n for n in names if line.startswith(n + " ")), None)
+        if not name:
+            continue
+        rest = line[len(name) + 1:]
+        if rest.startswith("shadow "):
+            lab, d = rest[len("shadow "):].split(": ", 1)
+            cpu, dd = d.split(" CPU s, ", 1)
+            shadow.append({"asset": name, "label": lab, "cpu_s": float(cpu), **ast.literal_eval(dd)})
+            continue
+        m = re.match(r"(.*): ([\d.]+) CPU s, ([\d.]+) / ([\d.]+) dB, SSIM ([\d.]+), alpha IoU ([\d.]+)", rest)
+        if not m or m.group(1) not in kw:
+            continue
+        g, k = kw[m.group(1)]
+        rows.append({"asset": name, "held_out": name in HELD_OUT, "group": g, "label": m.group(1), "settings": k,
+                     "cpu_s": float(m.group(2)), "wall_s": float("nan"), "psnr": float(m.group(3)),
+                     "psnr_true": float(m.group(4)), "ssim": float(m.group(5)),
+                     "alpha_iou_vs_before": float(m.group(6))})
+    nset, nsh = len({r["label"] for r in rows}), 1 + len(SHADOW_CANDIDATES)
+    done = [n for n in dict.fromkeys(r["asset"] for r in rows)
+            if sum(r["asset"] == n for r in rows) == nset and sum(r["asset"] == n for r in shadow) == nsh]
+    return ([r for r in rows if r["asset"] in done], [r for r in shadow if r["asset"] in done], done)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=512)
@@ -558,7 +593,17 @@ def main():
     ap.add_argument("--report-name", default="quality_speed", help="with --speed: the result file's name")
     ap.add_argument("--no-shadows", action="store_true", help="with --speed: leave out the shadow renders")
     ap.add_argument("--speed-reanalyse", metavar="JSON", help="rebuild the --speed report from its JSON")
+    ap.add_argument("--speed-from-log", nargs=2, metavar=("LOG", "RUN_S"),
+                    help="rebuild the --speed report from the lines a stopped run printed, and its run time")
     args = ap.parse_args()
+    if args.speed_from_log:
+        rows, shadow_rows, done = speed_rows_from_log(Path(args.speed_from_log[0]))
+        rep = speed_report(rows, shadow_rows, args.size, len(done), float(args.speed_from_log[1]), os.getloadavg()[0],
+                           args.report_name)
+        rep.text(f"The run was stopped at the session's deadline before every asset was done; this report was "
+                 f"built from the lines it printed for the {len(done)} complete assets ({', '.join(done)}) "
+                 "(`--speed-from-log`; run time = the last printed line's time minus the process start).")
+        return rep.write()
     if args.speed_reanalyse:
         old = json.loads(Path(args.speed_reanalyse).read_text())
         f = old["figures"]
