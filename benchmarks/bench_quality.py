@@ -354,6 +354,224 @@ def importance_sweep(session, items, maps, out: Path, size: int, ref_spp: int) -
     rep.write()
 
 
+#: Issue 27: the paper spec's setting before it (32 spp + OIDN, prefilter NONE, whole frame,
+#: contact shadows at half size) and the candidates, measured side by side by ``--speed``.
+PAPER_BEFORE = dict(samples=32, denoise=True, denoise_prefilter="NONE", denoise_quality="HIGH",
+                    adaptive_threshold=0.0, max_bounces=6, light_tree=True, caustics=True, crop_to_object=False)
+SPEED_CANDIDATES = [
+    ("32 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "crop_to_object": True}),
+    ("48 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "samples": 48, "crop_to_object": True}),
+    ("48 spp + OIDN (NONE), cropped, light tree off",
+     {**PAPER_BEFORE, "samples": 48, "crop_to_object": True, "light_tree": False}),
+    ("64 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "samples": 64, "crop_to_object": True}),
+    ("64 spp + OIDN (NONE), cropped, light tree off",
+     {**PAPER_BEFORE, "samples": 64, "crop_to_object": True, "light_tree": False}),
+    # the error of thin parts is on their rim (sword: 99 % of the squared error): adaptive
+    # sampling spends samples there
+    ("≤256 spp adaptive 0.02 + OIDN (NONE), cropped",
+     {**PAPER_BEFORE, "samples": 256, "adaptive_threshold": 0.02, "crop_to_object": True}),
+    ("≤256 spp adaptive 0.02 + OIDN (NONE), cropped, light tree off",
+     {**PAPER_BEFORE, "samples": 256, "adaptive_threshold": 0.02, "crop_to_object": True, "light_tree": False}),
+]
+#: (label, shadow_samples, shadow_scale) of the contact-shadow render: before, and candidates.
+SHADOW_BEFORE = ("half size, 8 spp, denoised (before)", 8, 0.5)
+SHADOW_CANDIDATES = [("quarter size, 8 spp, denoised", 8, 0.25), ("quarter size, 16 spp, denoised", 16, 0.25)]
+#: Assets the spec was not tuned on (issue 27): the thin sword and the open hand.
+HELD_OUT = ["hand_lowres.obj", "sword.obj"]
+
+
+def _matte_agreement(a: np.ndarray, b: np.ndarray) -> dict:
+    """How shadow matte ``b`` agrees with ``a`` (both (H, W) in [0, 1]): mean and 99th-percentile
+    absolute difference, IoU of the > 0.2 and > 0.5 regions, and the ratio of total shadow."""
+    d = np.abs(a - b)
+    def iou(t):  # NaN where neither matte reaches t (nothing to compare)
+        union = ((a > t) | (b > t)).sum()
+        return float(((a > t) & (b > t)).sum() / union) if union else float("nan")
+
+    return {"mean_abs": float(d.mean()), "p99_abs": float(np.quantile(d, 0.99)), "iou_02": iou(0.2),
+            "iou_05": iou(0.5), "mass_ratio": float(b.sum() / max(a.sum(), 1e-9))}
+
+
+def speed_study(session, items, maps, out: Path, size: int, ref_spp: int, candidates=None,
+                name: str = "quality_speed", shadows: bool = True) -> None:
+    """Issue 27, side by side per asset in one warm session: the paper setting before (whole
+    frame) vs the candidates (Cycles renders only the object's pixel rectangle, more samples,
+    light tree), object PSNR/SSIM against the cached 1024-spp reference and against the
+    converged image (the reference's own noise estimated from a plain 128-spp render, as in the
+    main study), CPU seconds per render; and the contact-shadow render before (half size, 8 spp)
+    vs cheaper ones: CPU seconds and the matte's agreement with the one before. Writes
+    docs/benchmarks/quality_speed.json."""
+    import bpy
+
+    from orgdata.blender import rendering
+
+    settings = [("before", "32 spp + OIDN (NONE), whole frame (paper before)", PAPER_BEFORE)]
+    settings += [("candidate", lab, kw) for lab, kw in SPEED_CANDIDATES if not candidates or lab in candidates]
+    rows, shadow_rows, t0 = [], [], time.perf_counter()
+    for name, path, textured in items:
+        sc, hdri, ref, info = load_scene(session, name, path, textured, size, maps, out, ref_spp)
+        raw = RenderSettings(**{**PAPER_BEFORE, "samples": 128, "denoise": False, "crop_to_object": True,
+                                "device": "cpu"})
+        o, _, _ = timed_render(session, sc, raw, hdri)
+        floor = 10 ** (-psnr(ref, o.rgba) / 10) * 128 / (ref_spp + 128)
+        alpha0 = None
+        for group, label, kw in settings:
+            st = RenderSettings(**{**kw, "device": "cpu"})
+            o, w, c = timed_render(session, sc, st, hdri)
+            p, s = psnr(ref, o.rgba), ssim(ref, o.rgba)
+            pt = float(10 * np.log10(1 / max(10 ** (-p / 10) - floor, 1e-12)))
+            a = o.rgba[..., 3] > 0
+            alpha0 = a if alpha0 is None else alpha0
+            iou = float((a & alpha0).sum() / max((a | alpha0).sum(), 1))
+            rows.append({"asset": name, "held_out": name in HELD_OUT, "group": group, "label": label,
+                         "settings": kw, "cpu_s": c, "wall_s": w, "psnr": p, "psnr_true": pt, "ssim": s,
+                         "alpha_iou_vs_before": iou})
+            print(f"   {name} {label}: {c:.2f} CPU s, {p:.2f} / {pt:.2f} dB, SSIM {s:.4f}, alpha IoU {iou:.4f}",
+                  flush=True)
+        scene = bpy.context.scene
+        mattes = {}
+        for label, spp, scale in ([SHADOW_BEFORE] + SHADOW_CANDIDATES if shadows else []):
+            st = RenderSettings(**{**PAPER_BEFORE, "device": "cpu", "contact_shadows": True, "shadow_samples": spp,
+                                   "shadow_scale": scale})
+            c0 = _cpu()
+            m = rendering.render_contact_shadow(scene, st, o.rgba, session._env())
+            mattes[label] = m
+            agree = _matte_agreement(mattes[SHADOW_BEFORE[0]], m)
+            shadow_rows.append({"asset": name, "label": label, "cpu_s": _cpu() - c0, **agree})
+            print(f"   {name} shadow {label}: {shadow_rows[-1]['cpu_s']:.2f} CPU s, {agree}", flush=True)
+    speed_report(rows, shadow_rows, size, len(items), time.perf_counter() - t0, os.getloadavg()[0], name).write()
+
+
+def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: int, run_s: float,
+                 load_end: float, name: str = "quality_speed") -> Report:
+    """The ``--speed`` study's tables from its raw rows (also ``--speed-reanalyse``)."""
+    for r in shadow_rows:  # a matte compared with itself that has no pixel above t: nothing to compare
+        for k in ("iou_02", "iou_05"):
+            if r[k] == 0.0 and r["label"] == SHADOW_BEFORE[0]:
+                r[k] = float("nan")
+                for x in shadow_rows:
+                    if x["asset"] == r["asset"]:
+                        x[k] = float("nan")
+    settings = list(dict.fromkeys((r["group"], r["label"]) for r in rows))
+    rep = Report(name, f"Issue 27: half the CPU per paper view, every asset ≥ {GOAL_PSNR:.0f} dB ({size}²)",
+                 description=" ".join(speed_study.__doc__.split()))
+    labels = [lab for _, lab in settings]
+    names = list(dict.fromkeys(r["asset"] for r in rows))
+    nanmin = lambda xs: float(np.nanmin(xs)) if not np.all(np.isnan(xs)) else float("nan")  # noqa: E731
+    agg = []
+    before_cpu = float(np.mean([r["cpu_s"] for r in rows if r["group"] == "before"]))
+    for lab in labels:
+        sel = [r for r in rows if r["label"] == lab]
+        cpu = float(np.mean([r["cpu_s"] for r in sel]))
+        agg.append([lab, cpu, cpu / before_cpu, min(r["psnr_true"] for r in sel),
+                    min(r["psnr_true"] for r in sel if not r["held_out"]) if any(not r["held_out"] for r in sel) else float("nan"),
+                    min(r["ssim"] for r in sel), min(r["alpha_iou_vs_before"] for r in sel)])
+    rep.table("Main render (mean CPU s per view over the assets; min = worst asset)",
+              ["setting", "CPU s/view", "× before", "PSNR vs converged, min dB (all)",
+               "PSNR vs converged, min dB (bench assets)", "SSIM min", "alpha IoU vs before, min"], agg)
+    per = [[lab] + [f"{r['psnr']:.1f} / {r['psnr_true']:.1f} ({r['cpu_s']:.1f} s)"
+                    for n in names for r in rows if r["asset"] == n and r["label"] == lab] for lab in labels]
+    rep.table("Per asset: PSNR vs reference / vs converged (dB), CPU s", ["setting"] + names, per)
+    sl = [lab for lab, _, _ in [SHADOW_BEFORE] + SHADOW_CANDIDATES]
+    sagg = []
+    for lab in sl:
+        sel = [r for r in shadow_rows if r["label"] == lab]
+        sagg.append([lab, float(np.mean([r["cpu_s"] for r in sel])), max(r["mean_abs"] for r in sel),
+                     max(r["p99_abs"] for r in sel), nanmin([r["iou_02"] for r in sel]),
+                     nanmin([r["iou_05"] for r in sel]),
+                     min(r["mass_ratio"] for r in sel), max(r["mass_ratio"] for r in sel)])
+    rep.table("Contact-shadow render vs the one before (worst asset)",
+              ["shadow render", "CPU s/view", "mean |Δ| max", "p99 |Δ| max", "IoU > 0.2 min", "IoU > 0.5 min",
+               "shadow mass ratio min", "max"], sagg)
+    rep.table("Contact shadow per asset", ["asset", "shadow render", "CPU s", "mean |Δ|", "p99 |Δ|", "IoU > 0.2",
+                                           "IoU > 0.5", "mass ratio"],
+              [[r["asset"], r["label"], r["cpu_s"], r["mean_abs"], r["p99_abs"], r["iou_02"], r["iou_05"],
+                r["mass_ratio"]] for r in shadow_rows])
+    paper = load_spec("paper").render
+    keys = ("samples", "light_tree", "crop_to_object", "adaptive_threshold", "denoise_prefilter")
+    mine = next((lab for lab, kw in SPEED_CANDIDATES
+                 if all(getattr(RenderSettings(**kw), k) == getattr(paper, k) for k in keys)), None)
+    shadow_now = next((lab for lab, spp, sc in [SHADOW_BEFORE] + SHADOW_CANDIDATES
+                       if spp == paper.shadow_samples and sc == paper.shadow_scale), None)
+    if mine and shadow_now and shadow_rows:
+        done = [n for n in names if any(r["asset"] == n for r in shadow_rows)]
+        cpu = lambda lab, sh, n: (next(r["cpu_s"] for r in rows if r["asset"] == n and r["label"] == lab)  # noqa: E731
+                                  + next(r["cpu_s"] for r in shadow_rows if r["asset"] == n and r["label"] == sh))
+        before_lab = labels[0]
+        b = float(np.mean([cpu(before_lab, SHADOW_BEFORE[0], n) for n in done]))
+        m = float(np.mean([cpu(mine, shadow_now, n) for n in done]))
+        sel = [r for r in rows if r["label"] == mine]
+        bench = [r for r in sel if not r["held_out"]]
+        held = [r for r in sel if r["held_out"]]
+        worst = min(bench, key=lambda r: r["psnr_true"])
+        ss_b = {r["asset"]: r["ssim"] for r in rows if r["label"] == before_lab}
+        rep.summary("paper spec now, main + shadow render: CPU per view ÷ before issue 27 (quality_speed assets)",
+                    "≤ 0.5×", f"{m / b:.2f}× ({m:.2f} vs {b:.2f} CPU s; {mine}, shadow {shadow_now})", met=m / b <= 0.5)
+        rep.summary("paper spec now: worst bench asset, PSNR vs converged", f"≥ {GOAL_PSNR:.0f} dB",
+                    f"{worst['asset']} {worst['psnr_true']:.1f} dB (before: "
+                    f"{min(r['psnr_true'] for r in rows if r['label'] == before_lab and not r['held_out']):.1f} dB)",
+                    met=worst["psnr_true"] >= GOAL_PSNR)
+        if held:
+            wh = min(held, key=lambda r: r["psnr_true"])
+            rep.summary("paper spec now: worst held-out asset, PSNR vs converged", f"≥ {GOAL_PSNR:.0f} dB",
+                        f"{wh['asset']} {wh['psnr_true']:.1f} dB", met=wh["psnr_true"] >= GOAL_PSNR)
+        lower = [r["asset"] for r in sel if r["ssim"] < ss_b[r["asset"]]]
+        drop = max(ss_b[r["asset"]] - r["ssim"] for r in sel)
+        rep.summary("paper spec now: SSIM per asset not lower than before", "none lower",
+                    (", ".join(lower) + f" lower, by at most {drop:.5f}") if lower else "none lower", met=not lower)
+        sh = [r for r in shadow_rows if r["label"] == shadow_now]
+        rep.text(f"The paper spec ships **{mine}** with the shadow render at **{shadow_now}**: main + shadow "
+                 f"{m:.2f} CPU s per view against {b:.2f} before ({m / b:.2f}×) on {len(done)} assets; worst bench "
+                 f"asset {worst['asset']} at {worst['psnr_true']:.1f} dB against the converged image. The shadow "
+                 f"matte agrees with the one before within a mean |Δ| ≤ {max(r['mean_abs'] for r in sh):.4f}, "
+                 f"99th percentile |Δ| ≤ {max(r['p99_abs'] for r in sh):.3f}, total shadow "
+                 f"{min(r['mass_ratio'] for r in sh):.3f}–{max(r['mass_ratio'] for r in sh):.3f}× (the tolerance "
+                 "this study states).")
+    rep.text(f"{len(names)} assets ({', '.join(names)}; held out: {', '.join(HELD_OUT)}); run time "
+             f"{run_s:.0f} s, load average at the end {load_end:.1f} on "
+             f"{os.cpu_count()} CPUs (shared: CPU seconds are the comparison, wall times are not). "
+             "IoU is NaN where neither matte has a pixel above the threshold.")
+    rep.figures["rows"] = rows
+    rep.figures["shadow_rows"] = shadow_rows
+    rep.figures["meta"] = {"size": size, "n_items": n_items, "run_s": run_s, "load_end": load_end}
+    return rep
+
+
+def speed_rows_from_log(path: Path) -> tuple[list[dict], list[dict], list[str]]:
+    """The ``--speed`` study's rows from the lines a run printed (a run stopped before its end
+    writes no JSON): ``(rows, shadow_rows, complete assets)``, only assets with every setting and
+    every shadow render printed."""
+    import ast
+
+    kw = {"32 spp + OIDN (NONE), whole frame (paper before)": ("before", PAPER_BEFORE)}
+    kw.update({lab: ("candidate", k) for lab, k in SPEED_CANDIDATES})
+    names = ASSETS + ["procedural composite"] + HELD_OUT
+    rows, shadow = [], []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        name = next((n for n in names if line.startswith(n + " ")), None)
+        if not name:
+            continue
+        rest = line[len(name) + 1:]
+        if rest.startswith("shadow "):
+            lab, d = rest[len("shadow "):].split(": ", 1)
+            cpu, dd = d.split(" CPU s, ", 1)
+            shadow.append({"asset": name, "label": lab, "cpu_s": float(cpu), **ast.literal_eval(dd)})
+            continue
+        m = re.match(r"(.*): ([\d.]+) CPU s, ([\d.]+) / ([\d.]+) dB, SSIM ([\d.]+), alpha IoU ([\d.]+)", rest)
+        if not m or m.group(1) not in kw:
+            continue
+        g, k = kw[m.group(1)]
+        rows.append({"asset": name, "held_out": name in HELD_OUT, "group": g, "label": m.group(1), "settings": k,
+                     "cpu_s": float(m.group(2)), "wall_s": float("nan"), "psnr": float(m.group(3)),
+                     "psnr_true": float(m.group(4)), "ssim": float(m.group(5)),
+                     "alpha_iou_vs_before": float(m.group(6))})
+    nset, nsh = len({r["label"] for r in rows}), 1 + len(SHADOW_CANDIDATES)
+    done = [n for n in dict.fromkeys(r["asset"] for r in rows)
+            if sum(r["asset"] == n for r in rows) == nset and sum(r["asset"] == n for r in shadow) == nsh]
+    return ([r for r in rows if r["asset"] in done], [r for r in shadow if r["asset"] in done], done)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=512)
@@ -369,7 +587,41 @@ def main():
     ap.add_argument("--note", default="", help="with --reanalyse: a sentence to keep in the report")
     ap.add_argument("--importance", nargs="*", metavar="ASSET",
                     help="only the environment-light sampling sweep, on these assets (default: all)")
+    ap.add_argument("--speed", nargs="*", metavar="ASSET",
+                    help="only the issue-27 study (before vs candidates, shadow renders), on these assets "
+                         "(default: the bench assets and the held-out ones)")
+    ap.add_argument("--candidates", nargs="+", metavar="LABEL", help="with --speed: only these candidates")
+    ap.add_argument("--report-name", default="quality_speed", help="with --speed: the result file's name")
+    ap.add_argument("--no-shadows", action="store_true", help="with --speed: leave out the shadow renders")
+    ap.add_argument("--speed-reanalyse", metavar="JSON", help="rebuild the --speed report from its JSON")
+    ap.add_argument("--speed-from-log", nargs=2, metavar=("LOG", "RUN_S"),
+                    help="rebuild the --speed report from the lines a stopped run printed, and its run time")
     args = ap.parse_args()
+    if args.speed_from_log:
+        rows, shadow_rows, done = speed_rows_from_log(Path(args.speed_from_log[0]))
+        rep = speed_report(rows, shadow_rows, args.size, len(done), float(args.speed_from_log[1]), os.getloadavg()[0],
+                           args.report_name)
+        rep.text(f"The run was stopped at the session's deadline before every asset was done; this report was "
+                 f"built from the lines it printed for the {len(done)} complete assets ({', '.join(done)}) "
+                 "(`--speed-from-log`; run time = the last printed line's time minus the process start).")
+        return rep.write()
+    if args.speed_reanalyse:
+        old = json.loads(Path(args.speed_reanalyse).read_text())
+        f = old["figures"]
+        m = f.get("meta") or {  # written by a run without the stored meta: from its prose
+            "size": int(old["title"].split("(")[-1].split("²")[0]),
+            "n_items": len({r["asset"] for r in f["rows"]}),
+            "run_s": next(float(x.group(1)) for t in old["texts"] for x in [re.search(r"run time (\d+) s", t)] if x),
+            "load_end": next(float(x.group(1)) for t in old["texts"]
+                             for x in [re.search(r"load average at the end ([\d.]+)", t)] if x)}
+        rep = speed_report(f["rows"], f["shadow_rows"], m["size"], m["n_items"], m["run_s"], m["load_end"],
+                           old["name"])
+        rep.command, rep.started, rep.machine_start = old["command"], old["started"], old["machine"]
+        if not rep.command.startswith(".venv/bin/python benchmarks/"):  # run from a wrapper script
+            rep.command = rep.command.replace(".venv/bin/python bench_quality.py", ".venv/bin/python benchmarks/bench_quality.py")
+            rep.text("This run was started through a wrapper that let each asset wait for its reference, "
+                     "which a second process was rendering beside it; the measurements are this script's.")
+        return rep.write()
     if args.reanalyse and not args.rerun:
         return reanalyse(Path(args.reanalyse), note=args.note)
 
@@ -408,6 +660,13 @@ def main():
         reanalyse(merged, note=f"Rendered again in a second run (`{' '.join(sys.argv[1:])}`): {', '.join(args.rerun)}.")
         if args.importance is None:
             return
+    if args.speed is not None:
+        allitems = items + [(n, asset_path(n), n in TEXTURED) for n in HELD_OUT]
+        sel = [it for it in allitems if not args.speed or it[0] in args.speed]
+        if args.speed:  # in the order given
+            sel.sort(key=lambda it: args.speed.index(it[0]))
+        return speed_study(session, sel, maps, out, size, args.ref_spp, candidates=args.candidates,
+                           name=args.report_name, shadows=not args.no_shadows)
     if args.importance is not None:
         sel = [it for it in items if not args.importance or it[0] in args.importance]
         return importance_sweep(session, sel, maps, out, size, args.ref_spp)
