@@ -176,9 +176,13 @@ def test_dask_cli_cluster_matches_loky(work, reference, dask_cluster):
                        renderer="embree", backend="dask", address=dask_cluster["address"],
                        progress=False)
     assert (s.done, s.failed, s.views) == (N_OBJECTS, 0, N_OBJECTS * VIEWS)
-    # The work ran in the Dask worker processes, not in this driver.
+    # The work ran in the Dask worker processes' confined render children (job.sandbox),
+    # not in this driver.
+    import psutil
+
     pids = {r.pid for r in s.results}
-    assert pids <= _worker_pids(dask_cluster["address"]) and os.getpid() not in pids
+    assert {psutil.Process(p).ppid() for p in pids} <= _worker_pids(dask_cluster["address"])
+    assert os.getpid() not in pids
     _manifest_ok(out)
     _assert_same_dataset(reference, out)
     # A rerun through the same cluster finds everything done.
@@ -227,12 +231,21 @@ def test_dask_worker_killed_mid_run(work, reference, dask_cluster):
             [work["inputs"]], out, load_spec(work["spec_path"]), workers=2, renderer="embree",
             backend="dask", address=dask_cluster["address"], progress=False)
 
-    killed = _kill_mid_run(run, store, lambda pid: pid in pids)
+    import psutil
+
+    def rendering_on_a_worker(pid: int) -> bool:  # a worker's confined render child (job.sandbox)
+        try:
+            return psutil.Process(pid).ppid() in pids
+        except psutil.NoSuchProcess:
+            return False
+
+    killed = _kill_mid_run(run, store, rendering_on_a_worker)
     s = result["summary"]
     # Dask rescheduled the killed worker's object itself: one run, every object reported once.
     assert (s.done, s.failed, s.views) == (N_OBJECTS, 0, N_OBJECTS * VIEWS)
     assert sorted(r.object_id for r in s.results) == sorted(o.object_id for o in store.read_plan().objects)
-    assert killed[0] not in _worker_pids(dask_cluster["address"])  # the nanny started a new one
+    # the worker whose render child was killed ended with it, and the nanny started a new one
+    assert len(pids - _worker_pids(dask_cluster["address"])) == 1
     # A result the dead worker held but had not sent yet is recomputed by Dask: its object is
     # staged again after its shard was committed; merge removes such leftovers.
     merge_dataset(out)

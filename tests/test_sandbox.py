@@ -376,3 +376,71 @@ def test_a_finished_run_leaves_no_policy_for_later_processes(tmp_path, one_box):
     child = subprocess.run([sys.executable, "-c", "import os; print(os.environ.get('ORGDATA_SANDBOX', ''))"],
                            capture_output=True, text=True, timeout=60)
     assert child.stdout.strip() == ""
+
+
+@pytest.fixture(scope="module")
+def hostile_small(tmp_path_factory):
+    """(input root, canary folder): three hostile files that need no Blender to write (an OBJ
+    ``mtllib`` up and out, glTF buffer and image URIs at the canary) and a plain box."""
+    tmp = tmp_path_factory.mktemp("sandbox_engines")
+    outside, src = tmp / "outside", tmp / "in"
+    outside.mkdir()
+    c = outside.resolve()
+    _png(c / "canary.png", (0, 255, 0))
+    (c / "canary.mtl").write_text(f"newmtl m\nKd 0 1 0\nmap_Kd {c / 'canary.png'}\n# {MARKER.decode()}\n")
+    col = np.tile(np.array([0, 1, 0, 1], np.float32), (8, 1))
+    (c / "canary.bin").write_bytes(col.tobytes() + MARKER)
+    _obj(src / "obj_mtllib", "../../outside/canary.mtl")
+    _gltf(src / "gltf_buffer", color_uri=str(c / "canary.bin"))
+    _gltf(src / "gltf_image", image_uri=str(c / "canary.png"))
+    (src / "plain").mkdir()
+    trimesh.creation.box().export(src / "plain" / "box.obj")
+    return src, outside
+
+
+@pytest.mark.blender
+@pytest.mark.cluster
+@pytest.mark.parametrize("backend", ["dask", "ray"])
+def test_dask_and_ray_workers_render_confined(hostile_small, tmp_path, monkeypatch, backend):
+    """``required`` under a local Dask cluster and a local Ray instance (127.0.0.1): each task
+    renders in a confined child of the engine's worker, so with the sanitiser off a hostile file
+    still opens nothing outside its folder, and the engine's worker itself stays unconfined."""
+    pytest.importorskip("distributed" if backend == "dask" else "ray")
+    from orgdata.pipeline import backends
+    from orgdata.pipeline.run import render_dataset
+
+    src, outside = hostile_small
+    monkeypatch.setenv("ORGDATA_TEST_NO_SANITISER", "1")  # (inherited by the engine's workers)
+    spec = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32),
+                               job=dataclasses.replace(SPEC.job, sandbox="required"))
+    backends.shutdown()
+    watch = _OpenWatch(outside)
+    try:
+        s = render_dataset([src], tmp_path / "ds", spec, seed=0, workers=1, renderer="blender",
+                           backend=backend, progress=False)
+        events = watch.events()
+    finally:
+        watch.close()
+        if backend == "dask":
+            backends.shutdown()
+        else:
+            import ray
+
+            ray.shutdown()
+    assert events == [], f"files in the canary folder were opened: {events}"
+    m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    failures = {f["object_id"]: f for f in m["failures"]}
+    assert set(failures) == {"gltf_buffer/box.gltf"}, failures
+    assert failures["gltf_buffer/box.gltf"]["class"] == "input"
+    assert str(outside.resolve() / "canary.bin") in failures["gltf_buffer/box.gltf"]["reason"]
+    warns = {oid: list(r["warnings"] or []) for (oid, _), r in shard_rows(tmp_path / "ds").items()}
+    assert sorted(warns) == ["gltf_image/box.gltf", "obj_mtllib/box.obj", "plain/box.obj"]
+    assert not warns["plain/box.obj"]
+    for oid, name in {"obj_mtllib/box.obj": "canary.mtl", "gltf_image/box.gltf": "canary.png"}.items():
+        assert any(str(outside.resolve() / name) in w and "job.sandbox" in w for w in warns[oid]), (oid, warns[oid])
+    # the objects rendered in a child process of the engine's worker, never in this driver
+    pids = {r.pid for r in s.results}
+    assert os.getpid() not in pids and len(pids) >= 1
+    for p in (tmp_path / "ds").rglob("*"):
+        if p.is_file():
+            assert MARKER not in p.read_bytes(), p

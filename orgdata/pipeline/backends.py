@@ -28,6 +28,7 @@ from pathlib import Path
 
 from ..errors import ParameterError
 from ..dataset.store import DatasetStore
+from ..sandbox.policy import engine_call, for_engine
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 
 __all__ = ["execute_joblib", "BackendUnavailable", "run_task", "shutdown", "probe"]
@@ -42,8 +43,10 @@ class BackendUnavailable(ParameterError):
     """The requested engine is not installed or its cluster cannot be reached."""
 
 
-def run_task(task: ObjectTask) -> ObjectResult:
-    """:func:`render_object` behind one guard for engines that retry on their own.
+def run_task(task: ObjectTask, sandbox: tuple[str, str] | None = None) -> ObjectResult:
+    """:func:`render_object` behind one guard for engines that retry on their own, run in
+    this engine worker's confined child when the run has a ``sandbox`` policy
+    (:func:`orgdata.sandbox.policy.engine_call`; the engine worker itself is never confined).
 
     Dask reschedules the task of a dead worker. If that worker died because the object's own
     watchdog fired (``timed_out`` in its run marker), running it again would only time out
@@ -61,7 +64,16 @@ def run_task(task: ObjectTask) -> ObjectResult:
             marker.unlink(missing_ok=True)
             return ObjectResult(task.object_id, "failed", reason=reason, failure_class="timeout",
                                 pid=os.getpid())
-    return render_object(task)
+    return engine_call(sandbox, render_object, task, die_with_child=True)
+
+
+def probe_task(renderer: str, spec: dict, sandbox: tuple[str, str] | None = None) -> ProbeResult:
+    """:func:`probe_renderer` where the run's objects will render (the confined child under a
+    ``sandbox`` policy, which stays warm for them)."""
+    try:
+        return engine_call(sandbox, probe_renderer, renderer, spec)
+    except Exception as e:  # noqa: BLE001 - the child could not start or died
+        return ProbeResult(False, message=f"the confined render process could not start: {type(e).__name__}: {e}")
 
 
 def shutdown() -> None:
@@ -139,6 +151,7 @@ def _execute_dask(tasks, workers, on_result, address) -> bool:
 
     client, owned = _dask_client(workers, address)
     broken = False
+    sandbox = for_engine()
     call = uuid.uuid4().hex[:8]  # unique keys: a retry round never aliases an older future
     try:
         _check_one_thread(client)
@@ -147,7 +160,7 @@ def _execute_dask(tasks, workers, on_result, address) -> bool:
         todo = iter(tasks)
 
         def submit(t):
-            return client.submit(run_task, t, pure=False, key=f"orgdata-{object_key(t.object_id)}-{call}")
+            return client.submit(run_task, t, sandbox, pure=False, key=f"orgdata-{object_key(t.object_id)}-{call}")
 
         def submit_next(ac) -> None:
             t = next(todo, None)
@@ -231,10 +244,11 @@ def _execute_ray(tasks, workers, on_result, address) -> bool:
     _ray_init(workers, address)
     register_ray()
     n_jobs = workers if not address else -1
+    sandbox = for_engine()
     try:
         # One actor per job, one task at a time each (actors are single-threaded).
         with parallel_config(backend="ray", n_jobs=n_jobs):
-            results = Parallel(batch_size=1, return_as="list")(delayed(run_task)(t) for t in tasks)
+            results = Parallel(batch_size=1, return_as="list")(delayed(run_task)(t, sandbox) for t in tasks)
     except Exception as e:  # RayActorError (worker died), ...
         log.warning("Ray run interrupted (%s: %s); unfinished objects are retried",
                     type(e).__name__, str(e).splitlines()[0] if str(e) else "")
@@ -251,7 +265,7 @@ def probe(renderer: str, spec: dict, workers: int, backend: str, address: str | 
     if backend == "dask":
         client, owned = _dask_client(workers, address)
         try:
-            return client.submit(probe_renderer, renderer, spec, pure=False).result()
+            return client.submit(probe_task, renderer, spec, for_engine(), pure=False).result()
         except Exception as e:  # KilledWorker, a lost scheduler ...
             return ProbeResult(False, message=f"Dask could not run the renderer check: {type(e).__name__}: {e}")
         finally:
@@ -262,7 +276,7 @@ def probe(renderer: str, spec: dict, workers: int, backend: str, address: str | 
         import ray
 
         try:
-            return ray.get(ray.remote(num_cpus=1)(probe_renderer).remote(renderer, spec))
+            return ray.get(ray.remote(num_cpus=1)(probe_task).remote(renderer, spec, for_engine()))
         except Exception as e:  # noqa: BLE001
             return ProbeResult(False, message=f"Ray could not run the renderer check: {type(e).__name__}: {e}")
     raise ValueError(f"unknown backend {backend!r}")

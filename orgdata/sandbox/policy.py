@@ -1,9 +1,10 @@
 """What a render worker may read and write, and confining it there (``job.sandbox``; no bpy).
 
-The driver decides once per run (:func:`arrange`): with Landlock available and the local pool
-(loky) it puts the run's policy — the folders its assets lie in (the *corpus roots*), the
-dataset folder, an HDRI folder — into the environment variable :data:`ENV`, which the pool
-forwards to its workers (a changed policy starts fresh workers: rules can never be widened).
+The driver decides once per run (:func:`arrange`): with Landlock available it puts the run's policy — the folders its assets lie in (the *corpus roots*), the
+dataset folder, an HDRI folder — into the environment variable :data:`ENV`, which the local pool
+forwards to its workers (a changed policy starts fresh workers: rules can never be widened);
+Dask and Ray tasks carry it (:func:`for_engine`) to a confined child of their worker
+(:func:`engine_call`).
 Each worker confines itself before it starts a renderer (:func:`confine_from_env`): reads of
 the corpus roots, the Python/bpy installation and the read-only system paths a renderer needs;
 writes of the dataset folder and its own scratch folder only. See docs/render.md.
@@ -24,7 +25,7 @@ from ..errors import SetupError
 from ..tempdirs import _host, process_tmpdir, sweep_stale
 from .landlock import LandlockUnavailable, Ruleset, abi_version, restrict
 
-__all__ = ["MODES", "ENV", "SCRATCH_PREFIX", "SandboxPlan", "arrange", "corpus_roots",
+__all__ = ["MODES", "ENV", "SCRATCH_PREFIX", "SandboxPlan", "arrange", "corpus_roots", "for_engine", "engine_call",
            "worker_ruleset", "confine_from_env", "active", "denied_path", "sandbox_reason", "readable", "refused"]
 
 MODES = ("auto", "required", "off")
@@ -112,7 +113,8 @@ def arrange(mode: str, backend: str, sources, write, read=(), say=None) -> str:
     """Decide the run's containment (driver side, once, before any worker starts) and publish
     it to the workers through :data:`ENV`; returns the one-line note said (``""`` when none).
 
-    ``auto``: Landlock when the kernel has it and the pool is local, else a note that
+    ``auto``: Landlock when the kernel has it (local pool workers confine themselves; Dask
+    and Ray workers run each task in a confined child, :func:`engine_call`), else a note that
     containment rests on the sanitiser alone. ``required``: :class:`SetupError` where it cannot
     be had. ``off``: nothing."""
     if mode not in MODES:
@@ -124,13 +126,11 @@ def arrange(mode: str, backend: str, sources, write, read=(), say=None) -> str:
     abi = abi_version()
     if abi < 1:
         why = "this kernel offers no Landlock"
-    elif backend != "loky":
-        why = f"the {backend} backend runs objects inside its own long-lived worker processes"
     if why:
         if mode == "required":
             raise SetupError(f"job.sandbox = \"required\", but {why}: set job.sandbox = \"auto\" "
                              "(containment then rests on the pre-flight sanitiser) or render on "
-                             "a Linux ≥ 5.13 node with the local pool")
+                             "a Linux ≥ 5.13 node")
         note = f"render: {why}: containment of the assets rests on the pre-flight sanitiser alone"
         if say is not None:
             say(note)
@@ -142,6 +142,80 @@ def arrange(mode: str, backend: str, sources, write, read=(), say=None) -> str:
     main = getattr(sys.modules.get("__main__"), "__file__", None)
     os.environ[_MAIN_DIR_ENV] = os.path.dirname(os.path.abspath(main)) if main else os.getcwd()
     return ""
+
+
+def for_engine() -> tuple[str, str] | None:
+    """The run's policy as the driver hands it to a Dask/Ray task (:func:`engine_call`): the plan
+    and the driver's main-script folder; None when the run has none (``off``, no Landlock)."""
+    raw = os.environ.get(ENV, "")
+    return (raw, os.environ.get(_MAIN_DIR_ENV, "")) if raw else None
+
+
+#: An engine worker's confined child: {"key": plan JSON, "pool": loky executor of one process}.
+_CHILD: dict = {}
+
+
+def engine_call(policy: tuple[str, str] | None, fn, *args, die_with_child: bool = False):
+    """``fn(*args)`` for a task of a Dask or Ray worker, under the run's ``policy``
+    (:func:`for_engine`).
+
+    The engine's worker process is long-lived and has folders and sockets of its own (Dask's
+    spill folder, Ray's object store and session folder); Landlock rules would narrow it for
+    life. So it is never confined itself (a policy it inherited from the driver's environment
+    is removed), and with a policy the call runs in a child process of one warm loky worker
+    that confines itself before its renderer starts (:func:`confine_from_env`), kept for the
+    next task of the same run and replaced when the policy changes. Its scratch folder lies in
+    this engine worker's own run folder (removed at exit, swept once it is dead), so remote
+    workers need nothing of the driver's machine. A child that dies (a crash, the object's
+    watchdog, a kill) ends this engine worker too with ``die_with_child`` (a render task: the
+    engine then sees what it saw unconfined, a worker the object killed, and reschedules or
+    gives up by its own rules); otherwise it raises, and the next call starts a fresh child."""
+    if os.environ.get(_DRIVER_ENV) != str(os.getpid()):
+        withdraw()
+    if not policy:
+        return fn(*args)
+    raw, main_dir = policy
+    plan = SandboxPlan.from_env(raw)
+    local = SandboxPlan(plan.mode, plan.read, plan.write, str(_run_scratch())).to_env()
+    pool = _CHILD.get("pool") if _CHILD.get("key") == local else None
+    if pool is None:
+        _close_child()
+        import multiprocessing
+
+        from joblib.externals.loky import ProcessPoolExecutor
+
+        # A Dask worker is a daemonic process, which multiprocessing forbids children. The
+        # flag only guards that rule here (the child watches this process and ends with it).
+        multiprocessing.current_process()._config["daemon"] = False
+        pool = ProcessPoolExecutor(max_workers=1, env={ENV: local, _MAIN_DIR_ENV: main_dir,
+                                                       _DRIVER_ENV: ""})
+        _CHILD.update(key=local, pool=pool)
+    try:
+        return pool.submit(fn, *args).result()
+    except Exception as e:
+        from concurrent.futures import BrokenExecutor
+
+        if isinstance(e, BrokenExecutor):
+            _close_child()
+            if die_with_child:
+                sys.stderr.write(f"orgdata: the confined render process died ({type(e).__name__}); "
+                                 "this worker ends with it\n")
+                sys.stderr.flush()
+                os._exit(70)
+        raise
+
+
+def _close_child() -> None:
+    pool = _CHILD.pop("pool", None)
+    _CHILD.pop("key", None)
+    if pool is not None:
+        try:
+            pool.shutdown(wait=False, kill_workers=True)
+        except Exception:  # noqa: BLE001 - a broken pool is gone already
+            pass
+
+
+atexit.register(_close_child)
 
 
 def withdraw() -> None:
