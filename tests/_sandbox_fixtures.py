@@ -3,8 +3,9 @@
 ``python _sandbox_fixtures.py CANARY_DIR OUT_DIR`` writes, under OUT_DIR, one folder per file:
 an FBX whose material's texture is the canary PNG (absolute path), a .blend whose image is the
 canary PNG, a .blend that links a mesh from the canary .blend library, and one .blend per
-Geometry Nodes Import node (OBJ, STL, PLY, CSV, Text) whose Path is a canary file. Each also
-holds a plain cube, so the object renders when nothing outside is read.
+Geometry Nodes Import node (OBJ, STL, PLY, CSV, Text, VDB) whose Path is a canary file. Each
+also holds a plain cube, so the object renders when nothing outside is read. The canary VDB
+(``canary.vdb``, a level set of a cube) is written here too, by a Geometry Nodes bake.
 """
 import sys
 from pathlib import Path
@@ -37,6 +38,42 @@ def save(folder: str, name: str = "scene.blend"):
     bpy.ops.wm.save_as_mainfile(filepath=str(d / name), compress=False, relative_remap=False)
 
 
+def write_vdb(path: Path) -> None:
+    """A real OpenVDB file at ``path``: a cube's volume through Mesh to Volume and a Bake node
+    baked to disk (Blender writes a baked volume as a .vdb blob)."""
+    import shutil
+    import tempfile
+
+    ob = reset()
+    ng = bpy.data.node_groups.new("vdb", "GeometryNodeTree")
+    ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    gin, gout = ng.nodes.new("NodeGroupInput"), ng.nodes.new("NodeGroupOutput")
+    m2v = ng.nodes.new("GeometryNodeMeshToVolume")
+    m2v.inputs["Voxel Amount"].default_value = 8
+    bake = ng.nodes.new("GeometryNodeBake")
+    bake.bake_items.new("GEOMETRY", "Geometry")
+    ng.links.new(gin.outputs[0], m2v.inputs[0])
+    ng.links.new(m2v.outputs[0], bake.inputs[0])
+    ng.links.new(bake.outputs[0], gout.inputs[0])
+    mod = ob.modifiers.new("vdb", "NODES")
+    mod.node_group = ng
+    bpy.context.view_layer.update()
+    bpy.context.evaluated_depsgraph_get()
+    tmp = Path(tempfile.mkdtemp())
+    b = mod.bakes[0]
+    b.bake_mode, b.bake_target, b.use_custom_path, b.directory = "STILL", "DISK", True, str(tmp)
+    with bpy.context.temp_override(object=ob, active_object=ob):
+        bpy.ops.object.geometry_node_bake_single(session_uid=ob.session_uid, modifier_name=mod.name,
+                                                 bake_id=b.bake_id)
+    blobs = sorted((tmp / "blobs").glob("*.vdb"))
+    assert len(blobs) == 1, list(tmp.rglob("*"))
+    shutil.copy(blobs[0], path)
+    shutil.rmtree(tmp)
+
+
+write_vdb(canary / "canary.vdb")
+
 # a canary library: a mesh to link
 reset().name = "CanaryMesh"
 bpy.ops.wm.save_as_mainfile(filepath=str(canary / "canary.blend"))
@@ -65,7 +102,7 @@ save("blend_library")
 # one .blend per Geometry Nodes Import node, its Path at a canary file
 NODES = {"GeometryNodeImportOBJ": "box.obj", "GeometryNodeImportSTL": "box.stl",
          "GeometryNodeImportPLY": "box.ply", "GeometryNodeImportCSV": "points.csv",
-         "GeometryNodeImportText": "canary.txt"}
+         "GeometryNodeImportText": "canary.txt", "GeometryNodeImportVDB": "canary.vdb"}
 for kind, fname in NODES.items():
     ob = reset()
     ng = bpy.data.node_groups.new("import", "GeometryNodeTree")

@@ -5,7 +5,8 @@ scratch and dataset folders.
 With the pre-flight sanitiser switched off (its test switch), hostile files of every format
 that name a canary file outside their folder — OBJ ``mtllib``/``map_Kd``, glTF buffer and image
 ``uri``, PLY ``TextureFile``, a USD reference, an FBX texture, a .blend image and library, and a
-.blend whose Geometry Nodes Import OBJ/STL/PLY/CSV/Text node reads the canary or ``/etc/passwd``
+.blend whose Geometry Nodes Import OBJ/STL/PLY/CSV/Text/VDB node reads the canary (a real
+OpenVDB file for VDB) or ``/etc/passwd``
 — render with real Blender: inotify sees nothing in the canary folder opened, no canary byte is
 in the dataset, each object names what was refused, and a plain object beside them renders.
 The same files without the sandbox do read the canary (the fixtures are real attacks).
@@ -201,7 +202,8 @@ def Xform "World"
 BLENDER_MADE = {"fbx_texture/box.fbx": "canary.png", "blend_image/scene.blend": "canary.png",
                 "blend_library/scene.blend": "canary.blend", "gn_obj/scene.blend": "box.obj",
                 "gn_stl/scene.blend": "box.stl", "gn_ply/scene.blend": "box.ply",
-                "gn_csv/scene.blend": "points.csv", "gn_text/scene.blend": "canary.txt"}
+                "gn_csv/scene.blend": "points.csv", "gn_text/scene.blend": "canary.txt",
+                "gn_vdb/scene.blend": "canary.vdb"}
 
 
 @pytest.fixture(scope="module")
@@ -299,7 +301,7 @@ def test_without_the_sandbox_the_same_files_read_the_canary(hostile, tmp_path, m
 
     sub = src.parent / "in_control"  # beside the input root: the same relative paths out
     shutil.rmtree(sub, ignore_errors=True)
-    for d in ("gn_obj", "blend_library", "obj_mtllib"):
+    for d in ("gn_obj", "gn_vdb", "blend_library", "obj_mtllib"):
         shutil.copytree(src / d, sub / d)
     watch = _OpenWatch(outside)
     try:
@@ -308,7 +310,7 @@ def test_without_the_sandbox_the_same_files_read_the_canary(hostile, tmp_path, m
     finally:
         watch.close()
     opened = {e.split(" ", 1)[1] for e in events if e.startswith("open ")}
-    assert {"box.obj", "canary.blend", "canary.mtl"} <= opened, events
+    assert {"box.obj", "canary.vdb", "canary.blend", "canary.mtl"} <= opened, events
 
 
 @pytest.mark.blender
@@ -444,3 +446,40 @@ def test_dask_and_ray_workers_render_confined(hostile_small, tmp_path, monkeypat
     for p in (tmp_path / "ds").rglob("*"):
         if p.is_file():
             assert MARKER not in p.read_bytes(), p
+
+
+@pytest.mark.blender
+def test_an_import_text_node_on_a_huge_file_fails_fast_as_input(hostile, tmp_path):
+    """Import Text → String to Curves → Fill Curve of a huge file inside the asset's folder
+    would evaluate until job.timeout_s: its size is judged before evaluation, and the object is
+    an ``input`` failure naming the node, the file and the budget (sanitiser on, as users run)."""
+    from orgdata.blender.evaluated import node_file_budget
+    from orgdata.meshes import Limits
+    from orgdata.pipeline.run import render_dataset
+
+    src, outside = hostile
+    import shutil
+
+    shutil.rmtree(src.parent / "b", ignore_errors=True)
+    folder = src.parent / "b" / "g"  # (a path no longer than the canary's, which it replaces)
+    folder.mkdir(parents=True)
+    big = folder / "t.txt"
+    with open(big, "wb") as f:  # 256 KB of text, then a sparse GiB
+        f.write(b"ORG " * 65536)
+        f.truncate(1 << 30)
+    text = (src / "gn_text" / "scene.blend").read_bytes()
+    old = str(outside.resolve() / "canary.txt").encode()
+    assert len(str(big).encode()) <= len(old) and text.count(old) == 1
+    (folder / "scene.blend").write_bytes(text.replace(old, str(big).encode().ljust(len(old), b"\0")))
+    spec = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32),
+                               job=dataclasses.replace(SPEC.job, timeout_s=90.0))
+    s = render_dataset([src.parent / "b"], tmp_path / "ds", spec, seed=0, workers=1, renderer="blender",
+                       progress=False)
+    assert s.failed == 1
+    m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    [f] = m["failures"]
+    budget = node_file_budget("GeometryNodeImportText", Limits.from_job(spec.job))
+    assert budget < (1 << 30)
+    assert f["class"] == "input", f
+    for part in ("GeometryNodeImportText", str(big), f"{1 << 30:,} bytes", f"budget of {budget:,} bytes"):
+        assert part in f["reason"], (part, f["reason"])

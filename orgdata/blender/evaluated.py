@@ -37,7 +37,7 @@ from ..meshes.refs import sanitiser_off
 
 __all__ = ["EvaluatedScene", "judge_scene", "check_file_readers", "image_files", "realise_instances",
            "render_visible", "renderable_meshes", "evaluated_geometry", "RENDERABLE", "MAX_INSTANCES",
-           "FILE_NODE_PREFIX", "FILE_DATABLOCKS", "datablock_path"]
+           "FILE_NODE_PREFIX", "FILE_DATABLOCKS", "datablock_path", "NODE_FILE_BYTES", "node_file_budget"]
 
 #: Object types that Cycles can render; anything of these types we do not keep is deleted.
 RENDERABLE = {"MESH", "CURVE", "CURVES", "SURFACE", "META", "FONT", "POINTCLOUD", "VOLUME",
@@ -48,6 +48,24 @@ MAX_INSTANCES = 100_000
 #: Geometry-Nodes nodes that read a file named by their ``Path`` input (Import OBJ, STL, PLY,
 #: CSV, Text, VDB in Blender 5).
 FILE_NODE_PREFIX = "GeometryNodeImport"
+#: Bytes per element of the triangle budget (:attr:`Limits.max_elements`, 3 × ``job.max_triangles``)
+#: that the file of a Geometry-Nodes import node may hold, judged from its size before anything
+#: is evaluated: a node's file over it is an ``input`` failure instead of an evaluation that runs
+#: until ``job.timeout_s`` (Import Text feeding String to Curves and Fill Curve makes a glyph of
+#: each character). Text: a filled glyph is up to ~85 triangles (58 KB of text under the default
+#: budget); CSV: a row is a point;
+#: OBJ/PLY/STL/VDB: a few tens of bytes per element of any real file.
+NODE_FILE_BYTES = {"GeometryNodeImportText": 1 / 256, "GeometryNodeImportCSV": 16}
+#: For the import nodes not in :data:`NODE_FILE_BYTES`.
+NODE_FILE_BYTES_DEFAULT = 64
+
+
+def node_file_budget(bl_idname: str, limits: Limits | None = None) -> int:
+    """The most bytes the file of an import node ``bl_idname`` may hold under ``limits``."""
+    per = NODE_FILE_BYTES.get(bl_idname, NODE_FILE_BYTES_DEFAULT)
+    return max(1, int(per * (limits or Limits()).max_elements))
+
+
 #: Datablock collections whose ``filepath`` Blender reads (images are judged on their own).
 FILE_DATABLOCKS = (("volumes", "volume file"), ("cache_files", "cache file"), ("sounds", "sound"),
                     ("fonts", "font"), ("movieclips", "movie clip"), ("libraries", "linked library"))
@@ -74,7 +92,7 @@ def judge_scene(prep, warnings: list[str], max_triangles: int | None = None) -> 
     is judged. Appends warnings to ``warnings``; raises :class:`AssetError` for bad input."""
     limits = prep.limits or Limits()
     allowed = allowed_roots(prep)
-    check_file_readers(allowed, Path(prep.source).resolve().parent)
+    check_file_readers(allowed, Path(prep.source).resolve().parent, limits)
     _judge_images(allowed, limits, warnings)
     _viewport_as_render()
     _check_original_budget(max_triangles)
@@ -135,7 +153,8 @@ def image_files(img) -> list[str]:
     return [base]
 
 
-def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> None:
+def check_file_readers(allowed: list[Path], asset_dir: Path | None = None,
+                       limits: Limits | None = None) -> None:
     """Fail (:class:`AssetError`, ``input``) when a node or datablock would read a file outside
     ``allowed``: Geometry-Nodes import nodes (their ``Path``: a literal value, or a group input
     given by the object's modifier; any other computed path is refused, since what it names
@@ -145,9 +164,13 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> No
     An import node's ``//`` path names a file beside the *original* main file, which pre-flight's
     sanitised copy (in the import folder ``allowed[0]``; appending rebases the path onto it) does
     not hold: where that file is inside ``asset_dir`` (the asset's folder), the node's path is set
-    to it, so the node reads what the file means."""
+    to it, so the node reads what the file means.
+
+    The file an import node names is held to :func:`node_file_budget` of ``limits`` (its size,
+    from ``stat``: nothing is read), also with the sanitiser off."""
     import bpy
 
+    _check_node_file_sizes(limits)
     if sanitiser_off():  # tests of the OS sandbox: only the kernel stands in the importer's way
         return
 
@@ -204,6 +227,44 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> No
             if getattr(d, "packed_file", None) is not None:
                 continue
             judge(getattr(d, "filepath", ""), d, f"{what} {d.name!r}", redirect=False)
+
+
+def _import_nodes():
+    """(node tree, node, description) of every Geometry-Nodes import node with a ``Path``."""
+    import bpy
+
+    for nt in bpy.data.node_groups:
+        for node in nt.nodes:
+            if node.bl_idname.startswith(FILE_NODE_PREFIX) and node.inputs.get("Path") is not None:
+                yield nt, node, f"node {node.name!r} ({node.bl_idname}) of node tree {nt.name!r}"
+
+
+def _check_node_file_sizes(limits: Limits | None) -> None:
+    """:class:`AssetError` when the file an import node names (a literal path or one given by
+    a modifier) is larger than its budget (:func:`node_file_budget`)."""
+    given = None
+    for nt, node, what in _import_nodes():
+        sock = node.inputs["Path"]
+        if not sock.is_linked:
+            named = [(sock.default_value, nt)]
+        elif sock.links[0].from_node.bl_idname == "NodeGroupInput":
+            given = _modifier_paths() if given is None else given
+            named = [(raw, owner) for raw, owner, _ in given.get((nt.name_full, sock.links[0].from_socket.identifier), [])]
+        else:
+            continue  # a computed path: check_file_readers refuses it
+        budget = node_file_budget(node.bl_idname, limits)
+        for raw, owner in named:
+            if not raw or not raw.strip():
+                continue
+            path = datablock_path(raw, owner)
+            try:
+                size = os.stat(path).st_size if os.path.isfile(path) else 0
+            except OSError:
+                continue
+            if size > budget:
+                raise AssetError(f"{what} reads {path}: {size:,} bytes, over the budget of {budget:,} "
+                                 f"bytes for its file (from job.max_triangles): refused before "
+                                 "evaluation")
 
 
 def _modifier_paths() -> dict:

@@ -291,7 +291,7 @@ def _import_blend(p: str, prep):
     for t in list(bpy.data.texts):  # never run; not part of the object
         bpy.data.texts.remove(t)
     # before anything is evaluated (and reads a file)
-    check_file_readers(allowed_roots(prep), Path(prep.source).resolve().parent)
+    check_file_readers(allowed_roots(prep), Path(prep.source).resolve().parent, prep.limits)
     layers = [v for v in sc.view_layers if v.use] or list(sc.view_layers)
     target = bpy.context.scene
     target.frame_current = sc.frame_current
