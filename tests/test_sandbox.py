@@ -483,3 +483,85 @@ def test_an_import_text_node_on_a_huge_file_fails_fast_as_input(hostile, tmp_pat
     assert f["class"] == "input", f
     for part in ("GeometryNodeImportText", str(big), f"{1 << 30:,} bytes", f"budget of {budget:,} bytes"):
         assert part in f["reason"], (part, f["reason"])
+
+
+def _strace_opens(log: Path) -> list[tuple[bool, str]]:
+    """(a folder?, absolute path) of every open/openat/openat2 in an ``strace -f -y`` log that
+    returned a file descriptor (a refused or missing file is not a read); the path is the
+    kernel's own for the new descriptor (``= 5</abs/path>``), whatever the call's arguments."""
+    import re
+
+    pat = re.compile(r'^\d+ +(?:open|openat|openat2)\(.*\) = \d+<(.*)>$')
+    out = []
+    for line in log.read_text(errors="replace").splitlines():
+        m = pat.match(line)
+        if m:
+            out.append(("O_DIRECTORY" in line, m.group(1)))
+    return out
+
+
+@pytest.mark.blender
+@pytest.mark.slow
+def test_strace_sees_nothing_opened_outside_the_allowed_roots(hostile, tmp_path):
+    """The issue's check, done by the kernel's own record: ``orgdata render`` of a folder of
+    hostile and sound files (sanitiser off, ``job.sandbox = required``) under ``strace -f``;
+    every file any of its processes (driver, pool, workers) opened lies in an allowed root
+    (folders above one may be listed) —
+    the asset folders, the Python/bpy installation and orgdata, system libraries and data
+    (``/usr``, ``/lib*``, ``/proc``, ``/sys``, ``/dev``, the few ``/etc`` files of
+    :data:`orgdata.sandbox.policy.ETC_READ`), the run's TMPDIR (scratch), the output and the
+    spec — and the canary folder shows up only as refused (EACCES) opens."""
+    import shutil
+
+    strace = shutil.which("strace")
+    assert strace, "strace is installed by .ci/run"
+    src, outside = hostile
+    root = src.parent / "in_strace"  # beside the input root: the same ../.. paths out
+    shutil.rmtree(root, ignore_errors=True)
+    for d in ("obj_mtllib", "gltf_buffer", "gltf_image", "usd_reference", "blend_library", "gn_obj",
+              "gn_vdb", "gn_passwd", "plain"):
+        shutil.copytree(src / d, root / d)
+    tmpdir, out, log = tmp_path / "tmp", tmp_path / "ds", tmp_path / "strace.log"
+    tmpdir.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmpdir), "ORGDATA_TEST_NO_SANITISER": "1"}
+    cmd = [strace, "-f", "-y", "-qq", "--seccomp-bpf", "-e", "trace=open,openat,openat2", "-o", str(log),
+           sys.executable, "-m", "orgdata", "render", str(root), "--out", str(out), "--spec",
+           str(_spec_file(tmp_path, "required")), "--views", "1",
+           "--workers", "1", "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=str(tmp_path))
+    assert r.returncode in (0, 1), r.stderr[-3000:]
+    m = json.loads((out / "manifest.json").read_text())
+    assert [f["object_id"] for f in m["failures"]] == ["gltf_buffer/box.gltf"], m["failures"]
+    assert len(m["objects_done"]) == 8
+    import site
+
+    import orgdata
+
+    etc = tuple(f"/etc/{x}" for x in policy.ETC_READ)
+    allowed = [str(root), str(tmpdir), str(out), str(tmp_path / "spec_required.toml"),
+               sys.prefix, sys.base_prefix, *site.getsitepackages(),
+               *[p for p in sys.path if p.endswith("site-packages")],  # (a venv on top of another)
+               os.path.dirname(os.path.realpath(sys.executable)),
+               str(Path(orgdata.__file__).resolve().parents[1]),  # orgdata (and render_specs) itself
+               *policy.SYSTEM_READ, "/dev", *etc,
+               "/etc/locale.alias"]  # (what /usr/share/locale/locale.alias links to)
+    allowed = [os.path.realpath(a) for a in allowed] + [os.path.abspath(a) for a in allowed]
+
+    def inside(p: str) -> bool:
+        return any(p == a or p.startswith(a.rstrip("/") + "/") for a in allowed)
+
+    opens = _strace_opens(log)
+    assert len(opens) > 1000  # the trace saw the processes' real work
+
+    def ancestor(p: str) -> bool:  # a folder above an allowed root (listed, not read)
+        return any(a == p or a.startswith(p.rstrip("/") + "/") for a in allowed)
+
+    outside_roots = sorted({p for is_dir, p in opens if not inside(p) and not (is_dir and ancestor(p))})
+    assert outside_roots == [], outside_roots
+    text = log.read_text(errors="replace")
+    canary = str(outside.resolve())
+    refused = {ln.split('"')[1] for ln in text.splitlines() if "EACCES" in ln and '"' in ln}
+    for name in ("canary.blend", "canary.vdb", "canary.mtl", "canary.usda", "canary.png", "box.obj"):
+        assert f"{canary}/{name}" in refused, name  # tried, and refused by the kernel
+    assert "/etc/passwd" not in {p for _, p in opens}
+    assert not any(p.startswith(canary) for _, p in opens)
