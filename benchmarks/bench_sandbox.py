@@ -10,7 +10,10 @@ next asset. Measured here, on real Blender renders (test spec, 64², 1 view, CPU
 2. *a worker per object*: a fresh process that imports bpy and starts a Blender session, the
    fixed cost a per-object worker would pay on every object;
 3. *a confined child forked per object* from a warm parent that has imported bpy and rendered:
-   whether the child renders at all, within a time limit.
+   whether the child renders at all, within a time limit;
+4. *Dask and Ray*: their tasks run in a warm confined child of the engine's worker
+   (``policy.engine_call``); what that hand-over adds per object (a task and its result through
+   the child's pipe) and the child's one-time start, against a direct call.
 
     .venv/bin/python benchmarks/bench_sandbox.py [--objects 6] [--rounds 6] [--repeat 3]
 """
@@ -128,6 +131,28 @@ def _fork_child(asset: Path, limit_s: float) -> tuple[float, float | None]:
     return warm, child
 
 
+def _engine_call_s(src: Path, calls: int = 40) -> tuple[float, float, float]:
+    """(the confined child's start s, median s per later task through it, median s of the same
+    call made directly) for ``policy.engine_call`` as a Dask/Ray worker runs it."""
+    from orgdata.sandbox import policy
+
+    plan = policy.SandboxPlan("auto", (str(src),), (tempfile.gettempdir(),))
+    pol = (plan.to_env(), str(ROOT))
+    t = time.perf_counter()
+    assert policy.engine_call(pol, os.getpid) != os.getpid()  # (another process)
+    start = time.perf_counter() - t
+    via, direct = [], []
+    for _ in range(calls):
+        t = time.perf_counter()
+        policy.engine_call(pol, os.getpid)
+        via.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        policy.engine_call(None, os.getpid)
+        direct.append(time.perf_counter() - t)
+    policy._close_child()
+    return start, statistics.median(via), statistics.median(direct)
+
+
 def _reads_check_s(src: Path) -> tuple[float, float]:
     """Median seconds of the sandbox's per-object work after an import (scene file paths, the
     log's refused opens, the rule check) and of the load it follows, in one warm session."""
@@ -180,6 +205,8 @@ def main() -> None:
     fresh = statistics.median(_fresh_session_s() for _ in range(3))
     fresh_pct = 100 * fresh / med["off"]
     warm, child = _fork_child(next((work / "in").glob("*.obj")), args.fork_limit_s)
+    eng_start, eng_via, eng_direct = _engine_call_s(work / "in")
+    eng_pct = 100 * (eng_via - eng_direct) / med["off"]
 
     rep = Report("sandbox", "OS sandbox (Landlock): cost per object and the warm-worker options",
                  description=(f"{args.objects} procedural objects, test spec (64², 4 samples, CPU): import "
@@ -196,9 +223,14 @@ def main() -> None:
                ["a worker per object: start + import bpy + session, added", f"{fresh:.2f}", f"+{fresh_pct:.0f} %"],
                ["a confined child forked from a warm parent",
                 "did not finish" if child is None else f"{child:.2f}",
-                f"no result in {args.fork_limit_s:.0f} s" if child is None else f"{child / warm:.2f}× warm"]])
+                f"no result in {args.fork_limit_s:.0f} s" if child is None else f"{child / warm:.2f}× warm"],
+               ["Dask/Ray task through the worker's confined child, added", f"{(eng_via - eng_direct) * 1000:.2f} ms",
+                f"+{eng_pct:.2f} %"],
+               ["  the child's start, once per engine worker and run (before bpy)", f"{eng_start:.2f}", ""]])
     rep.summary("sandbox cost per object, warm workers (direct)", "< 1 %", f"{check_pct:.2f} %",
                 met=check_pct < 1.0)
+    rep.summary("Dask/Ray: hand-over to the confined child per object", "< 1 %", f"{eng_pct:.2f} %",
+                met=eng_pct < 1.0)
     rep.summary("sandbox end to end, auto vs off (median per object)", "< 1 % (within a shared machine's noise)",
                 f"{100 * (ratio - 1):+.1f} %", met=None)
     rep.text(f"A warm worker confined once to the corpus roots renders an object in {med['auto']:.3f} s "
@@ -212,7 +244,11 @@ def main() -> None:
              + ("A child forked from a warm Blender parent did not finish its object within "
                 f"{args.fork_limit_s:.0f} s: Blender's thread pools do not survive fork(), so that option "
                 "is not available."
-                if child is None else f"A forked child rendered its object in {child:.2f} s."))
+                if child is None else f"A forked child rendered its object in {child:.2f} s.")
+             + f" Under Dask and Ray each task goes to a warm confined child of the engine's worker: the "
+               f"hand-over (the task and its result through the child's pipe) adds {(eng_via - eng_direct) * 1000:.2f} ms "
+               f"per object ({eng_pct:.2f} %), and the child starts once per engine worker and run "
+               f"({eng_start:.2f} s before it imports bpy, which a warm engine worker paid anyway).")
     import shutil
 
     shutil.rmtree(work, ignore_errors=True)

@@ -165,8 +165,9 @@ def engine_call(policy: tuple[str, str] | None, fn, *args, die_with_child: bool 
     is removed), and with a policy the call runs in a child process of one warm loky worker
     that confines itself before its renderer starts (:func:`confine_from_env`), kept for the
     next task of the same run and replaced when the policy changes. Its scratch folder lies in
-    this engine worker's own run folder (removed at exit, swept once it is dead), so remote
-    workers need nothing of the driver's machine. A child that dies (a crash, the object's
+    the driver's run folder when this worker shares the driver's machine (a local cluster: the
+    driver removes it), else in this engine worker's own (removed at exit, swept once it is
+    dead), so remote workers need nothing of the driver's machine. A child that dies (a crash, the object's
     watchdog, a kill) ends this engine worker too with ``die_with_child`` (a render task: the
     engine then sees what it saw unconfined, a worker the object killed, and reschedules or
     gives up by its own rules); otherwise it raises, and the next call starts a fresh child."""
@@ -176,7 +177,10 @@ def engine_call(policy: tuple[str, str] | None, fn, *args, die_with_child: bool 
         return fn(*args)
     raw, main_dir = policy
     plan = SandboxPlan.from_env(raw)
-    local = SandboxPlan(plan.mode, plan.read, plan.write, str(_run_scratch())).to_env()
+    # the driver's run folder where this worker shares its machine (the driver removes it, also
+    # after a kill); else one of this worker's own
+    here = plan.scratch if plan.scratch and os.path.isdir(plan.scratch) else str(_run_scratch())
+    local = SandboxPlan(plan.mode, plan.read, plan.write, here).to_env()
     pool = _CHILD.get("pool") if _CHILD.get("key") == local else None
     if pool is None:
         _close_child()
