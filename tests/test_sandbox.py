@@ -5,7 +5,8 @@ scratch and dataset folders.
 With the pre-flight sanitiser switched off (its test switch), hostile files of every format
 that name a canary file outside their folder — OBJ ``mtllib``/``map_Kd``, glTF buffer and image
 ``uri``, PLY ``TextureFile``, a USD reference, an FBX texture, a .blend image and library, and a
-.blend whose Geometry Nodes Import OBJ/STL/PLY/CSV/Text node reads the canary or ``/etc/passwd``
+.blend whose Geometry Nodes Import OBJ/STL/PLY/CSV/Text/VDB node reads the canary (a real
+OpenVDB file for VDB) or ``/etc/passwd``
 — render with real Blender: inotify sees nothing in the canary folder opened, no canary byte is
 in the dataset, each object names what was refused, and a plain object beside them renders.
 The same files without the sandbox do read the canary (the fixtures are real attacks).
@@ -201,7 +202,8 @@ def Xform "World"
 BLENDER_MADE = {"fbx_texture/box.fbx": "canary.png", "blend_image/scene.blend": "canary.png",
                 "blend_library/scene.blend": "canary.blend", "gn_obj/scene.blend": "box.obj",
                 "gn_stl/scene.blend": "box.stl", "gn_ply/scene.blend": "box.ply",
-                "gn_csv/scene.blend": "points.csv", "gn_text/scene.blend": "canary.txt"}
+                "gn_csv/scene.blend": "points.csv", "gn_text/scene.blend": "canary.txt",
+                "gn_vdb/scene.blend": "canary.vdb"}
 
 
 @pytest.fixture(scope="module")
@@ -299,7 +301,7 @@ def test_without_the_sandbox_the_same_files_read_the_canary(hostile, tmp_path, m
 
     sub = src.parent / "in_control"  # beside the input root: the same relative paths out
     shutil.rmtree(sub, ignore_errors=True)
-    for d in ("gn_obj", "blend_library", "obj_mtllib"):
+    for d in ("gn_obj", "gn_vdb", "blend_library", "obj_mtllib"):
         shutil.copytree(src / d, sub / d)
     watch = _OpenWatch(outside)
     try:
@@ -308,7 +310,7 @@ def test_without_the_sandbox_the_same_files_read_the_canary(hostile, tmp_path, m
     finally:
         watch.close()
     opened = {e.split(" ", 1)[1] for e in events if e.startswith("open ")}
-    assert {"box.obj", "canary.blend", "canary.mtl"} <= opened, events
+    assert {"box.obj", "canary.vdb", "canary.blend", "canary.mtl"} <= opened, events
 
 
 @pytest.mark.blender
@@ -376,3 +378,190 @@ def test_a_finished_run_leaves_no_policy_for_later_processes(tmp_path, one_box):
     child = subprocess.run([sys.executable, "-c", "import os; print(os.environ.get('ORGDATA_SANDBOX', ''))"],
                            capture_output=True, text=True, timeout=60)
     assert child.stdout.strip() == ""
+
+
+@pytest.fixture(scope="module")
+def hostile_small(tmp_path_factory):
+    """(input root, canary folder): three hostile files that need no Blender to write (an OBJ
+    ``mtllib`` up and out, glTF buffer and image URIs at the canary) and a plain box."""
+    tmp = tmp_path_factory.mktemp("sandbox_engines")
+    outside, src = tmp / "outside", tmp / "in"
+    outside.mkdir()
+    c = outside.resolve()
+    _png(c / "canary.png", (0, 255, 0))
+    (c / "canary.mtl").write_text(f"newmtl m\nKd 0 1 0\nmap_Kd {c / 'canary.png'}\n# {MARKER.decode()}\n")
+    col = np.tile(np.array([0, 1, 0, 1], np.float32), (8, 1))
+    (c / "canary.bin").write_bytes(col.tobytes() + MARKER)
+    _obj(src / "obj_mtllib", "../../outside/canary.mtl")
+    _gltf(src / "gltf_buffer", color_uri=str(c / "canary.bin"))
+    _gltf(src / "gltf_image", image_uri=str(c / "canary.png"))
+    (src / "plain").mkdir()
+    trimesh.creation.box().export(src / "plain" / "box.obj")
+    return src, outside
+
+
+@pytest.mark.blender
+@pytest.mark.cluster
+@pytest.mark.parametrize("backend", ["dask", "ray"])
+def test_dask_and_ray_workers_render_confined(hostile_small, tmp_path, monkeypatch, backend):
+    """``required`` under a local Dask cluster and a local Ray instance (127.0.0.1): each task
+    renders in a confined child of the engine's worker, so with the sanitiser off a hostile file
+    still opens nothing outside its folder, and the engine's worker itself stays unconfined."""
+    pytest.importorskip("distributed" if backend == "dask" else "ray")
+    from orgdata.pipeline import backends
+    from orgdata.pipeline.run import render_dataset
+
+    src, outside = hostile_small
+    monkeypatch.setenv("ORGDATA_TEST_NO_SANITISER", "1")  # (inherited by the engine's workers)
+    spec = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32),
+                               job=dataclasses.replace(SPEC.job, sandbox="required"))
+    backends.shutdown()
+    watch = _OpenWatch(outside)
+    try:
+        s = render_dataset([src], tmp_path / "ds", spec, seed=0, workers=1, renderer="blender",
+                           backend=backend, progress=False)
+        events = watch.events()
+    finally:
+        watch.close()
+        if backend == "dask":
+            backends.shutdown()
+        else:
+            import ray
+
+            ray.shutdown()
+    assert events == [], f"files in the canary folder were opened: {events}"
+    m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    failures = {f["object_id"]: f for f in m["failures"]}
+    assert set(failures) == {"gltf_buffer/box.gltf"}, failures
+    assert failures["gltf_buffer/box.gltf"]["class"] == "input"
+    assert str(outside.resolve() / "canary.bin") in failures["gltf_buffer/box.gltf"]["reason"]
+    warns = {oid: list(r["warnings"] or []) for (oid, _), r in shard_rows(tmp_path / "ds").items()}
+    assert sorted(warns) == ["gltf_image/box.gltf", "obj_mtllib/box.obj", "plain/box.obj"]
+    assert not warns["plain/box.obj"]
+    for oid, name in {"obj_mtllib/box.obj": "canary.mtl", "gltf_image/box.gltf": "canary.png"}.items():
+        assert any(str(outside.resolve() / name) in w and "job.sandbox" in w for w in warns[oid]), (oid, warns[oid])
+    # the objects rendered in a child process of the engine's worker, never in this driver
+    pids = {r.pid for r in s.results}
+    assert os.getpid() not in pids and len(pids) >= 1
+    for p in (tmp_path / "ds").rglob("*"):
+        if p.is_file():
+            assert MARKER not in p.read_bytes(), p
+
+
+@pytest.mark.blender
+def test_an_import_text_node_on_a_huge_file_fails_fast_as_input(hostile, tmp_path):
+    """Import Text → String to Curves → Fill Curve of a huge file inside the asset's folder
+    would evaluate until job.timeout_s: its size is judged before evaluation, and the object is
+    an ``input`` failure naming the node, the file and the budget (sanitiser on, as users run)."""
+    from orgdata.blender.evaluated import node_file_budget
+    from orgdata.meshes import Limits
+    from orgdata.pipeline.run import render_dataset
+
+    src, outside = hostile
+    import shutil
+
+    shutil.rmtree(src.parent / "b", ignore_errors=True)
+    folder = src.parent / "b" / "g"  # (a path no longer than the canary's, which it replaces)
+    folder.mkdir(parents=True)
+    big = folder / "t.txt"
+    with open(big, "wb") as f:  # 256 KB of text, then a sparse GiB
+        f.write(b"ORG " * 65536)
+        f.truncate(1 << 30)
+    text = (src / "gn_text" / "scene.blend").read_bytes()
+    old = str(outside.resolve() / "canary.txt").encode()
+    assert len(str(big).encode()) <= len(old) and text.count(old) == 1
+    (folder / "scene.blend").write_bytes(text.replace(old, str(big).encode().ljust(len(old), b"\0")))
+    spec = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32),
+                               job=dataclasses.replace(SPEC.job, timeout_s=90.0))
+    s = render_dataset([src.parent / "b"], tmp_path / "ds", spec, seed=0, workers=1, renderer="blender",
+                       progress=False)
+    assert s.failed == 1
+    m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    [f] = m["failures"]
+    budget = node_file_budget("GeometryNodeImportText", Limits.from_job(spec.job))
+    assert budget < (1 << 30)
+    assert f["class"] == "input", f
+    for part in ("GeometryNodeImportText", str(big), f"{1 << 30:,} bytes", f"budget of {budget:,} bytes"):
+        assert part in f["reason"], (part, f["reason"])
+
+
+def _strace_opens(log: Path) -> list[tuple[bool, str]]:
+    """(a folder?, absolute path) of every open/openat/openat2 in an ``strace -f -y`` log that
+    returned a file descriptor (a refused or missing file is not a read); the path is the
+    kernel's own for the new descriptor (``= 5</abs/path>``), whatever the call's arguments."""
+    import re
+
+    pat = re.compile(r'^\d+ +(?:open|openat|openat2)\(.*\) = \d+<(.*)>$')
+    out = []
+    for line in log.read_text(errors="replace").splitlines():
+        m = pat.match(line)
+        if m:
+            out.append(("O_DIRECTORY" in line, m.group(1)))
+    return out
+
+
+@pytest.mark.blender
+@pytest.mark.slow
+def test_strace_sees_nothing_opened_outside_the_allowed_roots(hostile, tmp_path):
+    """The issue's check, done by the kernel's own record: ``orgdata render`` of a folder of
+    hostile and sound files (sanitiser off, ``job.sandbox = required``) under ``strace -f``;
+    every file any of its processes (driver, pool, workers) opened lies in an allowed root
+    (folders above one may be listed) —
+    the asset folders, the Python/bpy installation and orgdata, system libraries and data
+    (``/usr``, ``/lib*``, ``/proc``, ``/sys``, ``/dev``, the few ``/etc`` files of
+    :data:`orgdata.sandbox.policy.ETC_READ`), the run's TMPDIR (scratch), the output and the
+    spec — and the canary folder shows up only as refused (EACCES) opens."""
+    import shutil
+
+    strace = shutil.which("strace")
+    assert strace, "strace is installed by .ci/run"
+    src, outside = hostile
+    root = src.parent / "in_strace"  # beside the input root: the same ../.. paths out
+    shutil.rmtree(root, ignore_errors=True)
+    for d in ("obj_mtllib", "gltf_buffer", "gltf_image", "usd_reference", "blend_library", "gn_obj",
+              "gn_vdb", "gn_passwd", "plain"):
+        shutil.copytree(src / d, root / d)
+    tmpdir, out, log = tmp_path / "tmp", tmp_path / "ds", tmp_path / "strace.log"
+    tmpdir.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmpdir), "ORGDATA_TEST_NO_SANITISER": "1"}
+    cmd = [strace, "-f", "-y", "-qq", "--seccomp-bpf", "-e", "trace=open,openat,openat2", "-o", str(log),
+           sys.executable, "-m", "orgdata", "render", str(root), "--out", str(out), "--spec",
+           str(_spec_file(tmp_path, "required")), "--views", "1",
+           "--workers", "1", "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=str(tmp_path))
+    assert r.returncode in (0, 1), r.stderr[-3000:]
+    m = json.loads((out / "manifest.json").read_text())
+    assert [f["object_id"] for f in m["failures"]] == ["gltf_buffer/box.gltf"], m["failures"]
+    assert len(m["objects_done"]) == 8
+    import site
+
+    import orgdata
+
+    etc = tuple(f"/etc/{x}" for x in policy.ETC_READ)
+    allowed = [str(root), str(tmpdir), str(out), str(tmp_path / "spec_required.toml"),
+               sys.prefix, sys.base_prefix, *site.getsitepackages(),
+               *[p for p in sys.path if p.endswith("site-packages")],  # (a venv on top of another)
+               os.path.dirname(os.path.realpath(sys.executable)),
+               str(Path(orgdata.__file__).resolve().parents[1]),  # orgdata (and render_specs) itself
+               *policy.SYSTEM_READ, "/dev", *etc,
+               "/etc/locale.alias"]  # (what /usr/share/locale/locale.alias links to)
+    allowed = [os.path.realpath(a) for a in allowed] + [os.path.abspath(a) for a in allowed]
+
+    def inside(p: str) -> bool:
+        return any(p == a or p.startswith(a.rstrip("/") + "/") for a in allowed)
+
+    opens = _strace_opens(log)
+    assert len(opens) > 1000  # the trace saw the processes' real work
+
+    def ancestor(p: str) -> bool:  # a folder above an allowed root (listed, not read)
+        return any(a == p or a.startswith(p.rstrip("/") + "/") for a in allowed)
+
+    outside_roots = sorted({p for is_dir, p in opens if not inside(p) and not (is_dir and ancestor(p))})
+    assert outside_roots == [], outside_roots
+    text = log.read_text(errors="replace")
+    canary = str(outside.resolve())
+    refused = {ln.split('"')[1] for ln in text.splitlines() if "EACCES" in ln and '"' in ln}
+    for name in ("canary.blend", "canary.vdb", "canary.mtl", "canary.usda", "canary.png", "box.obj"):
+        assert f"{canary}/{name}" in refused, name  # tried, and refused by the kernel
+    assert "/etc/passwd" not in {p for _, p in opens}
+    assert not any(p.startswith(canary) for _, p in opens)
