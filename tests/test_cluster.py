@@ -26,6 +26,7 @@ from orgdata.dataset.store import DatasetStore
 from orgdata.meshes import discover_assets
 from orgdata.pipeline.run import make_plan, render_dataset, slice_shards
 from orgdata.spec import load_spec
+from orgdata.dataset.records import objects_done
 
 pytestmark = pytest.mark.cluster
 pytest.importorskip("distributed", reason="needs the cluster extra")
@@ -88,7 +89,7 @@ def _manifest_ok(root: Path) -> dict:
     m = json.loads((root / "manifest.json").read_text())
     assert m["complete"] is True
     assert sum(s["rows"] for s in m["shards"]) == N_OBJECTS * VIEWS
-    assert len(m["objects_done"]) == N_OBJECTS and not m["failures"]
+    assert m["objects_done_count"] == N_OBJECTS and not m["failures"]
     assert not list((root / "staging").glob("*")), "staging left behind"
     return m
 
@@ -239,7 +240,7 @@ def test_dask_worker_killed_mid_run(work, reference, dask_cluster):
     m = _manifest_ok(out)
     keys = Counter((o, v) for o, v in _rows(out))
     assert len(keys) == N_OBJECTS * VIEWS and max(keys.values()) == 1
-    assert len(m["objects_done"]) == len(set(m["objects_done"])) == N_OBJECTS
+    assert m["objects_done_count"] == len(set(objects_done(out))) == N_OBJECTS
     _assert_same_dataset(reference, out)
     rep = merge_dataset(out, verify_sha256=True)
     assert rep.complete and rep.rows == N_OBJECTS * VIEWS
@@ -255,7 +256,7 @@ def test_dask_object_that_keeps_killing_workers_is_quarantined(work, dask_cluste
     s = render_dataset([inputs], out, load_spec(work["spec_path"]), workers=2, renderer="embree",
                        backend="dask", address=dask_cluster["address"], progress=False)
     m = json.loads((out / "manifest.json").read_text())
-    assert m["complete"] and sorted(m["objects_done"]) == ["obj000.obj", "obj001.obj"]
+    assert m["complete"] and objects_done(out) == ["obj000.obj", "obj001.obj"]
     assert [f["object_id"] for f in m["failures"]] == [POISON_ID]
     assert "worker process died 2 times" in m["failures"][0]["reason"]
     assert [f["object_id"] for f in s.failures] == [POISON_ID]
@@ -351,7 +352,9 @@ def test_three_concurrent_slices_merge_to_the_single_run(work, reference):
     # every shard was committed by the slice that owns it: its objects are exactly the planned ones
     plan = json.loads((out / "plan.json").read_text())
     for sh in m["shards"]:
-        assert sh["objects"] == [o[0] for o in plan["objects"] if o[2] == sh["index"]]
+        want = [o[0] for o in plan["objects"] if o[2] == sh["index"]]
+        rows = pq.read_table(out / sh["file"], columns=["object_id"]).column(0).to_pylist()
+        assert sh["object_count"] == len(want) and sorted(set(rows)) == sorted(want)
     r = subprocess.run(_cli("merge", out, "--verify-sha256"), capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "dataset complete" in r.stdout and "rows                 36" in r.stdout

@@ -26,6 +26,7 @@ import trimesh
 from orgdata.dataset.records import read_left_out
 from orgdata.pipeline.run import render_dataset
 from orgdata.spec import load_spec
+from orgdata.dataset.records import objects_done
 
 SPEC = load_spec("test").with_overrides(views=1)
 MARKER = b"ORGDATA-CANARY-7f3c9e21"
@@ -191,17 +192,17 @@ def check_canary_run(out: Path, events: list[str], expected: dict[str, str], inp
     failures = {f["object_id"]: f for f in m["failures"]}
     rows = shard_rows(out)
     warns = {oid: list(r["warnings"] or []) for (oid, _), r in rows.items()}
-    assert set(failures) | set(m["objects_done"]) == set(expected), (failures, m["objects_done"])
+    assert set(failures) | set(objects_done(out)) == set(expected), (failures, objects_done(out))
     for oid, want in expected.items():
         if want == "input":
             assert failures[oid]["class"] == "input", failures[oid]
             assert input_reason(failures[oid]["reason"]), failures[oid]
             continue
         if want == "warn":
-            assert oid in m["objects_done"], failures.get(oid)
+            assert oid in objects_done(out), failures.get(oid)
             assert any(w.startswith("reference-outside: ") for w in warns.get(oid, [])), (oid, warns.get(oid))
         else:
-            assert oid in m["objects_done"] and not warns.get(oid), (oid, failures.get(oid), warns.get(oid))
+            assert oid in objects_done(out) and not warns.get(oid), (oid, failures.get(oid), warns.get(oid))
         # followed references texture the object; refused ones leave it untextured (never magenta)
         assert rows[(oid, 0)]["untextured"] is (want == "warn"), oid
     for r in rows.values():

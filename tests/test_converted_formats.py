@@ -23,6 +23,7 @@ from orgdata.meshes.archive import MAX_MEMBERS, MAX_RATIO
 from orgdata.meshes.formats import format_of
 from orgdata.pipeline.run import render_dataset
 from orgdata.spec import load_spec
+from orgdata.dataset.records import objects_done
 
 ASSETS = Path(__file__).parent / "assets"
 SPEC = load_spec("test").with_overrides(views=1)
@@ -514,7 +515,7 @@ def test_bad_files_are_input_failures_in_a_run(tmp_path):
     s = render_dataset([tmp_path / "in"], out, SPEC, workers=1, renderer="embree", progress=False)
     m = json.loads((out / "manifest.json").read_text())
     fails = {f["object_id"]: f for f in m["failures"]}
-    assert m["objects_done"] == ["good.off"] and s.exit_code == 0
+    assert objects_done(out) == ["good.off"] and s.exit_code == 0
     for name, words in bad.items():
         assert fails[name]["class"] == "input" and words in fails[name]["reason"], fails[name]
 

@@ -101,7 +101,7 @@ def test_full_output_disk_stops_with_exit_2_and_resumes_identically(work, refere
         assert again.returncode == 0, again.stderr
         assert _rows(out) == reference
         m = json.loads((out / "manifest.json").read_text())
-        assert m["complete"] and not m["failures"] and len(m["objects_done"]) == N_OBJECTS
+        assert m["complete"] and not m["failures"] and m["objects_done_count"] == N_OBJECTS
 
 
 def test_file_size_limit_is_the_environment_not_the_object(work, reference, tmp_path):
@@ -160,4 +160,4 @@ def test_full_temp_folder_under_blender_records_no_failure(work, tmp_path):
         again = subprocess.run(_cmd(work, out, "blender"), capture_output=True, text=True, timeout=300)
         assert again.returncode == 0, again.stderr
         m = json.loads((out / "manifest.json").read_text())
-        assert m["complete"] and not m["failures"] and len(m["objects_done"]) == N_OBJECTS
+        assert m["complete"] and not m["failures"] and m["objects_done_count"] == N_OBJECTS

@@ -15,6 +15,7 @@ import pytest
 from orgdata.dataset.records import read_left_out
 from orgdata.meshes import AssetError, Limits, discover, file_meters_per_unit, prepare_input, triangle_lower_bound
 from orgdata.meshes.fbx import fbx_up_axis, read_fbx
+from orgdata.dataset.records import objects_done
 
 ASSETS = Path(__file__).parent / "assets"
 SPIDER = ASSETS / "fbx" / "spider" / "spider.fbx"  # binary FBX 7.4, external textures (absolute paths)
@@ -308,7 +309,7 @@ def test_fbx_textures_never_read_outside_the_folder(tmp_path):
     m = json.loads((out / "manifest.json").read_text())
     rows = {oid: r for (oid, _), r in shard_rows(out).items()}
     hostile = ["ascii_abs/box.fbx", "ascii_win/box.fbx", "bin_dotdot/spider.fbx", "bin_link/spider.fbx"]
-    assert sorted(m["objects_done"]) == sorted(hostile + ["embedded.fbx", "inside/spider.fbx"])
+    assert objects_done(out) == sorted(hostile + ["embedded.fbx", "inside/spider.fbx"])
     for oid in hostile:
         assert any(w.startswith("reference-outside: ") for w in rows[oid]["warnings"]), (oid, rows[oid]["warnings"])
     assert rows["ascii_win/box.fbx"]["untextured"] and rows["ascii_abs/box.fbx"]["untextured"]
@@ -346,7 +347,7 @@ def test_embree_run_lists_blender_only_files_left_out(tmp_path):
     assert {x["path"]: x["reason"] for x in read_left_out(out)} == {
         "box.fbx": "FBX needs --renderer blender", "hand.abc": "Alembic needs --renderer blender"}
     assert ".abc: 1 file, Alembic needs --renderer blender (hand.abc)" in s.table()
-    assert m["objects_done"] == ["hand.obj"]
+    assert objects_done(out) == ["hand.obj"]
     (row,) = shard_rows(out).values()
     assert np.isnan(row["meters_per_unit"]) and row["up_axis"] == "y"
 

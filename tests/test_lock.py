@@ -79,7 +79,7 @@ def test_second_concurrent_run_is_refused_naming_the_holder(work, tmp_path):
     _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err
     m = json.loads((out / "manifest.json").read_text())
-    assert m["complete"] and len(m["objects_done"]) == 4
+    assert m["complete"] and m["objects_done_count"] == 4
     assert not list((out / "staging").iterdir()) and not list((out / "locks").iterdir())
 
 

@@ -22,6 +22,7 @@ from orgdata.cli import main
 from orgdata.meshes import Limits
 from orgdata.pipeline.run import render_dataset
 from orgdata.spec import load_spec
+from orgdata.dataset.records import objects_done
 
 SPEC = load_spec("test").with_overrides(views=1)
 SMALL = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32))
@@ -237,7 +238,7 @@ UNDECODABLE = ("obj_corrupt/box.obj", "obj_garbage/box.obj", "garbage_datauri.gl
 
 def _check_undecodable(out: Path) -> None:
     m = _manifest(out)
-    assert sorted(m["objects_done"]) == sorted(UNDECODABLE), m["failures"]
+    assert objects_done(out) == sorted(UNDECODABLE), m["failures"]
     w = _warnings(out)
     for oid in UNDECODABLE:
         assert any(x.startswith("texture-undecodable: ") for x in w[oid]), (oid, w.get(oid))
@@ -313,7 +314,7 @@ def test_nan_vertex_colours_render_with_a_warning(tmp_path):
     out = tmp_path / "ds"
     render_dataset([src], out, SPEC, renderer="embree", progress=False)
     m = _manifest(out)
-    assert sorted(m["objects_done"]) == ["bright.obj", "nancolor.obj"]
+    assert objects_done(out) == ["bright.obj", "nancolor.obj"]
     (f,) = m["failures"]
     assert f["object_id"] == "nancoord.obj" and f["reason"] == "NaN/inf vertex coordinates (line 3)"
     w = _warnings(out)
@@ -408,7 +409,7 @@ def test_plan_and_summary_list_files_left_out(tmp_path):
     m = _manifest(out)
     assert {x["path"]: x["reason"] for x in json.loads((out / "left_out.json").read_text())} == LEFT_OUT
     assert m["left_out_count"] == len(LEFT_OUT) and "left_out" not in m  # counted, listed aside
-    assert m["objects_done"] == ["x.obj"]
+    assert objects_done(out) == ["x.obj"]
 
 
 def test_folder_without_meshes_says_what_it_holds(tmp_path):

@@ -22,6 +22,7 @@ from orgdata.geometry.shapes import write_procedural_assets
 from orgdata.meshes import discover_assets
 from orgdata.pipeline.run import make_plan, render_dataset
 from orgdata.spec import load_spec
+from orgdata.dataset.records import objects_done
 
 SPEC = load_spec("test")
 
@@ -47,7 +48,7 @@ def test_render_writes_complete_dataset(assets, tmp_path):
     s = render_dataset([assets], out, SPEC, seed=0, workers=2, renderer="embree", progress=False)
     assert (s.planned, s.done, s.failed, s.views) == (4, 4, 0, 8)
     m = json.loads((out / "manifest.json").read_text())
-    assert m["complete"] is True and len(m["objects_done"]) == 4 and m["failures"] == []
+    assert m["complete"] is True and m["objects_done_count"] == 4 and m["failures"] == []
     assert sum(sh["rows"] for sh in m["shards"]) == 8
     for sh in m["shards"]:
         p = out / sh["file"]
@@ -118,7 +119,7 @@ def test_bad_inputs_are_recorded_and_do_not_stop_the_run(assets, tmp_path):
     assert s.exit_code == 0  # input failures alone: the run did its job
     for f in m["failures"]:
         assert (out / f["log"]).exists()
-    assert m["complete"] and sorted(m["objects_done"]) == ["shape_0000.obj", "shape_0001.obj"]
+    assert m["complete"] and objects_done(out) == ["shape_0000.obj", "shape_0001.obj"]
 
 
 def test_worker_crash_costs_only_its_object_and_timeouts_fail(assets, tmp_path, monkeypatch):
@@ -128,7 +129,7 @@ def test_worker_crash_costs_only_its_object_and_timeouts_fail(assets, tmp_path, 
                        progress=False)
     m = json.loads((out / "manifest.json").read_text())
     reasons = {f["object_id"]: f["reason"] for f in m["failures"]}
-    assert sorted(m["objects_done"]) == ["shapes/shape_0000.obj", "shapes/shape_0003.obj"]
+    assert objects_done(out) == ["shapes/shape_0000.obj", "shapes/shape_0003.obj"]
     assert "died 2 times" in reasons["shapes/shape_0001.obj"]
     assert "timed out after 10.0 s" in reasons["shapes/shape_0002.obj"]
     classes = {f["object_id"]: f["class"] for f in m["failures"]}

@@ -193,3 +193,69 @@ def test_a_plan_that_resolved_the_axis_at_plan_time_still_resumes(tmp_path):
     assert store.write_or_check_plan(new) == old  # the stored plan stays in force
     with pytest.raises(PlanMismatch, match=r"up axis of 1 object\(s\) differs \(box.fbx: z in this dataset, y"):
         store.write_or_check_plan(make_plan(discover([src], up_axis="y").assets, spec, 0))
+
+
+def test_the_manifest_reads_and_writes_back_byte_identical_and_lists_no_object(rendered):
+    """The manifest is rewritten at every commit: it counts the objects done (10⁷ ids would be
+    rewritten each time), per shard and in all, and its one reader and writer keep its bytes."""
+    from orgdata.dataset.records import Manifest, objects_done
+
+    out, _ = rendered
+    raw = (out / "manifest.json").read_bytes()
+    m = Manifest.read(out / "manifest.json")
+    assert _json_bytes(m.to_json()) == raw
+    d = json.loads(raw)
+    assert "objects_done" not in d and all("objects" not in sh and "object_execution" not in sh
+                                           for sh in d["shards"])
+    plan = Plan.read(out / "plan.json")
+    done = sorted(o.object_id for o in plan.objects if o.object_id != BROKEN)
+    assert objects_done(out) == done and d["objects_done_count"] == len(done) == 2
+    assert sum(sh["object_count"] for sh in d["shards"]) == 2
+    assert all(0 <= i < len(d["executions"]) for sh in d["shards"] for i in sh["executions"])
+
+
+def _old_form(out: Path) -> dict:
+    """The manifest as orgdata wrote it before it counted: every object listed."""
+    d = json.loads((out / "manifest.json").read_text())
+    plan = Plan.read(out / "plan.json")
+    failed = {f["object_id"] for f in d["failures"]}
+    d.pop("objects_done_count")
+    for sh in d["shards"]:
+        sh["objects"] = [o.object_id for o in plan.objects if o.shard == sh["index"] and o.object_id not in failed]
+        sh["object_execution"] = [sh["executions"][0]] * len(sh["objects"])
+        del sh["object_count"], sh["executions"]
+    d["objects_done"] = sorted(o for sh in d["shards"] for o in sh["objects"])
+    return d
+
+
+def test_an_old_manifest_that_lists_every_object_still_reads_validates_and_merges(rendered, tmp_path):
+    import shutil
+
+    from orgdata.dataset.merge import merge_dataset
+    from orgdata.dataset.records import Manifest, objects_done
+    from orgdata.tools.validate import validate_dataset
+
+    ds = tmp_path / "ds"
+    shutil.copytree(rendered[0], ds)
+    old = _old_form(ds)
+    (ds / "manifest.json").write_text(json.dumps(old, indent=1))
+    m = Manifest.from_json(old)
+    assert m.objects_done_count == len(old["objects_done"]) == 2
+    assert objects_done(ds) == old["objects_done"]
+    assert [sh.executions for sh in m.shards] == [[sh["object_execution"][0]] for sh in old["shards"]]
+    assert validate_dataset(ds).problems == []
+    rep = merge_dataset(ds, verify_sha256=True)
+    assert rep.complete and not rep.problems and rep.objects_done == 2
+    new = json.loads((ds / "manifest.json").read_text())  # written back in this version's form
+    assert "objects_done" not in new and objects_done(ds) == old["objects_done"]
+    # and a damaged old list is still reported
+    bad = {**old, "objects_done": old["objects_done"][1:]}
+    (ds / "manifest.json").write_text(json.dumps(bad))
+    assert any("neither done nor" in p.message for p in validate_dataset(ds).problems)
+
+
+def test_one_failure_class_table():
+    from orgdata.errors import FAILURE_CLASSES
+
+    assert tuple(c.value for c in FailureClass) == FAILURE_CLASSES
+    assert FailureClass.default() is FailureClass.of(None) is Failure("x").failure_class

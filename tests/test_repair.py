@@ -14,6 +14,7 @@ from _shards import shard_rows
 from _support import write_spec
 
 from orgdata.geometry.shapes import write_procedural_assets
+from orgdata.dataset.records import objects_done
 
 BROKEN = "zz_broken.obj"  # sorts last: an `input` failure in the last shard
 
@@ -66,11 +67,11 @@ def ds(reference, tmp_path):
 def _same_as_reference(ds: Path, reference: Path) -> None:
     assert _rows(ds) == _rows(reference)
     m, ref = _manifest(ds), _manifest(reference)
-    assert m["complete"] and m["objects_done"] == ref["objects_done"]
+    assert m["complete"] and objects_done(ds) == objects_done(reference)
     assert [(f["object_id"], f["class"], f["reason"]) for f in m["failures"]] == \
         [(f["object_id"], f["class"], f["reason"]) for f in ref["failures"]]
-    assert [(s["index"], s["rows"], s["objects"]) for s in m["shards"]] == \
-        [(s["index"], s["rows"], s["objects"]) for s in ref["shards"]]
+    assert [(s["index"], s["rows"], s["object_count"]) for s in m["shards"]] == \
+        [(s["index"], s["rows"], s["object_count"]) for s in ref["shards"]]
 
 
 def test_deleted_shard_is_rendered_again(work, reference, ds):

@@ -120,7 +120,7 @@ def test_a_killed_render_resumes_and_readers_never_see_a_partial_shard(s3, rende
     assert 1 <= len(rendered["at_kill"]["shards"]) < 7 and rendered["lock_left"]
     # said once, although the staging folder's copy of the lock was taken over too
     assert rendered["out"].count("took over the lock of a run that is gone") == 1, rendered["out"]
-    assert final["complete"] and len(final["shards"]) == 7 and len(final["objects_done"]) == OBJECTS
+    assert final["complete"] and len(final["shards"]) == 7 and final["objects_done_count"] == OBJECTS
     # every object a reader ever saw under a shard key is the committed shard (never a part)
     committed = {f"{prefix}/{sh['file']}": sh["sha256"] for sh in final["shards"]}
     assert set(rendered["seen"]) <= set(committed)
@@ -262,7 +262,7 @@ def test_a_staged_shard_changed_before_its_upload_is_never_uploaded(s3, work, tm
     # as if killed after the local commit: the shard back in staging, not in the bucket's manifest
     st = StagedStore(f"s3://{prefix}", stage)
     st.bucket.download(first["file"], stage / first["file"])
-    st.bucket.put_json("manifest.json", {**_manifest(s3, prefix), "shards": [], "objects_done": []})
+    st.bucket.put_json("manifest.json", {**_manifest(s3, prefix), "shards": []})
     st.bucket.delete(first["file"])
     with open(stage / first["file"], "r+b") as f:  # one flipped byte
         f.seek(100)
@@ -296,8 +296,8 @@ def test_two_slices_on_two_staging_folders_publish_into_one_manifest(s3, work, t
     assert [p.returncode for p in procs] == [0, 0], outs
     m = _manifest(s3, prefix)
     assert [sh["index"] for sh in m["shards"]] == list(range(4)) and m["complete"], m
-    assert len(m["objects_done"]) == 8 and not m["failures"]
-    assert all(0 <= i < len(m["executions"]) for sh in m["shards"] for i in sh["object_execution"])
+    assert m["objects_done_count"] == 8 and not m["failures"]
+    assert all(0 <= i < len(m["executions"]) for sh in m["shards"] for i in sh["executions"])
 
 
 def test_refused_credentials_are_one_line_naming_the_location():
@@ -345,7 +345,7 @@ def test_a_full_staging_folder_is_a_setup_error_and_the_rerun_completes(s3, work
         r = subprocess.run(cmd, capture_output=True, text=True)
         assert r.returncode == 0, r.stdout + r.stderr
     m = _manifest(s3, prefix)
-    assert m["complete"] and len(m["objects_done"]) == 4 and not m["failures"]
+    assert m["complete"] and m["objects_done_count"] == 4 and not m["failures"]
 
 
 def test_a_staging_folder_serves_one_destination(rendered, work):

@@ -69,6 +69,7 @@ print(can(lambda: open(%r, "w").write("x")))
 print(can(lambda: open(%r, "w").write("x")))
 print(can(lambda: open("/dev/null", "w").write("x")))
 import numpy
+from orgdata.dataset.records import objects_done
 print("numpy", numpy.__name__)
 """ % (str(allowed / "a.txt"), str(other / "b.txt"), str(scratch / "w.txt"), str(allowed / "w.txt"))
     r = _confined(code, [str(allowed)], [str(scratch)])
@@ -271,7 +272,7 @@ def test_no_format_and_no_node_reads_outside_its_folder(hostile, tmp_path, monke
     failures = {f["object_id"]: f for f in m["failures"]}
     rows = shard_rows(tmp_path / "ds")
     warns = {oid: list(r["warnings"] or []) for (oid, _), r in rows.items()}
-    assert "plain/box.obj" in m["objects_done"] and not warns["plain/box.obj"]
+    assert "plain/box.obj" in objects_done(tmp_path / "ds") and not warns["plain/box.obj"]
     # a glTF buffer is the geometry's own data: refused, the object fails naming the path
     assert failures["gltf_buffer/box.gltf"]["class"] == "input", failures
     assert str(outside.resolve() / "canary.bin") in failures["gltf_buffer/box.gltf"]["reason"]
@@ -279,7 +280,7 @@ def test_no_format_and_no_node_reads_outside_its_folder(hostile, tmp_path, monke
     # every other object rendered, and says which file it named was not read
     for oid, name in {**BLENDER_MADE, "obj_mtllib/box.obj": "canary.mtl", "obj_map/box.obj": "canary.png",
                       "gltf_image/box.gltf": "canary.png", "usd_reference/scene.usda": "canary.usda"}.items():
-        assert oid in m["objects_done"], (oid, failures.get(oid))
+        assert oid in objects_done(tmp_path / "ds"), (oid, failures.get(oid))
         refused = [w for w in warns[oid] if w.startswith("reference-outside: ") and "job.sandbox" in w]
         assert any(str(outside.resolve() / name) in w or str(outside.resolve()) in w for w in refused), (oid, warns[oid])
     assert any("/etc/passwd" in w for w in warns["gn_passwd/scene.blend"]), warns["gn_passwd/scene.blend"]

@@ -22,6 +22,7 @@ from orgdata.errors import SetupError
 from orgdata.geometry.shapes import write_procedural_assets
 from orgdata.pipeline.run import render_dataset
 from orgdata.spec import load_spec
+from orgdata.dataset.records import objects_done
 
 SPEC = load_spec("test")
 ONE_VIEW = SPEC.with_overrides(views=1)
@@ -58,7 +59,7 @@ def test_gpu_requested_without_gpu_is_a_setup_error_then_cpu_resumes(tmp_path, t
     assert "This is a setup error: nothing was recorded against any object" in r.stderr
     assert r.stderr.count("finds no GPU") == 1  # said once, not once per object
     m = _manifest(out)
-    assert m["failures"] == [] and m["objects_done"] == [] and not m["complete"]
+    assert m["failures"] == [] and m["objects_done_count"] == 0 and not m["complete"]
     assert not list((out / "staging").glob("*.fail.json"))
     # validate does not pass the empty dataset
     v = _cli("validate", out)
@@ -68,7 +69,7 @@ def test_gpu_requested_without_gpu_is_a_setup_error_then_cpu_resumes(tmp_path, t
     assert r.returncode == 0, r.stdout + r.stderr
     assert "render: Cycles on the CPU (--device cpu)" in r.stderr
     m = _manifest(out)
-    assert len(m["objects_done"]) == 3 and m["complete"]
+    assert m["objects_done_count"] == 3 and m["complete"]
     t = pq.read_table(out / m["shards"][0]["file"], columns=["render_device", "blender_version",
                                                                "orgdata_version"])
     import bpy  # noqa: F401 - the version the rows must name
@@ -76,7 +77,8 @@ def test_gpu_requested_without_gpu_is_a_setup_error_then_cpu_resumes(tmp_path, t
     assert set(t.column("render_device").to_pylist()) == {"cpu"}
     assert set(t.column("blender_version").to_pylist()) == {sys.modules["bpy"].app.version_string}
     assert set(t.column("orgdata_version").to_pylist()) == {orgdata.__version__}
-    ex = m["executions"][m["shards"][0]["object_execution"][0]]
+    assert len(m["shards"][0]["executions"]) == 1
+    ex = m["executions"][m["shards"][0]["executions"][0]]
     assert ex == {"render_device": "cpu", "blender_version": sys.modules["bpy"].app.version_string,
                   "orgdata_version": orgdata.__version__}
     # auto on a machine without a GPU says it fell back
@@ -97,7 +99,7 @@ def test_missing_bpy_is_a_setup_error(tmp_path, three):
     assert r.returncode == 2, r.stdout + r.stderr
     assert "cannot import bpy" in r.stderr and "--renderer embree" in r.stderr
     m = _manifest(out)
-    assert m["failures"] == [] and m["objects_done"] == []
+    assert m["failures"] == [] and m["objects_done_count"] == 0
 
 
 @pytest.mark.blender
@@ -109,7 +111,7 @@ def test_spec_value_blender_refuses_is_a_setup_error(tmp_path, three):
     with pytest.raises(SetupError, match=r"view_transform.*Bogus"):
         render_dataset([three], out, bad, progress=False)
     m = _manifest(out)
-    assert m["failures"] == [] and m["objects_done"] == []
+    assert m["failures"] == [] and m["objects_done_count"] == 0
 
 
 def test_embree_with_gpu_is_a_usage_error(tmp_path, three):
@@ -181,7 +183,7 @@ def test_retry_failed_rewrites_the_shard_like_a_clean_run(tmp_path, three, monke
     assert r.returncode == 0, r.stdout + r.stderr
     m = _manifest(out)
     assert [f["object_id"] for f in m["failures"]] == ["broken.obj"]  # input is not retried by default
-    assert m["complete"] and m["retrying"] == {} and "shape_0002.obj" in m["objects_done"]
+    assert m["complete"] and m["retrying"] == {} and "shape_0002.obj" in objects_done(out)
     # the rewritten shard is byte-identical to the one a run without the crash wrote
     mc = _manifest(clean)
     assert [(sh["file"], sh["sha256"]) for sh in m["shards"]] == [(sh["file"], sh["sha256"]) for sh in mc["shards"]]
@@ -194,7 +196,7 @@ def test_retry_failed_rewrites_the_shard_like_a_clean_run(tmp_path, three, monke
              "--quiet", "--retry-failed", "--class", "input")
     assert r.returncode == 0, r.stderr
     m = _manifest(out)
-    assert m["failures"] == [] and len(m["objects_done"]) == 4 and m["complete"]
+    assert m["failures"] == [] and m["objects_done_count"] == 4 and m["complete"]
     assert _cli("validate", out).returncode == 0
     bad = _cli("render", three, "--out", out, "--renderer", "embree", "--retry-failed", "--class", "bogus")
     assert bad.returncode == 2 and "unknown failure classes" in bad.stderr

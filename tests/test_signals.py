@@ -126,7 +126,7 @@ def test_signal_stops_cleanly_and_the_resume_is_identical(work, reference, tmp_p
     assert not [k for k in before if k.startswith(("locks/", ".tmp/")) or k.endswith(".run.json")], before
     done = int(stopped[0].split("stopped by")[1].split(":")[1].split("of")[0])
     m = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").exists() else {}
-    assert done == len(m.get("objects_done", [])) + len(m.get("failures", []))
+    assert done == m.get("objects_done_count", 0) + len(m.get("failures", []))
     # the resume command it printed gives exactly the uninterrupted run's rows
     r = subprocess.run(_cmd(work, out), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr

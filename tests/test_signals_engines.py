@@ -62,4 +62,4 @@ def test_sigterm_ends_a_local_engine_with_the_driver(tmp_path, backend):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)  # without the fault
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "manifest.json").read_text())
-    assert m["complete"] and len(m["objects_done"]) == 4 and not m["failures"]
+    assert m["complete"] and m["objects_done_count"] == 4 and not m["failures"]

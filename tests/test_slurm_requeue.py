@@ -57,5 +57,5 @@ def test_signalled_array_task_requeues_itself_and_the_requeued_task_finishes(tmp
     assert r.returncode == 0, r.stderr
     assert "an earlier run of this Slurm job" in r.stderr
     m = json.loads((out / "manifest.json").read_text())
-    assert m["complete"] and len(m["objects_done"]) == 12
+    assert m["complete"] and m["objects_done_count"] == 12
     assert calls.read_text().split() == ["requeue", "500_0"]  # not requeued again

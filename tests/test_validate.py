@@ -151,8 +151,7 @@ def test_bad_values_and_bookkeeping(embree_dataset_copy):
     rewrite_shard(ds, damage)
     (ds / "shards" / ".shard-00001.parquet.123.part").write_bytes(b"x")
     m = json.loads((ds / "manifest.json").read_text())
-    m["objects_done"].remove("tower.obj")
-    m["shards"][0]["objects"].remove("tower.obj")
+    m["retrying"]["tower.obj"] = {"object_id": "tower.obj", "reason": "reopened"}  # yet complete
     (ds / "manifest.json").write_text(json.dumps(m))
     code, out = run_validate(ds, "--jobs", "2")
     assert code == 1

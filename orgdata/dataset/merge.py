@@ -7,15 +7,13 @@ committed and consistent, and say exactly what is missing otherwise.
 """
 from __future__ import annotations
 
-import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from ..fileio import atomic_write_json, sha256_file
-from .records import FailureClass
+from ..fileio import sha256_file
 from .store import DatasetStore
 
 __all__ = ["MergeReport", "merge_dataset"]
@@ -93,28 +91,33 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
     with store.lock():
         m = store.read_manifest()
         planned = {e.object_id: e.shard for e in entries}
-        failed = {f["object_id"] for f in m.get("failures", [])}
+        failed = m.failed_ids()
         keys: Counter = Counter()
         seen_objects: set[str] = set()
-        for sh in m.get("shards", []):
-            path = store.root / sh["file"]
+        for sh in m.shards:
+            path = store.root / sh.file
             if not path.exists():
-                rep.problems.append(f"shard {sh['index']}: {sh['file']} is in the manifest but missing")
+                rep.problems.append(f"shard {sh.index}: {sh.file} is in the manifest but missing")
                 continue
-            if path.stat().st_size != sh["bytes"]:
-                rep.problems.append(f"shard {sh['index']}: {path.stat().st_size} bytes on disk, "
-                                    f"{sh['bytes']} in the manifest")
-            if verify_sha256 and sha256_file(path) != sh["sha256"]:
-                rep.problems.append(f"shard {sh['index']}: sha256 differs from the manifest")
+            if path.stat().st_size != sh.bytes:
+                rep.problems.append(f"shard {sh.index}: {path.stat().st_size} bytes on disk, "
+                                    f"{sh.bytes} in the manifest")
+            if verify_sha256 and sha256_file(path) != sh.sha256:
+                rep.problems.append(f"shard {sh.index}: sha256 differs from the manifest")
             t = pq.read_table(path, columns=["object_id", "view"])
-            if t.num_rows != sh["rows"] or t.num_rows != plan.views * len(sh["objects"]):
-                rep.problems.append(f"shard {sh['index']}: {t.num_rows} rows, manifest says "
-                                    f"{sh['rows']} ({len(sh['objects'])} objects × {plan.views} views)")
-            wrong = [o for o in set(t.column("object_id").to_pylist()) if planned.get(o) != sh["index"]]
+            if t.num_rows != sh.rows or t.num_rows != plan.views * sh.object_count:
+                rep.problems.append(f"shard {sh.index}: {t.num_rows} rows, manifest says "
+                                    f"{sh.rows} ({sh.object_count} objects × {plan.views} views)")
+            held = set(t.column("object_id").to_pylist())
+            wrong = [o for o in held if planned.get(o) != sh.index]
             if wrong:
-                rep.problems.append(f"shard {sh['index']}: holds objects planned elsewhere, e.g. {wrong[0]}")
+                rep.problems.append(f"shard {sh.index}: holds objects planned elsewhere, e.g. {wrong[0]}")
+            listed = set(m.shard_object_ids(plan, sh.index))
+            if held != listed:
+                rep.problems.append(f"shard {sh.index}: its rows are of {len(held)} objects, the manifest "
+                                    f"counts {len(listed)} done (e.g. {sorted(held ^ listed)[0]})")
             keys.update(zip(t.column("object_id").to_pylist(), t.column("view").to_pylist()))
-            seen_objects |= set(sh["objects"])
+            seen_objects |= held & listed
             rep.rows += t.num_rows
         dups = [k for k, n in keys.items() if n > 1]
         if dups:
@@ -128,10 +131,9 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
                                 f"nor failed, e.g. {unaccounted[0]}")
         rep.objects_done = len(seen_objects)
         rep.failures = len(failed & set(planned))
-        for f in m.get("failures", []):
-            if f["object_id"] in planned:
-                c = FailureClass.of(f.get("class")).value
-                rep.failures_by_class[c] = rep.failures_by_class.get(c, 0) + 1
+        for f in m.failures:
+            if f.object_id in planned:
+                rep.failures_by_class[f.cls] = rep.failures_by_class.get(f.cls, 0) + 1
         # Leftovers of a duplicate run (an engine retried an object whose shard was already
         # committed): never read again, safe to remove.
         retrying = store.retrying(m)
@@ -141,7 +143,7 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
                     if p.exists():
                         p.unlink(missing_ok=True)
                         rep.cleaned += 1
-        m["complete"] = rep.complete and len(committed) == plan.num_shards and not retrying
-        m["merged"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        atomic_write_json(store.manifest_path, m, store.tmp_dir)
+        m.complete = rep.complete and len(committed) == plan.num_shards and not retrying
+        m.stamp("merged")
+        store.write_manifest(m)
     return rep

@@ -10,7 +10,7 @@ manifest is rewritten last with the new shard sizes and checksums. The source is
 """
 from __future__ import annotations
 
-import json
+import dataclasses
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -21,8 +21,8 @@ import pyarrow.parquet as pq
 
 from ..errors import ParameterError
 from . import format as fmt
-from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
-from .records import LEFT_OUT_FILE, Plan
+from ..fileio import atomic_path, atomic_write_bytes, sha256_file
+from .records import LEFT_OUT_FILE, Manifest, Plan
 from .store import DatasetStore, write_shard
 
 __all__ = ["MigrateReport", "MigrateRefused", "migrate_dataset", "migrate_record"]
@@ -88,7 +88,7 @@ def migrate_dataset(src, dst, progress: bool = True) -> MigrateReport:
 
     src, dst = Path(src), Path(dst)
     _check_places(src, dst)
-    manifest = json.loads((src / "manifest.json").read_text())
+    manifest = Manifest.read(src / "manifest.json")
     plan = Plan.read(src / "plan.json")
     rg_rows = int(plan.spec["job"]["row_group_rows"])
     rep = MigrateReport(str(src), str(dst))
@@ -99,9 +99,9 @@ def migrate_dataset(src, dst, progress: bool = True) -> MigrateReport:
         atomic_write_bytes(out.left_out_path, (src / LEFT_OUT_FILE).read_bytes(), out.tmp_dir)
     if (src / "logs").is_dir():  # failures point at their logs
         shutil.copytree(src / "logs", out.logs_dir, dirs_exist_ok=True)
-    shards = list(manifest.get("shards", []))
+    shards = list(manifest.shards)
     staged = sorted((src / "staging").glob("*.parquet")) if (src / "staging").is_dir() else []
-    total = sum(int(sh.get("rows", 0)) for sh in shards)
+    total = sum(sh.rows for sh in shards)
     bar = tqdm(total=total, unit="row", desc="migrate", disable=not progress)
 
     def convert(recs: list[dict], where: str) -> list[dict]:
@@ -120,27 +120,27 @@ def migrate_dataset(src, dst, progress: bool = True) -> MigrateReport:
 
     new_shards = []
     for sh in shards:
-        path = src / sh["file"]
+        path = src / sh.file
         try:
             pf = pq.ParquetFile(path)
             recs = []
             for g in range(pf.num_row_groups):
                 part = pf.read_row_group(g).to_pylist()
-                recs += convert(part, sh["file"])
+                recs += convert(part, sh.file)
                 bar.update(len(part))
             table = pa.Table.from_pylist(recs, schema=fmt.SCHEMA)
-            final = dst / sh["file"]
+            final = dst / sh.file
             final.parent.mkdir(parents=True, exist_ok=True)
             write_shard(table, final, out.tmp_dir, rg_rows)
         except Exception as e:  # noqa: BLE001
-            rep.problems.append(f"shard {sh['file']}: not converted ({type(e).__name__}: {e})")
+            rep.problems.append(f"shard {sh.file}: not converted ({type(e).__name__}: {e})")
             continue
         rep.shards += 1
         rep.rows += table.num_rows
         rep.bytes_before += path.stat().st_size
         rep.bytes_after += final.stat().st_size
-        new_shards.append({**sh, "rows": table.num_rows, "bytes": final.stat().st_size,
-                           "sha256": sha256_file(final)})
+        new_shards.append(dataclasses.replace(sh, rows=table.num_rows, bytes=final.stat().st_size,
+                                              sha256=sha256_file(final)))
     bar.close()
     # an unfinished run: its staged objects (rows and failures) are part of what resume commits
     if (src / "staging").is_dir():
@@ -155,12 +155,11 @@ def migrate_dataset(src, dst, progress: bool = True) -> MigrateReport:
         for p in (src / "staging").iterdir():
             if p.name.endswith((".fail.json", ".retry")):  # run markers belong to live runs: not copied
                 shutil.copy2(p, out.staging_dir / p.name)
-    m = dict(manifest)
-    m["shards"] = new_shards
-    m["format_version"] = fmt.FORMAT_VERSION
-    m["migrated"] = {"from": str(src.resolve()), "format_version": manifest.get("format_version"),
-                     "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    m = dataclasses.replace(manifest, shards=new_shards, format_version=fmt.FORMAT_VERSION,
+                            extra={**manifest.extra, "migrated": {
+                                "from": str(src.resolve()), "format_version": manifest.format_version,
+                                "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}})
     if rep.problems:
-        m["complete"] = False
-    atomic_write_json(out.manifest_path, m, out.tmp_dir)
+        m.complete = False
+    out.write_manifest(m)
     return rep

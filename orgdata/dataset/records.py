@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import enum
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["FailureClass", "Failure", "PlanObject", "Plan", "Manifest", "LeftOutList",
+__all__ = ["FailureClass", "Failure", "PlanObject", "Plan", "Manifest", "ShardRecord", "LeftOutList",
+           "done_ids_json", "shard_ids_json", "read_json_tolerant", "objects_done",
            "LEFT_OUT_FILE", "read_left_out", "write_left_out", "failures_by_class"]
 
 #: The side file that lists the files left out (written once, when the dataset is created).
@@ -35,14 +37,20 @@ class FailureClass(str, enum.Enum):
     INTERNAL = "internal"
 
     @classmethod
+    def default(cls) -> "FailureClass":
+        """The class of a record that names none (or one this orgdata does not know): the one
+        default every reader applies (run summary, ``stats``, ``validate``, ``merge``, repair)."""
+        return cls.INTERNAL
+
+    @classmethod
     def of(cls, value) -> "FailureClass":
-        """The class a record's ``class`` value stands for: missing or unknown → ``internal``."""
+        """The class a record's ``class`` value stands for: missing or unknown → :meth:`default`."""
         if isinstance(value, cls):
             return value
         try:
             return cls(value)
         except ValueError:
-            return cls.INTERNAL
+            return cls.default()
 
     def __str__(self) -> str:
         return self.value
@@ -58,7 +66,7 @@ class Failure:
     object_id: str
     source: str = ""
     reason: str = ""
-    failure_class: FailureClass = FailureClass.INTERNAL
+    failure_class: FailureClass = field(default_factory=FailureClass.default)
     log: str | None = None
     execution: dict | int | None = None
     attempts: int | None = None
@@ -180,35 +188,252 @@ class Plan:
 
 
 @dataclass
+class ShardRecord:
+    """One committed shard in the manifest: ``file`` relative to the dataset, its ``rows``,
+    ``bytes`` and ``sha256``, how many objects it holds (``object_count``) and the distinct
+    indices into the manifest's ``executions`` table of what rendered them (``executions``).
+    Which objects it holds is not listed: the plan's members of the shard less its failures and
+    reopened objects (:meth:`Manifest.done_ids`); the rows name them too. Shards of older
+    manifests listed them (``objects``, ``object_execution``): read, written back in this form."""
+
+    index: int
+    file: str
+    rows: int
+    bytes: int | None
+    sha256: str
+    object_count: int
+    executions: list[int] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+    _KEYS = ("index", "file", "rows", "bytes", "sha256", "object_count", "executions", "objects",
+             "object_execution")
+
+    @classmethod
+    def from_json(cls, d: dict) -> "ShardRecord":
+        if "object_count" in d:
+            count, ex = int(d["object_count"]), list(d.get("executions") or [])
+        else:  # an older manifest: the lists
+            count = len(d.get("objects") or [])
+            ex = sorted({i for i in d.get("object_execution") or [] if isinstance(i, int)})
+        return cls(index=int(d["index"]), file=d["file"], rows=int(d.get("rows", 0)),
+                   bytes=None if d.get("bytes") is None else int(d["bytes"]), sha256=d.get("sha256", ""),
+                   object_count=count, executions=ex,
+                   extra={k: v for k, v in d.items() if k not in cls._KEYS})
+
+    def to_json(self) -> dict:
+        return {"index": self.index, "file": self.file, "rows": self.rows, "bytes": self.bytes,
+                "sha256": self.sha256, "object_count": self.object_count, "executions": self.executions,
+                **self.extra}
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+@dataclass
 class Manifest:
-    """A new ``manifest.json`` (what is done: shards, objects done, failures, executions). The
-    files left out are counted here (``left_out_count``) and listed in :data:`LEFT_OUT_FILE`;
-    manifests of older datasets list them inline (``left_out``), read by :func:`read_left_out`."""
+    """``manifest.json``: what is done (committed shards, empty shards, failures, reopened
+    failures, the table of distinct execution records). Rewritten at every commit, so it holds
+    counts and per-shard facts, never a per-object list of the objects done: those are the
+    plan's members of the committed shards less the failed and reopened ones
+    (:meth:`done_ids`). The files left out are counted (``left_out_count``) and listed in
+    :data:`LEFT_OUT_FILE`; manifests of older datasets list them inline (``left_out``, kept in
+    ``extra``), read by :func:`read_left_out`. Timestamps: ``created``, and ``updated``,
+    ``merged``, ``repaired`` once a commit, merge or repair wrote it."""
 
     orgdata_version: str
     format_version: int
-    plan: Plan
+    spec: dict
+    spec_hash: str
+    seed: int
+    views: int
+    renderer: str
+    objects_planned: int
+    num_shards: int
+    shards: list[ShardRecord] = field(default_factory=list)
+    empty_shards: list[int] = field(default_factory=list)
+    failures: list[Failure] = field(default_factory=list)
+    executions: list[dict] = field(default_factory=list)
+    retrying: dict[str, Failure] = field(default_factory=dict)
     left_out_count: int = 0
+    left_out_file: str | None = LEFT_OUT_FILE
+    complete: bool = False
     created: str = ""
+    updated: str | None = None
+    merged: str | None = None
+    repaired: str | None = None
+    #: import warnings of objects (written by older orgdata only; the rows carry them now)
+    warnings: list[dict] | None = None
+    extra: dict = field(default_factory=dict)
+
+    _KEYS = ("orgdata_version", "format_version", "spec", "spec_hash", "seed", "views", "renderer",
+             "objects_planned", "num_shards", "shards", "empty_shards", "objects_done", "objects_done_count",
+             "failures", "executions", "retrying", "left_out_count", "left_out_file", "complete", "created",
+             "updated", "merged", "repaired", "warnings")
+
+    @classmethod
+    def new(cls, plan: Plan, orgdata_version: str, format_version: int, left_out_count: int = 0,
+            created: str | None = None) -> "Manifest":
+        """The empty manifest of a new dataset planned as ``plan``."""
+        return cls(orgdata_version, format_version, plan.spec, plan.spec_hash, plan.seed, plan.views,
+                   plan.renderer_name, len(plan.objects), plan.num_shards, left_out_count=left_out_count,
+                   created=_now() if created is None else created)
+
+    # --- the one reader and the one writer --------------------------------------------------
+    @classmethod
+    def from_json(cls, d: dict) -> "Manifest":
+        """Read any manifest orgdata wrote (older ones list ``objects_done`` and each shard's
+        objects: those lists are not kept, they follow from the plan)."""
+        return cls(orgdata_version=d.get("orgdata_version", ""), format_version=int(d.get("format_version", 0)),
+                   spec=d.get("spec") or {}, spec_hash=d.get("spec_hash", ""), seed=int(d.get("seed", 0)),
+                   views=int(d.get("views", 0)), renderer=d.get("renderer") or "blender",
+                   objects_planned=int(d.get("objects_planned", 0)), num_shards=int(d.get("num_shards", 0)),
+                   shards=[ShardRecord.from_json(s) for s in d.get("shards", [])],
+                   empty_shards=[int(i) for i in d.get("empty_shards", [])],
+                   failures=[Failure.from_json(f) for f in d.get("failures", [])],
+                   executions=list(d.get("executions", [])),
+                   retrying={k: Failure.from_json(v) for k, v in d.get("retrying", {}).items()},
+                   left_out_count=int(d.get("left_out_count", len(d.get("left_out", [])))),
+                   left_out_file=d.get("left_out_file"), complete=bool(d.get("complete", False)),
+                   created=d.get("created", ""), updated=d.get("updated"), merged=d.get("merged"),
+                   repaired=d.get("repaired"), warnings=d.get("warnings"),
+                   extra={k: v for k, v in d.items() if k not in cls._KEYS})
 
     def to_json(self) -> dict:
-        p = self.plan
-        return {"orgdata_version": self.orgdata_version, "format_version": self.format_version,
-                "spec": p.spec, "spec_hash": p.spec_hash, "seed": p.seed, "views": p.views,
-                "renderer": p.renderer_name, "objects_planned": len(p.objects), "num_shards": p.num_shards,
-                "shards": [], "empty_shards": [], "objects_done": [], "failures": [],
-                "executions": [], "retrying": {}, "left_out_count": self.left_out_count,
-                "left_out_file": LEFT_OUT_FILE, "complete": False, "created": self.created}
+        out = {"orgdata_version": self.orgdata_version, "format_version": self.format_version,
+               "spec": self.spec, "spec_hash": self.spec_hash, "seed": self.seed, "views": self.views,
+               "renderer": self.renderer, "objects_planned": self.objects_planned,
+               "num_shards": self.num_shards, "shards": [s.to_json() for s in self.shards],
+               "empty_shards": self.empty_shards, "objects_done_count": self.objects_done_count,
+               "failures": [f.to_json() for f in self.failures], "executions": self.executions,
+               "retrying": {k: v.to_json() for k, v in self.retrying.items()},
+               "left_out_count": self.left_out_count}
+        if self.left_out_file is not None:
+            out["left_out_file"] = self.left_out_file
+        out.update(complete=self.complete, created=self.created)
+        for k in ("updated", "merged", "repaired", "warnings"):
+            if getattr(self, k) is not None:
+                out[k] = getattr(self, k)
+        return {**out, **self.extra}
 
-    @staticmethod
-    def failures(m: dict) -> list[Failure]:
-        """The manifest ``m``'s failure records."""
-        return [Failure.from_json(f) for f in m.get("failures", [])]
+    @classmethod
+    def read(cls, path: Path) -> "Manifest | None":
+        """The manifest at ``path``, None when there is none. Raises ``ValueError`` (a
+        ``json.JSONDecodeError``, or naming what is wrong) when it is not a manifest's JSON."""
+        path = Path(path)
+        if not path.exists():
+            return None
+        d = json.loads(path.read_bytes())
+        if not isinstance(d, dict):
+            raise ValueError("not a JSON object")
+        return cls.from_json(d)
 
-    @staticmethod
-    def retrying(m: dict) -> dict[str, Failure]:
-        """The records of the objects ``--retry-failed`` reopened (not committed again yet)."""
-        return {k: Failure.from_json(v) for k, v in m.get("retrying", {}).items()}
+    def write(self, path: Path, tmp_dir: Path | None = None) -> None:
+        from ..fileio import atomic_write_json
+
+        atomic_write_json(path, self.to_json(), tmp_dir)
+
+    def copy(self) -> "Manifest":
+        return Manifest.from_json(json.loads(json.dumps(self.to_json())))
+
+    # --- what it says -------------------------------------------------------------------------
+    @property
+    def objects_done_count(self) -> int:
+        return sum(s.object_count for s in self.shards)
+
+    def committed_shards(self) -> set[int]:
+        """Shards committed: with a file, or empty (every object failed)."""
+        return {s.index for s in self.shards} | set(self.empty_shards)
+
+    def shard(self, index: int) -> ShardRecord | None:
+        return next((s for s in self.shards if s.index == index), None)
+
+    def failed_ids(self) -> set[str]:
+        return {f.object_id for f in self.failures}
+
+    def done_ids(self, plan: Plan) -> list[str]:
+        """The objects done (all their views in the shards), sorted: the members of committed
+        shards that are neither recorded failures nor reopened by ``--retry-failed``."""
+        shards = {s.index for s in self.shards}
+        not_done = self.failed_ids() | set(self.retrying)
+        return sorted(o.object_id for o in plan.objects if o.shard in shards and o.object_id not in not_done)
+
+    def shard_object_ids(self, plan: Plan, index: int) -> list[str]:
+        """The objects whose rows committed shard ``index`` holds, in plan order."""
+        not_done = self.failed_ids() | set(self.retrying)
+        return [o.object_id for o in plan.objects if o.shard == index and o.object_id not in not_done]
+
+    # --- edits ---------------------------------------------------------------------------------
+    def execution_index(self, execution: dict | None) -> int | None:
+        """The index of ``execution`` in the table of distinct execution records (appended when new)."""
+        if not execution:
+            return None
+        if execution not in self.executions:
+            self.executions.append(execution)
+        return self.executions.index(execution)
+
+    def put_shard(self, shard: ShardRecord) -> None:
+        """List ``shard`` (replacing the record of the same index), in index order."""
+        self.drop_shards({shard.index})
+        self.shards.append(shard)
+        self.shards.sort(key=lambda s: s.index)
+
+    def mark_empty(self, index: int) -> None:
+        self.drop_shards({index})
+        self.empty_shards = sorted(set(self.empty_shards) | {index})
+
+    def drop_shards(self, indices: set[int]) -> None:
+        """Take the shards ``indices`` out (record and empty mark): they are not committed."""
+        self.shards = [s for s in self.shards if s.index not in indices]
+        self.empty_shards = [i for i in self.empty_shards if i not in indices]
+
+    def add_failures(self, failures: list[Failure]) -> None:
+        """Record ``failures`` (an object already recorded keeps its record), sorted by object."""
+        known = self.failed_ids()
+        self.failures += [f for f in failures if f.object_id not in known]
+        self.failures.sort(key=lambda f: f.object_id)
+
+    def stamp(self, what: str = "updated") -> None:
+        """Set the time of the last ``updated`` (commit), ``merged`` or ``repaired``."""
+        setattr(self, what, _now())
+
+
+def done_ids_json(manifest: dict, plan: dict) -> set[str]:
+    """The objects done by a manifest and plan given as JSON that may be damaged (``validate``
+    reports damage rather than raising): an older manifest's ``objects_done`` list, else the
+    plan's members of the listed shards less failures and reopened objects."""
+    if isinstance(manifest.get("objects_done"), list):
+        return set(manifest["objects_done"])
+    shards = {int(s["index"]) for s in manifest.get("shards", []) if isinstance(s, dict) and "index" in s}
+    not_done = ({f.get("object_id") for f in manifest.get("failures", []) if isinstance(f, dict)}
+                | set(manifest.get("retrying", {})))
+    return {o[0] for o in plan.get("objects", []) if int(o[2]) in shards and o[0] not in not_done}
+
+
+def shard_ids_json(shard: dict, manifest: dict, plan: dict) -> set[str] | None:
+    """The objects a listed shard (JSON, as in ``validate``) should hold rows of: an older
+    manifest's list, else the plan's members less failures and reopened objects; None when the
+    plan does not say."""
+    if isinstance(shard.get("objects"), list):
+        return set(shard["objects"])
+    if not plan.get("objects") or "index" not in shard:
+        return None
+    not_done = ({f.get("object_id") for f in manifest.get("failures", []) if isinstance(f, dict)}
+                | set(manifest.get("retrying", {})))
+    return {o[0] for o in plan["objects"] if int(o[2]) == int(shard["index"]) and o[0] not in not_done}
+
+
+def read_json_tolerant(path: Path):
+    """The JSON value at ``path`` for a reader that reports damage rather than raising
+    (``validate``): raises ``OSError``/``ValueError`` as ``json`` does."""
+    return json.loads(Path(path).read_text())
+
+
+def objects_done(root: Path) -> list[str]:
+    """The objects a dataset folder ``root`` has done (sorted), from its plan and manifest."""
+    plan = Plan.read(Path(root) / "plan.json")
+    m = Manifest.read(Path(root) / "manifest.json")
+    return [] if plan is None or m is None else m.done_ids(plan)
 
 
 @dataclass(frozen=True)
@@ -226,12 +451,14 @@ class LeftOutList:
         return list(self.items)
 
 
-def read_left_out(root: Path, manifest: dict | None = None) -> list[dict]:
+def read_left_out(root: Path, manifest: "Manifest | dict | None" = None) -> list[dict]:
     """The files a dataset left out (``{"path", "reason"}`` each): its :data:`LEFT_OUT_FILE`, or
     the list inline in the manifest ``manifest`` of a dataset made before the side file."""
     p = Path(root) / LEFT_OUT_FILE
     if p.is_file():
         return json.loads(p.read_text())
+    if isinstance(manifest, Manifest):
+        manifest = manifest.extra
     return list((manifest or {}).get("left_out", []))
 
 

@@ -18,13 +18,12 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
-from .records import Failure, FailureClass, Plan
-from .store import DatasetStore, ManifestDamaged
+from ..fileio import atomic_write_bytes, sha256_file
+from .records import Failure, FailureClass, Plan, ShardRecord
+from .store import EXECUTION_KEYS, DatasetStore, ManifestDamaged
 
 __all__ = ["repair_dataset", "RepairReport"]
 
-_EXEC_KEYS = ("render_device", "blender_version", "orgdata_version")
 
 
 @dataclass
@@ -68,7 +67,7 @@ def _move_aside(store: DatasetStore, path: Path) -> Path:
 def _read_shard(path: Path, verify: bool):
     """The shard's object_id/view/spec_hash/execution columns; under ``verify`` every page is
     read and its checksum checked."""
-    cols = ["object_id", "view", "spec_hash", *_EXEC_KEYS]
+    cols = ["object_id", "view", "spec_hash", *EXECUTION_KEYS]
     if verify:
         return pq.read_table(path, page_checksum_verification=True).select(cols)
     return pq.read_table(path, columns=cols)
@@ -90,17 +89,17 @@ def repair_dataset(root: str | Path, verify: bool = False) -> RepairReport:
             manifest = store.read_manifest()
             damaged = False
         except ManifestDamaged:
-            manifest, damaged = {}, True
-        if manifest:
+            manifest, damaged = None, True
+        if manifest is not None:
             for problem in store.check_committed(plan, set(range(plan.num_shards)), verify=verify):
                 rep.fixed.append(f"{problem}: taken out of the manifest, its objects are rendered again")
         else:
             _rebuild(store, plan, verify, damaged, rep)
         m = store.read_manifest()
-    rep.shards = len(m.get("shards", []))
-    rep.objects_done = len(m.get("objects_done", []))
-    rep.rows = sum(int(s.get("rows", 0)) for s in m.get("shards", []))
-    rep.complete = bool(m.get("complete"))
+    rep.shards = len(m.shards)
+    rep.objects_done = m.objects_done_count
+    rep.rows = sum(s.rows for s in m.shards)
+    rep.complete = m.complete
     return rep
 
 
@@ -140,28 +139,18 @@ def _rebuild(store: DatasetStore, plan: Plan, verify: bool, damaged: bool, rep: 
                              f"{kept.relative_to(store.root)}, its objects are rendered again")
             continue
         done = [o for o in member_ids if o in have]
-        first = {}
-        for i, o in enumerate(ids):
-            first.setdefault(o, i)
-        exec_idx = []
-        for o in done:
-            row = {k: t.column(k)[first[o]].as_py() or "" for k in _EXEC_KEYS}
-            exec_idx.append(store._execution_index(m, row))
-        m["shards"].append({"index": index, "file": f"shards/{path.name}", "rows": t.num_rows,
-                            "bytes": path.stat().st_size, "sha256": sha256_file(path), "objects": done,
-                            "object_execution": exec_idx})
-        m["objects_done"] += done
         for oid in (o for o in member_ids if o not in have):  # a failure the lost manifest recorded
             if store.is_staged(oid):
                 continue
-            m["retrying"][oid] = Failure(oid, reason="failure record lost with manifest.json",
-                                         failure_class=FailureClass.INTERNAL, attempts=0).to_json()
+            m.retrying[oid] = Failure(oid, reason="failure record lost with manifest.json",
+                                      failure_class=FailureClass.default(), attempts=0)
             atomic_write_bytes(store.retry_marker_path(oid), b"", store.tmp_dir)
-    m["shards"].sort(key=lambda s: s["index"])
-    m["objects_done"] = sorted(set(m["objects_done"]))
-    committed = {s["index"] for s in m["shards"]}
+        m.put_shard(ShardRecord(index=index, file=f"shards/{path.name}", rows=t.num_rows,
+                                bytes=path.stat().st_size, sha256=sha256_file(path), object_count=len(done),
+                                executions=store.execution_indices(m, t)))
+    committed = {s.index for s in m.shards}
     absent = [i for i in range(plan.num_shards) if i not in committed]
-    reopened = sorted(m["retrying"])
+    reopened = sorted(m.retrying)
     if reopened:
         rep.lost.append(f"the failure records of {len(reopened)} objects of committed shards (e.g. "
                         f"{reopened[0]}): the next render tries them again and rewrites their shards")
@@ -173,6 +162,6 @@ def _rebuild(store: DatasetStore, plan: Plan, verify: bool, damaged: bool, rep: 
                     "objects, and the manifest's creation time")
     if not store.left_out_path.is_file():  # (the side file, when there is one, is kept as it is)
         rep.lost.append("the list of files left out (an older dataset kept it in manifest.json only)")
-    m["complete"] = not absent and not m["retrying"]
-    m["repaired"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    atomic_write_json(store.manifest_path, m, store.tmp_dir)
+    m.complete = not absent and not m.retrying
+    m.stamp("repaired")
+    store.write_manifest(m)

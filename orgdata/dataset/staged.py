@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import dataclasses
 import hashlib
 import json
 import random
@@ -58,8 +59,8 @@ import pyarrow as pa
 
 from ..errors import ParameterError, SetupError
 from .remote import is_remote, join, s3_settings
-from ..fileio import atomic_write_bytes, atomic_write_json, sha256_file
-from .records import LEFT_OUT_FILE, Plan
+from ..fileio import atomic_write_bytes, sha256_file
+from .records import LEFT_OUT_FILE, Failure, Manifest, Plan, ShardRecord
 from .store import DatasetLocked, DatasetStore, PlanMismatch, RunLock, slice_shards
 
 __all__ = ["RemoteUnavailable", "Conflict", "Bucket", "StagedStore", "RemoteRunLock", "overlay",
@@ -232,48 +233,42 @@ def default_stage_dir(location: str) -> Path:
     return Path(tempfile.gettempdir()) / "orgdata-stage" / f"{bucket}-{h}"
 
 
-def overlay(base: dict, top: dict, shards: set[int], members: set[str]) -> dict:
+def overlay(base: Manifest | None, top: Manifest | None, shards: set[int], members: set[str]) -> Manifest | None:
     """``base`` with the state of ``shards`` (whose objects are ``members``) taken from ``top``:
-    their shard entries, empty-shard marks, done objects, failures, reopened failures and
-    warnings. Indices into the table of execution records are mapped onto ``base``'s table.
-    Either manifest may be empty (``{}``: the other's top-level fields are used)."""
-    if not base:
-        return json.loads(json.dumps(top))
-    out = json.loads(json.dumps(base))
-    table = out.setdefault("executions", [])
-    theirs = top.get("executions", [])
+    their shard records, empty-shard marks, failures, reopened failures and warnings. Indices
+    into the table of execution records are mapped onto ``base``'s table. Either manifest may
+    be None (none yet: the other's top-level fields are used). Returns a new manifest."""
+    if base is None:
+        return None if top is None else top.copy()
+    out = base.copy()
+    if top is None:
+        return out
+    theirs = top.executions
 
     def ex(i):
         if not isinstance(i, int) or not 0 <= i < len(theirs):
             return i
-        if theirs[i] not in table:
-            table.append(theirs[i])
-        return table.index(theirs[i])
+        return out.execution_index(theirs[i])
 
-    def fail(f: dict) -> dict:
-        return {**f, "execution": ex(f.get("execution"))} if "execution" in f else dict(f)
+    def fail(f: Failure) -> Failure:
+        return dataclasses.replace(f, execution=ex(f.execution), extra=dict(f.extra))
 
-    mine = [dict(sh, object_execution=[ex(i) for i in sh.get("object_execution") or []])
-            for sh in top.get("shards", []) if int(sh["index"]) in shards]
-    out["shards"] = sorted([sh for sh in out.get("shards", []) if int(sh["index"]) not in shards] + mine,
-                           key=lambda sh: int(sh["index"]))
-    out["empty_shards"] = sorted({i for i in out.get("empty_shards", []) if i not in shards}
-                                 | {i for i in top.get("empty_shards", []) if i in shards})
-    out["objects_done"] = sorted({o for o in out.get("objects_done", []) if o not in members}
-                                 | {o for o in top.get("objects_done", []) if o in members})
-    out["failures"] = sorted([f for f in out.get("failures", []) if f["object_id"] not in members]
-                             + [fail(f) for f in top.get("failures", []) if f["object_id"] in members],
-                             key=lambda f: f["object_id"])
-    out["retrying"] = {**{k: v for k, v in out.get("retrying", {}).items() if k not in members},
-                       **{k: fail(v) for k, v in top.get("retrying", {}).items() if k in members}}
-    if "warnings" in out or "warnings" in top:
-        out["warnings"] = ([w for w in out.get("warnings", []) if w.get("object_id") not in members]
-                           + [w for w in top.get("warnings", []) if w.get("object_id") in members])
-    committed = {int(s["index"]) for s in out["shards"]} | set(out["empty_shards"])
-    out["complete"] = len(committed) == int(out.get("num_shards", top.get("num_shards", -1))) \
-        and not out["retrying"]
-    if top.get("updated"):
-        out["updated"] = top["updated"]
+    mine = [dataclasses.replace(sh, executions=sorted({ex(i) for i in sh.executions}), extra=dict(sh.extra))
+            for sh in top.shards if sh.index in shards]
+    out.shards = sorted([sh for sh in out.shards if sh.index not in shards] + mine, key=lambda sh: sh.index)
+    out.empty_shards = sorted({i for i in out.empty_shards if i not in shards}
+                              | {i for i in top.empty_shards if i in shards})
+    out.failures = sorted([f for f in out.failures if f.object_id not in members]
+                          + [fail(f) for f in top.failures if f.object_id in members],
+                          key=lambda f: f.object_id)
+    out.retrying = {**{k: v for k, v in out.retrying.items() if k not in members},
+                    **{k: fail(v) for k, v in top.retrying.items() if k in members}}
+    if out.warnings is not None or top.warnings is not None:
+        out.warnings = ([w for w in out.warnings or [] if w.get("object_id") not in members]
+                        + [w for w in top.warnings or [] if w.get("object_id") in members])
+    out.complete = len(out.committed_shards()) == (out.num_shards or top.num_shards) and not out.retrying
+    if top.updated:
+        out.updated = top.updated
     return out
 
 
@@ -326,24 +321,28 @@ class StagedStore(DatasetStore):
                 data, _ = self.bucket.get(LEFT_OUT_FILE)
                 if data is not None:
                     atomic_write_bytes(self.left_out_path, data, self.tmp_dir)
-            remote_m, _ = self.bucket.get_json("manifest.json")
+            remote_m = self._remote_manifest()[0]
             plan = remote_plan or local_plan
-            if remote_m and plan is not None:
+            if remote_m is not None and plan is not None:
                 local_m = self.read_manifest()
                 pending = self._pending(local_m, remote_m)
                 members = {e.object_id for s in pending for e in self.shard_members(plan, s)}
-                atomic_write_json(self.manifest_path, overlay(remote_m, local_m, pending, members)
-                                  if local_m else remote_m, self.tmp_dir)
+                self.write_manifest(overlay(remote_m, local_m, pending, members) if local_m else remote_m)
         self._synced = True
 
-    def _pending(self, local_m: dict, remote_m: dict | None) -> set[int]:
+    def _remote_manifest(self) -> tuple[Manifest | None, str | None]:
+        """The bucket's manifest (None: none yet) and its etag."""
+        d, etag = self.bucket.get_json("manifest.json")
+        return (Manifest.from_json(d) if d else None), etag
+
+    def _pending(self, local_m: Manifest | None, remote_m: Manifest | None) -> set[int]:
         """Shards committed here that the bucket's manifest does not list as they are here."""
-        if not local_m:
+        if local_m is None:
             return set()
         # a shard whose file is here can still be uploaded; one that is neither here nor in the
         # bucket's manifest is lost (its objects are rendered again), never listed
-        out = {int(sh["index"]) for sh in local_m.get("shards", []) if (self.root / sh["file"]).is_file()}
-        return out | (set(local_m.get("empty_shards", [])) - set((remote_m or {}).get("empty_shards", [])))
+        out = {sh.index for sh in local_m.shards if (self.root / sh.file).is_file()}
+        return out | (set(local_m.empty_shards) - set(remote_m.empty_shards if remote_m else ()))
 
     # --- staging folder → bucket ---------------------------------------------------------------
     def publish(self) -> None:
@@ -358,16 +357,16 @@ class StagedStore(DatasetStore):
         with self.lock():
             plan = self.read_plan()
             m = self.read_manifest()
-            if plan is None or not m:
+            if plan is None or m is None:
                 return set()
             uploaded, damaged = [], set()
-            for sh in m.get("shards", []):
-                path = self.root / sh["file"]
+            for sh in m.shards:
+                path = self.root / sh.file
                 if path.is_file():
-                    if sha256_file(path) != sh["sha256"]:  # changed since it was closed: never uploaded
-                        damaged.add(int(sh["index"]))
+                    if sha256_file(path) != sh.sha256:  # changed since it was closed: never uploaded
+                        damaged.add(sh.index)
                         continue
-                    self.bucket.put_file(sh["file"], path, sh["sha256"])
+                    self.bucket.put_file(sh.file, path, sh.sha256)
                     uploaded.append(path)
             if damaged:
                 return damaged
@@ -377,10 +376,11 @@ class StagedStore(DatasetStore):
             shards = self.my_shards if self.my_shards is not None else set(range(plan.num_shards))
             members = {e.object_id for s in shards for e in self.shard_members(plan, s)}
             for attempt in range(50):
-                remote_m, etag = self.bucket.get_json("manifest.json")
-                new = overlay(remote_m or {}, m, shards, members)
+                remote_m, etag = self._remote_manifest()
+                new = overlay(remote_m, m, shards, members) if remote_m is not None else m
                 try:
-                    self.bucket.put_json("manifest.json", new, if_match=etag, if_none_match=etag is None)
+                    self.bucket.put_json("manifest.json", new.to_json(), if_match=etag,
+                                         if_none_match=etag is None)
                     break
                 except Conflict:  # another slice published meanwhile: merge into its version
                     time.sleep(random.uniform(0.05, 0.5))
@@ -392,11 +392,11 @@ class StagedStore(DatasetStore):
             self._publish_logs(m, members)
         return set()
 
-    def _publish_logs(self, m: dict, members: set[str]) -> None:
+    def _publish_logs(self, m: Manifest, members: set[str]) -> None:
         """Upload the logs the manifest's failures of this run's objects name (once each)."""
-        for f in m.get("failures", []):
-            log = f.get("log")
-            if f["object_id"] in members and log and log not in self._logs_up and (self.root / log).is_file():
+        for f in m.failures:
+            log = f.log
+            if f.object_id in members and log and log not in self._logs_up and (self.root / log).is_file():
                 data = (self.root / log).read_bytes()
                 self.bucket.put_bytes(log, data)
                 self._logs_up.add(log)
@@ -420,7 +420,7 @@ class StagedStore(DatasetStore):
                                f"another run meanwhile); the staging folder {self.root} was planned differently")
         return out
 
-    def ensure_manifest(self, plan: Plan, left_out=None) -> dict:
+    def ensure_manifest(self, plan: Plan, left_out=None) -> Manifest:
         out = super().ensure_manifest(plan, left_out)
         if self.left_out_path.is_file():  # written once: uploaded unless the bucket has one
             with contextlib.suppress(Conflict):
@@ -457,35 +457,35 @@ class StagedStore(DatasetStore):
         return self.run_lock_held
 
     # --- committed shards live in the bucket (or here, until uploaded) ---------------------------
-    def committed_size(self, sh: dict) -> int | None:
-        if (self.root / sh["file"]).is_file():
+    def committed_size(self, sh: ShardRecord) -> int | None:
+        if (self.root / sh.file).is_file():
             return super().committed_size(sh)
         if self._remote_sizes is None or time.monotonic() - self._listed_at > _LISTING_FRESH_S:
             self._remote_sizes, self._listed_at = self.bucket.list("shards"), time.monotonic()
-        got = self._remote_sizes.get(sh["file"])
+        got = self._remote_sizes.get(sh.file)
         return got[0] if got else None
 
-    def committed_sha256(self, sh: dict) -> str:
-        if (self.root / sh["file"]).is_file():
+    def committed_sha256(self, sh: ShardRecord) -> str:
+        if (self.root / sh.file).is_file():
             return super().committed_sha256(sh)
         with self._fetched(sh) as p:
             return sha256_file(p)
 
-    def read_committed(self, sh: dict) -> pa.Table:
-        if (self.root / sh["file"]).is_file():
+    def read_committed(self, sh: ShardRecord) -> pa.Table:
+        if (self.root / sh.file).is_file():
             return super().read_committed(sh)
         with self._fetched(sh) as p:
             return self._read_rows(p)
 
     @contextlib.contextmanager
-    def _fetched(self, sh: dict):
+    def _fetched(self, sh: ShardRecord):
         self.tmp_dir.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=self.tmp_dir) as d:
-            p = Path(d) / Path(sh["file"]).name
-            self.bucket.download(sh["file"], p)
+            p = Path(d) / Path(sh.file).name
+            self.bucket.download(sh.file, p)
             yield p
 
-    def set_aside(self, sh: dict) -> None:
+    def set_aside(self, sh: ShardRecord) -> None:
         # a damaged object in the bucket is overwritten by the shard rendered again
         super().set_aside(sh)
 
@@ -563,7 +563,7 @@ class RemoteRunLock(RunLock):
             self._etag = self.bucket.put_json(self.rel, {**self.record, "heartbeat": time.time()},
                                               if_match=self._etag)
         except Conflict:
-            self.lost = (f"{self.bucket.uri(self.rel)} was taken by another run (--break-lock) "
+            self.lost = (f"{self.bucket.uri(self.rel)} was taken by another run ($break_lock) "
                          "while this run held it; this run stops publishing")
         except RemoteUnavailable:  # the next publish says so
             pass

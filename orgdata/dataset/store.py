@@ -36,8 +36,11 @@ import pyarrow.parquet as pq
 from ..errors import NamesParameters, ParameterError
 from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
 from .format import FORMAT_VERSION, SCHEMA, conform
-from .records import (LEFT_OUT_FILE, FailureClass, LeftOutList, Manifest, Plan, PlanObject, read_left_out,
-                      write_left_out)
+from .records import (LEFT_OUT_FILE, Failure, FailureClass, LeftOutList, Manifest, Plan, PlanObject, ShardRecord,
+                      read_left_out, write_left_out)
+
+#: The row columns that say what rendered an object (its record in the manifest's ``executions``).
+EXECUTION_KEYS = ("render_device", "blender_version", "orgdata_version")
 
 __all__ = ["DatasetStore", "PlanMismatch", "ManifestDamaged", "DatasetLocked", "RunLock",
            "object_key", "write_shard",
@@ -211,36 +214,36 @@ class DatasetStore:
         return self._by_shard[1].get(index, [])
 
     # --- manifest ---------------------------------------------------------------------------
-    def read_manifest(self) -> dict:
-        """The manifest ({} when there is none yet). Raises :class:`ManifestDamaged` naming the
-        file and the repair command when it is not a JSON object (a truncated copy, a disk that
-        filled up under another tool)."""
-        if not self.manifest_path.exists():
-            return {}
-        text = self.manifest_path.read_bytes()
+    def read_manifest(self) -> Manifest | None:
+        """The manifest (None when there is none yet). Raises :class:`ManifestDamaged` naming the
+        file and the repair command when it is not a manifest's JSON (a truncated copy, a disk
+        that filled up under another tool)."""
         try:
-            m = json.loads(text)
-        except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+            return Manifest.read(self.manifest_path)
+        except json.JSONDecodeError as e:
             raise ManifestDamaged(
-                f"{self.manifest_path} is damaged: not valid JSON ({e}; the file has {len(text)} "
-                f"bytes). Rebuild it from the shards with: orgdata repair {self.root}") from None
-        if not isinstance(m, dict):
-            raise ManifestDamaged(f"{self.manifest_path} is damaged: not a JSON object. Rebuild it "
-                                  f"from the shards with: orgdata repair {self.root}")
-        return m
+                f"{self.manifest_path} is damaged: not valid JSON ({e}; the file has "
+                f"{self.manifest_path.stat().st_size} bytes). Rebuild it from the shards with: "
+                f"orgdata repair {self.root}") from None
+        except (ValueError, TypeError, KeyError, AttributeError) as e:  # UnicodeDecodeError too
+            raise ManifestDamaged(f"{self.manifest_path} is damaged: not a manifest ({type(e).__name__}: "
+                                  f"{e}). Rebuild it from the shards with: orgdata repair {self.root}") from None
+
+    def write_manifest(self, m: Manifest) -> None:
+        """Replace ``manifest.json`` with ``m`` (atomically; callers hold :meth:`lock`)."""
+        m.write(self.manifest_path, self.tmp_dir)
 
     @property
     def left_out_path(self) -> Path:
         return self.root / LEFT_OUT_FILE
 
-    def _new_manifest(self, plan: Plan) -> dict:
+    def _new_manifest(self, plan: Plan) -> Manifest:
         """An empty manifest for ``plan``; the files left out are counted from
         :data:`~orgdata.dataset.records.LEFT_OUT_FILE` (listed there, not here)."""
         from .. import __version__
 
         count = len(read_left_out(self.root)) if self.left_out_path.is_file() else 0
-        return Manifest(__version__, FORMAT_VERSION, plan, left_out_count=count,
-                        created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())).to_json()
+        return Manifest.new(plan, __version__, FORMAT_VERSION, left_out_count=count)
 
     # --- staging ------------------------------------------------------------------------------
     def staged_rows_path(self, object_id: str) -> Path:
@@ -285,8 +288,8 @@ class DatasetStore:
         if failure_class not in FAILURE_CLASSES:
             raise ValueError(f"failure class {failure_class!r} is not one of {FAILURE_CLASSES}")
         atomic_write_json(self.staged_fail_path(object_id),
-                          {"object_id": object_id, "source": source, "reason": reason,
-                           "class": failure_class, "log": log, "execution": execution}, self.tmp_dir)
+                          Failure(object_id, source, reason, FailureClass(failure_class), log,
+                                  execution).to_json(), self.tmp_dir)
 
     def drop_partial_writes(self, dead) -> int:
         """Remove the temporary files :func:`atomic_path` left under ``.tmp/`` for writers whose
@@ -307,24 +310,14 @@ class DatasetStore:
     def shard_name(index: int) -> str:
         return f"shard-{index:05d}.parquet"
 
-    def committed_shards(self, manifest: dict | None = None) -> set[int]:
+    def committed_shards(self, manifest: Manifest | None = None) -> set[int]:
         m = self.read_manifest() if manifest is None else manifest
-        return {int(s["index"]) for s in m.get("shards", [])} | set(m.get("empty_shards", []))
+        return set() if m is None else m.committed_shards()
 
     @staticmethod
-    def retrying(manifest: dict) -> set[str]:
+    def retrying(manifest: Manifest | None) -> set[str]:
         """Objects reopened by ``--retry-failed`` whose new attempt is not committed yet."""
-        return set(manifest.get("retrying", {}))
-
-    @staticmethod
-    def _execution_index(manifest: dict, execution: dict | None) -> int | None:
-        """Index of ``execution`` in the manifest's table of distinct execution records."""
-        if not execution:
-            return None
-        table = manifest.setdefault("executions", [])
-        if execution not in table:
-            table.append(execution)
-        return table.index(execution)
+        return set() if manifest is None else set(manifest.retrying)
 
     def reopen_failures(self, plan: Plan, shards: set[int], classes: set[str]) -> list[str]:
         """Move the failures of ``classes`` in ``shards`` to ``retrying`` so they are rendered
@@ -334,21 +327,21 @@ class DatasetStore:
         with self.lock():
             m = self.read_manifest() or self._new_manifest(plan)
             keep, opened = [], []
-            for f in m.get("failures", []):
-                if FailureClass.of(f.get("class")).value in classes and shard_of.get(f["object_id"]) in shards:
-                    m.setdefault("retrying", {})[f["object_id"]] = f
-                    opened.append(f["object_id"])
+            for f in m.failures:
+                if f.cls in classes and shard_of.get(f.object_id) in shards:
+                    m.retrying[f.object_id] = f
+                    opened.append(f.object_id)
                 else:
                     keep.append(f)
             if opened:
-                m["failures"] = keep
-                m["complete"] = False
+                m.failures = keep
+                m.complete = False
                 for oid in opened:
                     for p in (self.staged_rows_path(oid), self.staged_fail_path(oid),
                               self.run_marker_path(oid)):
                         p.unlink(missing_ok=True)
                     atomic_write_bytes(self.retry_marker_path(oid), b"", self.tmp_dir)
-                atomic_write_json(self.manifest_path, m, self.tmp_dir)
+                self.write_manifest(m)
             return opened
 
     def _read_staged(self, object_id: str):
@@ -378,112 +371,104 @@ class DatasetStore:
                 return False
         with self.lock():
             manifest = self.read_manifest() or self._new_manifest(plan)
-            retrying = manifest.get("retrying", {})
-            committed = index in self.committed_shards(manifest)
+            retrying = manifest.retrying
+            committed = index in manifest.committed_shards()
             reopened = [e for e in members if e.object_id in retrying]
             if committed and not reopened:
                 return True
             waiting = reopened if committed else members
             if not all(self.is_staged(e.object_id) for e in waiting):
                 return False
-            old = next((sh for sh in manifest["shards"] if int(sh["index"]) == index), None)
+            old = manifest.shard(index)
             tables: dict[str, pa.Table] = {}
-            exec_of: dict[str, int | None] = {}
             if old is not None:  # rows already committed stay as they are
                 t_old = self.read_committed(old)
                 oids = t_old.column("object_id").to_pylist()
-                ex_old = dict(zip(old["objects"], old.get("object_execution") or [None] * len(old["objects"])))
-                for oid in old["objects"]:
+                for oid in manifest.shard_object_ids(plan, index):
                     idx = [i for i, o in enumerate(oids) if o == oid]
                     tables[oid] = t_old.take(pa.array(idx, pa.int64()))
-                    exec_of[oid] = ex_old.get(oid)
             failures = []
             for e in waiting:
                 if self.staged_rows_path(e.object_id).exists():
-                    t = self._read_staged(e.object_id)
-                    tables[e.object_id] = t
-                    ex_keys = ("render_device", "blender_version", "orgdata_version")
-                    # the execution columns of the first row only (not its image payloads)
-                    first = t.select(list(ex_keys)).slice(0, 1).to_pylist()[0] if t.num_rows else {}
-                    exec_of[e.object_id] = self._execution_index(manifest, {
-                        k: first.get(k) or "" for k in ex_keys})
+                    tables[e.object_id] = self._read_staged(e.object_id)
                 else:
-                    f = json.loads(self.staged_fail_path(e.object_id).read_text())
-                    f["execution"] = self._execution_index(manifest, f.get("execution"))
+                    f = Failure.from_json(json.loads(self.staged_fail_path(e.object_id).read_text()))
+                    f.execution = manifest.execution_index(f.execution)
                     prev = retrying.get(e.object_id)
-                    f["attempts"] = int(prev.get("attempts", 1)) + 1 if prev else 1
+                    f.attempts = (prev.attempts or 1) + 1 if prev else 1
                     failures.append(f)
             done = [e.object_id for e in members if e.object_id in tables]
-            manifest["shards"] = [sh for sh in manifest["shards"] if int(sh["index"]) != index]
-            manifest["empty_shards"] = [i for i in manifest.get("empty_shards", []) if i != index]
+            for e in waiting:
+                retrying.pop(e.object_id, None)
             if done:
                 table = pa.concat_tables([tables[o] for o in done])
                 name = self.shard_name(index)
                 final = self.shards_dir / name
                 write_shard(table, final, self.tmp_dir, row_group_rows)
-                manifest["shards"].append({
-                    "index": index, "file": f"shards/{name}", "rows": table.num_rows,
-                    "bytes": final.stat().st_size, "sha256": sha256_file(final),
-                    "objects": done, "object_execution": [exec_of.get(o) for o in done]})
-                manifest["shards"].sort(key=lambda sh: sh["index"])
+                manifest.put_shard(ShardRecord(
+                    index=index, file=f"shards/{name}", rows=table.num_rows, bytes=final.stat().st_size,
+                    sha256=sha256_file(final), object_count=len(done),
+                    executions=self.execution_indices(manifest, table)))
             else:
-                manifest["empty_shards"] = sorted(set(manifest["empty_shards"]) | {index})
-            manifest["objects_done"] = sorted(set(manifest["objects_done"]) | set(done))
-            known = {f["object_id"] for f in manifest["failures"]}
-            manifest["failures"] += [f for f in failures if f["object_id"] not in known]
-            manifest["failures"].sort(key=lambda f: f["object_id"])
-            for e in waiting:
-                retrying.pop(e.object_id, None)  # the manifest's own dict, when it has one
-            manifest["complete"] = (len(self.committed_shards(manifest)) == plan.num_shards
-                                    and not retrying)
-            manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-            atomic_write_json(self.manifest_path, manifest, self.tmp_dir)
+                manifest.mark_empty(index)
+            manifest.add_failures(failures)
+            manifest.complete = len(manifest.committed_shards()) == plan.num_shards and not retrying
+            manifest.stamp("updated")
+            self.write_manifest(manifest)
             for e in waiting:
                 for p in (self.staged_rows_path(e.object_id), self.staged_fail_path(e.object_id),
                           self.run_marker_path(e.object_id), self.retry_marker_path(e.object_id)):
                     p.unlink(missing_ok=True)
             return True
 
+    @staticmethod
+    def execution_indices(manifest: Manifest, table: pa.Table) -> list[int]:
+        """The indices (into ``manifest``'s table, appended when new) of the distinct execution
+        records of a shard's rows: its render device and Blender and orgdata versions."""
+        keys = [k for k in EXECUTION_KEYS if k in table.column_names]
+        seen = table.select(keys).group_by(keys).aggregate([]).to_pylist() if keys else []
+        return sorted({manifest.execution_index({k: r.get(k) or "" for k in EXECUTION_KEYS}) for r in seen})
+
     def shard_files(self) -> list[Path]:
         """The ``shard-*.parquet`` files under ``shards/`` (committed or left by a lost manifest)."""
         return sorted(self.shards_dir.glob("shard-*.parquet")) if self.shards_dir.is_dir() else []
 
-    def ensure_manifest(self, plan: Plan, left_out=None) -> dict:
+    def ensure_manifest(self, plan: Plan, left_out=None) -> Manifest:
         """The manifest, created empty for a new dataset. A missing manifest next to shard files
         is a lost one (they would be rendered again): :class:`ManifestDamaged`. ``left_out``
         (:class:`orgdata.meshes.LeftOut` values): written to ``left_out.json`` with the new
         manifest (once; a resume keeps the list the dataset was made with)."""
         with self.lock():
             m = self.read_manifest()
-            if not m and not self.manifest_path.exists() and self.shard_files():
+            if m is None and self.shard_files():
                 raise ManifestDamaged(
                     f"{self.manifest_path} is missing but {self.shards_dir} holds "
                     f"{len(self.shard_files())} shard files. Rebuild it from the shards with: "
                     f"orgdata repair {self.root}")
-            if not m:
+            if m is None:
                 if left_out is not None:
                     write_left_out(self.root, LeftOutList.of(left_out), self.tmp_dir)
                 m = self._new_manifest(plan)
-                atomic_write_json(self.manifest_path, m, self.tmp_dir)
+                self.write_manifest(m)
             return m
 
     # --- completeness -------------------------------------------------------------------------
     # Where committed shard files live: under ``shards/`` here; a store staged for object
     # storage (orgdata.dataset.staged) answers these from the bucket.
-    def committed_size(self, sh: dict) -> int | None:
+    def committed_size(self, sh: ShardRecord) -> int | None:
         """Bytes of the committed shard ``sh`` (a manifest entry), None when its file is missing."""
-        path = self.root / sh["file"]
+        path = self.root / sh.file
         return path.stat().st_size if path.is_file() else None
 
-    def committed_sha256(self, sh: dict) -> str:
-        return sha256_file(self.root / sh["file"])
+    def committed_sha256(self, sh: ShardRecord) -> str:
+        return sha256_file(self.root / sh.file)
 
-    def read_committed(self, sh: dict) -> pa.Table:
-        return self._read_rows(self.root / sh["file"])
+    def read_committed(self, sh: ShardRecord) -> pa.Table:
+        return self._read_rows(self.root / sh.file)
 
-    def set_aside(self, sh: dict) -> None:
+    def set_aside(self, sh: ShardRecord) -> None:
         """Move a committed shard file found damaged to ``damaged/`` (before it is rendered again)."""
-        path = self.root / sh["file"]
+        path = self.root / sh.file
         if path.exists():
             (self.root / "damaged").mkdir(exist_ok=True)
             os.replace(path, self.root / "damaged" / f"{path.name}.{int(time.time())}")
@@ -496,40 +481,37 @@ class DatasetStore:
         objects leave ``objects_done``. Returns one line per shard found missing or damaged."""
         manifest = self.read_manifest()
         bad: dict[int, str] = {}
-        for sh in manifest.get("shards", []):
-            index = int(sh["index"])
-            if index not in shards:
+        for sh in manifest.shards if manifest is not None else []:
+            if sh.index not in shards:
                 continue
             size = self.committed_size(sh)
             if size is None:
-                bad[index] = f"shard {index} ({sh['file']}) is missing"
+                bad[sh.index] = f"shard {sh.index} ({sh.file}) is missing"
                 continue
-            if sh.get("bytes") is not None and size != int(sh["bytes"]):
-                bad[index] = (f"shard {index} ({sh['file']}) has {size} bytes, {sh['bytes']} were "
-                              "committed")
-            elif verify and sh.get("sha256") and self.committed_sha256(sh) != sh["sha256"]:
-                bad[index] = f"shard {index} ({sh['file']}) does not match its recorded sha256"
+            if sh.bytes is not None and size != sh.bytes:
+                bad[sh.index] = f"shard {sh.index} ({sh.file}) has {size} bytes, {sh.bytes} were committed"
+            elif verify and sh.sha256 and self.committed_sha256(sh) != sh.sha256:
+                bad[sh.index] = f"shard {sh.index} ({sh.file}) does not match its recorded sha256"
         if not bad:
             return []
         with self.lock():
             m = self.read_manifest()
-            drop = [sh for sh in m.get("shards", []) if int(sh["index"]) in bad]
-            gone = {o for sh in drop for o in sh.get("objects", [])}
-            executions = m.get("executions", [])
+            drop = [sh for sh in m.shards if sh.index in bad]
+            gone = {o for sh in drop for o in m.shard_object_ids(plan, sh.index)}
+            failed = {f.object_id: f for f in m.failures}
             for sh in drop:
                 self.set_aside(sh)
-                for e in self.shard_members(plan, int(sh["index"])):
-                    f = next((x for x in m.get("failures", []) if x["object_id"] == e.object_id), None)
+                for e in self.shard_members(plan, sh.index):
+                    f = failed.get(e.object_id)
                     if f is not None and not self.is_staged(e.object_id):
-                        ex = f.get("execution")
-                        ex = executions[ex] if isinstance(ex, int) and ex < len(executions) else ex
-                        self.stage_failure(f["object_id"], f.get("source", e.source), f["reason"],
-                                           f.get("log"), FailureClass.of(f.get("class")).value, ex)
-            m["shards"] = [sh for sh in m.get("shards", []) if int(sh["index"]) not in bad]
-            m["objects_done"] = [o for o in m.get("objects_done", []) if o not in gone]
-            m["warnings"] = [w for w in m.get("warnings", []) if w.get("object_id") not in gone]
-            m["complete"] = False
-            atomic_write_json(self.manifest_path, m, self.tmp_dir)
+                        ex = f.execution
+                        ex = m.executions[ex] if isinstance(ex, int) and ex < len(m.executions) else ex
+                        self.stage_failure(f.object_id, f.source or e.source, f.reason, f.log, f.cls, ex)
+            m.shards = [sh for sh in m.shards if sh.index not in bad]
+            if m.warnings is not None:
+                m.warnings = [w for w in m.warnings if w.get("object_id") not in gone]
+            m.complete = False
+            self.write_manifest(m)
         return [bad[i] for i in sorted(bad)]
 
     # --- one writer per slice -----------------------------------------------------------------

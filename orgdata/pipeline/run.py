@@ -404,10 +404,11 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
             store.finalize_shard(plan, s, ctx.spec.job.row_group_rows)
     with contextlib.suppress(OSError, ValueError, RuntimeError):
         m = store.read_manifest()
-        mine = {e.object_id for s in ctx.my_shards for e in store.shard_members(plan, s)}
-        done = len(mine & set(m.get("objects_done", []))) + sum(
-            f["object_id"] in mine for f in m.get("failures", []))
-        committed = len(ctx.my_shards & store.committed_shards(m))
+        if m is not None:
+            mine = {e.object_id for s in ctx.my_shards for e in store.shard_members(plan, s)}
+            done = sum(sh.object_count for sh in m.shards if sh.index in ctx.my_shards) + sum(
+                f.object_id in mine for f in m.failures)
+            committed = len(ctx.my_shards & m.committed_shards())
     if signum is None:
         return None
     planned = sum(len(store.shard_members(plan, s)) for s in ctx.my_shards)
@@ -558,12 +559,13 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
         sweep_stale(prefix)
     manifest = store.read_manifest()
     mine = {e.object_id for e in entries}
-    summary.failures = [f for f in manifest.get("failures", []) if f["object_id"] in mine]
+    summary.failures = [f.to_json() for f in manifest.failures if f.object_id in mine]
     # Count from the committed state: quarantined objects and objects whose results came back
     # only on disk (a broken Ray/Dask batch) are included.
     summary.failed = sum(f["object_id"] in todo_ids for f in summary.failures)
-    summary.done = len(todo_ids & set(manifest.get("objects_done", [])))
-    accounted = set(manifest.get("objects_done", [])) | {f["object_id"] for f in summary.failures}
+    done_ids = set(manifest.done_ids(plan))
+    summary.done = len(todo_ids & done_ids)
+    accounted = done_ids | {f["object_id"] for f in summary.failures}
     summary.complete = (my_shards <= store.committed_shards(manifest)
                         and not (store.retrying(manifest) & mine) and mine <= accounted)
     summary.wall_s = time.perf_counter() - t_start
@@ -578,8 +580,8 @@ def _report_other_slices(store: DatasetStore, plan: Plan, my_shards: set, say) -
     """Committed shards of other slices whose file is gone: said, not touched (their slice's own
     run renders them again)."""
     manifest = store.read_manifest()
-    lost = [int(sh["index"]) for sh in manifest.get("shards", [])
-            if int(sh["index"]) not in my_shards and store.committed_size(sh) is None]
+    lost = [sh.index for sh in (manifest.shards if manifest is not None else [])
+            if sh.index not in my_shards and store.committed_size(sh) is None]
     if lost:
         say(f"render: {len(lost)} committed shard(s) of other slices are missing ({lost[:8]}"
             f"{' ...' if len(lost) > 8 else ''}); this slice does not render them: run their slices "

@@ -68,18 +68,19 @@ def dataset_stats(root: str | Path) -> dict:
                 values[c] += [None] * t.num_rows
     n = len(values["object_id"])
     m = ds.manifest
-    failures = m.get("failures", [])
+    man = Manifest.from_json(m) if m else None
+    failures = man.failures if man else []
     out = {
         "dataset": str(ds.root),
         "objects_planned": m.get("objects_planned"),
-        "objects_done": len(m.get("objects_done", [])) if m else len(set(values["object_id"])),
+        "objects_done": man.objects_done_count if man else len(set(values["object_id"])),
         "objects_with_rows": len(set(values["object_id"])),
         "views": n,
         "views_per_object": m.get("views"),
         "image_sizes": dict(Counter(f"{w}x{h}" for w, h in zip(values["width"], values["height"]))),
         "failures": len(failures),
-        "failures_by_class": dict(Counter(f.cls for f in Manifest.failures(m)).most_common()),
-        "failures_by_reason": dict(Counter(_failure_kind(f.get("reason", "")) for f in failures).most_common()),
+        "failures_by_class": dict(Counter(f.cls for f in failures).most_common()),
+        "failures_by_reason": dict(Counter(_failure_kind(f.reason) for f in failures).most_common()),
         "distributions": {c: _summary(np.asarray(values[c], dtype=np.float64))
                           for c in DISTRIBUTIONS if values[c]},
         "bytes": {"total": file_bytes, "per_view": file_bytes / n if n else None,

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..dataset.records import FailureClass
+from ..dataset.records import FailureClass, done_ids_json, read_json_tolerant, shard_ids_json
 from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
                               STORED_CHANNELS, STORED_OPTIONAL)
 
@@ -702,7 +702,7 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
             P.append(Problem("manifest", f"{name} is missing{fix}"))
             return None
         try:
-            return json.loads(p.read_text())
+            return read_json_tolerant(p)
         except (ValueError, OSError) as e:
             fix = f" (rebuild it from the shards: orgdata repair {root})" if name == "manifest.json" else ""
             P.append(Problem("manifest", f"{name} is not valid JSON: {e}{fix}"))
@@ -811,15 +811,16 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
 
     for s in listed:
         f = s.get("file")
-        if f in meta and "objects" in s and set(s["objects"]) != objects_in[f]:
-            extra = sorted(objects_in[f] - set(s["objects"]))
-            lack = sorted(set(s["objects"]) - objects_in[f])
+        want = shard_ids_json(s, manifest, plan) if f in meta else None
+        if want is not None and want != objects_in[f]:
+            extra = sorted(objects_in[f] - want)
+            lack = sorted(want - objects_in[f])
             P.append(Problem("manifest", "objects in the file differ from the manifest's list"
                              + (f"; not listed: {extra[:5]}" if extra else "")
                              + (f"; listed but no rows: {lack[:5]}" if lack else ""), f))
 
     # objects: planned vs done vs failed vs rows present
-    done = set(manifest.get("objects_done", []))
+    done = done_ids_json(manifest, plan)
     failed = {x.get("object_id") for x in manifest.get("failures", [])}
     rep.objects = len(done)
     for oid in sorted(done & failed):
