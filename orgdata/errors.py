@@ -21,7 +21,7 @@ from __future__ import annotations
 import re
 from typing import Callable
 
-__all__ = ["NamesParameters", "ParameterError", "InputError", "SetupError", "FAILURE_CLASSES", "RETRY_DEFAULT_CLASSES", "WARNING_KINDS",
+__all__ = ["in_words", "NamesParameters", "ParameterError", "InputError", "SetupError", "FAILURE_CLASSES", "RETRY_DEFAULT_CLASSES", "WARNING_KINDS",
            "warning", "warning_kind"]
 
 FAILURE_CLASSES = ("input", "timeout", "crash", "internal")
@@ -31,6 +31,13 @@ RETRY_DEFAULT_CLASSES = ("timeout", "crash", "internal")
 
 #: ``$name`` at the start of a word (a ``$`` inside a path, ``/data/$x``, is left as it is)
 _PARAMETER = re.compile(r"(?<![\w/\\.$~-])\$([a-z_][a-z0-9_]*)")
+
+
+def in_words(text: str, name_of: Callable[[str], str] | None = None) -> str:
+    """Library text that names parameters as ``$name`` (a message returned or handed to a
+    callback, not raised), with each name as ``name_of(name)``: the Python name by default, an
+    option in the CLI's words (:func:`orgdata.cli._common.say_text`)."""
+    return _PARAMETER.sub(lambda m: (name_of or (lambda n: n))(m.group(1)), text)
 
 
 class NamesParameters:
@@ -54,7 +61,7 @@ class NamesParameters:
 
     def say(self, name_of: Callable[[str], str]) -> str:
         """The message with every ``$name`` replaced by ``name_of(name)``."""
-        return _PARAMETER.sub(lambda m: name_of(m.group(1)), self._text())
+        return in_words(self._text(), name_of)
 
     def __str__(self) -> str:
         return self.say(lambda name: name)

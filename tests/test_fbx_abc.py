@@ -345,8 +345,8 @@ def test_embree_run_lists_blender_only_files_left_out(tmp_path):
     assert s.exit_code == 0
     m = json.loads((out / "manifest.json").read_text())
     assert {x["path"]: x["reason"] for x in read_left_out(out)} == {
-        "box.fbx": "FBX needs --renderer blender", "hand.abc": "Alembic needs --renderer blender"}
-    assert ".abc: 1 file, Alembic needs --renderer blender (hand.abc)" in s.table()
+        "box.fbx": "FBX needs the blender renderer", "hand.abc": "Alembic needs the blender renderer"}
+    assert ".abc: 1 file, Alembic needs the blender renderer (hand.abc)" in s.table()
     assert objects_done(out) == ["hand.obj"]
     (row,) = shard_rows(out).values()
     assert np.isnan(row["meters_per_unit"]) and row["up_axis"] == "y"
@@ -391,7 +391,7 @@ def test_object_table_rows_blender_only_are_left_out_with_embree(tmp_path):
                      '{"object_id": "o", "path": "spot.obj"}\n')
     assets, _, left = select_assets([], str(table), renderer="embree")
     assert [a.object_id for a in assets] == ["o"]
-    assert [(x.path, x.reason) for x in left] == [("f", "FBX needs --renderer blender")]
+    assert [(x.path, x.reason) for x in left] == [("f", "FBX needs the blender renderer")]
     assets, _, left = select_assets([], str(table), renderer="blender")
     assert [(a.object_id, a.up_axis) for a in assets] == [("f", "y"), ("o", "y")] and left == []
 

@@ -348,7 +348,7 @@ def _mixed_folder(src: Path) -> None:
 
 LEFT_OUT = {
     ".DS_Store": "hidden", ".git/": "hidden", "README": "no suffix",
-    "cube.fbx": "FBX needs --renderer blender", "pack.rar": "unsupported suffix .rar",
+    "cube.fbx": "FBX needs the blender renderer", "pack.rar": "unsupported suffix .rar",
     "scene.max": "unsupported suffix .max", "tex.png": "sidecar of x.obj", "x.mtl": "sidecar of x.obj",
     "textures/wood.jpg": "sidecar of x.obj", "orphans/lonely.png": "sidecar of x.obj",
     "same/alias.obj": "same file as x.obj", "more/": "symlink to the folder textures/, listed at its own path",
@@ -364,7 +364,7 @@ def test_discovery_lists_every_file_left_out(tmp_path):
     assert [a.object_id for a in d.assets] == ["x.obj"]
     assert {x.path: x.reason for x in d.left_out} == LEFT_OUT
     lines = left_out_lines(d.left_out)
-    assert ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in lines
+    assert ".fbx: 1 file, FBX needs the blender renderer (cube.fbx)" in lines
     # the Blender renderer reads FBX: an object (a bad one here, failed as input when rendered)
     assert "cube.fbx" in [a.object_id for a in discover([src], renderer="blender").assets]
     assert ".png: 2 files, sidecar of x.obj (orphans/lonely.png, tex.png)" in lines
@@ -398,7 +398,7 @@ def test_plan_and_summary_list_files_left_out(tmp_path):
                                   "--renderer", "embree"])
     assert r.exit_code == 0, r.output
     assert "left out (not objects): 12 files" in r.output
-    assert ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in r.output
+    assert ".fbx: 1 file, FBX needs the blender renderer (cube.fbx)" in r.output
     assert ".rar: 1 file, unsupported suffix .rar (pack.rar)" in r.output
     out = tmp_path / "ds"
     r = CliRunner().invoke(main, ["render", str(src), "--out", str(out), "--spec", "test", "--views", "1",
@@ -419,7 +419,7 @@ def test_folder_without_meshes_says_what_it_holds(tmp_path):
     (src / "notes.txt").write_text("x")
     r = CliRunner().invoke(main, ["render", str(src), "--out", str(tmp_path / "o"), "--renderer", "embree"])
     assert r.exit_code == 2
-    assert "left out:" in r.output and ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in r.output
+    assert "left out:" in r.output and ".fbx: 1 file, FBX needs the blender renderer (cube.fbx)" in r.output
 
 
 def test_unsupported_file_given_by_name_is_a_usage_error(tmp_path):
@@ -440,7 +440,7 @@ def test_blender_only_file_given_by_name_with_embree_is_a_usage_error(tmp_path, 
     for cmd in ("render", "plan"):
         r = CliRunner().invoke(main, [cmd, str(p), "--out", str(tmp_path / "o"), "--renderer", "embree"])
         assert r.exit_code == 2, r.output
-        assert f"{p}: {'FBX' if name.endswith('fbx') else 'Alembic'} needs --renderer blender" in r.output
+        assert f"{p}: {'FBX' if name.endswith('fbx') else 'Alembic'} needs the blender renderer" in r.output
         assert ".obj" in r.output and ".fbx, " not in r.output  # what embree reads instead
         assert not (tmp_path / "o").exists()
 

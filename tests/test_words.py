@@ -56,10 +56,54 @@ def _all_options() -> set[str]:
     return names
 
 
+def _text_strings():
+    """(file:line, string constant) of every string outside orgdata/cli/ that is not a docstring:
+    messages raised, returned, logged, echoed or stored (a left-out reason, a summary row)."""
+    for p in sorted(PKG.rglob("*.py")):
+        if "cli" in p.relative_to(PKG).parts:
+            continue
+        tree = ast.parse(p.read_text())
+        docs = {id(n.value) for n in ast.walk(tree)
+                if isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant)}
+        for c in ast.walk(tree):
+            if isinstance(c, ast.Constant) and isinstance(c.value, str) and id(c) not in docs:
+                yield f"{p.relative_to(ROOT)}:{c.lineno}", c.value
+
+
+def test_no_library_text_spells_a_command_line_option():
+    """Not only raised: a summary row ("retried (--retry-failed)"), a device note, a left-out
+    reason stored in left_out.json ("FBX needs --renderer blender") or a logged warning. Allowed:
+    a whole command quoted in backticks (``orgdata export ...``, ``dask worker --nthreads 1``)
+    and a lone option, an argument of another program's command line (torchrun's ``--nnodes``)."""
+    found = []
+    for where, s in _text_strings():
+        if re.fullmatch(r"--[a-z][\w-]*=?", s):
+            continue
+        s = re.sub(r"`[a-z][\w.-]* [^`]*`", "", s)
+        found += [f"{where}: {m}" for m in OPTION.findall(s)]
+    assert not found, ("library text names options; write $parameter (errors.in_words, "
+                       "cli/_common.say_text) or neutral words:\n" + "\n".join(found))
+
+
+def test_text_the_library_returns_reads_parameters_and_the_cli_reads_options():
+    from orgdata.cli._common import say_text
+    from orgdata.meshes.discovery import renderer_problem
+    from orgdata.pipeline.run import RenderSummary
+
+    s = RenderSummary(out="ds", planned=2, retried=1, complete=True,
+                      device_note="Cycles on the CPU ($device cpu)")
+    assert "retried (retry_failed)" in s.table() and "Cycles on the CPU (device cpu)" in s.table()
+    assert "retried (--retry-failed)" in s.table(option_of)
+    assert "Cycles on the CPU (--device cpu)" in s.table(option_of)
+    assert say_text("12 left out by $licenses (cc-by 12)") == "12 left out by --license (cc-by 12)"
+    # a reason stored in left_out.json is neutral: no option, no $parameter
+    assert renderer_problem("a/b.fbx", "embree") == "FBX needs the blender renderer"
+
+
 def test_every_parameter_a_library_message_names_is_an_option():
     options = _all_options()
     assert set(OPTIONS.values()) <= options, set(OPTIONS.values()) - options
-    named = {m for _, s in _raised_strings() for m in PARAM.findall(s)}
+    named = {m for _, s in _text_strings() for m in PARAM.findall(s)}
     assert len(named) >= 20, named
     unknown = sorted(f"${n} -> {option_of(n)}" for n in named if option_of(n) not in options)
     assert not unknown, "no command has these options (add the parameter to cli/_common.OPTIONS):\n" + "\n".join(unknown)

@@ -13,7 +13,7 @@ import contextlib
 
 import click
 
-from ..errors import NamesParameters
+from ..errors import NamesParameters, in_words
 
 #: Shown in `orgdata --help` and docs; every command follows it.
 EXIT_STATUS = """\b
@@ -50,6 +50,12 @@ def say(e: BaseException) -> str:
         return e.say(option_of).strip()
     # KeyError's str() quotes its message
     return str(e.args[0] if isinstance(e, KeyError) and e.args else e).strip()
+
+
+def say_text(text: str) -> str:
+    """Library text (a summary, a note: not an error) in the CLI's words: each ``$parameter``
+    it names becomes the option that sets it (:data:`OPTIONS`)."""
+    return in_words(text, option_of)
 
 
 def json_text(obj, indent: int | None = 1) -> str:
@@ -287,6 +293,7 @@ def resolve_objects(inputs, objects, id_from, licenses, up_axis, renderer=None):
     wanted = [x.strip() for x in licenses.split(",") if x.strip()] if licenses else None
     try:
         assets, note, left_out = select_assets(list(inputs), objects, id_from, wanted, up_axis, renderer)
+        note = say_text(note) if note else note
     except (FileNotFoundError, ValueError) as e:
         raise UsageProblem(say(e)) from None
     if not assets:

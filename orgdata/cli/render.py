@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from ._common import (RENDER_EXIT_CODES, say, SetupFailed, UsageProblem, plan_options, rerun_command,
+from ._common import (RENDER_EXIT_CODES, option_of, say, say_text, SetupFailed, UsageProblem, plan_options, rerun_command,
                       resolve_objects, slice_options)
 
 
@@ -107,7 +107,7 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
     except ValueError as e:
         raise UsageProblem(say(e)) from None
     click.echo(f"render summary for {out}:")
-    click.echo(summary.table())
+    click.echo(summary.table(option_of))
     sys.exit(summary.exit_code)
 
 
@@ -123,5 +123,5 @@ def render_request(params: dict, spec, retry_classes, assets, left_out):
         renderer=params["renderer"], backend=params["backend"], address=params["address"],
         slice_index=params["slice_index"], num_slices=params["num_slices"],
         progress=not params["quiet"], assets=tuple(assets), retry_failed=retry_classes,
-        echo=lambda m: click.echo(m, err=True), left_out=tuple(left_out), verify=params["verify"],
+        echo=lambda m: click.echo(say_text(m), err=True), left_out=tuple(left_out), verify=params["verify"],
         break_lock=params["break_lock"], stage=params["stage"])

@@ -5,7 +5,7 @@ import sys
 
 import click
 
-from ._common import DatasetLocation, json_text, remote_origin
+from ._common import DatasetLocation, json_text, option_of, remote_origin
 
 
 @click.command(name="validate")
@@ -39,5 +39,5 @@ def validate(dataset_dir, deep, jobs, max_details, max_failed_fraction, as_json,
             echo(f"  note: {n}")
         if rep.problems:
             echo("details:")
-            echo(rep.details(None if max_details == 0 else max_details))
+            echo(rep.details(None if max_details == 0 else max_details, option_of))
     sys.exit(0 if rep.ok else 1)

@@ -93,11 +93,12 @@ def planned_up_axis(source: str, requested: str | None) -> str:
 
 
 def renderer_problem(source: str, renderer: str | None) -> str:
-    """Why ``renderer`` cannot render the file (``"FBX needs --renderer blender"``), or ''."""
+    """Why ``renderer`` cannot render the file (``"FBX needs the blender renderer"``), or ''.
+    Stored as the file's left-out reason, so it names no command-line option."""
     fmt = format_of(source)
     if renderer is None or fmt is None or renderer in fmt.renderers:
         return ""
-    return f"{fmt.name} needs --renderer {' or '.join(sorted(fmt.renderers))}"
+    return f"{fmt.name} needs the {' or '.join(sorted(fmt.renderers))} renderer"
 
 
 @dataclass(frozen=True)

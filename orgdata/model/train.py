@@ -136,7 +136,7 @@ def schedule_text(cfg: TrainConfig) -> str:
         return f"learning rate {cfg.lr:g} for all {cfg.steps} steps"
     tail = cfg.steps - ms[-1]
     return (f"learning rate {cfg.lr:g}, ×{cfg.lr_gamma:g} at steps {', '.join(map(str, ms))} of {cfg.steps} "
-            f"(fractions {', '.join(f'{f:.3g}' for f in cfg.lr_decay_at)} of --steps, as the paper's "
+            f"(fractions {', '.join(f'{f:.3g}' for f in cfg.lr_decay_at)} of the steps, as the paper's "
             f"30K/40K/50K of 60K): the last {tail} steps at {cfg.lr_at(cfg.steps - 1):.1e}")
 
 

@@ -213,7 +213,7 @@ def _ray_start(ray, workers: int, address: str | None) -> None:
             log.warning("starting a local Ray instance: Ray listens on all network interfaces and "
                         "has no authentication (anyone who reaches its ports can run code); "
                         "on a machine reachable from untrusted networks firewall it, or use "
-                        "--backend loky (docs/cluster.md)")
+                        "the loky backend (docs/cluster.md)")
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
                      _node_ip_address="127.0.0.1")
     except (ConnectionError, RuntimeError) as e:

@@ -74,7 +74,7 @@ class ObjectTable:
             n = sum(self.excluded_by_license.values())
             top = ", ".join(f"{k} {v}" for k, v in sorted(self.excluded_by_license.items(),
                                                           key=lambda kv: -kv[1])[:6])
-            parts.append(f"{n} left out by --license ({top})")
+            parts.append(f"{n} left out by $licenses ({top})")
         if self.no_path:
             parts.append(f"{self.no_path} rows without a path skipped")
         if self.duplicates:

@@ -166,14 +166,15 @@ class BlenderRenderer(Renderer):
 
     @property
     def device_note(self) -> str:
-        """One line for the user: what renders, and why when ``auto`` fell back to the CPU."""
+        """One line for the user: what renders, and why when ``auto`` fell back to the CPU
+        (naming the parameter as ``$device``: :func:`orgdata.errors.in_words`)."""
         s = self.session
         if s.gpu_backend:
-            return f"Cycles on {s.render_device} (--device {self.requested_device})"
+            return f"Cycles on {s.render_device} ($device {self.requested_device})"
         if self.requested_device == "auto":
-            return (f"Cycles on the CPU: --device auto found no GPU (probed {', '.join(s.probed) or 'none'}); "
+            return (f"Cycles on the CPU: $device auto found no GPU (probed {', '.join(s.probed) or 'none'}); "
                     "rendering falls back to the CPU")
-        return "Cycles on the CPU (--device cpu)"
+        return "Cycles on the CPU ($device cpu)"
 
     def load(self, path: str, log_path: str | None = None, up_axis: str = "y",
              limits: Limits | None = None) -> LoadedMesh:

@@ -18,7 +18,7 @@ from typing import Callable
 from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
-from ..errors import FAILURE_CLASSES, SetupError
+from ..errors import FAILURE_CLASSES, SetupError, in_words
 from ..meshes import Asset, discover
 from ..signals import catch as catch_signals, ignore_in_worker
 from ..spec import RenderSpec
@@ -105,7 +105,9 @@ class RenderSummary:
             return 1
         return 0 if all(f.failure_class is FailureClass.INPUT for f in self.failure_records()) else 1
 
-    def table(self) -> str:
+    def table(self, name_of=None) -> str:
+        """The summary as text; ``name_of`` says the parameters it names (their Python names by
+        default, :func:`orgdata.errors.in_words`)."""
         by = self.failures_by_class()
         rows = [("objects planned", self.planned), ("already done (skipped)", self.skipped),
                 ("rendered now", self.done), ("failed (all, this slice)", len(self.failures)),
@@ -118,9 +120,10 @@ class RenderSummary:
                  f"{100 * self.render_s / self.worker_s:.0f} %" if self.worker_s else "-"),
                 ("complete", "yes" if self.complete else "no")]
         if self.retried:
-            rows.insert(3, ("retried (--retry-failed)", self.retried))
+            rows.insert(3, ("retried ($retry_failed)", self.retried))
         if self.device_note:
             rows.append(("renderer", self.device_note))
+        rows = [(in_words(k, name_of), in_words(str(v), name_of)) for k, v in rows]
         w = max(len(r[0]) for r in rows)
         lines = [f"  {k:<{w}}  {v}" for k, v in rows]
         for f in self.failure_records()[:20]:
@@ -232,7 +235,7 @@ class RenderRequest:
     the dataset's identity). ``retry_failed``: failure classes to attempt again (see
     :class:`orgdata.dataset.records.FailureClass`). ``echo`` receives one-line notes (the
     device, a lock taken over, shards found damaged, too little free space; None: Python
-    warnings). ``assets``/``left_out``: the objects and the files discovery left out (found
+    warnings); a note names parameters as ``$name`` (:func:`orgdata.errors.in_words` says it). ``assets``/``left_out``: the objects and the files discovery left out (found
     under ``inputs`` when ``assets`` is None), the latter listed in the summary and in
     ``left_out.json``. ``verify``: also check the sha256 of every committed shard of this
     slice (its size is always checked). ``break_lock``: break another host's lock whose
@@ -306,7 +309,7 @@ def render(req: RenderRequest) -> RenderSummary:
 
 def _render(req: RenderRequest, stop: StopRequest) -> RenderSummary:
     t_start = time.perf_counter()
-    say = req.echo if req.echo is not None else (lambda m: warnings.warn(m, stacklevel=3))
+    say = req.echo if req.echo is not None else (lambda m: warnings.warn(in_words(m), stacklevel=3))
     req.check()
     spec = req.run_spec()
     assets, left_out = req.assets, req.left_out

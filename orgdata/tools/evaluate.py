@@ -898,7 +898,7 @@ def format_table(result: dict, stat: str = "mean") -> str:
                   f"{result['objects_scored']} objects, {result['views_scored']} views scored."]
         if sp.get("train_views_included"):
             lines.append(f"WARNING: includes {sp['train_views_included']} views of {sp['train_objects_included']} "
-                         "objects the checkpoint trained on (--include-train): not a held-out score.")
+                         "objects the checkpoint trained on (training views included on request): not a held-out score.")
         if sp.get("note"):
             lines.append(sp["note"])
         lines.append("")

@@ -79,7 +79,7 @@ class RunSplit:
     def describe(self) -> str:
         how = (f"qc index {self.index}" if self.index else
                f"split seed {self.seed}, fractions {'/'.join(f'{f:g}' for f in self.fractions)}")
-        return f"run {self.run} ({how})" if self.run else f"no run given ({how}: pass --checkpoint RUN)"
+        return f"run {self.run} ({how})" if self.run else f"no run given ({how}; name the checkpoint's run to use its split)"
 
     def to_dict(self) -> dict:
         return {"run": self.run, "seed": self.seed, "fractions": list(self.fractions), "index": self.index,

@@ -37,6 +37,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ..dataset.records import FailureClass, done_ids_json, read_json_tolerant, shard_ids_json
+from ..errors import in_words
 from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
                               STORED_CHANNELS, STORED_OPTIONAL)
 
@@ -132,11 +133,13 @@ class ValidationReport:
                          + ", ".join(f"{k} {v}" for k, v in self.warnings_by_kind.items()) + ")")
         return "\n".join(lines)
 
-    def details(self, limit: int | None = 200) -> str:
+    def details(self, limit: int | None = 200, name_of=None) -> str:
+        """The problems, one a line (the first ``limit``); ``name_of`` says the parameter the
+        last line names (:func:`orgdata.errors.in_words`)."""
         ps = self.problems if limit is None else self.problems[:limit]
         lines = [f"  {p}" for p in ps]
         if limit is not None and len(self.problems) > limit:
-            lines.append(f"  ... {len(self.problems) - limit} more (use --max-details 0 for all)")
+            lines.append(in_words(f"  ... {len(self.problems) - limit} more ($max_details 0 for all)", name_of))
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -780,7 +783,7 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
     calls += [(_group_unit, (p, f, g, r0, ctx, deep, tol)) for _, p, f, g, r0 in units]
     from tqdm import tqdm
 
-    with tqdm(total=sum(group_rows), unit="row", desc="validate --deep" if deep else "validate",
+    with tqdm(total=sum(group_rows), unit="row", desc="validate (deep)" if deep else "validate",
               disable=None if progress else True, leave=False) as bar:
         results = _run_units(calls, jobs, bar, [0] * len(sha_units) + group_rows)
     for (p, f, want), (_, got, err) in zip(sha_units, results[:len(sha_units)]):
@@ -861,7 +864,7 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
         frac = len(failed & set(planned)) / len(planned)
         if frac > max_failed_fraction:
             P.append(Problem("manifest", f"{100 * frac:.1f}% of the planned objects failed, above "
-                                         f"--max-failed-fraction {max_failed_fraction:g} "
+                                         f"the maximum failed fraction {max_failed_fraction:g} "
                                          f"({', '.join(f'{k} {v}' for k, v in sorted(rep.failures_by_class.items()))})"))
     P.sort(key=lambda p: (CHECKS.index(p.check) if p.check in CHECKS else 99, p.shard or "",
                           -1 if p.row is None else p.row, p.object_id or ""))
