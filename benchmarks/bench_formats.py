@@ -41,6 +41,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from _report import Report  # noqa: E402
 
+from orgdata.dataset.records import FailureClass, objects_done  # noqa: E402
 from orgdata.meshes import SUPPORTED_SUFFIXES  # noqa: E402
 from orgdata.meshes.discovery import discover  # noqa: E402
 
@@ -219,11 +220,11 @@ def main() -> int:
             raise SystemExit(f"{suffix}: orgdata render exited {rc} (log {log}):\n{tail}")
         man = json.loads((ds / "manifest.json").read_text()) if (ds / "manifest.json").exists() else {}
         failures = {f["object_id"]: f for f in man.get("failures", [])}
-        done = set(man.get("objects_done", []))
-        by_class = Counter(f.get("class", "internal") for f in failures.values())
+        done = set(objects_done(ds))
+        by_class = Counter(FailureClass.of(f.get("class")).value for f in failures.values())
         reasons = Counter(_short(f["reason"]) for f in failures.values() if f.get("class") == "input")
         for f in sorted(failures.values(), key=lambda f: f["object_id"]):
-            input_rows.append([suffix, f["object_id"], f.get("class", "internal"), _short(f["reason"], 160)])
+            input_rows.append([suffix, f["object_id"], FailureClass.of(f.get("class")).value, _short(f["reason"], 160)])
         ious, dropped = [], defaultdict(list)
         if done:
             idx = work / f"qc-{name}.parquet"

@@ -105,8 +105,12 @@ def phase_commit(out: Path, commits: int) -> dict:
     # the manifest's own share of a commit: one read-modify-write as finalize_shard does it
     t0 = time.perf_counter()
     m = store.read_manifest()
-    m["updated"] = "bench"
-    write_json(store.manifest_path, m, store.tmp_dir)
+    if isinstance(m, dict):  # a baseline that edits the manifest's JSON
+        m["updated"] = "bench"
+        write_json(store.manifest_path, m, store.tmp_dir)
+    else:  # the typed manifest (records.Manifest)
+        m.stamp("updated")
+        store.write_manifest(m)
     t_manifest = time.perf_counter() - t0
     return {"commits": len(times), "commit_s_mean": sum(times) / len(times), "commit_s_last": times[-1],
             "commit_cpu_s_mean": sum(cpus) / len(cpus),

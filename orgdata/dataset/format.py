@@ -17,6 +17,7 @@ from ..errors import WARNING_KINDS, warning_kind  # noqa: F401 - part of the row
 from .hf import IMAGE_TYPE, with_features
 
 __all__ = [
+    "RowRecord",
     "FORMAT_VERSION", "RGB_STRUCT_VERSION", "RGB_TYPE", "SCHEMA", "REQUIRED_COLUMNS", "LABEL_CHANNELS", "OPTIONAL_CHANNELS", "QUANTIZED_CHANNELS", "ViewRow",
     "STORED_CHANNELS", "STORED_OPTIONAL", "DERIVED_CHANNELS", "PH_BUDGET_PX", "labels_version",
     "exr_version", "exr_header",
@@ -146,6 +147,13 @@ SCHEMA = pa.schema([
 SCHEMA = with_features(SCHEMA, images=("rgb_png",))
 
 REQUIRED_COLUMNS = [f.name for f in SCHEMA][:16]
+
+
+#: A stored row as pyarrow hands it over (``to_pylist()``: column name → value, payloads still
+#: encoded). :class:`ViewRow` is the typed row (:func:`record_to_row`, :func:`row_to_record`); the
+#: per-row read paths (training loader, ``validate``, the viewer, ``migrate``) keep the mapping
+#: because building a ViewRow decodes every PNG/EXR payload of the row, which they read lazily.
+RowRecord = dict
 
 
 @dataclass
@@ -347,13 +355,13 @@ def exr_header(data: bytes) -> dict:
     return OpenEXR.File(io.BytesIO(data), header_only=True).header()
 
 
-def labels_version(rec: dict) -> int:
+def labels_version(rec: RowRecord) -> int:
     """:func:`exr_version` of a row's ``labels_exr``."""
     h = exr_header(rec["labels_exr"])
     return exr_version(h, [c.name for c in h["channels"]])
 
 
-def labels_of(rec: dict, channels=None) -> dict[str, np.ndarray]:
+def labels_of(rec: RowRecord, channels=None) -> dict[str, np.ndarray]:
     """The label maps of a row (a record dict with ``labels_exr`` and the camera columns ``width``,
     ``height``, ``K``, ``R``, ``camera_position``), ``{channel: (H, W) array}`` with every
     :data:`LABEL_CHANNELS` entry (and the :data:`OPTIONAL_CHANNELS` the row has); ``channels``
@@ -400,7 +408,7 @@ def labels_of(rec: dict, channels=None) -> dict[str, np.ndarray]:
     return out
 
 
-def rgb_png_of(rec: dict) -> bytes:
+def rgb_png_of(rec: RowRecord) -> bytes:
     """The PNG bytes of a row's RGBA image, whatever the column's type in the row's version."""
     v = rec["rgb_png"]
     return v["bytes"] if isinstance(v, dict) else v
@@ -501,7 +509,7 @@ def row_to_record(row: ViewRow, labels_exr: bytes | None = None) -> dict:
     }
 
 
-def record_to_row(rec: dict, decode: bool = True) -> ViewRow:
+def record_to_row(rec: RowRecord, decode: bool = True) -> ViewRow:
     """Inverse of :func:`row_to_record` (a dict from ``pyarrow.Table.to_pylist()``)."""
     return ViewRow(
         object_id=rec["object_id"], view=int(rec["view"]), source=rec["source"],

@@ -58,7 +58,7 @@ class MigrateReport:
         return "\n".join(lines)
 
 
-def migrate_record(rec: dict) -> tuple[dict, bool]:
+def migrate_record(rec: fmt.RowRecord) -> tuple[dict, bool]:
     """``(record in the current format, whether its labels were re-encoded)`` of one stored row."""
     if fmt.labels_version(rec) >= fmt.FORMAT_VERSION:
         return fmt.row_to_record(fmt.record_to_row(rec), labels_exr=rec["labels_exr"]), False

@@ -1,13 +1,13 @@
 """Read an orgdata dataset directory (or any folder of orgdata-format shards)."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Iterator
 
 import pyarrow.parquet as pq
 
 from .format import ViewRow, record_to_row
+from .records import Manifest
 
 __all__ = ["Dataset", "parse_row_ref", "require_dataset"]
 
@@ -43,9 +43,10 @@ class Dataset:
         if not self.root.is_dir():
             raise FileNotFoundError(f"{self.root}: not a dataset directory")
         mp = self.root / "manifest.json"
-        self.manifest = json.loads(mp.read_text()) if mp.exists() else {}
-        if self.manifest.get("shards"):
-            self.shard_paths = [self.root / s["file"] for s in self.manifest["shards"]]
+        #: the dataset's manifest (None: a folder without one, e.g. a prediction set)
+        self.manifest: Manifest | None = Manifest.read(mp)
+        if self.manifest is not None and self.manifest.shards:
+            self.shard_paths = [self.root / s.file for s in self.manifest.shards]
         else:
             self.shard_paths = sorted((self.root / "shards").glob("*.parquet"))
         if not self.shard_paths and (self.root / "predictions.parquet").is_file():

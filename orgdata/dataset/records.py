@@ -1,9 +1,15 @@
 """The dataset's bookkeeping records as typed values, each with one reader and one writer.
 
 On disk (see :mod:`orgdata.dataset.store` for the layout) these are JSON: ``plan.json``
-(:class:`Plan`), ``manifest.json`` (:class:`Manifest`; its ``failures`` and ``retrying``
-entries are :class:`Failure` records) and ``left_out.json`` (:class:`LeftOutList`, the files
-under the inputs that are not objects). Each class reads the forms every orgdata wrote
+(:class:`Plan`), ``manifest.json`` (:class:`Manifest`: its ``shards`` are :class:`ShardRecord`,
+its ``failures`` and ``retrying`` entries :class:`Failure` records) and ``left_out.json``
+(:class:`LeftOutList`, the files under the inputs that are not objects). Nothing else parses
+or edits their JSON; ``validate`` reads possibly damaged JSON through the ``*_json`` helpers
+here, to report damage rather than raise.
+
+Sized for corpora of 10⁷ objects: what is rewritten at every commit (the manifest) holds counts
+and per-shard facts only; per-object facts live where they are written once (the plan, the
+shard rows, ``left_out.json``). Each class reads the forms every orgdata wrote
 (``from_json``) and writes this version's form (``to_json``), which for a record read from an
 older dataset is the same JSON it came from: old datasets read, validate, resume and merge.
 
@@ -21,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 __all__ = ["FailureClass", "Failure", "PlanObject", "Plan", "Manifest", "ShardRecord", "LeftOutList",
-           "done_ids_json", "shard_ids_json", "read_json_tolerant", "objects_done",
+           "done_ids_json", "shard_ids_json", "read_json_tolerant", "objects_done", "listed_shard_files",
            "LEFT_OUT_FILE", "read_left_out", "write_left_out", "failures_by_class"]
 
 #: The side file that lists the files left out (written once, when the dataset is created).
@@ -427,6 +433,13 @@ def read_json_tolerant(path: Path):
     """The JSON value at ``path`` for a reader that reports damage rather than raising
     (``validate``): raises ``OSError``/``ValueError`` as ``json`` does."""
     return json.loads(Path(path).read_text())
+
+
+def listed_shard_files(text: str | bytes) -> list[str]:
+    """The shard files (relative paths) a ``manifest.json``'s text lists, for readers that only
+    locate the shards (:func:`orgdata.dataset.remote.list_shards`)."""
+    d = json.loads(text)
+    return [s["file"] for s in (d.get("shards") or [])] if isinstance(d, dict) else []
 
 
 def objects_done(root: Path) -> list[str]:

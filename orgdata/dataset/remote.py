@@ -35,6 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlparse
 
+from .records import listed_shard_files
+
 __all__ = ["REMOTE_SCHEMES", "is_remote", "open_location", "join", "s3_settings", "list_shards",
            "read_bytes", "ShardCache", "default_cache_dir", "DEFAULT_CACHE_BYTES", "local_view"]
 
@@ -205,9 +207,9 @@ def list_shards(location) -> list[str]:
             raise FileNotFoundError(f"{s}: the bucket {bucket!r} does not exist")
     man = f"{root}/manifest.json"
     if _exists(fs, man):
-        shards = json.loads(_read_settled(fs, man, join(s, "manifest.json"))).get("shards") or []
+        shards = listed_shard_files(_read_settled(fs, man, join(s, "manifest.json")))
         if shards:
-            return [join(s, x["file"]) for x in shards]
+            return [join(s, f) for f in shards]
     for sub in ("shards", ""):
         d = f"{root}/{sub}".rstrip("/")
         try:

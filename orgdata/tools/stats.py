@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..dataset.records import Manifest
 
 __all__ = ["dataset_stats", "stats_table", "write_histograms", "write_stats_json", "DISTRIBUTIONS"]
 
@@ -67,16 +66,15 @@ def dataset_stats(root: str | Path) -> dict:
             if c not in have:
                 values[c] += [None] * t.num_rows
     n = len(values["object_id"])
-    m = ds.manifest
-    man = Manifest.from_json(m) if m else None
+    man = ds.manifest
     failures = man.failures if man else []
     out = {
         "dataset": str(ds.root),
-        "objects_planned": m.get("objects_planned"),
+        "objects_planned": man.objects_planned if man else None,
         "objects_done": man.objects_done_count if man else len(set(values["object_id"])),
         "objects_with_rows": len(set(values["object_id"])),
         "views": n,
-        "views_per_object": m.get("views"),
+        "views_per_object": man.views if man else None,
         "image_sizes": dict(Counter(f"{w}x{h}" for w, h in zip(values["width"], values["height"]))),
         "failures": len(failures),
         "failures_by_class": dict(Counter(f.cls for f in failures).most_common()),
@@ -87,8 +85,8 @@ def dataset_stats(root: str | Path) -> dict:
                   "per_view_by_column": {k: v / n for k, v in col_bytes.most_common()} if n else {}},
         "licenses": _by_license(values["object_id"], values["license"]),
         **_warnings(values["object_id"], values["warnings"]),
-        "renderer": m.get("renderer"), "spec": (m.get("spec") or {}).get("name"),
-        "complete": m.get("complete"),
+        "renderer": man.renderer if man else None, "spec": man.spec.get("name") if man else None,
+        "complete": man.complete if man else None,
     }
     out["_values"] = {c: values[c] for c in DISTRIBUTIONS}
     return out

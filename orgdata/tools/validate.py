@@ -38,7 +38,7 @@ import pyarrow.parquet as pq
 
 from ..dataset.records import FailureClass, done_ids_json, read_json_tolerant, shard_ids_json
 from ..errors import in_words
-from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
+from ..dataset.format import (LABEL_CHANNELS, RowRecord, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
                               STORED_CHANNELS, STORED_OPTIONAL)
 
 __all__ = ["Problem", "ValidationReport", "validate_dataset", "check_record", "Tolerances",
@@ -182,7 +182,7 @@ def _count(a) -> int:
     return int(np.count_nonzero(a))
 
 
-def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[tuple[str, str]]:
+def check_record(rec: RowRecord, ctx: dict, tol: Tolerances = Tolerances()) -> list[tuple[str, str]]:
     """All schema/values/camera/physics checks of one row (a ``to_pylist()`` dict).
 
     ``ctx`` may carry ``width``, ``height``, ``seed``, ``spec_hash``, ``views`` and ``sources``
@@ -424,7 +424,7 @@ def _ground_problems(cam, u, v, m, L, depth_rel: float, tol: Tolerances) -> list
     return out
 
 
-def _quality_problems(rec: dict, rgba, mask) -> list[tuple[str, str]]:
+def _quality_problems(rec: RowRecord, rgba, mask) -> list[tuple[str, str]]:
     """The provenance and quality columns (format 3): the per-view measures are recomputed from
     the stored PNG and mask (orgdata.dataset.quality) and must agree; the rest must be in range."""
 
@@ -500,7 +500,7 @@ def _deep_renderer(name: str):
     return _SESSIONS[name]
 
 
-def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
+def _deep_check(rec: RowRecord, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
     """Re-import ``rec['source']`` (cached per worker) and re-trace the row's camera.
     Returns (problems, note) where a note explains a skip."""
     import tempfile

@@ -12,7 +12,7 @@ import threading
 
 import numpy as np
 
-from ..dataset.format import camera_of, decode_png, rgb_png_of
+from ..dataset.format import RowRecord, camera_of, decode_png, rgb_png_of
 
 __all__ = ["BACKGROUNDS", "thumbnail", "rgb_picture", "heatmap", "fields_picture", "error_maps",
            "surface_feet", "mask_outline"]
@@ -66,7 +66,7 @@ def mask_outline(mask: np.ndarray) -> np.ndarray:
     return m & ~inner
 
 
-def thumbnail(rec: dict, side_px: int = 160) -> bytes:
+def thumbnail(rec: RowRecord, side_px: int = 160) -> bytes:
     """The row's RGB over the checkerboard, fitted into ``side_px`` × ``side_px``."""
     from PIL import Image
 
@@ -180,7 +180,7 @@ def error_maps(pred: dict, true: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def camera_text(rec: dict) -> dict:
+def camera_text(rec: RowRecord) -> dict:
     """The camera of a row as display values: vfov, pitch, roll, yaw (°), f and c (px), C."""
     cam = camera_of(rec)
     K = np.asarray(rec["K"], np.float64).reshape(3, 3)
