@@ -216,7 +216,7 @@ def test_only_rows_by_id_and_its_own_static_files_are_served(embree_dataset, tmp
                         "log": "logs/dir/secret.txt"},
                        {"object_id": "d.obj", "source": "/x/d.obj", "reason": "input: x", "class": "input",
                         "log": "logs/../../secret.txt"},
-                       {"object_id": "e.obj", "source": "/x/e.obj", "reason": "input: x", "class": "input",
+                       {"object_id": "e.obj", "source": "/x/e.obj", "reason": "input: x",  # no class: internal
                         "log": str(secret)}]
     (ds / "manifest.json").write_text(json.dumps(man))
     o, v = _keys(ds)[0]
@@ -227,6 +227,7 @@ def test_only_rows_by_id_and_its_own_static_files_are_served(embree_dataset, tmp
         assert get(base, "/log/0")[:2] == (200, b"the renderer said: bad mesh")
         status, body, _ = get(base, "/")
         assert b"input: bad mesh" in body and b"5 failed object(s)" in body
+        assert b"<td>e.obj</td><td>internal</td>" in body  # the one rule for a record without a class
         bad = ["/static/../../../../etc/passwd", "/static/..%2F..%2F..%2Fetc%2Fpasswd", "/static/%2e%2e/app.py",
                "/static//etc/passwd", "/static/app.py", "/static/templates/grid.html", "/static/../app.py",
                "/view/../../../etc/passwd:0", "/view/..%2F..%2Fetc%2Fpasswd:0", "/view//etc/passwd:0",

@@ -28,7 +28,6 @@ from urllib.parse import quote
 
 import numpy as np
 
-from ..dataset.records import FailureClass
 from .source import FACETS, RANGES, SORTS, Query, RowError, Source
 
 __all__ = ["create_app", "DATASET_PICTURES", "PREDICTION_PICTURES"]
@@ -235,7 +234,7 @@ def create_app(source: Source, truth: Source | None = None, hosts: set[str] | No
                           "reason": source.reasons[i]})
         pages_n = max(1, math.ceil(res.total / q.per_page))
         failures = source.failures
-        by_class = collections.Counter(FailureClass.of(f.get("class")).value for f in failures)
+        by_class = collections.Counter(f["class"] for f in failures)
         args = request.args.to_dict()
         return render_template(
             "grid.html", source=source, truth=truth, q=q, res=res, cards=cards, facets=FACETS, ranges=RANGES,

@@ -29,6 +29,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ..dataset.records import FailureClass
 from ..dataset.remote import default_cache_dir, is_remote, join, list_shards, open_location
 
 __all__ = ["Source", "ShardError", "RowError", "Query", "Result", "FACETS", "RANGES", "SORTS",
@@ -450,7 +451,10 @@ class Source:
 
     @property
     def failures(self) -> list[dict]:
-        return list(self.manifest.get("failures") or self.predictions.get("failures") or [])
+        """The failure records (JSON), each with its class by the one rule for records without
+        one (:class:`~orgdata.dataset.records.FailureClass`)."""
+        return [{**f, "class": FailureClass.of(f.get("class")).value}
+                for f in self.manifest.get("failures") or self.predictions.get("failures") or []]
 
     def failure_log(self, k: int, limit: int = 64 * 1024) -> str | None:
         """The tail of failure ``k``'s log, or None when there is none to serve: the manifest
