@@ -26,6 +26,7 @@ import trimesh
 from _shards import shard_rows
 from test_containment import MARKER, _gltf, _obj, _OpenWatch, _png
 
+from orgdata.dataset.records import objects_done
 from orgdata.sandbox import landlock, policy
 from orgdata.spec import builtin_spec_text, load_spec
 
@@ -69,7 +70,6 @@ print(can(lambda: open(%r, "w").write("x")))
 print(can(lambda: open(%r, "w").write("x")))
 print(can(lambda: open("/dev/null", "w").write("x")))
 import numpy
-from orgdata.dataset.records import objects_done
 print("numpy", numpy.__name__)
 """ % (str(allowed / "a.txt"), str(other / "b.txt"), str(scratch / "w.txt"), str(allowed / "w.txt"))
     r = _confined(code, [str(allowed)], [str(scratch)])
