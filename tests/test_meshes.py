@@ -22,6 +22,7 @@ from orgdata.cli import main
 from orgdata.meshes import Limits
 from orgdata.pipeline.run import render_dataset
 from orgdata.spec import load_spec
+from orgdata.dataset.records import objects_done
 
 SPEC = load_spec("test").with_overrides(views=1)
 SMALL = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32))
@@ -237,7 +238,7 @@ UNDECODABLE = ("obj_corrupt/box.obj", "obj_garbage/box.obj", "garbage_datauri.gl
 
 def _check_undecodable(out: Path) -> None:
     m = _manifest(out)
-    assert sorted(m["objects_done"]) == sorted(UNDECODABLE), m["failures"]
+    assert objects_done(out) == sorted(UNDECODABLE), m["failures"]
     w = _warnings(out)
     for oid in UNDECODABLE:
         assert any(x.startswith("texture-undecodable: ") for x in w[oid]), (oid, w.get(oid))
@@ -313,7 +314,7 @@ def test_nan_vertex_colours_render_with_a_warning(tmp_path):
     out = tmp_path / "ds"
     render_dataset([src], out, SPEC, renderer="embree", progress=False)
     m = _manifest(out)
-    assert sorted(m["objects_done"]) == ["bright.obj", "nancolor.obj"]
+    assert objects_done(out) == ["bright.obj", "nancolor.obj"]
     (f,) = m["failures"]
     assert f["object_id"] == "nancoord.obj" and f["reason"] == "NaN/inf vertex coordinates (line 3)"
     w = _warnings(out)
@@ -347,7 +348,7 @@ def _mixed_folder(src: Path) -> None:
 
 LEFT_OUT = {
     ".DS_Store": "hidden", ".git/": "hidden", "README": "no suffix",
-    "cube.fbx": "FBX needs --renderer blender", "pack.rar": "unsupported suffix .rar",
+    "cube.fbx": "FBX needs the blender renderer", "pack.rar": "unsupported suffix .rar",
     "scene.max": "unsupported suffix .max", "tex.png": "sidecar of x.obj", "x.mtl": "sidecar of x.obj",
     "textures/wood.jpg": "sidecar of x.obj", "orphans/lonely.png": "sidecar of x.obj",
     "same/alias.obj": "same file as x.obj", "more/": "symlink to the folder textures/, listed at its own path",
@@ -363,7 +364,7 @@ def test_discovery_lists_every_file_left_out(tmp_path):
     assert [a.object_id for a in d.assets] == ["x.obj"]
     assert {x.path: x.reason for x in d.left_out} == LEFT_OUT
     lines = left_out_lines(d.left_out)
-    assert ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in lines
+    assert ".fbx: 1 file, FBX needs the blender renderer (cube.fbx)" in lines
     # the Blender renderer reads FBX: an object (a bad one here, failed as input when rendered)
     assert "cube.fbx" in [a.object_id for a in discover([src], renderer="blender").assets]
     assert ".png: 2 files, sidecar of x.obj (orphans/lonely.png, tex.png)" in lines
@@ -397,7 +398,7 @@ def test_plan_and_summary_list_files_left_out(tmp_path):
                                   "--renderer", "embree"])
     assert r.exit_code == 0, r.output
     assert "left out (not objects): 12 files" in r.output
-    assert ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in r.output
+    assert ".fbx: 1 file, FBX needs the blender renderer (cube.fbx)" in r.output
     assert ".rar: 1 file, unsupported suffix .rar (pack.rar)" in r.output
     out = tmp_path / "ds"
     r = CliRunner().invoke(main, ["render", str(src), "--out", str(out), "--spec", "test", "--views", "1",
@@ -408,7 +409,7 @@ def test_plan_and_summary_list_files_left_out(tmp_path):
     m = _manifest(out)
     assert {x["path"]: x["reason"] for x in json.loads((out / "left_out.json").read_text())} == LEFT_OUT
     assert m["left_out_count"] == len(LEFT_OUT) and "left_out" not in m  # counted, listed aside
-    assert m["objects_done"] == ["x.obj"]
+    assert objects_done(out) == ["x.obj"]
 
 
 def test_folder_without_meshes_says_what_it_holds(tmp_path):
@@ -418,7 +419,7 @@ def test_folder_without_meshes_says_what_it_holds(tmp_path):
     (src / "notes.txt").write_text("x")
     r = CliRunner().invoke(main, ["render", str(src), "--out", str(tmp_path / "o"), "--renderer", "embree"])
     assert r.exit_code == 2
-    assert "left out:" in r.output and ".fbx: 1 file, FBX needs --renderer blender (cube.fbx)" in r.output
+    assert "left out:" in r.output and ".fbx: 1 file, FBX needs the blender renderer (cube.fbx)" in r.output
 
 
 def test_unsupported_file_given_by_name_is_a_usage_error(tmp_path):
@@ -439,7 +440,7 @@ def test_blender_only_file_given_by_name_with_embree_is_a_usage_error(tmp_path, 
     for cmd in ("render", "plan"):
         r = CliRunner().invoke(main, [cmd, str(p), "--out", str(tmp_path / "o"), "--renderer", "embree"])
         assert r.exit_code == 2, r.output
-        assert f"{p}: {'FBX' if name.endswith('fbx') else 'Alembic'} needs --renderer blender" in r.output
+        assert f"{p}: {'FBX' if name.endswith('fbx') else 'Alembic'} needs the blender renderer" in r.output
         assert ".obj" in r.output and ".fbx, " not in r.output  # what embree reads instead
         assert not (tmp_path / "o").exists()
 

@@ -18,7 +18,7 @@ from typing import Callable
 from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
-from ..errors import FAILURE_CLASSES, SetupError
+from ..errors import FAILURE_CLASSES, SetupError, in_words
 from ..meshes import Asset, discover
 from ..signals import catch as catch_signals, ignore_in_worker
 from ..spec import RenderSpec
@@ -105,7 +105,9 @@ class RenderSummary:
             return 1
         return 0 if all(f.failure_class is FailureClass.INPUT for f in self.failure_records()) else 1
 
-    def table(self) -> str:
+    def table(self, name_of=None) -> str:
+        """The summary as text; ``name_of`` says the parameters it names (their Python names by
+        default, :func:`orgdata.errors.in_words`)."""
         by = self.failures_by_class()
         rows = [("objects planned", self.planned), ("already done (skipped)", self.skipped),
                 ("rendered now", self.done), ("failed (all, this slice)", len(self.failures)),
@@ -118,9 +120,10 @@ class RenderSummary:
                  f"{100 * self.render_s / self.worker_s:.0f} %" if self.worker_s else "-"),
                 ("complete", "yes" if self.complete else "no")]
         if self.retried:
-            rows.insert(3, ("retried (--retry-failed)", self.retried))
+            rows.insert(3, ("retried ($retry_failed)", self.retried))
         if self.device_note:
             rows.append(("renderer", self.device_note))
+        rows = [(in_words(k, name_of), in_words(str(v), name_of)) for k, v in rows]
         w = max(len(r[0]) for r in rows)
         lines = [f"  {k:<{w}}  {v}" for k, v in rows]
         for f in self.failure_records()[:20]:
@@ -232,7 +235,7 @@ class RenderRequest:
     the dataset's identity). ``retry_failed``: failure classes to attempt again (see
     :class:`orgdata.dataset.records.FailureClass`). ``echo`` receives one-line notes (the
     device, a lock taken over, shards found damaged, too little free space; None: Python
-    warnings). ``assets``/``left_out``: the objects and the files discovery left out (found
+    warnings); a note names parameters as ``$name`` (:func:`orgdata.errors.in_words` says it). ``assets``/``left_out``: the objects and the files discovery left out (found
     under ``inputs`` when ``assets`` is None), the latter listed in the summary and in
     ``left_out.json``. ``verify``: also check the sha256 of every committed shard of this
     slice (its size is always checked). ``break_lock``: break another host's lock whose
@@ -306,7 +309,7 @@ def render(req: RenderRequest) -> RenderSummary:
 
 def _render(req: RenderRequest, stop: StopRequest) -> RenderSummary:
     t_start = time.perf_counter()
-    say = req.echo if req.echo is not None else (lambda m: warnings.warn(m, stacklevel=3))
+    say = req.echo if req.echo is not None else (lambda m: warnings.warn(in_words(m), stacklevel=3))
     req.check()
     spec = req.run_spec()
     assets, left_out = req.assets, req.left_out
@@ -404,10 +407,11 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
             store.finalize_shard(plan, s, ctx.spec.job.row_group_rows)
     with contextlib.suppress(OSError, ValueError, RuntimeError):
         m = store.read_manifest()
-        mine = {e.object_id for s in ctx.my_shards for e in store.shard_members(plan, s)}
-        done = len(mine & set(m.get("objects_done", []))) + sum(
-            f["object_id"] in mine for f in m.get("failures", []))
-        committed = len(ctx.my_shards & store.committed_shards(m))
+        if m is not None:
+            mine = {e.object_id for s in ctx.my_shards for e in store.shard_members(plan, s)}
+            done = sum(sh.object_count for sh in m.shards if sh.index in ctx.my_shards) + sum(
+                f.object_id in mine for f in m.failures)
+            committed = len(ctx.my_shards & m.committed_shards())
     if signum is None:
         return None
     planned = sum(len(store.shard_members(plan, s)) for s in ctx.my_shards)
@@ -558,12 +562,13 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
         sweep_stale(prefix)
     manifest = store.read_manifest()
     mine = {e.object_id for e in entries}
-    summary.failures = [f for f in manifest.get("failures", []) if f["object_id"] in mine]
+    summary.failures = [f.to_json() for f in manifest.failures if f.object_id in mine]
     # Count from the committed state: quarantined objects and objects whose results came back
     # only on disk (a broken Ray/Dask batch) are included.
     summary.failed = sum(f["object_id"] in todo_ids for f in summary.failures)
-    summary.done = len(todo_ids & set(manifest.get("objects_done", [])))
-    accounted = set(manifest.get("objects_done", [])) | {f["object_id"] for f in summary.failures}
+    done_ids = set(manifest.done_ids(plan))
+    summary.done = len(todo_ids & done_ids)
+    accounted = done_ids | {f["object_id"] for f in summary.failures}
     summary.complete = (my_shards <= store.committed_shards(manifest)
                         and not (store.retrying(manifest) & mine) and mine <= accounted)
     summary.wall_s = time.perf_counter() - t_start
@@ -578,8 +583,8 @@ def _report_other_slices(store: DatasetStore, plan: Plan, my_shards: set, say) -
     """Committed shards of other slices whose file is gone: said, not touched (their slice's own
     run renders them again)."""
     manifest = store.read_manifest()
-    lost = [int(sh["index"]) for sh in manifest.get("shards", [])
-            if int(sh["index"]) not in my_shards and store.committed_size(sh) is None]
+    lost = [sh.index for sh in (manifest.shards if manifest is not None else [])
+            if sh.index not in my_shards and store.committed_size(sh) is None]
     if lost:
         say(f"render: {len(lost)} committed shard(s) of other slices are missing ({lost[:8]}"
             f"{' ...' if len(lost) > 8 else ''}); this slice does not render them: run their slices "

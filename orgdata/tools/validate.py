@@ -36,8 +36,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..dataset.records import FailureClass
-from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
+from ..dataset.records import FailureClass, done_ids_json, read_json_tolerant, shard_ids_json
+from ..errors import in_words
+from ..dataset.format import (LABEL_CHANNELS, RowRecord, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
                               STORED_CHANNELS, STORED_OPTIONAL)
 
 __all__ = ["Problem", "ValidationReport", "validate_dataset", "check_record", "Tolerances",
@@ -132,11 +133,13 @@ class ValidationReport:
                          + ", ".join(f"{k} {v}" for k, v in self.warnings_by_kind.items()) + ")")
         return "\n".join(lines)
 
-    def details(self, limit: int | None = 200) -> str:
+    def details(self, limit: int | None = 200, name_of=None) -> str:
+        """The problems, one a line (the first ``limit``); ``name_of`` says the parameter the
+        last line names (:func:`orgdata.errors.in_words`)."""
         ps = self.problems if limit is None else self.problems[:limit]
         lines = [f"  {p}" for p in ps]
         if limit is not None and len(self.problems) > limit:
-            lines.append(f"  ... {len(self.problems) - limit} more (use --max-details 0 for all)")
+            lines.append(in_words(f"  ... {len(self.problems) - limit} more ($max_details 0 for all)", name_of))
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -179,7 +182,7 @@ def _count(a) -> int:
     return int(np.count_nonzero(a))
 
 
-def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[tuple[str, str]]:
+def check_record(rec: RowRecord, ctx: dict, tol: Tolerances = Tolerances()) -> list[tuple[str, str]]:
     """All schema/values/camera/physics checks of one row (a ``to_pylist()`` dict).
 
     ``ctx`` may carry ``width``, ``height``, ``seed``, ``spec_hash``, ``views`` and ``sources``
@@ -421,7 +424,7 @@ def _ground_problems(cam, u, v, m, L, depth_rel: float, tol: Tolerances) -> list
     return out
 
 
-def _quality_problems(rec: dict, rgba, mask) -> list[tuple[str, str]]:
+def _quality_problems(rec: RowRecord, rgba, mask) -> list[tuple[str, str]]:
     """The provenance and quality columns (format 3): the per-view measures are recomputed from
     the stored PNG and mask (orgdata.dataset.quality) and must agree; the rest must be in range."""
 
@@ -497,7 +500,7 @@ def _deep_renderer(name: str):
     return _SESSIONS[name]
 
 
-def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
+def _deep_check(rec: RowRecord, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
     """Re-import ``rec['source']`` (cached per worker) and re-trace the row's camera.
     Returns (problems, note) where a note explains a skip."""
     import tempfile
@@ -702,7 +705,7 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
             P.append(Problem("manifest", f"{name} is missing{fix}"))
             return None
         try:
-            return json.loads(p.read_text())
+            return read_json_tolerant(p)
         except (ValueError, OSError) as e:
             fix = f" (rebuild it from the shards: orgdata repair {root})" if name == "manifest.json" else ""
             P.append(Problem("manifest", f"{name} is not valid JSON: {e}{fix}"))
@@ -780,7 +783,7 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
     calls += [(_group_unit, (p, f, g, r0, ctx, deep, tol)) for _, p, f, g, r0 in units]
     from tqdm import tqdm
 
-    with tqdm(total=sum(group_rows), unit="row", desc="validate --deep" if deep else "validate",
+    with tqdm(total=sum(group_rows), unit="row", desc="validate (deep)" if deep else "validate",
               disable=None if progress else True, leave=False) as bar:
         results = _run_units(calls, jobs, bar, [0] * len(sha_units) + group_rows)
     for (p, f, want), (_, got, err) in zip(sha_units, results[:len(sha_units)]):
@@ -811,15 +814,16 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
 
     for s in listed:
         f = s.get("file")
-        if f in meta and "objects" in s and set(s["objects"]) != objects_in[f]:
-            extra = sorted(objects_in[f] - set(s["objects"]))
-            lack = sorted(set(s["objects"]) - objects_in[f])
+        want = shard_ids_json(s, manifest, plan) if f in meta else None
+        if want is not None and want != objects_in[f]:
+            extra = sorted(objects_in[f] - want)
+            lack = sorted(want - objects_in[f])
             P.append(Problem("manifest", "objects in the file differ from the manifest's list"
                              + (f"; not listed: {extra[:5]}" if extra else "")
                              + (f"; listed but no rows: {lack[:5]}" if lack else ""), f))
 
     # objects: planned vs done vs failed vs rows present
-    done = set(manifest.get("objects_done", []))
+    done = done_ids_json(manifest, plan)
     failed = {x.get("object_id") for x in manifest.get("failures", [])}
     rep.objects = len(done)
     for oid in sorted(done & failed):
@@ -860,7 +864,7 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
         frac = len(failed & set(planned)) / len(planned)
         if frac > max_failed_fraction:
             P.append(Problem("manifest", f"{100 * frac:.1f}% of the planned objects failed, above "
-                                         f"--max-failed-fraction {max_failed_fraction:g} "
+                                         f"the maximum failed fraction {max_failed_fraction:g} "
                                          f"({', '.join(f'{k} {v}' for k, v in sorted(rep.failures_by_class.items()))})"))
     P.sort(key=lambda p: (CHECKS.index(p.check) if p.check in CHECKS else 99, p.shard or "",
                           -1 if p.row is None else p.row, p.object_id or ""))
