@@ -45,6 +45,6 @@ def import_bpy():
     if "bpy" not in sys.modules:
         sys.path[:] = [p for p in sys.path if "/scripts/" not in p.replace(os.sep, "/")
                        or "/bpy/" not in p.replace(os.sep, "/")]
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     return bpy

@@ -34,6 +34,7 @@ import numpy as np
 from ..errors import warning
 from ..meshes import AssetError, Limits, check_triangle_budget
 from ..meshes.refs import sanitiser_off
+from ..meshes.images import declared_size
 
 __all__ = ["EvaluatedScene", "judge_scene", "check_file_readers", "image_files", "realise_instances",
            "render_visible", "renderable_meshes", "evaluated_geometry", "RENDERABLE", "MAX_INSTANCES",
@@ -109,7 +110,7 @@ def _inside(path: str, allowed: list[Path]) -> bool:
 def datablock_path(raw: str, owner) -> str:
     """The file Blender reads for ``raw`` of datablock ``owner``: ``//`` relative to the
     library the datablock comes from (a linked one's own file), else to the main file."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     lib = getattr(owner, "library", None)
     return os.path.normpath(bpy.path.abspath(raw, library=lib))
@@ -146,7 +147,7 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> No
     sanitised copy (in the import folder ``allowed[0]``; appending rebases the path onto it) does
     not hold: where that file is inside ``asset_dir`` (the asset's folder), the node's path is set
     to it, so the node reads what the file means."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     if sanitiser_off():  # tests of the OS sandbox: only the kernel stands in the importer's way
         return
@@ -209,7 +210,7 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None) -> No
 def _modifier_paths() -> dict:
     """(node tree, group input identifier) → [(string value, owner, setter or None)] given by
     Geometry-Nodes modifiers (and group defaults): the path a group input hands to an import node."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     out: dict = {}
     for ob in bpy.data.objects:
@@ -236,8 +237,6 @@ def _modifier_paths() -> dict:
 def _declared_px(img, files: list[str]) -> list[tuple[str, int]]:
     """(label, width × height) each of ``img``'s sources declares in its header (packed data
     or files), read without decoding; sources whose header states nothing are left out."""
-    from ..meshes.images import declared_size
-
     heads = []
     if img.packed_file is not None:
         heads.append((img.name, bytes(img.packed_file.data)[:1 << 20]))
@@ -260,7 +259,7 @@ def _judge_images(allowed: list[Path], limits: Limits, warnings: list[str]) -> N
     did not know of) is removed before anything reads its pixels (Blender loads images lazily),
     with a ``reference-outside`` warning; every source over ``limits.texture_px`` fails the
     object, in every format alike."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     for img in list(bpy.data.images):
         files = image_files(img)
@@ -285,7 +284,7 @@ def _viewport_as_render() -> None:
     the render's: renderable objects and collections un-hidden in the viewport (an FBX node
     hidden only in the viewport still renders), modifiers enabled as for render, subdivision at
     its render level. Only what differs is set (each assignment re-tags the depsgraph)."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     changed = False
 
@@ -328,7 +327,7 @@ def _check_original_budget(max_triangles: int | None) -> None:
     already over the budget never reaches the depsgraph."""
     if max_triangles is None:
         return
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     meshes = {ob.data.name_full: ob.data for ob in render_visible(bpy.context.scene, bpy.context.view_layer)
               if ob.type == "MESH"}
@@ -338,8 +337,8 @@ def _check_original_budget(max_triangles: int | None) -> None:
 def _copy_mesh(src, name: str):
     """A new mesh datablock holding the evaluated mesh ``src`` (a Geometry-Nodes instance's
     geometry, which ``new_from_object`` would re-evaluate from the instancer and lose)."""
-    import bmesh
-    import bpy
+    import bmesh  # lazy: bpy, worker only
+    import bpy  # lazy: bpy, worker only
 
     me = bpy.data.meshes.new(name)
     bm = bmesh.new()
@@ -358,7 +357,7 @@ def realise_instances() -> None:
     dupli-verts): Cycles renders instances, but the labels are traced from the evaluated meshes,
     which do not hold them. Each instance becomes a mesh object at its world matrix; the
     instancer keeps only its own geometry."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     dg = bpy.context.evaluated_depsgraph_get()
     dg.update()
@@ -431,7 +430,7 @@ def renderable_meshes() -> list:
     """Keep the mesh objects the render shows (:func:`render_visible`: ``hide_render`` decides,
     not the viewport flags); delete the rest of the renderable types, helpers (glTF's hidden
     bone-shape ``Icosphere`` in ``glTF_not_exported``), imported lights and cameras."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     shown = {ob.name_full for ob in render_visible(bpy.context.scene, bpy.context.view_layer)}
     keep, drop = [], []
@@ -450,7 +449,7 @@ def renderable_meshes() -> list:
 
 def evaluated_geometry(objects) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """World vertex coordinates (float64) and triangle vertex indices of each evaluated mesh."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     dg = bpy.context.evaluated_depsgraph_get()
     dg.update()

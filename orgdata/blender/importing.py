@@ -13,11 +13,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import io
+import re as _re
+from PIL import Image
 
 from ..errors import warning
-from ..meshes import AssetError, check_triangle_budget, prepare_input
+from ..meshes import AssetError, check_triangle_budget, prepare_input, format_of
 from .evaluated import (RENDERABLE, EvaluatedScene, allowed_roots, check_file_readers, image_files, judge_scene,
                         render_visible)
+from ..geometry.normalize import apply_transform, ground_normalisation
 
 __all__ = ["AssetError", "LoadedObject", "import_object", "prepare_input", "check_triangle_budget", "IMPORTERS"]
 
@@ -108,25 +112,25 @@ def _axes(up_axis: str) -> dict:
 
 
 def _import_obj(p: str, prep, up_axis: str):
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     return bpy.ops.wm.obj_import(filepath=p, **_axes(up_axis))
 
 
 def _import_gltf(p: str, prep, up_axis: str):
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     return bpy.ops.import_scene.gltf(filepath=p)
 
 
 def _import_ply(p: str, prep, up_axis: str):
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     return bpy.ops.wm.ply_import(filepath=p, **_axes(up_axis))
 
 
 def _import_stl(p: str, prep, up_axis: str):
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     return bpy.ops.wm.stl_import(filepath=p, **_axes(up_axis))
 
@@ -135,14 +139,14 @@ def _import_fbx(p: str, prep, up_axis: str):
     """ufbx (C++): reads binary and ASCII FBX and converts the file's GlobalSettings axes to
     Blender's; io_scene_fbx (Python) reads binary only and fails on lights in Blender 5
     (docs/blender.md). Animation off: the bind pose is the object."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     return bpy.ops.wm.fbx_import(filepath=p, use_anim=False, import_subdivision=False, use_custom_props=False)
 
 
 def _import_abc(p: str, prep, up_axis: str):
     """No frame range change; the cache stays in the import folder until the next load."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     return bpy.ops.wm.alembic_import(filepath=p, set_frame_range=False, validate_meshes=True,
                                      is_sequence=False, as_background_job=False)
@@ -165,8 +169,6 @@ IMPORTERS = {"obj": _import_obj, "gltf": _import_gltf, "ply": _import_ply, "stl"
 
 def _import(prep, up_axis: str = "y") -> None:
     """Import ``prep.import_path`` with the importer its registry kind names."""
-    from ..meshes import format_of
-
     importer = IMPORTERS.get(prep.kind)
     if importer is None:  # a registry entry without a Blender importer: never guessed
         raise AssetError(f"no Blender importer for {Path(prep.import_path).suffix.lower() or prep.kind!r} "
@@ -195,8 +197,8 @@ def _reorient(converted: str, wanted: str) -> None:
     ±90° about X (Y-up → Z-up is +90°)."""
     if converted == wanted:
         return
-    import bpy
-    from mathutils import Matrix
+    import bpy  # lazy: bpy, worker only
+    from mathutils import Matrix  # lazy: bpy, worker only
 
     R = Matrix.Rotation(np.pi / 2 if wanted == "y" else -np.pi / 2, 4, "X")
     bpy.context.view_layer.update()
@@ -210,7 +212,7 @@ def no_scripts() -> None:
     """Make sure nothing in a file can run Python: Blender's "Auto Run Python Scripts" off
     (the factory default, made explicit: text blocks registered to run on load and Python
     driver expressions are then refused)."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     bpy.context.preferences.filepaths.use_scripts_auto_execute = False
     if bpy.context.preferences.filepaths.use_scripts_auto_execute:
@@ -222,7 +224,7 @@ def _import_usd(p: str):
     volumes), render purpose, visible prims only, instances as real meshes (a prototype's
     collection would be hidden), meshes validated (a file's indices may be out of range), the
     stage's up axis and metersPerUnit applied by the importer."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     no_scripts()
     return bpy.ops.wm.usd_import(
@@ -237,7 +239,7 @@ def _drop_python_drivers() -> list[str]:
     """Remove every driver whose expression needs Python (Blender's simple expressions are
     evaluated without it): with auto-run off Blender would refuse them anyway; removed, the
     property keeps the value the file stored. Returns the warnings."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     dropped = []
     for attr in dir(bpy.data):
@@ -276,7 +278,7 @@ def _import_blend(p: str, prep):
     """Append the scene the file opens with (pre-flight read its name) and move the objects
     its render shows into the current scene: collection instances made real, the file's
     frame. Nothing in the file runs (:func:`no_scripts`, :func:`_drop_python_drivers`)."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     no_scripts()
     name = prep.importer_options.get("scene")
@@ -356,11 +358,6 @@ _LARGE_TEXTURE_PX = 1 << 28
 def _declared_pixels(img) -> int | None:
     """Width × height that ``img``'s file or packed data declares in its header (no decode),
     or None when the header cannot be read."""
-    import io
-    import re as _re
-
-    from PIL import Image
-
     try:
         src = io.BytesIO(bytes(img.packed_file.data)) if img.packed_file is not None else img.filepath_from_user()
         with Image.open(src) as im:
@@ -398,7 +395,7 @@ def _fix_textures(warnings: list[str]) -> None:
     """Image nodes whose image Blender cannot load render magenta: remove them, so the material
     shows its own base colour (an OBJ's ``Kd``, a glTF ``baseColorFactor``), and say so
     (``texture-missing: NAME`` / ``texture-undecodable: NAME``, once per image)."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
     texture_warnings = [w for w in warnings if "texture" in w]
     for mat in bpy.data.materials:
         nt = mat.node_tree
@@ -435,7 +432,7 @@ def _use_vertex_colors(keep) -> bool:
     per-vertex colours as an attribute but wire no material; glTF's COLOR_0 is wired by its
     importer). Slots without a material, or whose material has no image texture, get the
     attribute as base colour. Returns whether any mesh renders vertex colours."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
     used = False
     for ob in keep:
         me = ob.data
@@ -476,10 +473,8 @@ def _normalise(path: Path, scene: EvaluatedScene, warnings: list[str]) -> Loaded
     """Put the evaluated scene on the ground with the one normalisation of the package
     (:func:`orgdata.geometry.normalize.ground_normalisation`, over the vertices the triangles
     use), applied in Blender to an empty that parents every root object."""
-    import bpy
-    from mathutils import Matrix
-
-    from ..geometry.normalize import apply_transform, ground_normalisation
+    import bpy  # lazy: bpy, worker only
+    from mathutils import Matrix  # lazy: bpy, worker only
 
     verts, tris = scene.vertices, scene.triangles
     if scene.n_triangles == 0:

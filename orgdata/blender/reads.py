@@ -20,7 +20,7 @@ def scene_file_paths() -> list[tuple[str, str]]:
     generated data excluded), enumerated as the post-import judge does
     (:mod:`orgdata.blender.evaluated`): images with their tiles, the file-reading data-blocks,
     and the literal ``Path`` of every Geometry Nodes *Import* node."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     out = [(f"image {img.name!r}", f) for img in bpy.data.images for f in image_files(img)]
     for coll, what in FILE_DATABLOCKS:

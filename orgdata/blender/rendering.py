@@ -11,8 +11,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import OpenEXR
+from PIL import Image
 
 from ._bpy import capture_fds
+from . import world as _world
+from ..dataset.quality import LIT_ALBEDO_MIN, light_level
+from ..geometry.exposure import luminance, exposure_gain as _gain
+from .shadow_catcher import add_shadow_catcher
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..geometry.camera import Camera
@@ -78,7 +84,6 @@ def _check_intrinsics(camera) -> None:
 
 def _read_alpha(path: Path) -> np.ndarray:
     """The A channel of a single-part RGBA EXR, ``(h, w)`` float32."""
-    import OpenEXR
     with OpenEXR.File(str(path), separate_channels=True) as f:
         ch = f.channels()
         return np.array(ch["A"].pixels, dtype=np.float32)
@@ -105,7 +110,7 @@ def _upsample(img: np.ndarray, H: int, W: int) -> np.ndarray:
 
 def enable_gpu(scene, backend: str) -> None:
     """Render ``scene`` on every non-CPU device of Cycles backend ``backend``."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
     prefs = bpy.context.preferences.addons["cycles"].preferences
     if prefs.compute_device_type != backend:
         prefs.compute_device_type = backend
@@ -182,8 +187,8 @@ def _setup_sampling(c, settings: RenderSettings, env: RenderEnv) -> None:
 
 
 def setup_camera(scene, camera: Camera) -> None:
-    import bpy
-    from mathutils import Matrix
+    import bpy  # lazy: bpy, worker only
+    from mathutils import Matrix  # lazy: bpy, worker only
     _check_intrinsics(camera)
     ob = scene.camera
     if ob is None:
@@ -202,8 +207,8 @@ def setup_camera(scene, camera: Camera) -> None:
 
 
 def setup_lights(scene, lights, world_strength: float) -> None:
-    import bpy
-    from mathutils import Vector
+    import bpy  # lazy: bpy, worker only
+    from mathutils import Vector  # lazy: bpy, worker only
     # Update light objects in place (deleting and re-adding objects makes persistent data
     # resync the scene); drop any left over from a view with more lights.
     existing = sorted((o for o in scene.objects if o.type == "LIGHT"), key=lambda o: o.name)
@@ -251,9 +256,8 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
                 exposure: ExposureSpec | None = None) -> RenderOutput:
     """Render ``scene`` (an object loaded) from ``camera``; see
     :meth:`~orgdata.blender.session.BlenderSession.render_view`."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
-    from . import world as _world
     # Setting the Cycles device and denoiser makes Cycles list its devices, which prints a
     # CUEW/HIPEW warning per process on a machine without those drivers: into the log too.
     with capture_fds(env.log_path):
@@ -285,7 +289,6 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
         img_settings.color_depth = "8"
         img_settings.compression = 0
         result.save_render(str(png), scene=scene)
-    from PIL import Image
     with Image.open(png) as im:
         rgba = np.array(im.convert("RGBA"), dtype=np.uint8)
     depth = _depth_of(passes, exr) if want_depth else None
@@ -317,7 +320,6 @@ def save_passes(scene, result, path: Path, full_float: bool = False) -> dict[str
 def _read_passes(path: Path) -> dict[str, np.ndarray]:
     """``{pass name: (H, W[, C]) float32}`` of a multilayer EXR Blender wrote (``Combined``
     RGBA, ``Diffuse Direct`` RGB, ``Depth`` …; the view layer's prefix dropped)."""
-    import OpenEXR
     out = {}
     with OpenEXR.File(str(path)) as f:
         for part in f.parts:
@@ -342,9 +344,6 @@ def light_level_of(passes: dict[str, np.ndarray], scale: float) -> float:
     """The view's ``light_level`` (orgdata.dataset.quality) from Cycles' passes: on the object's
     pixels (alpha > 0.5) with a diffuse part, its diffuse light; on those with only a glossy
     part (metals, glass), its glossy light."""
-    from ..dataset.quality import LIT_ALBEDO_MIN, light_level
-    from ..geometry.exposure import luminance
-
     need = ("Combined", "Diffuse Direct", "Diffuse Indirect", "Diffuse Color", "Glossy Direct",
             "Glossy Indirect", "Glossy Color")
     if any(k not in passes for k in need):
@@ -367,9 +366,8 @@ def render_contact_shadow(scene, settings: RenderSettings, rgba: np.ndarray, env
     catcher's alpha is then exactly the shadow density ``s = 1 - mean(shadow ratio)``
     (Cycles' matte-with-shadow with an empty matte), so the object's own pixels of the main
     render are never touched. Bilinearly upsampled (pixel centres aligned) to full size."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
-    from .shadow_catcher import add_shadow_catcher
     catcher = add_shadow_catcher()
     meshes = [o for o in scene.objects if o.type == "MESH" and o is not catcher
               and not o.name.startswith("orgdata_")]
@@ -414,8 +412,6 @@ def render_contact_shadow(scene, settings: RenderSettings, rgba: np.ndarray, env
 
 def exposure_gain(combined: np.ndarray, exposure: ExposureSpec) -> float:
     """The exposure rule's light factor, from the linear render's ``Combined`` pass (H, W, 4)."""
-    from ..geometry.exposure import exposure_gain as _gain
-
     px = np.asarray(combined, dtype=np.float32)
     return _gain(px[..., :3], px[..., 3] > 0.5, exposure.median_luminance, exposure.max_stops,
                  exposure.max_clipped_fraction)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import dataclasses
 
 from ..errors import SetupError
 from ..tempdirs import process_tmpdir
@@ -24,6 +25,10 @@ from ._bpy import capture_fds as _capture_fds
 from ._bpy import import_bpy as _import_bpy
 from .importing import AssetError, LoadedObject, import_object, prepare_input
 from .rendering import RenderEnv, RenderOutput, blender_camera_matrix
+from ..geometry.camera import Camera
+from .world import check_hdris
+from ..sandbox.policy import active, refused
+from .reads import log_paths, scene_file_paths
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..geometry.camera import Camera
@@ -110,7 +115,7 @@ class BlenderSession:
     def _probe_gpu(self) -> tuple[str | None, list[str]]:
         """The best GPU backend Cycles can use here and its devices, probing
         :data:`GPU_BACKENDS` in order (those this Blender build knows)."""
-        import bpy
+        import bpy  # lazy: bpy, worker only
         prefs = bpy.context.preferences.addons["cycles"].preferences
         probed = []
         # Cycles prints why a backend failed (a missing driver library ...): keep it for the
@@ -144,11 +149,8 @@ class BlenderSession:
         a value Blender refuses or a device that cannot render is a :class:`SetupError` now,
         before any object is attempted. ``exposure`` (mode ``median``): the linear EXR the rule
         measures is written and read back too."""
-        import dataclasses
+        import bpy  # lazy: bpy, worker only
 
-        import bpy
-
-        from ..geometry.camera import Camera
         # The check's own log, in this session's scratch folder: never an object's log (which may
         # belong to another, finished or deleted, dataset of this long-lived worker).
         check_log = self._tmp / "check.log"
@@ -193,7 +195,6 @@ class BlenderSession:
         (:class:`SetupError` naming the file otherwise)."""
         if light_spec.world != "hdri":
             return
-        from .world import check_hdris
         try:
             with _capture_fds(str(self._tmp / "check.log")):
                 check_hdris(light_spec)
@@ -203,7 +204,7 @@ class BlenderSession:
 
     def _reset_scene(self) -> None:
         """Empty factory scene; frees every mesh/material/image of the previous object."""
-        import bpy
+        import bpy  # lazy: bpy, worker only
         bpy.ops.wm.read_factory_settings(use_empty=True)
         bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
         self._loaded = None
@@ -244,11 +245,8 @@ class BlenderSession:
         """``reference-outside`` warnings for the files the scene names (or Blender's log says
         it could not open) that this worker's sandbox does not let it read: Blender reports a
         refused open as a missing image, an empty node output or not at all."""
-        from ..sandbox.policy import active, refused
-
         if active() is None:
             return []
-        from .reads import log_paths, scene_file_paths
 
         named = scene_file_paths()
         if self.log_path:
@@ -266,7 +264,7 @@ class BlenderSession:
         spec's ExposureSpec, mode ``median``): develop the image as if every light and the world
         were scaled by the factor that puts the object's median luminance in range
         (orgdata.geometry.exposure; one render)."""
-        import bpy
+        import bpy  # lazy: bpy, worker only
 
         if self._loaded is None:
             raise RuntimeError("render_view: no object loaded (call load_object first)")
@@ -280,7 +278,7 @@ class BlenderSession:
         if self._tmp is None:
             return
         try:
-            import bpy
+            import bpy  # lazy: bpy, worker only
             with _capture_fds(self.log_path):
                 bpy.ops.wm.read_factory_settings(use_empty=True)
         except Exception:

@@ -15,7 +15,7 @@ CATCHER_NAME = "orgdata_shadow_catcher"
 
 def add_shadow_catcher(half_size: float = 200.0):
     """Add (once per loaded object) the ``z = 0`` shadow-catcher square of side ``2·half_size``."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     ob = bpy.data.objects.get(CATCHER_NAME)
     if ob is not None:

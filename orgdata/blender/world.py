@@ -54,7 +54,7 @@ def hdri_names(light_spec) -> list[str]:
 
 def builtin_hdri_dir() -> Path:
     """Blender's own ``studiolights/world`` folder (needs bpy)."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     return Path(bpy.utils.system_resource("DATAFILES", path="studiolights/world"))
 
@@ -70,7 +70,7 @@ def resolve_hdri(name: str, hdri_dir: str) -> Path:
 
 
 def _load_image(path: Path):
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     try:
         img = bpy.data.images.load(str(path), check_existing=True)
@@ -85,7 +85,7 @@ def _load_image(path: Path):
 def check_hdris(light_spec) -> int:
     """Load every map of the spec once (a probe before any object): an unreadable file is a
     :class:`SetupError` naming it. Returns the number of maps."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     names = hdri_names(light_spec)
     for n in names:
