@@ -12,9 +12,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
+import OpenEXR
+from PIL import Image
+from collections import Counter
 
 from ..errors import WARNING_KINDS, warning_kind  # noqa: F401 - part of the row format's API
 from .hf import IMAGE_TYPE, with_features
+from ..geometry.tracer import heights_from_depth
+from ..geometry.fields import perspective_fields
+from .quality import view_measures
+from ..geometry.camera import Camera
 
 __all__ = [
     "FORMAT_VERSION", "RGB_STRUCT_VERSION", "RGB_TYPE", "SCHEMA", "REQUIRED_COLUMNS", "LABEL_CHANNELS", "OPTIONAL_CHANNELS", "QUANTIZED_CHANNELS", "ViewRow",
@@ -211,8 +218,6 @@ def encode_labels(labels: dict[str, np.ndarray], full: bool = False, camera=None
     ``full=True``: every :data:`LABEL_CHANNELS` entry stored (the format 3/4 layout, which
     prediction files use: a network's fields are not those of a camera), plus the
     :data:`OPTIONAL_CHANNELS` present."""
-    import OpenEXR
-
     if full:
         missing = set(LABEL_CHANNELS) - set(labels)
         if missing:
@@ -274,7 +279,6 @@ def _depth_bits(labels: dict, cam) -> int | None:
     derivable: a network's, edited ones), so that the caller stores every channel instead."""
     if cam is None or "ph_front" not in labels or "ph_back" not in labels:
         return _DEPTH_BITS[-1]
-    from ..geometry.tracer import heights_from_depth
 
     if "latitude" in labels and not _fields_are_the_cameras(labels, cam):
         return None
@@ -296,8 +300,6 @@ def _depth_bits(labels: dict, cam) -> int | None:
 def _fields_are_the_cameras(labels: dict, cam) -> bool:
     """``labels``' latitude/up equal the closed form of ``cam`` within a stored HALF's rounding
     (format 4 kept them so; a migrated row must stay derivable)."""
-    from ..geometry.fields import perspective_fields
-
     if not (np.isfinite(cam.K).all() and np.isfinite(cam.R).all() and np.isfinite(cam.position).all()):
         return False
     pf = perspective_fields(cam)
@@ -320,8 +322,6 @@ def decode_labels(data: bytes, channels=None) -> dict[str, np.ndarray]:
 
 
 def _open_exr(data: bytes, channels=None) -> tuple[dict[str, np.ndarray], dict]:
-    import OpenEXR
-
     f = OpenEXR.File(io.BytesIO(data), separate_channels=True)
     out = {}
     for name, ch in f.channels().items():
@@ -342,8 +342,6 @@ def exr_version(header: dict, names) -> int:
 
 def exr_header(data: bytes) -> dict:
     """The header of an EXR payload (attributes only; no pixel is decoded)."""
-    import OpenEXR
-
     return OpenEXR.File(io.BytesIO(data), header_only=True).header()
 
 
@@ -380,16 +378,12 @@ def labels_of(rec: dict, channels=None) -> dict[str, np.ndarray]:
     if todo:
         cam = camera_of(rec)
         if any(c in todo for c in ("latitude", "up_x", "up_y")):
-            from ..geometry.fields import perspective_fields
-
             pf = perspective_fields(cam)
             for c in ("latitude", "up_x", "up_y"):
                 if c in todo:
                     out[c] = getattr(pf, c).astype(np.float32)
         sides = [s for s in ("front", "back") if f"ph_{s}" in todo]
         if sides:
-            from ..geometry.tracer import heights_from_depth
-
             u = np.arange(cam.width, dtype=np.float32)[None, :]
             v = np.arange(cam.height, dtype=np.float32)[:, None]
             # both sides in one call: the per-pixel ray terms are computed once
@@ -452,16 +446,12 @@ def as_stored(labels: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def encode_png(rgba: np.ndarray) -> bytes:
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(rgba, dtype=np.uint8), mode="RGBA").save(buf, format="PNG", compress_level=6)
     return buf.getvalue()
 
 
 def decode_png(data: bytes) -> np.ndarray:
-    from PIL import Image
-
     with Image.open(io.BytesIO(data)) as im:
         return np.asarray(im.convert("RGBA"))
 
@@ -470,8 +460,6 @@ def row_to_record(row: ViewRow, labels_exr: bytes | None = None) -> dict:
     """A ``ViewRow`` as a dict matching :data:`SCHEMA` (payloads encoded; pass ``labels_exr``
     when the labels are already encoded). The per-view quality measures are computed here from
     ``rgba`` and the mask (:func:`orgdata.dataset.quality.view_measures`)."""
-    from .quality import view_measures
-
     m = row.labels["mask"] > 0.5
     ph = row.labels["ph_front"]
     ph_max = float(np.nanmax(np.where(m, np.fmax(ph, row.labels["ph_back"]), np.nan))) if m.any() else 0.0
@@ -531,8 +519,6 @@ def record_to_row(rec: dict, decode: bool = True) -> ViewRow:
 def warning_counts(warnings_per_row) -> dict[str, int]:
     """``{kind: rows}``: how many of the rows (each an iterable of warning strings, or None)
     carry at least one warning of each kind, most first."""
-    from collections import Counter
-
     c: Counter = Counter()
     for ws in warnings_per_row:
         c.update({warning_kind(w) for w in ws or ()})
@@ -545,8 +531,6 @@ def _num(v, default: float = float("nan")) -> float:
 
 def camera_of(row) -> "Camera":
     """The :class:`~orgdata.geometry.camera.Camera` of a row (``ViewRow`` or record dict)."""
-    from ..geometry.camera import Camera
-
     get = (lambda k: getattr(row, k)) if isinstance(row, ViewRow) else row.__getitem__
     return Camera(get("width"), get("height"), np.asarray(get("K")).reshape(3, 3),
                   np.asarray(get("R")).reshape(3, 3), np.asarray(get("camera_position")))

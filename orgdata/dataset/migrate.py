@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+from tqdm import tqdm
 
 from ..errors import ParameterError
 from . import format as fmt
@@ -84,8 +85,6 @@ def _check_places(src: Path, dst: Path) -> None:
 
 def migrate_dataset(src, dst, progress: bool = True) -> MigrateReport:
     """Convert the dataset at ``src`` into the current format at ``dst`` (new or empty)."""
-    from tqdm import tqdm
-
     src, dst = Path(src), Path(dst)
     _check_places(src, dst)
     manifest = json.loads((src / "manifest.json").read_text())

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry.exposure import REC709
+from ..geometry.exposure import REC709, luminance, srgb_encode
 
 __all__ = ["view_measures", "ground_contact_fraction", "object_bodies", "light_level", "VIEW_MEASURES",
            "DARK_LUMA", "COMPONENT_MIN_SHARE", "CONTACT_HEIGHT_SHARE", "BODY_GRID", "BODY_MIN_SHARE",
@@ -123,8 +123,6 @@ def light_level(light: np.ndarray, valid: np.ndarray, scale: float = 1.0) -> flo
     light a white surface would return at each pixel (albedo divided out), ``valid`` the
     matching bool mask of object pixels where that estimate exists, ``scale`` the exposure
     scale the image was developed with. NaN when no pixel is valid."""
-    from ..geometry.exposure import luminance, srgb_encode
-
     v = np.asarray(valid, dtype=bool)
     if not v.any():
         return float("nan")

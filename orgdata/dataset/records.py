@@ -18,6 +18,7 @@ import enum
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from ..fileio import atomic_write_json
 
 __all__ = ["FailureClass", "Failure", "PlanObject", "Plan", "Manifest", "LeftOutList",
            "LEFT_OUT_FILE", "read_left_out", "write_left_out", "failures_by_class"]
@@ -174,8 +175,6 @@ class Plan:
         return cls.from_json(json.loads(path.read_text()))
 
     def write(self, path: Path, tmp_dir: Path | None = None) -> None:
-        from ..fileio import atomic_write_json
-
         atomic_write_json(path, self.to_json(), tmp_dir)
 
 
@@ -237,8 +236,6 @@ def read_left_out(root: Path, manifest: dict | None = None) -> list[dict]:
 
 def write_left_out(root: Path, left_out: LeftOutList, tmp_dir: Path | None = None) -> Path:
     """Write :data:`LEFT_OUT_FILE` (once per dataset: the list does not change while it renders)."""
-    from ..fileio import atomic_write_json
-
     p = Path(root) / LEFT_OUT_FILE
     atomic_write_json(p, left_out.to_json(), tmp_dir)
     return p

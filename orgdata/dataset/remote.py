@@ -34,6 +34,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlparse
+import shutil
+import tempfile
 
 __all__ = ["REMOTE_SCHEMES", "is_remote", "open_location", "join", "s3_settings", "list_shards",
            "read_bytes", "ShardCache", "default_cache_dir", "DEFAULT_CACHE_BYTES", "local_view"]
@@ -109,7 +111,7 @@ _FS_LOCK = threading.Lock()
 
 
 def _s3_filesystem(settings: S3Settings):
-    import pyarrow.fs as pafs
+    import pyarrow.fs as pafs  # lazy: pyarrow (0.3 s) for a light module
 
     key = (os.getpid(), settings)
     with _FS_LOCK:
@@ -128,7 +130,7 @@ def open_location(location):
     """``(filesystem, path)``: a :mod:`pyarrow.fs` filesystem and the path within it for a local
     path (``LocalFileSystem``, absolute path) or an ``s3://bucket/prefix`` URI
     (``S3FileSystem``, ``bucket/prefix``). Any other scheme is a ``ValueError``."""
-    import pyarrow.fs as pafs
+    import pyarrow.fs as pafs  # lazy: pyarrow (0.3 s) for a light module
 
     s = str(location)
     u = urlparse(s)
@@ -177,7 +179,7 @@ def _read_settled(fs, path: str, what: str) -> bytes:
 
 
 def _exists(fs, path: str) -> bool:
-    import pyarrow.fs as pafs
+    import pyarrow.fs as pafs  # lazy: pyarrow (0.3 s) for a light module
 
     return fs.get_file_info(path).type != pafs.FileType.NotFound
 
@@ -187,7 +189,7 @@ def list_shards(location) -> list[str]:
     any, else ``shards/*.parquet`` (or ``*.parquet`` at the top), or the location itself when it
     is a file. Local locations give local paths, remote ones URIs.
     ``FileNotFoundError`` when there are none."""
-    import pyarrow.fs as pafs
+    import pyarrow.fs as pafs  # lazy: pyarrow (0.3 s) for a light module
 
     s = str(location).rstrip("/") or str(location)
     fs, root = open_location(s)
@@ -379,10 +381,7 @@ def local_view(location, cache: ShardCache | None = None) -> Path:
     The caller removes the folder (``shutil.rmtree``) when done; views older than a day, left by
     killed tools, are removed here. Tools that read dataset folders thus read object storage
     unchanged; what they write goes elsewhere (the view is not the dataset)."""
-    import shutil
-    import tempfile
-
-    import pyarrow.fs as pafs
+    import pyarrow.fs as pafs  # lazy: pyarrow (0.3 s) for a light module
 
     if not is_remote(str(location)):
         return Path(location)

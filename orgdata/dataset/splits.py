@@ -76,7 +76,7 @@ class ViewIndex:
     """An ``orgdata qc`` index read back: ``(object_id, view) → (keep, split)``."""
 
     def __init__(self, path: str | Path):
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # lazy: pyarrow (0.3 s) for a light module
 
         self.path = Path(path)
         if not self.path.is_file():

@@ -97,8 +97,8 @@ class Bucket:
         self.name = u.netloc
         self.prefix = u.path.strip("/")
         try:
-            import boto3
-            from botocore.config import Config
+            import boto3  # lazy: boto3, the s3 extra
+            from botocore.config import Config  # lazy: boto3, the s3 extra
         except ImportError:
             raise RemoteUnavailable(f"{location}: writing to object storage needs boto3: "
                                     "pip install 'orgdata[s3]'") from None
@@ -120,7 +120,7 @@ class Bucket:
     @contextlib.contextmanager
     def _calls(self, what: str):
         """Map boto3's errors: 412 → :class:`Conflict`, everything else → :class:`RemoteUnavailable`."""
-        from botocore.exceptions import BotoCoreError, ClientError
+        from botocore.exceptions import BotoCoreError, ClientError  # lazy: boto3, the s3 extra
 
         try:
             yield
@@ -149,7 +149,7 @@ class Bucket:
 
     def get(self, rel: str) -> tuple[bytes | None, str | None]:
         """``(content, etag)`` of one object, ``(None, None)`` when there is none."""
-        from botocore.exceptions import ClientError
+        from botocore.exceptions import ClientError  # lazy: boto3, the s3 extra
 
         with self._calls(f"read {self.uri(rel)}"):
             try:
@@ -192,7 +192,7 @@ class Bucket:
                     self.client.put_object(Bucket=self.name, Key=self.key(rel), Body=f,
                                            ContentLength=size, ChecksumSHA256=_b64(sha256_hex))
             else:
-                from boto3.s3.transfer import TransferConfig
+                from boto3.s3.transfer import TransferConfig  # lazy: boto3, the s3 extra
 
                 self.client.upload_file(str(path), self.name, self.key(rel),
                                         ExtraArgs={"ChecksumAlgorithm": "SHA256"},

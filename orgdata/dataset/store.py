@@ -32,12 +32,18 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+import socket
+import sys
+import threading
 
-from ..errors import NamesParameters, ParameterError
+from ..errors import NamesParameters, ParameterError, FAILURE_CLASSES
 from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json, sha256_file
 from .format import FORMAT_VERSION, SCHEMA, conform
 from .records import (LEFT_OUT_FILE, FailureClass, LeftOutList, Manifest, Plan, PlanObject, read_left_out,
                       write_left_out)
+from ..spec import SpecError, spec_from_dict, spec_diff
+from .. import __version__
+from ..tempdirs import pid_alive
 
 __all__ = ["DatasetStore", "PlanMismatch", "ManifestDamaged", "DatasetLocked", "RunLock",
            "object_key", "write_shard",
@@ -92,8 +98,6 @@ def write_shard(table: pa.Table, final: Path, tmp_dir: Path | None, row_group_ro
 def _normalised(spec: dict) -> dict:
     """A plan's spec dict with the keys it lacks at their defaults (a dataset planned by an
     orgdata without those keys), or as it is if this orgdata cannot parse it."""
-    from ..spec import SpecError, spec_from_dict
-
     try:
         return spec_from_dict(spec, where="plan.json").to_dict()
     except SpecError:
@@ -154,8 +158,6 @@ class DatasetStore:
             problems = []
             diff = []
             if old.spec_hash != plan.spec_hash:
-                from ..spec import spec_diff
-
                 # absent keys take their defaults: a key added to the schema later defaults to
                 # what older orgdata did, so such a dataset still resumes
                 diff = spec_diff(_normalised(old.spec), _normalised(plan.spec))
@@ -236,8 +238,6 @@ class DatasetStore:
     def _new_manifest(self, plan: Plan) -> dict:
         """An empty manifest for ``plan``; the files left out are counted from
         :data:`~orgdata.dataset.records.LEFT_OUT_FILE` (listed there, not here)."""
-        from .. import __version__
-
         count = len(read_left_out(self.root)) if self.left_out_path.is_file() else 0
         return Manifest(__version__, FORMAT_VERSION, plan, left_out_count=count,
                         created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())).to_json()
@@ -280,8 +280,6 @@ class DatasetStore:
                       failure_class: str, execution: dict | None = None) -> None:
         """Stage one object's failure: ``failure_class`` is one of
         :data:`orgdata.errors.FAILURE_CLASSES`; ``execution`` what ran it (device, versions)."""
-        from ..errors import FAILURE_CLASSES
-
         if failure_class not in FAILURE_CLASSES:
             raise ValueError(f"failure class {failure_class!r} is not one of {FAILURE_CLASSES}")
         atomic_write_json(self.staged_fail_path(object_id),
@@ -583,10 +581,6 @@ class RunLock:
     which the next run on the same host takes over)."""
 
     def __init__(self, store: DatasetStore, plan: Plan, slice_index, num_slices, break_lock: bool):
-        import socket
-        import sys
-        import threading
-
         self.store = store
         self.store_name = str(store.root)  # how messages name the dataset
         self.name = "all" if num_slices is None else f"slice-{slice_index}-of-{num_slices}"
@@ -614,10 +608,6 @@ class RunLock:
         """What to do about the lock record ``h`` (found at ``where``) of another run: None when
         its shards do not overlap this run's, a note when it may be taken over or broken (see the
         class docstring); raises :class:`DatasetLocked` naming its holder otherwise."""
-        import socket
-
-        from ..tempdirs import pid_alive
-
         sl = h.get("slice")
         theirs = set(slice_shards(plan.num_shards, sl[0] if sl else None, sl[1] if sl else None))
         if not theirs & self.shards:
@@ -664,7 +654,6 @@ class RunLock:
                     self.notes.append(note)
                     p.unlink(missing_ok=True)
             atomic_write_json(self.path, self.record, store.tmp_dir)
-        import threading
 
         self._thread = threading.Thread(target=self._beat, name="orgdata-lock-heartbeat", daemon=True)
         self._thread.start()

@@ -32,6 +32,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import io
+import OpenEXR
+import json
+from PIL import Image
+from ..fileio import atomic_write_bytes
+from ..geometry.camera import Camera
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..geometry.camera import Camera
@@ -98,8 +104,6 @@ def read_map(path: str | Path) -> np.ndarray:
         if suf == ".npy":
             a = np.load(p, allow_pickle=False)
         elif suf == ".exr":
-            import OpenEXR
-
             with OpenEXR.File(str(p), separate_channels=True) as f:
                 ch = f.channels()
                 name = next((n for n in ("Z", "depth", "Y", "R") if n in ch), None)
@@ -109,8 +113,6 @@ def read_map(path: str | Path) -> np.ndarray:
                     name = next(iter(ch))
                 a = np.array(ch[name].pixels)
         elif suf == ".png":
-            from PIL import Image
-
             with Image.open(p) as im:
                 if im.mode not in ("I;16", "I;16B", "I", "L"):
                     raise ValueError(f"PNG mode {im.mode} is not a single-channel 16-bit map")
@@ -131,10 +133,6 @@ def read_map(path: str | Path) -> np.ndarray:
 
 def exr_bytes(chans: dict[str, np.ndarray]) -> bytes:
     """Float32 ZIP-compressed scanline EXR of equal ``(H, W)`` channels."""
-    import io
-
-    import OpenEXR
-
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     buf = io.BytesIO()
     OpenEXR.File(header, {k: np.ascontiguousarray(v, np.float32) for k, v in chans.items()}).write(buf)
@@ -143,10 +141,6 @@ def exr_bytes(chans: dict[str, np.ndarray]) -> bytes:
 
 def write_map(directory: str | Path, object_id: str, view: int, arr: np.ndarray, suffix: str = ".npy") -> Path:
     """Write a float map for one view (atomically) and return its path."""
-    import io
-
-    from ..fileio import atomic_write_bytes
-
     a = np.asarray(arr, dtype=np.float32)
     if a.ndim != 2:
         raise ValueError(f"write_map: expected (H, W), got {a.shape}")
@@ -211,10 +205,6 @@ def read_camera_file(path: str | Path, width: int, height: int, what: str = "ima
     image's, a non-rotation ``R``, a principal point outside the image (or far from its centre
     when the file gives no size: a camera made for another image size). ``what`` names the image
     in messages (``"background"`` for compose)."""
-    import json
-
-    from ..geometry.camera import Camera
-
     path = Path(path)
     try:
         d = json.loads(path.read_text())
