@@ -5,8 +5,10 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
+import numpy as np
 
 from ..errors import InputError
+from ..spec import JobSpec
 
 __all__ = ["AssetError", "PreparedInput", "Limits", "check_triangle_budget", "vertex_color_verdict",
            "MeshFormat", "Container", "ALL_RENDERERS", "fixed_fact"]
@@ -34,8 +36,6 @@ def vertex_color_verdict(col) -> tuple[str, str]:
     why)`` when any is NaN/inf (a half-coloured mesh renders arbitrarily), ``("clamp", why)``
     when finite values leave [0, 1], ``("", "")`` when they are fine. ``why`` is the text of the
     ``vertex-colors:`` warning."""
-    import numpy as np
-
     col = np.asarray(col, dtype=np.float64)
     n = len(col)
     bad = ~np.isfinite(col)
@@ -49,8 +49,6 @@ def vertex_color_verdict(col) -> tuple[str, str]:
 
 
 def _job_default(name: str) -> int:
-    from ..spec import JobSpec
-
     return getattr(JobSpec(), name)
 
 

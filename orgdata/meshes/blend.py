@@ -29,6 +29,7 @@ from pathlib import Path
 from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact
 from .refs import TILE_TOKENS, ImportDir, resolve_reference, resolve_tile_set
 from ..errors import warning
+from .images import check_image, check_texture_budget
 
 __all__ = ["BlendFile", "PATH_FIELDS", "blend_triangles", "blend_meters_per_unit", "prepare_blend",
            "blend_scene_name", "packed_images"]
@@ -290,7 +291,7 @@ def _read_bytes(path: Path) -> bytes:
             g = gzip.GzipFile(fileobj=f)
             return _bounded(g.read, path)
         if head == _ZSTD:
-            import zstandard
+            import zstandard  # lazy: zstandard, the render extra
 
             r = zstandard.ZstdDecompressor().stream_reader(f, read_across_frames=True)
             return _bounded(r.read, path)
@@ -299,7 +300,7 @@ def _read_bytes(path: Path) -> bytes:
 
 def _bounded(read, path: Path) -> bytes:
     try:
-        from zstandard import ZstdError
+        from zstandard import ZstdError  # lazy: zstandard, the render extra
     except ImportError:  # pragma: no cover - bpy depends on zstandard
         ZstdError = OSError
     chunks, n = [], 0
@@ -448,8 +449,6 @@ def _check_packed_images(bf: BlendFile, src: Path, limits: Limits) -> None:
     """Packed images under the pixel budget every format's textures are held to
     (``job.max_texture_px``, read from the image's header): over it, :class:`AssetError`, as
     the same image in an OBJ, glTF or FBX."""
-    from .images import check_image
-
     for label, data in packed_images(bf):
         chk = check_image(data[:1 << 16], limits.texture_px)  # the header is all it needs here
         if chk.problem == "too-large":
@@ -510,7 +509,6 @@ def _sanitise(src: Path, out: ImportDir, boundary: Path, warnings: list[str], se
                         new = b"//" + out.tile_set(tiles, rel.replace("\\", "/").rpartition("/")[2]).encode()
                     else:
                         if st == "Image":  # Blender loads it as it is: the budget of every format
-                            from .images import check_texture_budget
 
                             check_texture_budget(ref.target, text, limits or Limits(), src)
                         new = b"//" + out.name_for(ref.target).encode()

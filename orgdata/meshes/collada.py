@@ -14,6 +14,7 @@ from __future__ import annotations
 import io
 import re
 from pathlib import Path
+import numpy as np
 
 from .base import AssetError, Limits, MeshFormat, PreparedInput, vertex_color_verdict
 from .convert import ContainedResolver, write_glb
@@ -154,7 +155,6 @@ def _scene(loaded: dict, warnings: list[str], colours_ok: bool = True):
     primitive with a material *and* a ``COLOR`` input the material only, so a mesh coloured
     by its vertices would render flat. Where no texture is bound, the colours win (NaN/inf
     colours are dropped, out-of-range ones clamped, with a ``vertex-colors:`` warning)."""
-    import numpy as np
     import trimesh
 
     scene = trimesh.Scene()

@@ -16,8 +16,9 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import ParameterError
+from ..errors import ParameterError, SetupError
 from .formats import SIDECAR_SUFFIXES, SUPPORTED_SUFFIXES, format_of, suffixes_read_by
+from .usd import usd_layer_dependencies
 
 __all__ = ["Asset", "ObjectMeta", "LeftOut", "Discovery", "discover", "discover_assets",
            "left_out_lines", "UP_AXES", "UP_AXIS_CHOICES", "AUTO_UP_AXIS", "resolve_up_axis",
@@ -265,12 +266,6 @@ def _without_usd_parts(found: list, root: Path, show, left_out: list) -> list:
     usd = [(rel, f) for rel, f in found if os.path.splitext(rel)[1].lower() in _USD_LAYERS]
     if len(usd) < 2:
         return found
-    try:
-        from .usd import usd_layer_dependencies
-    except ImportError:  # pragma: no cover - usd-core is part of the render extra
-        return found
-    from ..errors import SetupError
-
     rel_of = {Path(f).resolve(): rel for rel, f in usd}
     deps: dict[str, list[str]] = {}
     for rel, f in usd:

@@ -16,6 +16,7 @@ import struct
 from pathlib import Path
 
 import numpy as np
+from urllib.parse import unquote_to_bytes
 
 from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact
 from .images import follow_texture, use_texture_bytes
@@ -98,7 +99,6 @@ def _data_uri(uri: str) -> bytes:
         raise ValueError("no ',' in the data URI")
     if head.endswith(";base64"):
         return base64.b64decode(payload, validate=True)
-    from urllib.parse import unquote_to_bytes
 
     return unquote_to_bytes(payload)
 

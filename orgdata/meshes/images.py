@@ -18,6 +18,7 @@ import struct
 import warnings as _warnings
 from dataclasses import dataclass
 from pathlib import Path
+from PIL import Image
 
 from .base import AssetError, Limits
 from .refs import ImportDir, resolve_reference, warning
@@ -112,7 +113,6 @@ def declared_size(data: bytes) -> tuple[str, tuple[int, int] | None]:
         return "EXR", _exr_size(data)
     if data.startswith((b"#?RADIANCE", b"#?RGBE")):
         return "HDR", _hdr_size(data)
-    from PIL import Image
 
     try:
         with _warnings.catch_warnings():
@@ -140,7 +140,6 @@ def check_image(data: bytes, max_px: int) -> ImageCheck:
                                               f"job.max_texture_px = {max_px}", size)
     if fmt in ("EXR", "HDR"):  # Pillow cannot decode these; the header was consistent
         return ImageCheck(True, size=size)
-    from PIL import Image
 
     try:
         with _warnings.catch_warnings():
@@ -162,8 +161,6 @@ def check_image(data: bytes, max_px: int) -> ImageCheck:
 def _pillow_unbounded():
     """Pillow's own bomb limit (~179M px) off while decoding an image already held to
     ``job.max_texture_px`` (the budget is ours; Pillow's would refuse what the spec allows)."""
-    from PIL import Image
-
     old = Image.MAX_IMAGE_PIXELS
     Image.MAX_IMAGE_PIXELS = None
     try:
@@ -181,8 +178,6 @@ def downscale_image(data: bytes, max_side_px: int) -> tuple[bytes, str, tuple[in
     HDR are imported as they are). PNG stays PNG (8 or 16 bit, alpha kept), JPEG stays JPEG
     (quality 95), anything else becomes PNG. Call it only on images :func:`check_image` passed:
     the decode is bounded by that check."""
-    from PIL import Image
-
     fmt, size = declared_size(data)
     if fmt in ("EXR", "HDR") or size is None or max(size) <= max_side_px:
         return None

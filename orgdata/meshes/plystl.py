@@ -23,6 +23,7 @@ import numpy as np
 from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact, vertex_color_verdict
 from .images import follow_texture
 from .refs import ImportDir, warning
+from .convert import ContainedResolver, write_glb
 
 __all__ = ["prepare_ply", "prepare_stl", "ply_triangles", "stl_triangles"]
 
@@ -124,8 +125,6 @@ def _ply_as_glb(ply: Path, source: Path, out: ImportDir, limits: Limits, warning
     there) as a GLB whose colours are the PLY's: its texture, else its face colours as
     per-corner vertex colours."""
     import trimesh
-
-    from .convert import ContainedResolver, write_glb
 
     try:
         mesh = trimesh.load(str(ply), file_type="ply", resolver=ContainedResolver(out.root), process=False)

@@ -22,12 +22,15 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
+import io
+from PIL import Image
 
 from .archive import open_zip, safe_members
 from .base import AssetError, Limits, MeshFormat, PreparedInput, check_triangle_budget, fixed_fact
 from .convert import write_glb
-from .refs import ImportDir
+from .refs import ImportDir, warning
 from .xmlsafe import parse_xml
+from .images import use_texture_bytes
 
 __all__ = ["prepare_3mf", "threemf_triangles", "threemf_meters_per_unit", "UNITS_M"]
 
@@ -304,13 +307,6 @@ def _texture_images(zf: zipfile.ZipFile, members: dict, parts: dict[str, _Part],
     to the pixel budget and decoded (:func:`orgdata.meshes.images.use_texture_bytes`); one
     not in the package or undecodable is left out with a warning (its triangles keep their
     colour, else grey)."""
-    import io
-
-    from PIL import Image
-
-    from .images import use_texture_bytes
-    from .refs import warning
-
     used = {p.textures.get(texid) for p in parts.values() for texid, _ in p.uv_groups.values()}
     images = {}
     for name in sorted(n for n in used if n is not None):

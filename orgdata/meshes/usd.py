@@ -23,10 +23,13 @@ from __future__ import annotations
 import re
 import zipfile
 from pathlib import Path
+import tempfile
 
 from .base import AssetError, Limits, MeshFormat, PreparedInput
 from .refs import ImportDir, resolve_reference
-from ..errors import warning
+from ..errors import warning, SetupError
+from .archive import _extract_one, open_zip, safe_members
+from .images import check_texture_budget
 
 __all__ = ["usd_triangles", "usd_up_axis", "usd_meters_per_unit", "prepare_usd", "usd_layer_dependencies"]
 
@@ -38,9 +41,8 @@ _MAX_LAYERS = 512
 
 def _sdf():
     try:
-        from pxr import Sdf, UsdUtils  # noqa: F401
+        from pxr import Sdf, UsdUtils  # lazy: pxr (usd-core), the render extra; noqa: F401
     except ImportError as e:  # pragma: no cover - usd-core is a dependency of the render extra
-        from ..errors import SetupError
 
         raise SetupError(f"reading USD files needs the usd-core package ({e}): pip install usd-core") from None
     return Sdf
@@ -49,7 +51,7 @@ def _sdf():
 def _open_layer(path: Path):
     """The layer of a USD file, read afresh (never a cached layer), or AssetError."""
     Sdf = _sdf()
-    from pxr import Tf
+    from pxr import Tf  # lazy: pxr (usd-core), the render extra
 
     if path.suffix.lower() == ".usdz" and not zipfile.is_zipfile(path):
         raise AssetError("not a USDZ package (not a zip archive)", path)
@@ -75,8 +77,6 @@ class _package:
         self.path, self.into = path, into
 
     def __enter__(self):
-        import tempfile
-
         if self.into is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="orgdata-usdz-")
             into = Path(self._tmp.name)
@@ -94,8 +94,6 @@ def _unpack(path: Path, into: Path) -> tuple[Path, list[str]]:
     """Unpack a .usdz into ``into`` under the one archive policy (member names and bomb caps:
     :func:`orgdata.meshes.archive.safe_members`, judged before anything is written); returns
     its root layer (the first member, by the USDZ spec) and the member names."""
-    from .archive import _extract_one, open_zip, safe_members
-
     if not zipfile.is_zipfile(path):
         raise AssetError("not a USDZ package (not a zip archive)", path)
     with open_zip(path, "USDZ package") as zf:
@@ -302,7 +300,7 @@ class _Sanitiser:
             return name
         name = f"l{len(self.layers):03d}_{stem}{suffix if suffix != '.usd' else '.usdc'}"
         self.layers[src] = name
-        from pxr import UsdUtils
+        from pxr import UsdUtils  # lazy: pxr (usd-core), the render extra
 
         opened = src
         if src.suffix.lower() != suffix:  # a blob without the suffix: USD picks the format by it
@@ -344,12 +342,11 @@ class _Sanitiser:
             if ref.target.suffix.lower() in _LAYER_SUFFIXES:
                 new = self.layer(ref.target)
                 return f"./{new}" if new else ""
-            from .images import check_texture_budget
 
             check_texture_budget(ref.target, asset, self.limits, src)  # Blender loads it as it is
             return f"./{self.out.name_for(ref.target)}"
 
-        from pxr import Tf
+        from pxr import Tf  # lazy: pxr (usd-core), the render extra
 
         try:
             UsdUtils.ModifyAssetPaths(layer, fix)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from lxml import etree
 
 from .base import AssetError
 
@@ -17,8 +18,6 @@ __all__ = ["parse_xml", "serialise_xml"]
 
 
 def _parser():
-    from lxml import etree
-
     # huge_tree: real Collada files hold float arrays above libxml2's 10 MB text-node limit;
     # its other guard (nesting depth) stays, and entities, the amplification, are refused.
     return etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False, dtd_validation=False,
@@ -34,8 +33,6 @@ def parse_xml(data: bytes, path: Path, what: str):
     """The root element of the XML document ``data`` (``what`` names the format in messages:
     ``"Collada"``). :class:`AssetError` for a document that is not well-formed XML or that
     declares or references entities (an XML bomb or an external-entity read)."""
-    from lxml import etree
-
     if not data.strip():
         raise AssetError(f"not a valid {what} file (empty)", path)
     # said before parsing: libxml2 may refuse a bomb itself, with a message naming nothing
@@ -64,6 +61,4 @@ def parse_xml(data: bytes, path: Path, what: str):
 
 def serialise_xml(root) -> bytes:
     """UTF-8 bytes of ``root`` (no DOCTYPE, nothing left to expand)."""
-    from lxml import etree
-
     return etree.tostring(root, xml_declaration=True, encoding="utf-8")

@@ -19,8 +19,9 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+import importlib.util
 
-from ..errors import SetupError
+from ..errors import SetupError, warning
 from ..tempdirs import _host, process_tmpdir, sweep_stale
 from .landlock import LandlockUnavailable, Ruleset, abi_version, restrict
 
@@ -167,8 +168,6 @@ _RUN: dict = {}
 
 def _python_paths() -> list[str]:
     """The Python installation, its packages and orgdata itself (never the working folder)."""
-    import importlib.util
-
     cwd, home = os.getcwd(), os.path.expanduser("~")
     # The folder of the driver's main script is on sys.path (and the working folder, with -m or
     # -c): a folder of the user's, not the installation; a worker imports nothing from there.
@@ -298,7 +297,6 @@ def refused(named) -> list[str]:
     bare paths — that this confined process was not allowed to read; [] when not confined."""
     if _APPLIED.get("rules") is None:
         return []
-    from ..errors import warning
 
     found: dict[str, str] = {}
     for item in named:
