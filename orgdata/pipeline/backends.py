@@ -25,9 +25,13 @@ import json
 import logging
 import os
 from pathlib import Path
+import uuid
+from joblib import Parallel, delayed, parallel_config
+import signal
+import threading
 
 from ..errors import ParameterError
-from ..dataset.store import DatasetStore
+from ..dataset.store import DatasetStore, object_key
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 
 __all__ = ["execute_joblib", "BackendUnavailable", "run_task", "shutdown", "probe"]
@@ -94,7 +98,7 @@ def _dask_client(workers: int, address: str | None):
     """(client, owned): a client of the scheduler at ``address``, or of this process's local
     cluster (``owned`` = False: it is kept for the next call)."""
     try:
-        from distributed import Client, LocalCluster
+        from distributed import Client, LocalCluster  # lazy: dask, the cluster extra
     except ImportError as e:  # pragma: no cover - the cluster extra is installed in CI
         raise BackendUnavailable("$backend dask needs the cluster extra: "
                                  "pip install '.[cluster]'") from e
@@ -131,11 +135,7 @@ def _execute_dask(tasks, workers, on_result, address) -> bool:
     Not joblib's Dask backend: with distributed 2026.11 / joblib 1.6 a ``KilledWorker`` (a task
     that killed ``allowed-failures + 1`` workers) leaves ``Parallel`` waiting forever, in every
     ``return_as`` mode. Futures fail one by one instead, so the other objects go on."""
-    import uuid
-
-    from distributed import as_completed
-
-    from ..dataset.store import object_key
+    from distributed import as_completed  # lazy: dask, the cluster extra
 
     client, owned = _dask_client(workers, address)
     broken = False
@@ -185,14 +185,12 @@ def _execute_dask(tasks, workers, on_result, address) -> bool:
 
 def _ray_init(workers: int, address: str | None) -> None:
     try:
-        import ray
+        import ray  # lazy: ray, the cluster extra
     except ImportError as e:  # pragma: no cover
         raise BackendUnavailable("$backend ray needs the cluster extra: pip install '.[cluster]'") from e
     if not ray.is_initialized():
         # ray.init() puts its own SIGTERM handler (sys.exit) in place of the driver's, which
         # must stop the run cleanly instead (pipeline/interrupt.py): keep the driver's.
-        import signal
-        import threading
 
         main = threading.current_thread() is threading.main_thread()
         own = signal.getsignal(signal.SIGTERM) if main else None
@@ -222,11 +220,10 @@ def _ray_start(ray, workers: int, address: str | None) -> None:
 
 def _execute_ray(tasks, workers, on_result, address) -> bool:
     try:
-        from ray.util.joblib import register_ray
+        from ray.util.joblib import register_ray  # lazy: ray, the cluster extra
     except ImportError as e:  # pragma: no cover
         raise BackendUnavailable("$backend ray needs the cluster extra: "
                                  "pip install '.[cluster]'") from e
-    from joblib import Parallel, delayed, parallel_config
 
     _ray_init(workers, address)
     register_ray()
@@ -259,7 +256,7 @@ def probe(renderer: str, spec: dict, workers: int, backend: str, address: str | 
                 client.close()
     if backend == "ray":
         _ray_init(workers, address)
-        import ray
+        import ray  # lazy: ray, the cluster extra
 
         try:
             return ray.get(ray.remote(num_cpus=1)(probe_renderer).remote(renderer, spec))

@@ -15,6 +15,7 @@ import contextlib
 import os
 import threading
 import time
+import psutil
 
 from ..signals import signal_name
 
@@ -78,8 +79,6 @@ class StopRequest:
 
 def descendants() -> list:
     """Every living descendant process of this one (``psutil.Process`` objects)."""
-    import psutil
-
     try:
         return psutil.Process().children(recursive=True)
     except psutil.Error:  # pragma: no cover
@@ -101,8 +100,6 @@ def _trackers():
 
 
 def _gone(p) -> bool:
-    import psutil
-
     try:
         return not p.is_running() or p.status() == psutil.STATUS_ZOMBIE
     except psutil.Error:
@@ -112,8 +109,6 @@ def _gone(p) -> bool:
 def _freeze(procs, skip: set[int]) -> list:
     """SIGSTOP ``procs`` and any descendant that appears meanwhile, so that no supervisor (a
     Dask nanny, Ray's raylet) restarts a worker while they are being killed; returns them all."""
-    import psutil
-
     frozen = {p.pid: p for p in procs if p.pid not in skip}
     for _ in range(5):
         for p in list(frozen.values()):
@@ -129,8 +124,6 @@ def _freeze(procs, skip: set[int]) -> list:
 def _kill_and_wait(procs, timeout_s: float) -> list:
     """SIGKILL ``procs`` and wait until they are gone (dead or zombies: their parent's own
     bookkeeping reaps them, e.g. loky's); returns those still alive after ``timeout_s``."""
-    import psutil
-
     for p in procs:
         with contextlib.suppress(psutil.Error):
             p.kill()
@@ -164,8 +157,6 @@ def end_run_processes(backend: str, timeout_s: float = 5.0) -> list[int]:
     bookkeeping (loky's semaphores and memory-mapped folders, Dask's nannies, Ray's raylet)
     is released. The resource trackers stay: they exit as soon as this process does, after
     removing whatever is still registered with them."""
-    import psutil
-
     t0 = time.monotonic()
     before = descendants()
     tracker_pids = {pid for _, pid in _trackers()}
@@ -184,12 +175,12 @@ def end_run_processes(backend: str, timeout_s: float = 5.0) -> list[int]:
             thread.join(3.0)
 
     if backend == "dask":  # its processes are gone: forget the cluster, do not wait on it
-        from .backends import forget_local_cluster
+        from .backends import forget_local_cluster  # lazy: the backends load numpy and pyarrow
 
         _bounded(forget_local_cluster, 1.5)
     elif backend == "ray":
         def _ray_down():
-            import ray
+            import ray  # lazy: ray, the cluster extra
 
             if ray.is_initialized():
                 ray.shutdown()

@@ -35,10 +35,12 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+import pyarrow.parquet as pq
 
 from ..errors import ParameterError
 from ..dataset.licenses import license_matches, normalize_license
-from ..meshes import UP_AXES, UP_AXIS_CHOICES, Asset, LeftOut, ObjectMeta, renderer_problem, resolve_up_axis
+from ..meshes import (UP_AXES, UP_AXIS_CHOICES, Asset, LeftOut, ObjectMeta, renderer_problem,
+                      resolve_up_axis, discover)
 
 __all__ = ["TableError", "ObjectTable", "read_object_table", "select_assets", "ID_FROM", "TABLE_SUFFIXES"]
 
@@ -141,7 +143,6 @@ def _rows(path: Path):
                     raise TableError(f"{path}: line {n}: not a JSON object")
                 yield n, row
         return
-    import pyarrow.parquet as pq
 
     try:
         pf = pq.ParquetFile(path)
@@ -333,8 +334,6 @@ def select_assets(inputs, objects: str | None = None, id_from: str = "auto",
     table, the rows whose format ``renderer`` does not read). ``render`` and ``plan`` both call
     this, so they compute the same plan. Raises ValueError (TableError, FileNotFoundError) for bad
     arguments."""
-    from ..meshes import discover
-
     if objects and inputs:
         raise ParameterError("give mesh folders or $objects TABLE, not both")
     if objects:

@@ -11,10 +11,20 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+import tempfile
+from pathlib import Path
 
 from ..errors import InputError, SetupError
 from ..tempdirs import process_tmpdir
 from .renderer import LoadedMesh, Rendered, Renderer, check_device
+from ..geometry.normalize import YUP_TO_ZUP, apply_transform, ground_normalisation
+from ..meshes import check_triangle_budget, prepare_input
+from ..meshes.formats import import_up_axis
+from ..dataset.quality import light_level
+from ..blender import BlenderSession
+from ..meshes.convert import ContainedResolver
+from ..blender.world import hdri_names, resolve_hdri
+from ..geometry.exposure import exposure_gain
 
 if TYPE_CHECKING:
     from ..meshes import Limits
@@ -40,8 +50,6 @@ class EmbreeRenderer(Renderer):
         """Nothing to set up beyond the imports (done by now), except that a ``world = "hdri"``
         spec must name maps to draw from (the rows record the draws)."""
         if spec.lights.world == "hdri":
-            from ..blender.world import hdri_names
-
             hdri_names(spec.lights)
 
     def execution(self) -> dict[str, str]:
@@ -55,13 +63,6 @@ class EmbreeRenderer(Renderer):
              limits: Limits | None = None) -> LoadedMesh:
         """Check and import ``path`` with trimesh, normalised onto the ground. Any failure of
         the importer on the file is the file's fault (:class:`InputError`)."""
-        import tempfile
-        from pathlib import Path
-
-        from ..geometry.normalize import YUP_TO_ZUP, apply_transform, ground_normalisation
-        from ..meshes import check_triangle_budget, prepare_input
-        from ..meshes.formats import import_up_axis
-
         # The same checks and reference sanitising as the Blender session: import the
         # sanitised copy, so references outside the asset's folder are not followed here either.
         if self._tmp is None:
@@ -123,14 +124,11 @@ class EmbreeRenderer(Renderer):
         col = shade[:, None] * base
         gain = 1.0
         if exposure is not None and exposure.mode == "median":
-            from ..geometry.exposure import exposure_gain
-
             gain = exposure_gain(col, np.ones(len(col), dtype=bool), exposure.median_luminance,
                                  exposure.max_stops, exposure.max_clipped_fraction)
         col = np.clip(col * gain, 0, 1)
         rgba[hit, :3] = np.round(col * 255).astype(np.uint8)
         rgba[hit, 3] = 255
-        from ..dataset.quality import light_level
 
         # the shading term is the light a white surface would return: albedo-free by construction
         level = light_level(np.repeat(shade[:, None], 3, axis=1), np.ones(len(shade), dtype=bool), gain)
@@ -148,8 +146,6 @@ class BlenderRenderer(Renderer):
     needs_trace = False
 
     def __init__(self, device: str = "cpu"):
-        from ..blender import BlenderSession
-
         self.requested_device = device
         self.session = BlenderSession(device=device)
         self.objects_loaded = 0
@@ -189,8 +185,6 @@ class BlenderRenderer(Renderer):
                exposure=None) -> Rendered:
         """``hdri``: ``(map name, rotation_deg, hdri_dir)`` of a ``world = "hdri"`` view, or None."""
         if hdri is not None:
-            from ..blender.world import resolve_hdri
-
             hdri = (resolve_hdri(hdri[0], hdri[2]), hdri[1])
         out = self.session.render_view(camera, lights, world_strength, settings, hdri=hdri, exposure=exposure)
         return Rendered(out.rgba, out.shadow_alpha, out.exposure_scale, out.light_level)
@@ -208,11 +202,7 @@ def _trimesh_geometry(path):
     """The triangle meshes of a file, read by trimesh with every reference decided by
     ``orgdata.meshes.refs.resolve_reference`` inside the file's folder (the sanitised copy
     names nothing else)."""
-    from pathlib import Path
-
     import trimesh
-
-    from ..meshes.convert import ContainedResolver
 
     scene = trimesh.load(str(path), force="scene", resolver=ContainedResolver(Path(path).parent))
     return [g for g in scene.dump() if isinstance(g, trimesh.Trimesh)] if scene.geometry else []

@@ -11,15 +11,20 @@ import os
 import socket
 import time
 import warnings
-from concurrent.futures import CancelledError
+from concurrent.futures import CancelledError, as_completed
 from dataclasses import dataclass, field
 from typing import Callable
+import contextlib
+from joblib.executor import get_memmapping_executor
+from concurrent.futures.process import BrokenProcessPool
+from joblib.externals.loky.process_executor import TerminatedWorkerError
+from tqdm.auto import tqdm
 
 from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
 from ..errors import FAILURE_CLASSES, SetupError
-from ..meshes import Asset, discover
+from ..meshes import Asset, discover, left_out_lines
 from ..signals import catch as catch_signals, ignore_in_worker
 from ..spec import RenderSpec
 from ..sandbox.policy import arrange, withdraw
@@ -29,6 +34,9 @@ from .environment import (EnvironmentProblem, describe, environment_errno, free_
 from .interrupt import RunInterrupted, StopRequest, end_run_processes
 from .renderer import check_device
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
+from ..dataset.format import warning_counts
+from .backends import execute_joblib, probe
+from ..fileio import atomic_write_json
 
 __all__ = ["make_plan", "render_dataset", "render", "RenderRequest", "RenderSummary", "BACKENDS",
            "DEFAULT_RENDERER", "slice_shards"]
@@ -92,8 +100,6 @@ class RenderSummary:
 
     def warnings_by_kind(self) -> dict[str, int]:
         """``{kind: objects}`` over the objects rendered now (orgdata.errors.WARNING_KINDS)."""
-        from ..dataset.format import warning_counts
-
         return warning_counts(r.warnings for r in self.results if r.status == "done")
 
     @property
@@ -128,16 +134,12 @@ class RenderSummary:
         if len(self.failures) > 20:
             lines.append(f"  ... {len(self.failures) - 20} more failures in manifest.json")
         if self.left_out:
-            from ..meshes import left_out_lines
-
             lines.append(f"  left out (not objects): {len(self.left_out)} files, listed in {LEFT_OUT_FILE}")
             lines += [f"    {line}" for line in left_out_lines(self.left_out)]
         return "\n".join(lines)
 
 
 def _loky_executor(workers: int):
-    from joblib.executor import get_memmapping_executor
-
     # Forward ORGDATA_* settings (a changed env makes loky start fresh workers). joblib's
     # own factory, so that joblib.Parallel keeps working in this process afterwards.
     env = {k: v for k, v in os.environ.items() if k.startswith("ORGDATA_")}
@@ -163,11 +165,6 @@ def _loky_executor(workers: int):
 def _execute_loky(tasks, workers, on_result) -> bool:
     """Run tasks on loky's reusable pool; returns True if a worker died (pool broken). Stops
     submitting at the first ``setup_error`` result (``on_result`` returns False)."""
-    from concurrent.futures import as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    from joblib.externals.loky.process_executor import TerminatedWorkerError
-
     ex = _loky_executor(workers)
     futs, broken = [], False
     try:
@@ -197,18 +194,12 @@ def _execute_loky(tasks, workers, on_result) -> bool:
 
 def _execute_joblib(tasks, workers, on_result, backend: str, address: str | None) -> bool:
     """Dask / Ray; bpy only ever runs in their workers."""
-    from .backends import execute_joblib
-
     return execute_joblib(tasks, workers, on_result, backend, address)
 
 
 def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: str | None) -> ProbeResult:
     """Start a renderer in a worker of ``backend`` and check the spec on it (once per run)."""
     if backend == "loky":
-        from joblib.externals.loky.process_executor import TerminatedWorkerError
-
-        from concurrent.futures.process import BrokenProcessPool
-
         for attempt in range(2):  # a pool broken by a worker killed since the last run: a fresh one
             try:
                 return _loky_executor(workers).submit(probe_renderer, renderer, spec_dict).result()
@@ -216,7 +207,6 @@ def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: 
                 err = e
         return ProbeResult(False, message=f"the worker process died while starting the {renderer} "
                                           f"renderer ({err})")
-    from .backends import probe
 
     return probe(renderer, spec_dict, workers, backend, address)
 
@@ -372,14 +362,11 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
     """End every process of the run, forget the objects they were rendering (they are redone by
     the next run, not counted as crashes), and commit the shards whose objects are all staged.
     Returns the :class:`RunInterrupted` to raise (with the counts) for a signal."""
-    import contextlib
-
     store, plan = ctx.store, ctx.plan
     if ctx.bar is not None:
         ctx.bar.close()
         ctx.bar = None
     killed = set(end_run_processes(ctx.backend)) if ctx.started_pool else set()
-    from ..fileio import atomic_write_json
 
     with contextlib.suppress(OSError):
         for e in (x for s in sorted(ctx.my_shards) for x in store.shard_members(plan, s)):
@@ -474,8 +461,6 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
             req.echo(f"render: {probe_result.device_note}")
 
     if req.progress and todo:
-        from tqdm.auto import tqdm
-
         ctx.bar = tqdm(total=len(entries), initial=summary.skipped, unit="obj", desc="render",
                        dynamic_ncols=True)
 
@@ -621,8 +606,6 @@ def _attribute_crashes(store: DatasetStore, group, isolated: bool, isolate: set[
     Objects that timed out fail at once (``timeout``). In a shared pool the culprit is unknown,
     so every object that was running goes to isolation (alone, one worker); in isolation a crash
     counts, and ``MAX_CRASHES`` of them quarantine the object as a ``crash`` failure."""
-    from ..fileio import atomic_write_json
-
     for e in group:
         if store.is_staged(e.object_id):
             continue

@@ -15,15 +15,23 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from concurrent.futures import ThreadPoolExecutor
 
 from ..dataset.format import ViewRow, row_to_record
 from ..fileio import atomic_write_json
 from ..dataset.store import DatasetStore
 from ..errors import InputError, SetupError
 from ..meshes import AUTO_UP_AXIS, Limits, resolve_up_axis
-from ..sandbox.policy import denied_path, sandbox_reason
+from ..sandbox.policy import denied_path, sandbox_reason, confine_from_env
 from ..spec import spec_from_dict
 from .environment import describe, environment_failure
+from .. import __version__
+from ..blender.world import hdri_names
+from ..geometry.labels import view_labels
+from ..geometry.sampler import sample_lights, sample_view, sample_world
+from ..geometry.tracer import bounding_sphere, Tracer
+from ..dataset.quality import ground_contact_fraction, object_bodies
+from .renderers import get_renderer
 
 __all__ = ["ObjectTask", "ObjectResult", "ProbeResult", "render_object", "probe_renderer",
            "TIMEOUT_EXIT_CODE"]
@@ -85,13 +93,9 @@ class ProbeResult:
 
 def _renderer(name: str, device: str):
     """This process's renderer (created once, kept); any failure to create it is a SetupError."""
-    from ..sandbox.policy import confine_from_env
-
     confine_from_env()  # before the renderer starts threads or opens any asset
     key = (name, device)
     if key not in _RENDERER:
-        from .renderers import get_renderer
-
         for r in _RENDERER.values():
             r.close()
         _RENDERER.clear()
@@ -120,8 +124,6 @@ def probe_renderer(renderer: str, spec: dict) -> ProbeResult:
 
 
 def _execution(renderer) -> dict:
-    from .. import __version__
-
     return {**renderer.execution(), "orgdata_version": __version__}
 
 
@@ -129,7 +131,6 @@ def _hdri_maps(light_spec) -> list[str]:
     """The environment-map names of a ``world = "hdri"`` spec ([] for a uniform world)."""
     if light_spec.world != "hdri":
         return []
-    from ..blender.world import hdri_names
 
     return hdri_names(light_spec)
 
@@ -266,10 +267,6 @@ def render_object(task: ObjectTask) -> ObjectResult:
     failure is staged with its class and a one-line reason (and Blender's log kept). A renderer
     that cannot start is not the object's fault: nothing is staged and the result says
     ``setup_error``."""
-    from ..geometry.labels import view_labels
-    from ..geometry.sampler import sample_lights, sample_view, sample_world
-    from ..geometry.tracer import bounding_sphere
-
     t0, c0 = time.perf_counter(), time.process_time()
     store = DatasetStore(task.root)
     spec = spec_from_dict(task.spec, where="<plan spec>")
@@ -332,7 +329,6 @@ def render_object(task: ObjectTask) -> ObjectResult:
         # Tracing and encoding run on a side thread while Cycles renders (Cycles releases the
         # GIL during its render call), so they cost almost no wall time. So does building the
         # tracer's Embree scene (seconds for a 1M-triangle mesh): it overlaps the first render.
-        from concurrent.futures import ThreadPoolExecutor
 
         shift_px = _misalign_px(task.object_id)
         side = ThreadPoolExecutor(1)
@@ -443,8 +439,6 @@ def render_object(task: ObjectTask) -> ObjectResult:
 
 def _tracer_and_facts(task: ObjectTask, mesh):
     """The object's tracer and :func:`_object_facts` (run on the side thread)."""
-    from ..geometry.tracer import Tracer
-
     n = len(mesh.triangles)
     _ensure_room(_TRACER_BYTES_FIXED + _TRACER_BYTES_PER_TRIANGLE * n, f"the tracer's scene of {n} triangles")
     tracer = Tracer(mesh.triangles)
@@ -454,8 +448,6 @@ def _tracer_and_facts(task: ObjectTask, mesh):
 def _object_facts(task: ObjectTask, mesh, tracer) -> dict:
     """The ViewRow fields that are the same for every view of the object: its metadata from
     the object table and its per-object quality facts."""
-    from ..dataset.quality import ground_contact_fraction, object_bodies
-
     meta = task.meta or {}
     mpu = mesh.meters_per_unit  # pre-flight read it: the file is not opened again
     return {"license": meta.get("license") or "unknown", "attribution": meta.get("attribution") or "",
