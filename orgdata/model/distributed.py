@@ -120,7 +120,7 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
         if not self.training or not (dist.is_available() and dist.is_initialized()):
             return super().forward(x)
         # lazy: torch.distributed is missing from some torch builds (is_available())
-        from torch.distributed.nn.functional import all_reduce
+        from torch.distributed.nn.functional import all_reduce  # lazy: torch.distributed, missing from some torch builds
 
         C = x.shape[1]
         n_local = x.new_tensor([x.numel() / C])

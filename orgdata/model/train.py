@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..errors import ParameterError
 from ..dataset.splits import DEFAULT_FRACTIONS
@@ -42,6 +43,10 @@ from .data import SAMPLERS, ShardDataset, StepBatchSampler
 from .stream import LOADERS, ResumeRefused, stream_loader
 from .network import build_network, count_parameters
 from .objectives import OBJECTIVES, get_objective
+from .backgrounds import BackgroundConfig
+from .infer import resolve_device
+from ..signals import signal_name, ignore_in_worker, catch
+from ..dataset.remote import ShardCache, is_remote
 
 __all__ = ["TrainConfig", "AUGMENT_KEYS", "BUILTIN_CONFIGS", "load_config", "masked_mse", "train", "evaluate",
            "latest_checkpoint", "load_checkpoint", "resume_differences", "ResumeRefused",
@@ -113,8 +118,6 @@ class TrainConfig:
     @property
     def background_config(self):
         """The :class:`~orgdata.model.backgrounds.BackgroundConfig`, or None when off."""
-        from .backgrounds import BackgroundConfig
-
         if not self.backgrounds or self.background_p <= 0:
             return None
         return BackgroundConfig(tuple(self.backgrounds), float(self.background_p), self.background_dir,
@@ -270,7 +273,7 @@ def save_checkpoint(run_dir: Path, step: int, net, opt, keep: int, objective: st
                     extra: dict | None = None) -> None:
     """Weights, optimiser state, then ``latest.json`` (plus the ``extra`` keys, e.g. the
     streaming loader's ``stream`` position), each written atomically."""
-    from safetensors.torch import save
+    from safetensors.torch import save  # lazy: safetensors, the train extra, checkpoints only
 
     ck = run_dir / "checkpoints"
     ck.mkdir(parents=True, exist_ok=True)
@@ -301,7 +304,7 @@ def load_checkpoint(path_or_run, device="cpu", objective: str | None = "org"):
     """``(net, TrainConfig, step)`` from a run directory (latest checkpoint) or a ``.safetensors``
     file inside one. ``objective``: the objective the caller needs (``"org"`` for field
     predictions, ``"depth"``); a checkpoint of another objective is refused. None accepts any."""
-    from safetensors.torch import load_file
+    from safetensors.torch import load_file  # lazy: safetensors, the train extra, checkpoints only
 
     p = Path(path_or_run)
     if p.is_dir():
@@ -357,8 +360,6 @@ def resume_differences(old: dict, new: dict) -> tuple[list[str], list[str]]:
 
 # training -----------------------------------------------------------------------------------
 def _device(name: str, env: D.DistEnv) -> torch.device:
-    from .infer import resolve_device
-
     dev = torch.device(resolve_device(name))
     if dev.type == "cuda" and dev.index is None:
         dev = torch.device("cuda", env.local_rank)  # one GPU per local process
@@ -377,7 +378,7 @@ def _log_writer(run_dir: Path, resume_step: int, enabled: bool):
     fh = open(log, "a")
     tb = None
     try:
-        from tensorboardX import SummaryWriter
+        from tensorboardX import SummaryWriter  # lazy: tensorboardX, optional, not a dependency
 
         tb = SummaryWriter(str(run_dir / "tb"))
     except ImportError:
@@ -423,8 +424,6 @@ class TrainingInterrupted(Exception):
     checkpoint of ``step``; rerunning the same command resumes there."""
 
     def __init__(self, signum: int, step: int, steps: int, run: Path):
-        from ..signals import signal_name
-
         super().__init__(f"stopped by {signal_name(signum)} at step {step} of {steps}; the checkpoint "
                          f"of step {step} is saved in {run}")
         self.signum, self.step, self.steps, self.run = int(signum), step, steps, run
@@ -438,8 +437,6 @@ TRAIN_STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUS
 def _ignore_stop_signals(worker_id: int) -> None:
     """DataLoader workers leave stop signals to the training process (Ctrl-C reaches the whole
     process group; a worker dying of it would fail the step instead of checkpointing)."""
-    from ..signals import ignore_in_worker
-
     ignore_in_worker(TRAIN_STOP_SIGNALS)
 
 
@@ -461,8 +458,6 @@ def train(data, cfg: TrainConfig, out, stop_at: int | None = None, progress: boo
     if env.enabled:
         D.init_process_group(env, device)
     try:
-        from ..signals import catch
-
         got: list[int] = []
         with catch(lambda signum: got.append(signum), TRAIN_STOP_SIGNALS):
             return _train(data, cfg, Path(out), env, device, stop_at, progress, time_limit_s, force,
@@ -489,8 +484,6 @@ def _check_run_dir(run: Path, record: dict, force: bool) -> list[str]:
 
 def _train(data, cfg, run, env, device, stop_at, progress, time_limit_s, force, echo,
            signalled: list[int] | None = None) -> dict:
-    from tqdm import tqdm
-
     bgs = cfg.background_config  # (a property that builds and validates one)
     if bgs is not None:
         bgs.check()  # a missing background folder fails before anything is written
@@ -505,7 +498,6 @@ def _train(data, cfg, run, env, device, stop_at, progress, time_limit_s, force, 
     start = int(info["step"]) if info is not None else 0
     # The init weights matter only for a fresh run; a resumed one loads its checkpoint.
     net = build_network(cfg.model, init=cfg.init if start == 0 else None, out_channels=obj.out_channels)
-    from ..dataset.remote import ShardCache, is_remote
 
     remote = is_remote(str(data))
     record = {"train": cfg.to_dict(), "network": net.cfg.to_dict(),
@@ -530,13 +522,13 @@ def _train(data, cfg, run, env, device, stop_at, progress, time_limit_s, force, 
     net.to(device).train()
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if info is not None:
-        from safetensors.torch import load_file
+        from safetensors.torch import load_file  # lazy: safetensors, the train extra, checkpoints only
 
         net.load_state_dict(load_file(info["weights"], device=str(device)))
         opt.load_state_dict(torch.load(info["optim"], map_location=device, weights_only=True)["optimizer"])
     model = net
     if env.enabled:
-        from torch.nn.parallel import DistributedDataParallel
+        from torch.nn.parallel import DistributedDataParallel  # lazy: multi-process runs only
 
         model = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
     log, log_fh = _log_writer(run, start, env.is_main)
@@ -646,8 +638,6 @@ def _train(data, cfg, run, env, device, stop_at, progress, time_limit_s, force, 
             if env.is_main and (step % cfg.ckpt_every == 0 or step == end):
                 save_checkpoint(run, step, net, opt, cfg.keep_checkpoints, obj.name, ck_extra(step))
         if stop_signal is not None and step < cfg.steps:
-            from ..signals import signal_name
-
             log({"step": step, "event": "stopped", "signal": signal_name(stop_signal)})
     finally:
         bar.close()

@@ -39,14 +39,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import json
+from tqdm import tqdm
 
 from ..errors import ParameterError
-from ..dataset.format import ViewRow
+from ..dataset.format import ViewRow, camera_of
 from ..geometry import metrics as M
 from ..geometry.camera import Camera
 from ..geometry.fields import perspective_fields
 from ..geometry.from_fields import FIELD_CHANNELS, camera_from_fields, geometry_from_labels, place_camera
-from .runsplit import RunSplit, SplitRefused, run_split
+from .runsplit import RunSplit, SplitRefused, run_split, run_dir_of
+from ..dataset.reader import Dataset
+from ..dataset.viewfiles import find_view_file, read_camera, read_map, view_stem
+from ..dataset.splits import ViewIndex
 
 __all__ = ["EYEBALLED_CAMERA", "METRICS", "GEOMETRY_METRICS", "FIELD_METRICS", "CD_MAX_POINTS",
            "REFERENCE_FLAT", "REFERENCE_MEAN", "REFERENCES", "Truth", "Estimate", "MeanReference",
@@ -121,8 +126,6 @@ class Truth:
 
 
 def truth_of(gt: ViewRow) -> Truth:
-    from ..dataset.format import camera_of
-
     true_cam = camera_of(gt)
     h = float(true_cam.position[2])
     if not h > 0:
@@ -405,8 +408,6 @@ class _Methods:
     """The methods of one evaluation and how each gets its estimate for a view."""
 
     def __init__(self, predictions, depth_sources, cameras):
-        from ..dataset.reader import Dataset
-
         self.pred = Dataset(predictions) if predictions is not None else None
         self.pred_keys = self.pred.index() if self.pred is not None else {}
         self.depths = list(depth_sources)
@@ -430,8 +431,6 @@ class _Methods:
         return cache["pred"]
 
     def _camera(self, cam_src, key, truth, cache) -> Camera:
-        from ..dataset.viewfiles import find_view_file, read_camera
-
         W, H = truth.row.width, truth.row.height
         if cam_src == "constant":
             return constant_camera(W, H)
@@ -453,8 +452,6 @@ class _Methods:
 
     def missing(self, key) -> dict[str, str]:
         """Method name → why it has no input for this view (only the methods that have none)."""
-        from ..dataset.viewfiles import find_view_file
-
         out = {}
         if self.pred is not None and key not in self.pred_keys:
             out["ORG"] = out["ORG ph + constant camera"] = f"no prediction in {self.pred.root}"
@@ -466,8 +463,6 @@ class _Methods:
 
     def estimates(self, key, truth):
         """Yield ``(method name, Estimate | LookupError (missing) | ValueError (failed))``."""
-        from ..dataset.viewfiles import find_view_file, read_map
-
         cache: dict = {}
         if self.pred is not None:
             if key not in self.pred_keys:
@@ -507,8 +502,6 @@ class _Methods:
 
 
 def _stem(key) -> str:
-    from ..dataset.viewfiles import view_stem
-
     return view_stem(*key)
 
 
@@ -557,8 +550,6 @@ def _collect(keys, truth_for, methods, progress=False) -> dict:
     **every row on the same views**, those on which every method (and the references) could be
     scored. Pass 1 scores the methods and the flat reference; the mean predictor is then fitted
     on the common views and scored on them (pass 2 reads their ground truth again)."""
-    from tqdm import tqdm
-
     names = methods.names + list(REFERENCES)
     per = {n: {} for n in names}
     missing = {n: [] for n in names}
@@ -685,10 +676,6 @@ def _resolve_split(predictions, checkpoint, split, index, split_seed) -> tuple[R
 
 def _recorded_checkpoint(predictions) -> tuple[str | None, str | None]:
     """``(run directory, checkpoint path)`` that ``predictions.json`` records (None, None: none)."""
-    import json
-
-    from .runsplit import run_dir_of
-
     man = Path(predictions) / "predictions.json"
     try:
         d = json.loads(man.read_text())
@@ -729,10 +716,6 @@ def evaluate(ground_truth, predictions=None, depth=(), depth_kinds=("depth",), c
     one kind for every folder or one per folder; ``cameras``: for the depth folders, each of
     ``"constant"``, ``"recovered"`` (needs ``predictions``), a directory of per-view camera JSON
     files or one JSON file for every view. Returns the result dict (:func:`format_table`)."""
-    from ..dataset.reader import Dataset
-    from ..dataset.splits import ViewIndex
-    from ..dataset.viewfiles import find_view_file
-
     depth = [Path(d) for d in depth]
     kinds = list(depth_kinds) or ["depth"]
     if len(kinds) == 1:
@@ -791,8 +774,6 @@ def evaluate(ground_truth, predictions=None, depth=(), depth_kinds=("depth",), c
 
 def _views_index_of(predictions) -> str | None:
     """The qc index ``orgdata predict --index`` selected the predicted views with, if any."""
-    import json
-
     man = Path(predictions) / "predictions.json"
     try:
         vi = (json.loads(man.read_text()).get("split") or {}).get("views_index")

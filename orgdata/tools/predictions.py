@@ -51,19 +51,28 @@ import contextlib
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import shutil
+from tqdm import tqdm
 
-from ..errors import ParameterError
+from ..errors import ParameterError, InputError
 from ..dataset import format as fmt
 from ..dataset.hf import with_features
 import pyarrow.parquet as pq
 
 from ..fileio import atomic_path, atomic_write_bytes, atomic_write_json
 from ..dataset.viewfiles import view_stem
+from ..geometry.from_fields import geometry_from_labels
+from .preview import fields_picture, ph_picture
+from .reconstruct import exr_bytes, from_geometry, write_geometry_files
+from .. import __version__
+from .runsplit import RunSplit, run_split
+from ..dataset.reader import Dataset
+from ..dataset.splits import ViewIndex
 
 __all__ = ["INDEX_NAME", "MANIFEST_NAME", "VIEW_FILES", "LABEL_FILE_CHANNELS", "INDEX_SCHEMA",
            "PredictionFolder", "FolderRefused", "write_view_files", "predict_images", "predict_dataset"]
@@ -101,10 +110,6 @@ def write_view_files(out_dir, rgba, labels: dict, source: str, pictures: bool = 
     files written)``; the geometry is None (and ``reason`` says why) when the camera cannot be
     recovered or no pixel reprojects: then camera.json, depth.exr and cloud.ply are not written
     (stale copies of them are removed)."""
-    from ..geometry.from_fields import geometry_from_labels
-    from .preview import fields_picture, ph_picture
-    from .reconstruct import exr_bytes, from_geometry, write_geometry_files
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -258,8 +263,6 @@ class PredictionFolder:
 
     # writing -------------------------------------------------------------------------------
     def _manifest(self, complete: bool) -> dict:
-        from .. import __version__
-
         now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         old = self.old_manifest or {}
         split = self.split if self.split is not None else old.get("split")
@@ -306,7 +309,6 @@ class PredictionFolder:
             finally:
                 self._writer = None
                 writer.close()
-        import shutil
 
         shutil.rmtree(self.partial_dir, ignore_errors=True)  # merged into the index just renamed
         failures = sorted(old_failures + self.failures, key=lambda f: (f["object_id"], f["view"]))
@@ -379,8 +381,6 @@ class PredictionFolder:
         """:meth:`add` of ``predict(rgba)`` (stored-precision labels); any error while predicting
         or writing this view (a picture too small to draw, a network that refuses the size ...)
         is this view's failure with its reason, and the run goes on."""
-        from ..errors import InputError
-
         try:
             return self.add(key, source, rgba, predict(rgba), pictures, stored=True)
         except InputError as e:  # the picture's own problem: its reason as it is
@@ -399,8 +399,6 @@ class PredictionFolder:
 
 def _run_split_of(predictor):
     """The object split of the run that made ``predictor``'s checkpoint."""
-    from .runsplit import RunSplit, run_split
-
     rs = run_split(predictor.checkpoint["path"]) if predictor.checkpoint.get("path") else None
     return rs if rs is not None else RunSplit(None, predictor.split_seed)
 
@@ -413,15 +411,13 @@ def predict_images(predictor, images, out_dir, masks=None, masker=None, pictures
     is missing or does not fit, or that cannot be predicted or drawn, are recorded as failures;
     the others go on. Images that already have a row in ``out_dir`` are skipped unless ``redo``.
     Returns the :meth:`PredictionFolder.summary`."""
-    from tqdm import tqdm
-
-    from ..model.predict import load_rgba
-
     images = [Path(p) for p in images]
     if not images:
         raise ValueError("no images to predict")
     if masks and len(masks) != len(images):
         raise ParameterError(f"{len(masks)} masks for {len(images)} images: give one mask per image ($masks)")
+    from ..model.predict import load_rgba  # lazy: torch (the train extra)
+
     folder = PredictionFolder(out_dir, predictor.checkpoint, predictor.size,
                               split={**_run_split_of(predictor).to_dict(), "name": None})
     keys = folder.image_keys(images)
@@ -449,19 +445,12 @@ def predict_dataset(predictor, data, out_dir, split: str | None = None, index=No
     index; ``split_seed`` or ``index`` override it), keeping their ``object_id`` / ``view`` so
     that ``orgdata eval OUT DATASET`` pairs them with the ground truth. Views already predicted
     into ``out_dir`` are skipped unless ``redo``."""
-    from tqdm import tqdm
-
-    from ..dataset.reader import Dataset
-    from ..dataset.splits import ViewIndex
-
     ds = Dataset(data)
     if index is not None and not isinstance(index, ViewIndex):
         index = ViewIndex(index)
     split = split or "test"
     rs = _run_split_of(predictor)
     if split_seed is not None:
-        from dataclasses import replace
-
         rs = replace(rs, seed=int(split_seed))
     keys = rs.select(ds.keys(), split, index)
     if limit is not None:

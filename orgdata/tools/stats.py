@@ -13,6 +13,9 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ..dataset.records import Manifest
+from ..dataset.reader import require_dataset
+from ..dataset.format import warning_counts
+from ..fileio import atomic_write_json
 
 __all__ = ["dataset_stats", "stats_table", "write_histograms", "write_stats_json", "DISTRIBUTIONS"]
 
@@ -43,8 +46,6 @@ def _failure_kind(reason: str) -> str:
 
 def dataset_stats(root: str | Path) -> dict:
     """Counts, distributions and sizes of dataset ``root`` as a JSON-ready dict."""
-    from ..dataset.reader import require_dataset
-
     ds = require_dataset(root)
     cols = ["object_id", "view", "width", "height", "license", "warnings", *DISTRIBUTIONS]
     values: dict[str, list] = {c: [] for c in cols}
@@ -95,8 +96,6 @@ def dataset_stats(root: str | Path) -> dict:
 
 def _warnings(oids: list, warnings: list) -> dict:
     """Views and objects that imported with warnings, and ``{kind: views}``."""
-    from ..dataset.format import warning_counts
-
     warned = [(o, ws) for o, ws in zip(oids, warnings) if ws]
     return {"views_with_warnings": len(warned), "objects_with_warnings": len({o for o, _ in warned}),
             "warnings_by_kind": warning_counts(ws for _, ws in warned)}
@@ -152,8 +151,6 @@ def stats_table(s: dict) -> str:
 
 def write_stats_json(s: dict, out_dir: str | Path) -> Path:
     """``stats.json`` (everything but the raw values) in ``out_dir``, written atomically."""
-    from ..fileio import atomic_write_json
-
     p = Path(out_dir) / "stats.json"
     atomic_write_json(p, {k: v for k, v in s.items() if k != "_values"})
     return p

@@ -35,10 +35,26 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+import OpenEXR
+import tempfile
+import pyarrow as pa
+import os
+from joblib.executor import get_memmapping_executor
+from tqdm import tqdm
 
 from ..dataset.records import FailureClass
 from ..dataset.format import (LABEL_CHANNELS, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
-                              STORED_CHANNELS, STORED_OPTIONAL)
+                              STORED_CHANNELS, STORED_OPTIONAL, decode_png, exr_version, labels_of,
+                              rgb_png_of, camera_of, exr_header, RGB_STRUCT_VERSION, RGB_TYPE,
+                              warning_counts)
+from ..geometry.camera import Camera, focal_from_vfov, rotation_from_angles
+from ..geometry.fields import SINGULAR_COS_EPS, latitude_at, up_at
+from ..geometry.tracer import heights_from_depth, Tracer
+from ..dataset.quality import VIEW_MEASURES, view_measures
+from ..errors import SetupError
+from ..pipeline.renderers import RENDERERS, get_renderer
+from ..fileio import sha256_file
+from ..dataset.hf import HF_METADATA_KEY
 
 __all__ = ["Problem", "ValidationReport", "validate_dataset", "check_record", "Tolerances",
            "CHECKS"]
@@ -149,8 +165,6 @@ class ValidationReport:
 
 def _exr_channels(data: bytes):
     """``({name: array}, header)`` of an EXR payload."""
-    import OpenEXR
-
     f = OpenEXR.File(io.BytesIO(data), separate_channels=True)
     return {n: c.pixels for n, c in f.channels().items()}, f.header()
 
@@ -184,11 +198,6 @@ def check_record(rec: dict, ctx: dict, tol: Tolerances = Tolerances()) -> list[t
 
     ``ctx`` may carry ``width``, ``height``, ``seed``, ``spec_hash``, ``views`` and ``sources``
     (object_id → source) from the plan. Returns ``[(check, message), ...]``; empty when clean."""
-    from ..dataset.format import decode_png, exr_version, labels_of, rgb_png_of
-    from ..geometry.camera import Camera, focal_from_vfov, rotation_from_angles
-    from ..geometry.fields import SINGULAR_COS_EPS, latitude_at, up_at
-    from ..geometry.tracer import heights_from_depth
-
     out: list[tuple[str, str]] = []
     W, H = rec.get("width"), rec.get("height")
     if not (isinstance(W, int) and isinstance(H, int) and W > 0 and H > 0):
@@ -425,8 +434,6 @@ def _quality_problems(rec: dict, rgba, mask) -> list[tuple[str, str]]:
     """The provenance and quality columns (format 3): the per-view measures are recomputed from
     the stored PNG and mask (orgdata.dataset.quality) and must agree; the rest must be in range."""
 
-    from ..dataset.quality import VIEW_MEASURES, view_measures
-
     out: list[tuple[str, str]] = []
     if "meta_json" in rec and rec["meta_json"] is not None:
         try:
@@ -484,9 +491,6 @@ def _deep_renderer(name: str):
     """This worker's :class:`~orgdata.pipeline.renderer.Renderer` of ``name`` on the CPU,
     created once and reused; a string saying why when it cannot be made here (an unknown name,
     a missing bpy)."""
-    from ..errors import SetupError
-    from ..pipeline.renderers import RENDERERS, get_renderer
-
     if name not in RENDERERS:
         return f"unknown renderer {name!r} in plan.json"
     if name not in _SESSIONS:
@@ -500,11 +504,6 @@ def _deep_renderer(name: str):
 def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[str, str]], str | None]:
     """Re-import ``rec['source']`` (cached per worker) and re-trace the row's camera.
     Returns (problems, note) where a note explains a skip."""
-    import tempfile
-
-    from ..dataset.format import PH_BUDGET_PX, camera_of, exr_header, exr_version, labels_of
-    from ..geometry.tracer import Tracer
-
     src = rec["source"]
     if not Path(src).is_file():
         return [], f"deep check skipped for {rec['object_id']}: source {src} is not reachable"
@@ -561,8 +560,6 @@ def _deep_check(rec: dict, renderer: str, tol: Tolerances) -> tuple[list[tuple[s
 # --- units of work ---------------------------------------------------------------------------
 
 def _sha_unit(path: str) -> tuple[str, str | None, str | None]:
-    from ..fileio import sha256_file
-
     try:
         return path, sha256_file(Path(path)), None
     except OSError as e:
@@ -611,11 +608,6 @@ def _group_unit(path: str, shard: str, group: int, row0: int, ctx: dict, deep: b
 # --- the dataset-level driver ------------------------------------------------------------------
 
 def _schema_problems(pf: pq.ParquetFile, shard: str) -> list[Problem]:
-    import pyarrow as pa
-
-    from ..dataset.format import RGB_STRUCT_VERSION, RGB_TYPE
-    from ..dataset.hf import HF_METADATA_KEY
-
     out = []
     schema = pf.schema_arrow
     have = {f.name: f.type for f in schema}
@@ -662,9 +654,6 @@ def _run_units(calls, jobs: int, bar=None, weights=None) -> list:
             if bar is not None:
                 bar.update(w)
         return out
-    import os
-
-    from joblib.executor import get_memmapping_executor
 
     n = (os.cpu_count() or 1) if jobs < 0 else jobs
     ex = get_memmapping_executor(max(1, min(n, len(calls))), timeout=60)
@@ -778,7 +767,6 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
 
     calls = [(_sha_unit, (p,)) for p, _, _ in sha_units]
     calls += [(_group_unit, (p, f, g, r0, ctx, deep, tol)) for _, p, f, g, r0 in units]
-    from tqdm import tqdm
 
     with tqdm(total=sum(group_rows), unit="row", desc="validate --deep" if deep else "validate",
               disable=None if progress else True, leave=False) as bar:
@@ -789,7 +777,6 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
         elif want and got != want:
             P.append(Problem("manifest", f"sha256 {got[:16]}… differs from the manifest's {want[:16]}… "
                                          f"(bytes changed since it was written)", f))
-    from ..dataset.format import warning_counts
 
     warned = [ws for res in results[len(sha_units):] for ws in res["warnings"]]
     rep.views_with_warnings, rep.warnings_by_kind = len(warned), warning_counts(warned)

@@ -29,6 +29,10 @@ from urllib.parse import quote
 import numpy as np
 
 from .source import FACETS, RANGES, SORTS, Query, RowError, Source
+from ..dataset.format import labels_of, record_to_row, decode_png, rgb_png_of
+from ..tools.evaluate import METRICS, org_estimate, score, truth_of
+from . import pictures as P
+from .pictures import BACKGROUNDS, camera_text, thumbnail
 
 __all__ = ["create_app", "DATASET_PICTURES", "PREDICTION_PICTURES"]
 
@@ -83,8 +87,6 @@ class _Pages:
     def decoded(self, src: Source, i: int) -> tuple[dict, dict]:
         """(record, labels) of row ``i`` of ``src``; :class:`RowError` when either does not decode."""
         def make():
-            from ..dataset.format import labels_of
-
             rec = src.record(i)
             try:
                 labels = labels_of(rec)
@@ -104,9 +106,6 @@ class _Pages:
 
     def metrics_of(self, i: int, ti: int) -> dict | Exception:
         def make():
-            from ..dataset.format import record_to_row
-            from ..tools.evaluate import METRICS, org_estimate, score, truth_of
-
             try:
                 prec, _ = self.decoded(self.source, i)
                 trec, _ = self.decoded(self.truth, ti)
@@ -121,8 +120,6 @@ class _Pages:
     # pictures ----------------------------------------------------------------------------
 
     def picture(self, kind: str, i: int, bg: str) -> bytes:
-        from . import pictures as P
-
         def make():
             if kind in DATASET_PICTURES and self.truth is None:
                 rec, L = self.decoded(self.source, i)
@@ -130,13 +127,10 @@ class _Pages:
             ti = self.truth_of(self.source.ref(i))
             prec, pl = self.decoded(self.source, i)
             if kind == "rgb":
-                from ..dataset.format import decode_png, rgb_png_of
-
                 return P.rgb_picture(decode_png(rgb_png_of(prec)), pl.get("mask"), bg)
             if ti is None:
                 raise RowError(f"{self.source.ref(i)}: no row of that id in the ground truth")
             trec, tl = self.decoded(self.truth, ti)
-            from ..dataset.format import decode_png, rgb_png_of
 
             rgba = decode_png(rgb_png_of(trec))
             if kind in ("pred_fields", "true_fields"):
@@ -162,8 +156,6 @@ class _Pages:
 
     @staticmethod
     def _dataset_picture(P, kind, rec, L, bg) -> bytes:
-        from ..dataset.format import decode_png, rgb_png_of
-
         m = L["mask"] > 0.5
         if kind == "rgb":
             return P.rgb_picture(decode_png(rgb_png_of(rec)), L["mask"], bg, L.get("shadow_alpha"))
@@ -192,7 +184,7 @@ def create_app(source: Source, truth: Source | None = None, hosts: set[str] | No
     ``hosts``: the only host names a request's ``Host`` header may name (any port), else 421;
     for a server on loopback, the loopback names, so that a web page that rebinds its own
     domain name to 127.0.0.1 (DNS rebinding) cannot read this one. None: any."""
-    from flask import Flask, Response, abort, render_template, request, url_for
+    from flask import Flask, Response, abort, render_template, request, url_for  # lazy: flask, the view extra
 
     pkg = resources.files("orgdata.view")
     static = {name: (pkg / "static" / name).read_bytes() for name in STATIC_FILES}
@@ -247,7 +239,6 @@ def create_app(source: Source, truth: Source | None = None, hosts: set[str] | No
     def view(ref):
         i = find(ref)
         bg = request.args.get("bg", "checker")
-        from .pictures import BACKGROUNDS, camera_text
 
         if bg not in BACKGROUNDS:
             bg = "checker"
@@ -296,7 +287,6 @@ def create_app(source: Source, truth: Source | None = None, hosts: set[str] | No
     @app.get("/thumb/<path:ref>")
     def thumb(ref):
         i = find(ref)
-        from .pictures import thumbnail
 
         def make():
             def draw():
@@ -317,7 +307,6 @@ def create_app(source: Source, truth: Source | None = None, hosts: set[str] | No
         if kind not in kinds:
             abort(404)
         i = find(ref)
-        from .pictures import BACKGROUNDS
 
         bg = request.args.get("bg", "checker")
         if bg not in BACKGROUNDS:

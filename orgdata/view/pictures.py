@@ -11,8 +11,11 @@ import io
 import threading
 
 import numpy as np
+from PIL import Image
 
 from ..dataset.format import camera_of, decode_png, rgb_png_of
+from ..tools.preview import checkerboard_composite, _fields_panel
+from ..geometry.reproject import foot_pixels
 
 __all__ = ["BACKGROUNDS", "thumbnail", "rgb_picture", "heatmap", "fields_picture", "error_maps",
            "surface_feet", "mask_outline"]
@@ -24,8 +27,6 @@ _MPL = threading.Lock()  # matplotlib's font and path caches are not thread-safe
 
 
 def _png(rgb01: np.ndarray) -> bytes:
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.clip(np.round(rgb01 * 255), 0, 255).astype(np.uint8)).save(buf, format="PNG")
     return buf.getvalue()
@@ -46,8 +47,6 @@ def _save(fig, dpi: int = 100) -> bytes:
 def composite(rgba: np.ndarray, background: str = "checker", shadow_alpha: np.ndarray | None = None) -> np.ndarray:
     """RGBA uint8 ``(H, W, 4)`` over ``background`` (a :data:`BACKGROUNDS` name) with the row's
     shadow matte: ``c·α + B·(1 − α − shadow)`` (docs/format.md §3) → RGB float ``(H, W, 3)``."""
-    from ..tools.preview import checkerboard_composite
-
     if background not in BACKGROUNDS:
         raise ValueError(f"background must be one of {', '.join(BACKGROUNDS)}, got {background!r}")
     if BACKGROUNDS[background] is None:
@@ -68,8 +67,6 @@ def mask_outline(mask: np.ndarray) -> np.ndarray:
 
 def thumbnail(rec: dict, side_px: int = 160) -> bytes:
     """The row's RGB over the checkerboard, fitted into ``side_px`` × ``side_px``."""
-    from PIL import Image
-
     rgba = decode_png(rgb_png_of(rec))
     img = Image.fromarray(np.clip(np.round(composite(rgba) * 255), 0, 255).astype(np.uint8))
     img.thumbnail((side_px, side_px), Image.Resampling.LANCZOS if max(img.size) > side_px else Image.Resampling.NEAREST)
@@ -117,8 +114,6 @@ def surface_feet(mask: np.ndarray, ph_px: np.ndarray, up_x: np.ndarray, up_y: np
     nearest to the centre of its bounding box and to points on an ellipse inside it) and the feet the pixel heights put
     them on: ``[(u, v, u_foot, v_foot)]`` with ``foot = p − ph · U(p)`` (geometry.md §4, the up
     field ``U`` of the row, image axes y down)."""
-    from ..geometry.reproject import foot_pixels
-
     ok = (np.asarray(mask) > 0.5) & np.isfinite(ph_px) & np.isfinite(up_x) & np.isfinite(up_y)
     vs, us = np.nonzero(ok)
     if not len(us):
@@ -140,8 +135,6 @@ def fields_picture(rgba: np.ndarray, labels: dict, title: str = "", feet: bool =
     """The perspective field over the faded image (latitude contours every 10°, the horizon
     bold black, up-vector arrows) and the feet of a few surface points on the ground: a dot on
     the surface, a line along the up field to its foot, a cross at the foot."""
-    from ..tools.preview import _fields_panel
-
     H, W = np.shape(labels["latitude"])
     with _MPL:
         fig = _figure(W, H)

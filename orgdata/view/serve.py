@@ -11,6 +11,7 @@ import socket
 import sys
 import threading
 from typing import Callable
+import logging
 
 from .. import signals
 from ..errors import NamesParameters
@@ -41,9 +42,7 @@ def is_loopback(host: str) -> bool:
 def make_server(app, host: str, port: int):
     """A threaded werkzeug server bound to ``host:port`` (0: a free port); :class:`PortUnavailable`
     naming the address when it cannot bind."""
-    import logging
-
-    from werkzeug.serving import make_server as _make
+    from werkzeug.serving import make_server as _make  # lazy: flask, the view extra
 
     logging.getLogger("werkzeug").setLevel(logging.WARNING)  # no line per request
     try:

@@ -30,6 +30,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..dataset.remote import default_cache_dir, is_remote, join, list_shards, open_location
+from ..dataset.splits import object_splits
 
 __all__ = ["Source", "ShardError", "RowError", "Query", "Result", "FACETS", "RANGES", "SORTS",
            "open_source", "MAX_REF_CHARS"]
@@ -312,7 +313,6 @@ class Source:
         if status.null_count < len(status):
             self.facets["status"] = _Facet.single(pc.fill_null(status, NONE_VALUE))
         self.reasons = t.column("reason").to_pylist()
-        from ..dataset.splits import object_splits
 
         d = pc.dictionary_encode(self.object_ids)
         split = object_splits(d.dictionary.to_pylist())
