@@ -146,3 +146,58 @@ def test_circle_finder_finds_a_circle():
 def test_no_import_circles():
     new = [sorted(c) for c in _circles(_imports(_modules())) if c not in KNOWN_CIRCLES]
     assert not new, f"modules that import each other in a circle: {new}"
+
+
+#: The optional extras (and what only some installs have): an import of one inside a function
+#: must say why it is lazy, in a trailing ``# lazy: …`` comment.
+OPTIONAL = ("bpy", "bmesh", "mathutils", "torch", "transformers", "safetensors", "rembg", "tensorboardX",
+            "pxr", "zstandard", "dask", "distributed", "ray", "submitit", "boto3", "botocore", "flask",
+            "werkzeug")
+
+#: Rooms whose imports are lazy by design: ``orgdata CMD --help`` loads no library module
+#: (orgdata/cli/__init__.py says so), so every command imports the library inside its function.
+LAZY_ROOMS = {"cli"}
+
+
+def _lazy_imports_without_reason(path: Path) -> list[str]:
+    """``path:line: statement`` for each import inside a function, of the package's own modules
+    or of an optional extra, without a ``# lazy:`` comment on its lines."""
+    src = path.read_text()
+    lines = src.splitlines()
+    out = []
+    for fn in ast.walk(ast.parse(src, str(path))):
+        if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for n in ast.walk(fn):
+            if isinstance(n, ast.ImportFrom):
+                own = n.level > 0 or (n.module or "").split(".")[0] == "orgdata"
+                names = [n.module or ""]
+            elif isinstance(n, ast.Import):
+                names = [a.name for a in n.names]
+                own = any(x.split(".")[0] == "orgdata" for x in names)
+            else:
+                continue
+            extra = any(x.split(".")[0] in OPTIONAL for x in names)
+            if (own or extra) and not any("# lazy:" in line for line in lines[n.lineno - 1:n.end_lineno]):
+                out.append(f"{path}:{n.lineno}: {lines[n.lineno - 1].strip()}")
+    return out
+
+
+def test_the_lazy_import_finder_finds_one(tmp_path):
+    m = tmp_path / "m.py"
+    m.write_text("import os\n\ndef f():\n    from .errors import SetupError\n    import torch  # lazy: torch\n"
+                 "    import bpy\n    import json\n    from orgdata import spec\n")
+    found = [x.split(": ", 1)[1] for x in _lazy_imports_without_reason(m)]
+    assert found == ["from .errors import SetupError", "import bpy", "from orgdata import spec"]
+
+
+def test_every_lazy_import_says_why():
+    """An import inside a function, of the package's own modules or of an optional extra, sits at
+    its module's top unless a trailing ``# lazy: <why>`` says why not (an optional extra, bpy in
+    workers only, start-up time); docs/architecture.md lists the reasons."""
+    bad = []
+    for m, p in _modules().items():
+        if _room(m) not in LAZY_ROOMS:
+            bad += _lazy_imports_without_reason(p)
+    assert not bad, ("imports inside functions without a '# lazy: <why>' comment: move each to its "
+                     "module's top, or say why it must stay lazy:\n" + "\n".join(bad))
