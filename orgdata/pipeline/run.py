@@ -15,10 +15,7 @@ from concurrent.futures import CancelledError, as_completed
 from dataclasses import dataclass, field
 from typing import Callable
 import contextlib
-from joblib.executor import get_memmapping_executor
 from concurrent.futures.process import BrokenProcessPool
-from joblib.externals.loky.process_executor import TerminatedWorkerError
-from tqdm.auto import tqdm
 
 from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
@@ -35,7 +32,6 @@ from .interrupt import RunInterrupted, StopRequest, end_run_processes
 from .renderer import check_device
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 from ..dataset.format import warning_counts
-from .backends import execute_joblib, probe
 from ..fileio import atomic_write_json
 
 __all__ = ["make_plan", "render_dataset", "render", "RenderRequest", "RenderSummary", "BACKENDS",
@@ -140,6 +136,8 @@ class RenderSummary:
 
 
 def _loky_executor(workers: int):
+    from joblib.executor import get_memmapping_executor  # lazy: joblib, 0.3 s, not for make_plan
+
     # Forward ORGDATA_* settings (a changed env makes loky start fresh workers). joblib's
     # own factory, so that joblib.Parallel keeps working in this process afterwards.
     env = {k: v for k, v in os.environ.items() if k.startswith("ORGDATA_")}
@@ -165,6 +163,8 @@ def _loky_executor(workers: int):
 def _execute_loky(tasks, workers, on_result) -> bool:
     """Run tasks on loky's reusable pool; returns True if a worker died (pool broken). Stops
     submitting at the first ``setup_error`` result (``on_result`` returns False)."""
+    from joblib.externals.loky.process_executor import TerminatedWorkerError  # lazy: joblib, 0.3 s
+
     ex = _loky_executor(workers)
     futs, broken = [], False
     try:
@@ -194,12 +194,16 @@ def _execute_loky(tasks, workers, on_result) -> bool:
 
 def _execute_joblib(tasks, workers, on_result, backend: str, address: str | None) -> bool:
     """Dask / Ray; bpy only ever runs in their workers."""
+    from .backends import execute_joblib  # lazy: the backends load joblib (0.3 s); make_plan needs none
+
     return execute_joblib(tasks, workers, on_result, backend, address)
 
 
 def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: str | None) -> ProbeResult:
     """Start a renderer in a worker of ``backend`` and check the spec on it (once per run)."""
     if backend == "loky":
+        from joblib.externals.loky.process_executor import TerminatedWorkerError  # lazy: joblib, 0.3 s
+
         for attempt in range(2):  # a pool broken by a worker killed since the last run: a fresh one
             try:
                 return _loky_executor(workers).submit(probe_renderer, renderer, spec_dict).result()
@@ -207,6 +211,7 @@ def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: 
                 err = e
         return ProbeResult(False, message=f"the worker process died while starting the {renderer} "
                                           f"renderer ({err})")
+    from .backends import probe  # lazy: the backends load joblib (0.3 s); make_plan needs none
 
     return probe(renderer, spec_dict, workers, backend, address)
 
@@ -461,6 +466,8 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
             req.echo(f"render: {probe_result.device_note}")
 
     if req.progress and todo:
+        from tqdm.auto import tqdm  # lazy: 0.1 s, for a shown progress bar only
+
         ctx.bar = tqdm(total=len(entries), initial=summary.skipped, unit="obj", desc="render",
                        dynamic_ncols=True)
 

@@ -39,7 +39,6 @@ import OpenEXR
 import tempfile
 import pyarrow as pa
 import os
-from joblib.executor import get_memmapping_executor
 from tqdm import tqdm
 
 from ..dataset.records import FailureClass
@@ -52,7 +51,6 @@ from ..geometry.fields import SINGULAR_COS_EPS, latitude_at, up_at
 from ..geometry.tracer import heights_from_depth, Tracer
 from ..dataset.quality import VIEW_MEASURES, view_measures
 from ..errors import SetupError
-from ..pipeline.renderers import RENDERERS, get_renderer
 from ..fileio import sha256_file
 from ..dataset.hf import HF_METADATA_KEY
 
@@ -491,6 +489,8 @@ def _deep_renderer(name: str):
     """This worker's :class:`~orgdata.pipeline.renderer.Renderer` of ``name`` on the CPU,
     created once and reused; a string saying why when it cannot be made here (an unknown name,
     a missing bpy)."""
+    from ..pipeline.renderers import RENDERERS, get_renderer  # lazy: --deep only; loads the mesh stack
+
     if name not in RENDERERS:
         return f"unknown renderer {name!r} in plan.json"
     if name not in _SESSIONS:
@@ -656,6 +656,8 @@ def _run_units(calls, jobs: int, bar=None, weights=None) -> list:
         return out
 
     n = (os.cpu_count() or 1) if jobs < 0 else jobs
+    from joblib.executor import get_memmapping_executor  # lazy: joblib (0.3 s), --jobs > 1 only
+
     ex = get_memmapping_executor(max(1, min(n, len(calls))), timeout=60)
     futs = [ex.submit(fn, *args) for fn, args in calls]
     out = []
