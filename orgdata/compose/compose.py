@@ -70,7 +70,7 @@ class ComposeResult:
     def ply_bytes(self) -> bytes:
         """The placed slab (background frame) as a binary PLY, vertices coloured from the nearest
         object texel."""
-        import trimesh  # lazy (with scipy): seconds to import; only the occluder mesh needs them
+        import trimesh  # lazy: trimesh and scipy, seconds to import; only the occluder mesh needs them
         from scipy.spatial import cKDTree
 
         valid = self.slab.valid

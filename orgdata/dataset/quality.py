@@ -64,7 +64,7 @@ VIEW_MEASURES = {"alpha_iou": "float32", "clipped_fraction": "float32", "dark_fr
 def view_measures(rgba: np.ndarray, mask: np.ndarray) -> dict:
     """The per-view measures (module docstring) of ``rgba`` ``(H, W, 4)`` uint8 and the traced
     ``mask`` ``(H, W)`` bool."""
-    from scipy import ndimage
+    from scipy import ndimage  # lazy: scipy, start-up time
 
     rgba = np.asarray(rgba)
     m = np.asarray(mask, dtype=bool)
@@ -136,7 +136,7 @@ def object_bodies(triangles: np.ndarray, grid: int = BODY_GRID, min_share: float
     The surface is sampled at half-cell spacing (a triangle larger than a cell gets a
     barycentric lattice), the occupied cells dilated by one cell, enclosed cells filled, and the
     26-connected components weighted by the area of the triangles whose centroid they hold."""
-    from scipy import ndimage
+    from scipy import ndimage  # lazy: scipy, start-up time
 
     t = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
     t = t[np.isfinite(t).all(axis=(1, 2))]

@@ -155,7 +155,7 @@ def _scene(loaded: dict, warnings: list[str], colours_ok: bool = True):
     primitive with a material *and* a ``COLOR`` input the material only, so a mesh coloured
     by its vertices would render flat. Where no texture is bound, the colours win (NaN/inf
     colours are dropped, out-of-range ones clamped, with a ``vertex-colors:`` warning)."""
-    import trimesh
+    import trimesh  # lazy: trimesh, seconds of start-up
 
     scene = trimesh.Scene()
     said = set()
@@ -203,7 +203,7 @@ def prepare_dae(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
         name = follow_texture(path.parent, ref, "init_from", out, limits, warnings, path, uri=True)
         el.text = name if name is not None else "orgdata-texture-not-followed"
     try:
-        from trimesh.exchange.dae import load_collada
+        from trimesh.exchange.dae import load_collada  # lazy: trimesh, seconds of start-up
 
         loaded = load_collada(io.BytesIO(serialise_xml(root)), resolver=ContainedResolver(out.root))
         scene = _scene(loaded, warnings, colours_ok)

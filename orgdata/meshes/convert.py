@@ -69,7 +69,7 @@ def ContainedResolver(root: Path, folder: Path | None = None):  # noqa: N802 - a
     """A ``trimesh.resolvers.Resolver`` reading only what :func:`resolve_reference` allows
     inside ``root`` (names relative to ``folder``, default ``root``)."""
     if not _RESOLVER_CLASS:
-        from trimesh.resolvers import Resolver
+        from trimesh.resolvers import Resolver  # lazy: trimesh, seconds of start-up
 
         _RESOLVER_CLASS.append(type("ContainedResolver", (_Contained, Resolver), {"__module__": __name__}))
     return _RESOLVER_CLASS[0](root, folder)
@@ -80,7 +80,7 @@ def write_glb(scene, out: ImportDir, source: Path, up: str, limits: Limits,
     """Write the trimesh ``scene`` (read from ``source``, up axis ``up``) as a +Y-up GLB in
     the import folder and return what to import. :class:`AssetError` for a scene with no
     triangles, NaN/inf coordinates or more triangles than ``limits.max_triangles``."""
-    import trimesh
+    import trimesh  # lazy: trimesh, seconds of start-up
 
     geoms = [g for g in scene.geometry.values() if isinstance(g, trimesh.Trimesh)]
     n = sum(len(g.faces) for g in geoms)

@@ -211,7 +211,7 @@ def _ragged_faces(ftok: list[list[str]], path: Path):
 
 
 def prepare_off(path: Path, out: ImportDir, limits: Limits) -> PreparedInput:
-    import trimesh
+    import trimesh  # lazy: trimesh, seconds of start-up
 
     warnings: list[str] = []
     V, T, vcol, fcol, _ = read_off(path.read_bytes(), path, warnings)

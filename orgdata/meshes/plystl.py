@@ -124,7 +124,7 @@ def _ply_as_glb(ply: Path, source: Path, out: ImportDir, limits: Limits, warning
     """The sanitised PLY ``ply`` (in the import folder; its ``TextureFile`` a checked copy
     there) as a GLB whose colours are the PLY's: its texture, else its face colours as
     per-corner vertex colours."""
-    import trimesh
+    import trimesh  # lazy: trimesh, seconds of start-up
 
     try:
         mesh = trimesh.load(str(ply), file_type="ply", resolver=ContainedResolver(out.root), process=False)

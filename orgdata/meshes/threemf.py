@@ -200,7 +200,7 @@ def _scene(parts: dict[str, _Part], root_name: str, path: Path, images: dict | N
     (across parts by ``p:path``), transforms composed; colours as per-corner vertex colours;
     triangles mapped by a ``texture2dgroup`` whose image is in ``images`` (package path → PIL
     image) as a geometry of their own with that texture."""
-    import trimesh
+    import trimesh  # lazy: trimesh, seconds of start-up
 
     scene = trimesh.Scene()
     cache: dict[tuple[str, str], list] = {}

@@ -202,7 +202,7 @@ def _trimesh_geometry(path):
     """The triangle meshes of a file, read by trimesh with every reference decided by
     ``orgdata.meshes.refs.resolve_reference`` inside the file's folder (the sanitised copy
     names nothing else)."""
-    import trimesh
+    import trimesh  # lazy: trimesh, seconds of start-up
 
     scene = trimesh.load(str(path), force="scene", resolver=ContainedResolver(Path(path).parent))
     return [g for g in scene.dump() if isinstance(g, trimesh.Trimesh)] if scene.geometry else []

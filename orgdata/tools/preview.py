@@ -25,7 +25,7 @@ def _plt():
     import matplotlib  # lazy: ~1 s with pyplot, and the Agg backend is chosen first
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, start-up time
 
     return plt
 
@@ -113,7 +113,7 @@ def _ph_panel(fig, ax, ph, vmax, cmap="viridis", fontsize=6.0):
 
 
 def _draw_row(fig, axes, row, fontsize=6.0, arrows=9):
-    from matplotlib.colors import ListedColormap
+    from matplotlib.colors import ListedColormap  # lazy: matplotlib, start-up time
 
     rgb = checkerboard_composite(row.rgba, shadow_alpha=row.labels.get("shadow_alpha"))
     L = row.labels

@@ -107,7 +107,7 @@ def _pyplot():
     import matplotlib  # lazy: ~1 s with pyplot, and the Agg backend is chosen first
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, start-up time
 
     return plt
 

@@ -158,10 +158,10 @@ def write_stats_json(s: dict, out_dir: str | Path) -> Path:
 
 def histogram_figure(c: str, a: np.ndarray, bins: int = 30):
     """The histogram of distribution ``c`` (finite values ``a``): counts on an integer y axis."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, start-up time
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, start-up time
     from matplotlib.ticker import MaxNLocator
 
     name, unit = DISTRIBUTIONS[c]
@@ -179,10 +179,10 @@ def histogram_figure(c: str, a: np.ndarray, bins: int = 30):
 
 def write_histograms(s: dict, out_dir: str | Path, bins: int = 30) -> list[Path]:
     """One histogram PNG per distribution plus ``stats.json``; returns the written paths."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, start-up time
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, start-up time
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -33,7 +33,7 @@ def _png(rgb01: np.ndarray) -> bytes:
 
 
 def _figure(W: int, H: int, width_in: float = 4.2):
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # lazy: matplotlib, start-up time
 
     return Figure(figsize=(width_in, max(1.6, width_in * H / max(W, 1))))
 
