@@ -25,6 +25,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from ..fileio import atomic_write_json
 
 __all__ = ["FailureClass", "Failure", "PlanObject", "Plan", "Manifest", "ShardRecord", "LeftOutList",
            "done_ids_json", "shard_ids_json", "read_json_tolerant", "objects_done", "listed_shard_files",
@@ -188,8 +189,6 @@ class Plan:
         return cls.from_json(json.loads(path.read_text()))
 
     def write(self, path: Path, tmp_dir: Path | None = None) -> None:
-        from ..fileio import atomic_write_json
-
         atomic_write_json(path, self.to_json(), tmp_dir)
 
 
@@ -477,8 +476,6 @@ def read_left_out(root: Path, manifest: "Manifest | dict | None" = None) -> list
 
 def write_left_out(root: Path, left_out: LeftOutList, tmp_dir: Path | None = None) -> Path:
     """Write :data:`LEFT_OUT_FILE` (once per dataset: the list does not change while it renders)."""
-    from ..fileio import atomic_write_json
-
     p = Path(root) / LEFT_OUT_FILE
     atomic_write_json(p, left_out.to_json(), tmp_dir)
     return p

@@ -25,6 +25,7 @@ import numpy as np
 from .base import AssetError, Limits, MeshFormat, PreparedInput, fixed_fact, vertex_color_verdict
 from .images import follow_texture
 from .refs import ImportDir, warning
+from .convert import ContainedResolver, write_glb
 
 __all__ = ["prepare_ply", "prepare_stl", "ply_triangles", "stl_triangles"]
 
@@ -138,10 +139,8 @@ def _ply_as_glb(ply: Path, source: Path, out: ImportDir, limits: Limits, warning
     """The sanitised PLY ``ply`` (in the import folder; its ``TextureFile`` a checked copy
     there) as a GLB whose colours are the PLY's: its texture, or (``face_colours``) its face
     colours as per-corner vertex colours, whatever vertex colours it also has."""
-    import trimesh
-    from trimesh.exchange.ply import load_ply
-
-    from .convert import ContainedResolver, write_glb
+    import trimesh  # lazy: trimesh, seconds of start-up
+    from trimesh.exchange.ply import load_ply  # lazy: trimesh, seconds of start-up
 
     try:
         if face_colours:

@@ -12,6 +12,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from ..dataset.records import Manifest
+from ..dataset.reader import require_dataset
+from ..dataset.format import warning_counts
+from ..fileio import atomic_write_json
 
 __all__ = ["dataset_stats", "stats_table", "write_histograms", "write_stats_json", "DISTRIBUTIONS"]
 
@@ -42,8 +46,6 @@ def _failure_kind(reason: str) -> str:
 
 def dataset_stats(root: str | Path) -> dict:
     """Counts, distributions and sizes of dataset ``root`` as a JSON-ready dict."""
-    from ..dataset.reader import require_dataset
-
     ds = require_dataset(root)
     cols = ["object_id", "view", "width", "height", "license", "warnings", *DISTRIBUTIONS]
     values: dict[str, list] = {c: [] for c in cols}
@@ -94,8 +96,6 @@ def dataset_stats(root: str | Path) -> dict:
 
 def _warnings(oids: list, warnings: list) -> dict:
     """Views and objects that imported with warnings, and ``{kind: views}``."""
-    from ..dataset.format import warning_counts
-
     warned = [(o, ws) for o, ws in zip(oids, warnings) if ws]
     return {"views_with_warnings": len(warned), "objects_with_warnings": len({o for o, _ in warned}),
             "warnings_by_kind": warning_counts(ws for _, ws in warned)}
@@ -151,8 +151,6 @@ def stats_table(s: dict) -> str:
 
 def write_stats_json(s: dict, out_dir: str | Path) -> Path:
     """``stats.json`` (everything but the raw values) in ``out_dir``, written atomically."""
-    from ..fileio import atomic_write_json
-
     p = Path(out_dir) / "stats.json"
     atomic_write_json(p, {k: v for k, v in s.items() if k != "_values"})
     return p
@@ -160,10 +158,10 @@ def write_stats_json(s: dict, out_dir: str | Path) -> Path:
 
 def histogram_figure(c: str, a: np.ndarray, bins: int = 30):
     """The histogram of distribution ``c`` (finite values ``a``): counts on an integer y axis."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, start-up time
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, start-up time
     from matplotlib.ticker import MaxNLocator
 
     name, unit = DISTRIBUTIONS[c]
@@ -181,10 +179,10 @@ def histogram_figure(c: str, a: np.ndarray, bins: int = 30):
 
 def write_histograms(s: dict, out_dir: str | Path, bins: int = 30) -> list[Path]:
     """One histogram PNG per distribution plus ``stats.json``; returns the written paths."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, start-up time
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, start-up time
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
