@@ -232,7 +232,7 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None,
 
 def _import_nodes():
     """(node tree, node, description) of every Geometry-Nodes import node with a ``Path``."""
-    import bpy
+    import bpy  # lazy: bpy, worker only
 
     for nt in bpy.data.node_groups:
         for node in nt.nodes:

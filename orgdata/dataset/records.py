@@ -334,8 +334,6 @@ class Manifest:
         return cls.from_json(d)
 
     def write(self, path: Path, tmp_dir: Path | None = None) -> None:
-        from ..fileio import atomic_write_json
-
         atomic_write_json(path, self.to_json(), tmp_dir)
 
     def copy(self) -> "Manifest":
