@@ -22,6 +22,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 import trimesh
 from _shards import shard_rows
@@ -366,6 +367,34 @@ print(len(open("/etc/passwd").read()) > 0)
     assert r.returncode == 0 and r.stdout.strip() == "True", r.stderr
 
 
+def test_an_engine_workers_confined_child_ends_with_it(tmp_path, one_box):
+    """A Dask nanny or Ray raylet ends its worker with SIGKILL (no ``atexit`` runs): the
+    worker's confined render child must end too, not live on orphaned (it held the driver's
+    pipes, so a killed run's caller waited for ever, and its folders)."""
+    code = f"""
+import os, sys
+from orgdata.sandbox import policy
+policy.arrange("required", "dask", [{str(one_box / 'box.obj')!r}], [{str(tmp_path)!r}])
+pol = policy.for_engine()
+os.environ[policy._DRIVER_ENV] = ""  # from here on this process stands for an engine worker
+print(policy.engine_call(pol, os.getpid), flush=True)
+sys.stdin.read()
+"""
+    p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(p.stdout.readline())
+        assert psutil.Process(child).ppid() == p.pid
+        p.kill()
+        p.wait(timeout=30)
+        try:
+            psutil.Process(child).wait(timeout=10)
+        except psutil.NoSuchProcess:
+            pass
+        assert not psutil.pid_exists(child) or psutil.Process(child).status() == psutil.STATUS_ZOMBIE
+    finally:
+        p.kill()
+
+
 def test_a_finished_run_leaves_no_policy_for_later_processes(tmp_path, one_box):
     """The policy reaches the run's own workers only: once ``render_dataset`` returns, nothing
     the driver starts later (a ``dask worker``, a tool's subprocess) inherits it and confines
@@ -533,7 +562,7 @@ def test_strace_sees_nothing_opened_outside_the_allowed_roots(hostile, tmp_path)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     m = json.loads((out / "manifest.json").read_text())
     assert [f["object_id"] for f in m["failures"]] == ["gltf_buffer/box.gltf"], m["failures"]
-    assert len(m["objects_done"]) == 8
+    assert len(objects_done(out)) == 8 == m["objects_done_count"]
     import site
 
     import orgdata

@@ -18,6 +18,8 @@ import os
 import shutil
 import sys
 import tempfile
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 import importlib.util
@@ -193,7 +195,8 @@ def engine_call(policy: tuple[str, str] | None, fn, *args, die_with_child: bool 
         # flag only guards that rule here (the child watches this process and ends with it).
         multiprocessing.current_process()._config["daemon"] = False
         pool = ProcessPoolExecutor(max_workers=1, env={ENV: local, _MAIN_DIR_ENV: main_dir,
-                                                       _DRIVER_ENV: ""})
+                                                       _DRIVER_ENV: ""},
+                                   initializer=_end_with_parent, initargs=(os.getpid(),))
         _CHILD.update(key=local, pool=pool)
     try:
         return pool.submit(fn, *args).result()
@@ -208,6 +211,18 @@ def engine_call(policy: tuple[str, str] | None, fn, *args, die_with_child: bool 
                 sys.stderr.flush()
                 os._exit(70)
         raise
+
+
+def _end_with_parent(parent_pid: int, poll_s: float = 0.25) -> None:
+    """Run in the confined child: end it as soon as ``parent_pid`` (its engine worker) is gone.
+    A Dask nanny or Ray raylet kills its worker with SIGKILL, which runs no ``atexit``: without
+    this the child would live on, orphaned, holding the driver's pipes and its folders."""
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="orgdata-end-with-parent", daemon=True).start()
 
 
 def _close_child() -> None:
