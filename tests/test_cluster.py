@@ -448,9 +448,9 @@ def test_manifest_lock_under_concurrent_processes(tmp_path):
              for k in range(4)]
     assert [p.wait(timeout=120) for p in procs] == [0, 0, 0, 0]
     m = store.read_manifest()
-    assert m["empty_shards"] == list(range(n))
-    assert [f["object_id"] for f in m["failures"]] == [a.object_id for a in assets]
-    assert m["complete"] is True
+    assert m.empty_shards == list(range(n))
+    assert [f.object_id for f in m.failures] == [a.object_id for a in assets]
+    assert m.complete is True
 
 
 def test_slice_with_inputs_at_other_paths_is_refused_clearly(tmp_path):
@@ -489,3 +489,38 @@ def test_slurm_array_recipe_as_written(work, reference, tmp_path):
     v = subprocess.run([str(BIN / "orgdata"), "validate", str(out)], capture_output=True, text=True, env=env)
     assert v.returncode == 0, v.stdout
     _assert_same_dataset(reference, out)
+
+
+def test_a_local_dask_run_leaves_nothing_in_tmpdir(tmp_path):
+    """Dask's own ``dask-scratch-space`` (worker folders, spill, locks) of the driver's local
+    cluster lives in a folder named for the driver: a finished run leaves TMPDIR as it found it,
+    and the folder of a driver killed with SIGKILL is removed by the next run."""
+    inputs = _write_meshes(tmp_path / "in", 2)
+    spec = _write_spec(tmp_path / "t.toml")
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmpdir)}
+
+    def cmd(out: str) -> list[str]:
+        return [sys.executable, "-m", "orgdata", "render", str(inputs), "--out", str(tmp_path / out),
+                "--spec", str(spec), "--renderer", "embree", "--backend", "dask", "--workers", "1", "--quiet"]
+
+    r = subprocess.run(cmd("ds"), env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert objects_done(tmp_path / "ds") == ["obj000.obj", "obj001.obj"]
+    assert sorted(p.name for p in tmpdir.iterdir()) == []
+    # a driver killed mid-run leaves its Dask folder; the next run removes it
+    env["ORGDATA_FAULT_INJECT"] = "hang:obj000.obj"  # (the run is in flight when it is killed)
+    p = subprocess.Popen(cmd("ds_killed"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+    t0 = time.monotonic()
+    while not any(any(d.iterdir()) for d in tmpdir.glob("orgdata_dask_*")) and time.monotonic() - t0 < 120:
+        time.sleep(0.2)
+    assert list(tmpdir.glob("orgdata_dask_*")), "the Dask scratch folder was never made in TMPDIR"
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait(timeout=60)
+    time.sleep(1)  # the killed group's processes are reaped by init
+    del env["ORGDATA_FAULT_INJECT"]
+    r = subprocess.run(cmd("ds2"), env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in tmpdir.iterdir()) == []

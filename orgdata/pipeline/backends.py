@@ -33,11 +33,15 @@ import threading
 from ..errors import ParameterError
 from ..dataset.store import DatasetStore, object_key
 from ..sandbox.policy import engine_call, for_engine
+from ..tempdirs import process_tmpdir
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 
 __all__ = ["execute_joblib", "BackendUnavailable", "run_task", "shutdown", "probe"]
 
 log = logging.getLogger(__name__)
+
+#: Prefix of the folder holding a local Dask cluster's own scratch (see :mod:`orgdata.tempdirs`).
+DASK_TMP_PREFIX = "orgdata_dask_"
 
 #: The local Dask cluster of this driver process: (workers, LocalCluster, Client).
 _LOCAL_DASK: dict = {}
@@ -126,8 +130,14 @@ def _dask_client(workers: int, address: str | None):
         return entry[2], False
     shutdown()
     # processes=True, one thread each: bpy may only ever run on one thread per process.
+    # Dask's own scratch (dask-scratch-space: worker folders, spill, locks) goes into a folder
+    # named for this driver, so a killed driver's is swept by the next run instead of staying.
+    import dask  # lazy: dask, the cluster extra
+
+    scratch = str(process_tmpdir(DASK_TMP_PREFIX))
+    dask.config.set({"temporary-directory": scratch})  # the scheduler's and nannies' too
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address=None, host="127.0.0.1")
+                           dashboard_address=None, host="127.0.0.1", local_directory=scratch)
     client = Client(cluster, set_as_default=False)
     _LOCAL_DASK["cluster"] = (workers, cluster, client)
     return client, False
