@@ -15,6 +15,7 @@ from _shards import as_version
 from orgdata.dataset import format as fmt
 from orgdata.fileio import sha256_file
 from orgdata.dataset.store import DatasetStore
+from orgdata.dataset.records import Failure, FailureClass
 
 
 def _load_hf(files, tmp_path):
@@ -95,8 +96,8 @@ def test_version_4_shards_read_validate_and_merge_with_new_rows(embree_dataset, 
     oid = sorted({k[0] for k in before})[1]
     new_rows = [r for r in pq.read_table(embree_dataset / "shards" / shard.name).to_pylist() if r["object_id"] == oid]
     m = store.read_manifest()
-    m["retrying"] = {oid: {"object_id": oid, "reason": "test", "class": "internal", "attempts": 1}}
-    (root / "manifest.json").write_text(json.dumps(m))
+    m.retrying = {oid: Failure(oid, reason="test", failure_class=FailureClass.INTERNAL, attempts=1)}
+    store.write_manifest(m)
     store.stage_rows(oid, new_rows)
     (store.retry_marker_path(oid)).write_bytes(b"")
     rep = merge_dataset(root)
