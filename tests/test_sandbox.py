@@ -479,10 +479,13 @@ def test_dask_and_ray_workers_render_confined(hostile_small, tmp_path, monkeypat
 
 
 @pytest.mark.blender
-def test_an_import_text_node_on_a_huge_file_fails_fast_as_input(hostile, tmp_path):
+@pytest.mark.parametrize("named", ["absolute", "relative"])
+def test_an_import_text_node_on_a_huge_file_fails_fast_as_input(hostile, tmp_path, named):
     """Import Text → String to Curves → Fill Curve of a huge file inside the asset's folder
     would evaluate until job.timeout_s: its size is judged before evaluation, and the object is
-    an ``input`` failure naming the node, the file and the budget (sanitiser on, as users run)."""
+    an ``input`` failure naming the node, the file and the budget (sanitiser on, as users run).
+    ``relative``: the node names ``//t.txt``, beside the .blend, which pre-flight's sanitised
+    copy does not hold: the file judged is the one the node is pointed at, the asset's own."""
     from orgdata.blender.evaluated import node_file_budget
     from orgdata.meshes import Limits
     from orgdata.pipeline.run import render_dataset
@@ -490,8 +493,9 @@ def test_an_import_text_node_on_a_huge_file_fails_fast_as_input(hostile, tmp_pat
     src, outside = hostile
     import shutil
 
-    shutil.rmtree(src.parent / "b", ignore_errors=True)
-    folder = src.parent / "b" / "g"  # (a path no longer than the canary's, which it replaces)
+    top = src.parent / named[0]
+    shutil.rmtree(top, ignore_errors=True)
+    folder = top / "g"  # (a path no longer than the canary's, which it replaces)
     folder.mkdir(parents=True)
     big = folder / "t.txt"
     with open(big, "wb") as f:  # 256 KB of text, then a sparse GiB
@@ -500,10 +504,11 @@ def test_an_import_text_node_on_a_huge_file_fails_fast_as_input(hostile, tmp_pat
     text = (src / "gn_text" / "scene.blend").read_bytes()
     old = str(outside.resolve() / "canary.txt").encode()
     assert len(str(big).encode()) <= len(old) and text.count(old) == 1
-    (folder / "scene.blend").write_bytes(text.replace(old, str(big).encode().ljust(len(old), b"\0")))
+    path = str(big) if named == "absolute" else "//t.txt"
+    (folder / "scene.blend").write_bytes(text.replace(old, path.encode().ljust(len(old), b"\0")))
     spec = dataclasses.replace(SPEC, image=dataclasses.replace(SPEC.image, width=32, height=32),
                                job=dataclasses.replace(SPEC.job, timeout_s=90.0))
-    s = render_dataset([src.parent / "b"], tmp_path / "ds", spec, seed=0, workers=1, renderer="blender",
+    s = render_dataset([top], tmp_path / "ds", spec, seed=0, workers=1, renderer="blender",
                        progress=False)
     assert s.failed == 1
     m = json.loads((tmp_path / "ds" / "manifest.json").read_text())

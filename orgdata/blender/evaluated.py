@@ -171,8 +171,11 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None,
     from ``stat``: nothing is read), also with the sanitiser off."""
     import bpy  # lazy: bpy, worker only
 
-    _check_node_file_sizes(limits)
+    given = _modifier_paths()
     if sanitiser_off():  # tests of the OS sandbox: only the kernel stands in the importer's way
+        for nt, node, what in _import_nodes():
+            for raw, owner, _ in _node_paths(nt, node, given) or ():
+                _check_node_file_size(raw, owner, node, what, limits)
         return
 
     def judge(raw: str, owner, what: str, redirect: bool = True) -> str | None:
@@ -198,29 +201,23 @@ def check_file_readers(allowed: list[Path], asset_dir: Path | None = None,
     trees = list(bpy.data.node_groups)
     for coll in (bpy.data.materials, bpy.data.worlds, bpy.data.lights):
         trees += [d.node_tree for d in coll if getattr(d, "node_tree", None) is not None]
-    given = _modifier_paths()
     for nt in trees:
         for node in nt.nodes:
             what = f"node {node.name!r} ({node.bl_idname}) of node tree {nt.name!r}"
             if node.bl_idname.startswith(FILE_NODE_PREFIX):
-                sock = node.inputs.get("Path")
-                if sock is None:
+                if node.inputs.get("Path") is None:
                     continue
-                if not sock.is_linked:
-                    alt = judge(sock.default_value, nt, what)
-                    if alt is not None:
-                        sock.default_value = alt
-                    continue
-                src = sock.links[0].from_node
-                if src.bl_idname == "NodeGroupInput":
-                    ident = sock.links[0].from_socket.identifier
-                    for raw, owner, put in given.get((nt.name_full, ident), []):
-                        alt = judge(raw, owner, what)
-                        if alt is not None and put is not None:
-                            put(alt)
-                    continue
-                raise AssetError(f"{what} reads a file whose path is computed by {src.bl_idname}: "
-                                 "what it reads cannot be judged, refused")
+                named = _node_paths(nt, node, given)
+                if named is None:
+                    raise AssetError(f"{what} reads a file whose path is computed by "
+                                     f"{node.inputs['Path'].links[0].from_node.bl_idname}: "
+                                     "what it reads cannot be judged, refused")
+                for raw, owner, put in named:
+                    alt = judge(raw, owner, what)
+                    if alt is not None and put is not None:
+                        put(alt)  # the file the node will read: the one held to its budget
+                        raw = alt
+                    _check_node_file_size(raw, owner, node, what, limits)
             elif node.bl_idname in ("ShaderNodeTexIES", "ShaderNodeScript") and getattr(node, "mode", "") == "EXTERNAL":
                 judge(node.filepath, nt, what, redirect=False)
     for attr, what in FILE_DATABLOCKS:
@@ -240,32 +237,35 @@ def _import_nodes():
                 yield nt, node, f"node {node.name!r} ({node.bl_idname}) of node tree {nt.name!r}"
 
 
-def _check_node_file_sizes(limits: Limits | None) -> None:
-    """:class:`AssetError` when the file an import node names (a literal path or one given by
-    a modifier) is larger than its budget (:func:`node_file_budget`)."""
-    given = None
-    for nt, node, what in _import_nodes():
-        sock = node.inputs["Path"]
-        if not sock.is_linked:
-            named = [(sock.default_value, nt)]
-        elif sock.links[0].from_node.bl_idname == "NodeGroupInput":
-            given = _modifier_paths() if given is None else given
-            named = [(raw, owner) for raw, owner, _ in given.get((nt.name_full, sock.links[0].from_socket.identifier), [])]
-        else:
-            continue  # a computed path: check_file_readers refuses it
-        budget = node_file_budget(node.bl_idname, limits)
-        for raw, owner in named:
-            if not raw or not raw.strip():
-                continue
-            path = datablock_path(raw, owner)
-            try:
-                size = os.stat(path).st_size if os.path.isfile(path) else 0
-            except OSError:
-                continue
-            if size > budget:
-                raise AssetError(f"{what} reads {path}: {size:,} bytes, over the budget of {budget:,} "
-                                 f"bytes for its file (from job.max_triangles): refused before "
-                                 "evaluation")
+def _node_paths(nt, node, given: dict):
+    """[(string value, owner, setter or None)]: the paths the import node ``node`` of ``nt`` is
+    given, its literal ``Path`` or what modifiers and group defaults (``given``, from
+    :func:`_modifier_paths`) hand the group input it is linked to; None when other nodes
+    compute it."""
+    sock = node.inputs["Path"]
+    if not sock.is_linked:
+        return [(sock.default_value, nt, lambda value, s=sock: setattr(s, "default_value", value))]
+    link = sock.links[0]
+    if link.from_node.bl_idname == "NodeGroupInput":
+        return given.get((nt.name_full, link.from_socket.identifier), [])
+    return None
+
+
+def _check_node_file_size(raw: str, owner, node, what: str, limits: Limits | None) -> None:
+    """:class:`AssetError` when the file ``raw`` (of ``owner``) that the import node ``node``
+    reads is larger than its budget (:func:`node_file_budget`); only ``stat`` is used."""
+    if not raw or not raw.strip():
+        return
+    path = datablock_path(raw, owner)
+    try:
+        size = os.stat(path).st_size if os.path.isfile(path) else 0
+    except OSError:
+        return
+    budget = node_file_budget(node.bl_idname, limits)
+    if size > budget:
+        raise AssetError(f"{what} reads {path}: {size:,} bytes, over the budget of {budget:,} "
+                         f"bytes for its file (from job.max_triangles): refused before "
+                         "evaluation")
 
 
 def _modifier_paths() -> dict:
