@@ -134,7 +134,9 @@ def _dask_client(workers: int, address: str | None):
     # named for this driver, so a killed driver's is swept by the next run instead of staying.
     import dask  # lazy: dask, the cluster extra
 
-    scratch = str(process_tmpdir(DASK_TMP_PREFIX))
+    scratch = _LOCAL_DASK.get("scratch")
+    if scratch is None or not os.path.isdir(scratch):  # one per driver, whatever clusters it starts
+        scratch = _LOCAL_DASK["scratch"] = str(process_tmpdir(DASK_TMP_PREFIX))
     dask.config.set({"temporary-directory": scratch})  # the scheduler's and nannies' too
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                            dashboard_address=None, host="127.0.0.1", local_directory=scratch)
