@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..dataset.records import Manifest
 from ..dataset.reader import require_dataset
 from ..dataset.format import warning_counts
 from ..fileio import atomic_write_json
