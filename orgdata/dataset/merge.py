@@ -94,6 +94,7 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
         failed = m.failed_ids()
         keys: Counter = Counter()
         seen_objects: set[str] = set()
+        by_shard = m.object_ids_by_shard(plan)  # one pass over the plan for every shard
         for sh in m.shards:
             path = store.root / sh.file
             if not path.exists():
@@ -112,7 +113,7 @@ def merge_dataset(root: str | Path, verify_sha256: bool = False) -> MergeReport:
             wrong = [o for o in held if planned.get(o) != sh.index]
             if wrong:
                 rep.problems.append(f"shard {sh.index}: holds objects planned elsewhere, e.g. {wrong[0]}")
-            listed = set(m.shard_object_ids(plan, sh.index))
+            listed = set(by_shard.get(sh.index, ()))
             if held != listed:
                 rep.problems.append(f"shard {sh.index}: its rows are of {len(held)} objects, the manifest "
                                     f"counts {len(listed)} done (e.g. {sorted(held ^ listed)[0]})")

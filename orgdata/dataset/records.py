@@ -28,7 +28,7 @@ from pathlib import Path
 from ..fileio import atomic_write_json
 
 __all__ = ["FailureClass", "Failure", "PlanObject", "Plan", "Manifest", "ShardRecord", "LeftOutList",
-           "done_ids_json", "shard_ids_json", "read_json_tolerant", "objects_done", "listed_shard_files",
+           "done_ids_json", "shard_ids_json", "ids_by_shard_json", "read_json_tolerant", "objects_done", "listed_shard_files",
            "LEFT_OUT_FILE", "read_left_out", "write_left_out", "failures_by_class"]
 
 #: The side file that lists the files left out (written once, when the dataset is created).
@@ -354,17 +354,30 @@ class Manifest:
     def failed_ids(self) -> set[str]:
         return {f.object_id for f in self.failures}
 
+    def _not_done(self) -> set[str]:
+        """Recorded failures and objects reopened by a retry: members of a shard without rows."""
+        return self.failed_ids() | set(self.retrying)
+
     def done_ids(self, plan: Plan) -> list[str]:
         """The objects done (all their views in the shards), sorted: the members of committed
         shards that are neither recorded failures nor reopened by ``--retry-failed``."""
         shards = {s.index for s in self.shards}
-        not_done = self.failed_ids() | set(self.retrying)
+        not_done = self._not_done()
         return sorted(o.object_id for o in plan.objects if o.shard in shards and o.object_id not in not_done)
 
     def shard_object_ids(self, plan: Plan, index: int) -> list[str]:
-        """The objects whose rows committed shard ``index`` holds, in plan order."""
-        not_done = self.failed_ids() | set(self.retrying)
+        """The objects whose rows committed shard ``index`` holds, in plan order (one pass over
+        the plan: for every shard at once, :meth:`object_ids_by_shard`)."""
+        not_done = self._not_done()
         return [o.object_id for o in plan.objects if o.shard == index and o.object_id not in not_done]
+
+    def object_ids_by_shard(self, plan: Plan) -> dict[int, list[str]]:
+        """:meth:`shard_object_ids` of every shard, in one pass over the plan."""
+        not_done, out = self._not_done(), {}
+        for o in plan.objects:
+            if o.object_id not in not_done:
+                out.setdefault(o.shard, []).append(o.object_id)
+        return out
 
     # --- edits ---------------------------------------------------------------------------------
     def execution_index(self, execution: dict | None) -> int | None:
@@ -401,6 +414,12 @@ class Manifest:
         setattr(self, what, _now())
 
 
+def _not_done_json(manifest: dict) -> set[str]:
+    """:meth:`Manifest._not_done` of a manifest given as JSON that may be damaged."""
+    return ({f.get("object_id") for f in manifest.get("failures", []) if isinstance(f, dict)}
+            | set(manifest.get("retrying", {})))
+
+
 def done_ids_json(manifest: dict, plan: dict) -> set[str]:
     """The objects done by a manifest and plan given as JSON that may be damaged (``validate``
     reports damage rather than raising): an older manifest's ``objects_done`` list, else the
@@ -408,22 +427,32 @@ def done_ids_json(manifest: dict, plan: dict) -> set[str]:
     if isinstance(manifest.get("objects_done"), list):
         return set(manifest["objects_done"])
     shards = {int(s["index"]) for s in manifest.get("shards", []) if isinstance(s, dict) and "index" in s}
-    not_done = ({f.get("object_id") for f in manifest.get("failures", []) if isinstance(f, dict)}
-                | set(manifest.get("retrying", {})))
+    not_done = _not_done_json(manifest)
     return {o[0] for o in plan.get("objects", []) if int(o[2]) in shards and o[0] not in not_done}
 
 
-def shard_ids_json(shard: dict, manifest: dict, plan: dict) -> set[str] | None:
+def shard_ids_json(shard: dict, manifest: dict, plan: dict,
+                   by_shard: dict[int, set[str]] | None = None) -> set[str] | None:
     """The objects a listed shard (JSON, as in ``validate``) should hold rows of: an older
     manifest's list, else the plan's members less failures and reopened objects; None when the
-    plan does not say."""
+    plan does not say. ``by_shard``: :func:`ids_by_shard_json` of the same manifest and plan,
+    for a caller that asks of every shard (else the plan is read through once per call)."""
     if isinstance(shard.get("objects"), list):
         return set(shard["objects"])
     if not plan.get("objects") or "index" not in shard:
         return None
-    not_done = ({f.get("object_id") for f in manifest.get("failures", []) if isinstance(f, dict)}
-                | set(manifest.get("retrying", {})))
-    return {o[0] for o in plan["objects"] if int(o[2]) == int(shard["index"]) and o[0] not in not_done}
+    if by_shard is None:
+        by_shard = ids_by_shard_json(manifest, plan)
+    return by_shard.get(int(shard["index"]), set())
+
+
+def ids_by_shard_json(manifest: dict, plan: dict) -> dict[int, set[str]]:
+    """Shard index → the plan's members less failures and reopened objects (JSON forms)."""
+    not_done, out = _not_done_json(manifest), {}
+    for o in plan.get("objects", []):
+        if o[0] not in not_done:
+            out.setdefault(int(o[2]), set()).add(o[0])
+    return out
 
 
 def read_json_tolerant(path: Path):

@@ -41,7 +41,8 @@ import pyarrow as pa
 import os
 from tqdm import tqdm
 
-from ..dataset.records import FailureClass, done_ids_json, read_json_tolerant, shard_ids_json
+from ..dataset.records import (FailureClass, done_ids_json, ids_by_shard_json, read_json_tolerant,
+                               shard_ids_json)
 from ..errors import SetupError, in_words
 from ..dataset.format import (LABEL_CHANNELS, RowRecord, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
                               STORED_CHANNELS, STORED_OPTIONAL, decode_png, exr_version, labels_of,
@@ -800,9 +801,10 @@ def validate_dataset(root: str | Path, deep: bool = False, jobs: int = 1,
                 seen[k] = f"{f} row {r}"
             views_of[oid].add(view)
 
+    by_shard = ids_by_shard_json(manifest, plan)  # one pass over the plan for every shard
     for s in listed:
         f = s.get("file")
-        want = shard_ids_json(s, manifest, plan) if f in meta else None
+        want = shard_ids_json(s, manifest, plan, by_shard) if f in meta else None
         if want is not None and want != objects_in[f]:
             extra = sorted(objects_in[f] - want)
             lack = sorted(want - objects_in[f])
