@@ -28,6 +28,10 @@ Rules enforced here:
 - Under ``CI=true`` every extra is installed, so a test or module skipped because an import is
   missing (``pytest.importorskip``) fails instead of passing as "skipped" (:func:`required_skip`).
 - ``make test-fast`` (``-m "not slow"``) is the inner loop; ``make test`` runs everything.
+- One OpenMP/BLAS thread per test process and per process a test starts (:data:`THREAD_CAPS`,
+  unless the caller's environment sets them): xdist already runs one worker per core, and a
+  second torch thread on a busy core spin-waits (a 10-step tiny training took 47 CPU-s with two
+  threads beside another worker, 14 CPU-s with one). Results do not depend on it.
 
 To rebalance :data:`SLOW_FIRST`, run with ``PYTEST_TIMELINE=FILE``: each test process appends one
 JSON line per test to FILE (worker, test id, start and end time, CPU seconds of the process and of
@@ -88,6 +92,17 @@ def pytest_runtest_makereport(item, call):
 def pytest_make_collect_report(collector):
     outcome = yield
     _fail_required_skip(outcome.get_result())
+
+
+# --- one thread per process: xdist keeps every core busy ----------------------------------------
+
+#: Thread-pool sizes every test process (and what it starts) gets, unless already set.
+THREAD_CAPS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def pytest_configure(config):
+    for name in THREAD_CAPS:
+        os.environ.setdefault(name, "1")
 
 
 # --- a timeline of the run, for balancing (PYTEST_TIMELINE) -----------------------------------
