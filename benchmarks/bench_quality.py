@@ -57,15 +57,17 @@ from _report import Report, asset_path  # noqa: E402
 from orgdata.spec import LightSpec, RenderSettings, load_spec  # noqa: E402
 
 ASSETS = ["spot.obj", "Fox.glb", "BoxTextured.glb", "alien.glb", "penguin.obj", "hand_lowres.obj"]
-TEXTURED = {"spot.obj", "Fox.glb", "BoxTextured.glb", "alien.glb"}
+TEXTURED = {"spot.obj", "Fox.glb", "BoxTextured.glb", "alien.glb", "CesiumMan.usdz"}
 #: The lighting the benchmark renders with (the paper spec's new [lights]).
 LIGHTS = LightSpec(count=(0, 3), world="hdri", hdri_strength=(0.6, 1.4))
 BASE = dict(samples=32, denoise=True, denoise_prefilter="FAST", denoise_quality="HIGH",
             adaptive_threshold=0.0, max_bounces=6, light_tree=True, caustics=True)
 TODAY = dict(samples=128, denoise=True, denoise_prefilter="ACCURATE", denoise_quality="HIGH",
              adaptive_threshold=0.0, max_bounces=6, light_tree=True, caustics=True)
+#: The reference is a border render of the object's rectangle: the same pixels as the whole frame
+#: without the denoiser (tests/test_blender.py::test_crop_to_object_renders_the_same_object_pixels).
 REF = dict(samples=1024, denoise=False, adaptive_threshold=0.0, max_bounces=12, light_tree=True,
-           caustics=True)
+           caustics=True, crop_to_object=True)
 GOAL_PSNR = 40.0
 GOAL_SPEEDUP = 3.0
 
@@ -377,7 +379,7 @@ SPEED_CANDIDATES = [
 SHADOW_BEFORE = ("half size, 8 spp, denoised (before)", 8, 0.5)
 SHADOW_CANDIDATES = [("quarter size, 8 spp, denoised", 8, 0.25), ("quarter size, 16 spp, denoised", 16, 0.25)]
 #: Assets the spec was not tuned on (issue 27): the thin sword and the open hand.
-HELD_OUT = ["hand_lowres.obj", "sword.obj"]
+HELD_OUT = ["hand_lowres.obj", "sword.obj", "CesiumMan.usdz"]
 
 
 def _matte_agreement(a: np.ndarray, b: np.ndarray) -> dict:
@@ -590,6 +592,8 @@ def main():
     ap.add_argument("--speed", nargs="*", metavar="ASSET",
                     help="only the issue-27 study (before vs candidates, shadow renders), on these assets "
                          "(default: the bench assets and the held-out ones)")
+    ap.add_argument("--refs-only", action="store_true",
+                    help="with --speed: only render (or find) the cached references of these assets")
     ap.add_argument("--candidates", nargs="+", metavar="LABEL", help="with --speed: only these candidates")
     ap.add_argument("--report-name", default="quality_speed", help="with --speed: the result file's name")
     ap.add_argument("--no-shadows", action="store_true", help="with --speed: leave out the shadow renders")
@@ -665,6 +669,11 @@ def main():
         sel = [it for it in allitems if not args.speed or it[0] in args.speed]
         if args.speed:  # in the order given
             sel.sort(key=lambda it: args.speed.index(it[0]))
+        if args.refs_only:
+            for name, path, textured in sel:
+                info = load_scene(session, name, path, textured, size, maps, out, args.ref_spp)[3]
+                print(f"reference {name}: {info[-1]}", flush=True)
+            return None
         return speed_study(session, sel, maps, out, size, args.ref_spp, candidates=args.candidates,
                            name=args.report_name, shadows=not args.no_shadows)
     if args.importance is not None:

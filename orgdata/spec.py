@@ -117,6 +117,12 @@ class RenderSettings:
     #: empty background costs neither samples nor denoising. The whole frame when a vertex is
     #: behind the camera. Off: the whole frame always (the old behaviour).
     crop_to_object: bool = _key(False)
+    #: Cycles only: on the object's rim, replace the render's alpha (a Monte-Carlo estimate of
+    #: the coverage, noisy at few samples, untouched by the denoiser) by the exact coverage
+    #: through Cycles' pixel filter, traced on the rendered triangles
+    #: (orgdata.geometry.coverage.exact_rim_alpha), wherever the render's alpha agrees with it
+    #: within its sampling noise and the surface there is opaque. Off: the render's alpha.
+    exact_rim_alpha: bool = _key(False, added=True)
     #: Reflective and refractive caustics.
     caustics: bool = _key(True)
     #: Render the object's contact shadow on the ground (a Cycles shadow catcher at z = 0) into

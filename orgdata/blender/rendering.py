@@ -17,20 +17,26 @@ from PIL import Image
 from ._bpy import capture_fds
 from . import world as _world
 from ..dataset.quality import LIT_ALBEDO_MIN, light_level
+from ..geometry.coverage import centre_hits, exact_rim_alpha
 from ..geometry.exposure import luminance, exposure_gain as _gain
 from .shadow_catcher import add_shadow_catcher
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..geometry.camera import Camera
+    from ..geometry.tracer import Tracer
     from ..spec import ExposureSpec, RenderSettings
 
 __all__ = ["RenderEnv", "RenderOutput", "blender_camera_matrix", "render_view", "setup_render",
            "setup_camera", "setup_lights", "set_border", "exposure_gain", "render_contact_shadow", "light_level_of",
-           "save_passes"]
+           "save_passes", "apply_exact_rim_alpha", "PIXEL_FILTER", "FILTER_WIDTH_PX"]
 
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
 #: Blender 5.0's default per-type bounce limits (capped by ``max_bounces`` per render).
 _TYPE_BOUNCES = {"diffuse_bounces": 4, "glossy_bounces": 4, "transmission_bounces": 12, "volume_bounces": 0}
+#: Cycles' pixel filter, set on every render (Blender's defaults): the filter
+#: :func:`apply_exact_rim_alpha` integrates.
+PIXEL_FILTER = "BLACKMAN_HARRIS"
+FILTER_WIDTH_PX = 1.5
 
 
 @dataclass(frozen=True)
@@ -182,6 +188,8 @@ def _setup_sampling(c, settings: RenderSettings, env: RenderEnv) -> None:
     # OIDN on the GPU only when Cycles renders there (on a CPU-only machine the flag changes
     # nothing: bench_quality measures it).
     c.denoising_use_gpu = bool(env.gpu_backend) and settings.device != "cpu"
+    c.pixel_filter_type = PIXEL_FILTER
+    c.filter_width = FILTER_WIDTH_PX
     c.use_light_tree = bool(settings.light_tree)
     c.caustics_reflective = c.caustics_refractive = bool(settings.caustics)
 
@@ -269,10 +277,12 @@ def set_border(scene, box: tuple[int, int, int, int] | None) -> None:
 
 def render_view(scene, camera: Camera, lights, world_strength: float, settings: RenderSettings,
                 env: RenderEnv, want_depth: bool = False, hdri=None,
-                exposure: ExposureSpec | None = None, box: tuple[int, int, int, int] | None = None) -> RenderOutput:
+                exposure: ExposureSpec | None = None, box: tuple[int, int, int, int] | None = None,
+                rim_tracer: Tracer | None = None) -> RenderOutput:
     """Render ``scene`` (an object loaded) from ``camera``; see
     :meth:`~orgdata.blender.session.BlenderSession.render_view`. ``box``: the pixel rectangle
-    to render (:func:`set_border`; None: the whole frame)."""
+    to render (:func:`set_border`; None: the whole frame). ``rim_tracer``: the tracer of the
+    rendered triangles, for ``settings.exact_rim_alpha`` (:func:`apply_exact_rim_alpha`)."""
     import bpy  # lazy: bpy, worker only
 
     # Setting the Cycles device and denoiser makes Cycles list its devices, which prints a
@@ -309,6 +319,8 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
         result.save_render(str(png), scene=scene)
     with Image.open(png) as im:
         rgba = np.array(im.convert("RGBA"), dtype=np.uint8)
+    if cycles and settings.exact_rim_alpha and rim_tracer is not None:
+        rgba = apply_exact_rim_alpha(rgba, rim_tracer, camera, settings.samples, box)
     depth = _depth_of(passes, exr) if want_depth else None
     if depth is not None and box is not None:  # outside the border nothing was rendered: background
         inside = np.zeros(depth.shape, bool)
@@ -319,6 +331,20 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
     if cycles and settings.contact_shadows:
         shadow = render_contact_shadow(scene, settings, rgba, env)
     return RenderOutput(rgba=rgba, depth=depth, shadow_alpha=shadow, exposure_scale=gain, light_level=level)
+
+
+def apply_exact_rim_alpha(rgba: np.ndarray, tracer: Tracer, camera: Camera, samples: int,
+                          box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """``rgba`` (H, W, 4) uint8, straight alpha, rendered with ``samples`` per pixel, with the
+    alpha of its rim replaced by the exact coverage through Cycles' pixel filter
+    (:func:`orgdata.geometry.coverage.exact_rim_alpha`, traced on ``tracer``'s triangles;
+    ``box``: the rendered rectangle, or None for the whole frame). The straight colour stays:
+    the premultiplied colour of a rim pixel becomes its colour times the exact coverage."""
+    hit = centre_hits(tracer.any_hits, camera, box)
+    res = exact_rim_alpha(rgba[..., 3] / 255.0, hit, tracer.any_hits, camera, samples, width_px=FILTER_WIDTH_PX)
+    out = rgba.copy()
+    out[..., 3] = np.round(res.alpha * 255.0).astype(np.uint8)
+    return out
 
 
 #: Cycles' albedo-free light passes (``Diffuse Direct`` = light a white diffuse surface would

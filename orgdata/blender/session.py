@@ -20,6 +20,7 @@ import dataclasses
 
 from ..errors import SetupError
 from ..geometry.camera import image_bbox_px
+from ..geometry.tracer import Tracer
 from ..tempdirs import process_tmpdir
 from . import rendering
 from ._bpy import capture_fds as _capture_fds
@@ -67,6 +68,9 @@ class BlenderSession:
         self._loaded: LoadedObject | None = None
         self._job_tmp: Path | None = None
         self._views_of_object = 0
+        #: Embree scene of the loaded object's triangles, built at its first view that needs
+        #: it (``exact_rim_alpha``).
+        self._rim_tracer: Tracer | None = None
         #: Keep Cycles' synced scene between views of one object (benchmarks switch it off).
         self.use_persistent_data = True
         try:
@@ -210,6 +214,7 @@ class BlenderSession:
         bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
         self._loaded = None
         self._views_of_object = 0
+        self._rim_tracer = None
 
     # ---------------------------------------------------------------------------------------
     def load_object(self, path, up_axis: str = "y", limits: Limits | None = None) -> LoadedObject:
@@ -272,8 +277,14 @@ class BlenderSession:
         box = None
         if settings.crop_to_object and settings.engine == "CYCLES":
             box = image_bbox_px(camera, self._loaded.triangles)
+        tracer = None
+        if settings.exact_rim_alpha and settings.engine == "CYCLES":
+            if self._rim_tracer is None:
+                self._rim_tracer = Tracer(self._loaded.triangles)
+            tracer = self._rim_tracer
         out = rendering.render_view(bpy.context.scene, camera, lights, world_strength, settings, self._env(),
-                                    want_depth=want_depth, hdri=hdri, exposure=exposure, box=box)
+                                    want_depth=want_depth, hdri=hdri, exposure=exposure, box=box,
+                                    rim_tracer=tracer)
         self._views_of_object += 1
         return out
 
