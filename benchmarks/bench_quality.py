@@ -360,26 +360,43 @@ def importance_sweep(session, items, maps, out: Path, size: int, ref_spp: int) -
 #: contact shadows at half size) and the candidates, measured side by side by ``--speed``.
 PAPER_BEFORE = dict(samples=32, denoise=True, denoise_prefilter="NONE", denoise_quality="HIGH",
                     adaptive_threshold=0.0, max_bounces=6, light_tree=True, caustics=True, crop_to_object=False)
+PAPER_NOW = {**PAPER_BEFORE, "crop_to_object": True}
 SPEED_CANDIDATES = [
-    ("32 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "crop_to_object": True}),
-    ("48 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "samples": 48, "crop_to_object": True}),
-    ("48 spp + OIDN (NONE), cropped, light tree off",
-     {**PAPER_BEFORE, "samples": 48, "crop_to_object": True, "light_tree": False}),
-    ("64 spp + OIDN (NONE), cropped", {**PAPER_BEFORE, "samples": 64, "crop_to_object": True}),
-    ("64 spp + OIDN (NONE), cropped, light tree off",
-     {**PAPER_BEFORE, "samples": 64, "crop_to_object": True, "light_tree": False}),
+    ("32 spp + OIDN (NONE), cropped", PAPER_NOW),
+    ("48 spp + OIDN (NONE), cropped", {**PAPER_NOW, "samples": 48}),
+    ("48 spp + OIDN (NONE), cropped, light tree off", {**PAPER_NOW, "samples": 48, "light_tree": False}),
+    ("64 spp + OIDN (NONE), cropped", {**PAPER_NOW, "samples": 64}),
+    ("64 spp + OIDN (NONE), cropped, light tree off", {**PAPER_NOW, "samples": 64, "light_tree": False}),
     # the error of thin parts is on their rim (sword: 99 % of the squared error): adaptive
     # sampling spends samples there
-    ("≤256 spp adaptive 0.02 + OIDN (NONE), cropped",
-     {**PAPER_BEFORE, "samples": 256, "adaptive_threshold": 0.02, "crop_to_object": True}),
+    ("≤256 spp adaptive 0.02 + OIDN (NONE), cropped", {**PAPER_NOW, "samples": 256, "adaptive_threshold": 0.02}),
     ("≤256 spp adaptive 0.02 + OIDN (NONE), cropped, light tree off",
-     {**PAPER_BEFORE, "samples": 256, "adaptive_threshold": 0.02, "crop_to_object": True, "light_tree": False}),
+     {**PAPER_NOW, "samples": 256, "adaptive_threshold": 0.02, "light_tree": False}),
+    # the rim's error is the alpha's sampling noise: the exact coverage (orgdata.geometry.coverage)
+    ("32 spp + OIDN (NONE), cropped, exact rim alpha", {**PAPER_NOW, "exact_rim_alpha": True}),
+    ("28 spp + OIDN (NONE), cropped, exact rim alpha", {**PAPER_NOW, "samples": 28, "exact_rim_alpha": True}),
+    ("24 spp + OIDN (NONE), cropped, exact rim alpha", {**PAPER_NOW, "samples": 24, "exact_rim_alpha": True}),
+    ("48 spp + OIDN (NONE), cropped, exact rim alpha", {**PAPER_NOW, "samples": 48, "exact_rim_alpha": True}),
+    ("32 spp + OIDN (NONE), cropped, exact rim alpha, light tree off",
+     {**PAPER_NOW, "exact_rim_alpha": True, "light_tree": False}),
+    ("24 spp + OIDN (NONE), cropped, exact rim alpha, light tree off",
+     {**PAPER_NOW, "samples": 24, "exact_rim_alpha": True, "light_tree": False}),
 ]
 #: (label, shadow_samples, shadow_scale) of the contact-shadow render: before, and candidates.
 SHADOW_BEFORE = ("half size, 8 spp, denoised (before)", 8, 0.5)
 SHADOW_CANDIDATES = [("quarter size, 8 spp, denoised", 8, 0.25), ("quarter size, 16 spp, denoised", 16, 0.25)]
 #: Assets the spec was not tuned on (issue 27): the thin sword and the open hand.
 HELD_OUT = ["hand_lowres.obj", "sword.obj", "CesiumMan.usdz"]
+
+
+def rim_alpha_error(ref: np.ndarray, test: np.ndarray) -> dict:
+    """|Δα| against the reference's alpha (both (H, W, 4) uint8) on the rim: the pixels where
+    either alpha is fractional (0 < α < 1). ``rim_px``, ``rim_dalpha_mean``, ``rim_dalpha_max``."""
+    ra, ta = ref[..., 3] / 255.0, test[..., 3] / 255.0
+    rim = ((ra > 0) & (ra < 1)) | ((ta > 0) & (ta < 1))
+    d = np.abs(ra - ta)[rim]
+    return {"rim_px": int(rim.sum()), "rim_dalpha_mean": float(d.mean()) if d.size else 0.0,
+            "rim_dalpha_max": float(d.max()) if d.size else 0.0}
 
 
 def _matte_agreement(a: np.ndarray, b: np.ndarray) -> dict:
@@ -425,11 +442,12 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int, candid
             a = o.rgba[..., 3] > 0
             alpha0 = a if alpha0 is None else alpha0
             iou = float((a & alpha0).sum() / max((a | alpha0).sum(), 1))
+            rim = rim_alpha_error(ref, o.rgba)
             rows.append({"asset": name, "held_out": name in HELD_OUT, "group": group, "label": label,
                          "settings": kw, "cpu_s": c, "wall_s": w, "psnr": p, "psnr_true": pt, "ssim": s,
-                         "alpha_iou_vs_before": iou})
-            print(f"   {name} {label}: {c:.2f} CPU s, {p:.2f} / {pt:.2f} dB, SSIM {s:.4f}, alpha IoU {iou:.4f}",
-                  flush=True)
+                         "alpha_iou_vs_before": iou, **rim})
+            print(f"   {name} {label}: {c:.2f} CPU s, {p:.2f} / {pt:.2f} dB, SSIM {s:.4f}, alpha IoU {iou:.4f}, "
+                  f"rim |Δα| mean {rim['rim_dalpha_mean']:.4f} max {rim['rim_dalpha_max']:.3f}", flush=True)
         scene = bpy.context.scene
         mattes = {}
         for label, spp, scale in ([SHADOW_BEFORE] + SHADOW_CANDIDATES if shadows else []):
@@ -467,10 +485,23 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
         cpu = float(np.mean([r["cpu_s"] for r in sel]))
         agg.append([lab, cpu, cpu / before_cpu, min(r["psnr_true"] for r in sel),
                     min(r["psnr_true"] for r in sel if not r["held_out"]) if any(not r["held_out"] for r in sel) else float("nan"),
-                    min(r["ssim"] for r in sel), min(r["alpha_iou_vs_before"] for r in sel)])
+                    min(r["ssim"] for r in sel), min(r["alpha_iou_vs_before"] for r in sel),
+                    float(np.mean([r.get("rim_dalpha_mean", float("nan")) for r in sel])),
+                    max(r.get("rim_dalpha_max", float("nan")) for r in sel)])
     rep.table("Main render (mean CPU s per view over the assets; min = worst asset)",
               ["setting", "CPU s/view", "× before", "PSNR vs converged, min dB (all)",
-               "PSNR vs converged, min dB (bench assets)", "SSIM min", "alpha IoU vs before, min"], agg)
+               "PSNR vs converged, min dB (bench assets)", "SSIM min", "alpha IoU vs before, min",
+               "rim |Δα| vs reference, mean", "rim |Δα| max"], agg,
+              note="rim: the pixels where the reference's or the setting's alpha is fractional; |Δα| against "
+                   "the 1024-spp reference's alpha (itself within ~0.016 of the exact coverage: "
+                   "sqrt(¼ / 1024)); mean = the mean over the assets of each asset's mean.")
+    ssim_lab = {(r["asset"], r["label"]): r["ssim"] for r in rows}
+    psnr_lab = {(r["asset"], r["label"]): r["psnr_true"] for r in rows}
+    rep.table("Per asset against the paper setting before issue 27: ΔPSNR vs converged (dB) / ΔSSIM",
+              ["setting"] + names,
+              [[lab] + [f"{psnr_lab[(n, lab)] - psnr_lab[(n, labels[0])]:+.2f} / "
+                        f"{ssim_lab[(n, lab)] - ssim_lab[(n, labels[0])]:+.4f}" for n in names
+                        if (n, lab) in ssim_lab] for lab in labels[1:]])
     per = [[lab] + [f"{r['psnr']:.1f} / {r['psnr_true']:.1f} ({r['cpu_s']:.1f} s)"
                     for n in names for r in rows if r["asset"] == n and r["label"] == lab] for lab in labels]
     rep.table("Per asset: PSNR vs reference / vs converged (dB), CPU s", ["setting"] + names, per)
@@ -490,7 +521,7 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
               [[r["asset"], r["label"], r["cpu_s"], r["mean_abs"], r["p99_abs"], r["iou_02"], r["iou_05"],
                 r["mass_ratio"]] for r in shadow_rows])
     paper = load_spec("paper").render
-    keys = ("samples", "light_tree", "crop_to_object", "adaptive_threshold", "denoise_prefilter")
+    keys = ("samples", "light_tree", "crop_to_object", "adaptive_threshold", "denoise_prefilter", "exact_rim_alpha")
     mine = next((lab for lab, kw in SPEED_CANDIDATES
                  if all(getattr(RenderSettings(**kw), k) == getattr(paper, k) for k in keys)), None)
     shadow_now = next((lab for lab, spp, sc in [SHADOW_BEFORE] + SHADOW_CANDIDATES
@@ -529,6 +560,33 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
                  f"99th percentile |Δ| ≤ {max(r['p99_abs'] for r in sh):.3f}, total shadow "
                  f"{min(r['mass_ratio'] for r in sh):.3f}–{max(r['mass_ratio'] for r in sh):.3f}× (the tolerance "
                  "this study states).")
+    if mine and not shadow_rows and mine in labels:
+        before_lab = labels[0]
+        sel = [r for r in rows if r["label"] == mine]
+        prev = [r for r in rows if r["label"] == SPEED_CANDIDATES[0][0]]
+        m = float(np.mean([r["cpu_s"] for r in sel]))
+        b = float(np.mean([r["cpu_s"] for r in rows if r["label"] == before_lab]))
+        rep.summary("paper spec now, main render: CPU per view ÷ before issue 27 (whole frame, 32 spp)", "smaller",
+                    f"{m / b:.2f}× ({m:.2f} vs {b:.2f} CPU s; {mine})", met=m < b)
+        if prev:
+            p = float(np.mean([r["cpu_s"] for r in prev]))
+            rep.summary(f"paper spec now, main render: CPU ÷ {SPEED_CANDIDATES[0][0]}", "smaller",
+                        f"{m / p:.2f}× ({m:.2f} vs {p:.2f} CPU s)", met=m < p)
+        for which, part in (("bench", [r for r in sel if not r["held_out"]]), ("held-out", [r for r in sel if r["held_out"]])):
+            if part:
+                w = min(part, key=lambda r: r["psnr_true"])
+                rep.summary(f"paper spec now: worst {which} asset, PSNR vs converged", f"≥ {GOAL_PSNR:.0f} dB",
+                            f"{w['asset']} {w['psnr_true']:.1f} dB", met=w["psnr_true"] >= GOAL_PSNR)
+        ss_b = {r["asset"]: r["ssim"] for r in rows if r["label"] == before_lab}
+        ps_b = {r["asset"]: r["psnr_true"] for r in rows if r["label"] == before_lab}
+        lower = [r["asset"] for r in sel if r["ssim"] < ss_b[r["asset"]]]
+        worse = [r["asset"] for r in sel if r["psnr_true"] < ps_b[r["asset"]]]
+        rep.summary("paper spec now: SSIM per asset not lower than before issue 27", "none lower",
+                    ", ".join(f"{a} {next(r['ssim'] for r in sel if r['asset'] == a) - ss_b[a]:+.4f}" for a in lower)
+                    or "none lower", met=not lower)
+        rep.summary("paper spec now: PSNR per asset not lower than before issue 27", "none lower",
+                    ", ".join(f"{a} {next(r['psnr_true'] for r in sel if r['asset'] == a) - ps_b[a]:+.2f} dB"
+                              for a in worse) or "none lower", met=not worse)
     rep.text(f"{len(names)} assets ({', '.join(names)}; held out: {', '.join(HELD_OUT)}); run time "
              f"{run_s:.0f} s, load average at the end {load_end:.1f} on "
              f"{os.cpu_count()} CPUs (shared: CPU seconds are the comparison, wall times are not). "

@@ -188,7 +188,7 @@ class RimAlpha:
 def exact_rim_alpha(alpha: np.ndarray, centre_hit: np.ndarray,
                     any_hit: Callable[[np.ndarray, np.ndarray], np.ndarray], camera: Camera, samples: int,
                     subsamples: int = 8, width_px: float = 1.5, z: float = 4.0, level_tol: float = 1.5 / 255,
-                    translucent_px: int = 3) -> RimAlpha:
+                    translucent_px: int = 5) -> RimAlpha:
     """Replace a path tracer's alpha on the object's rim by the exact filtered coverage where
     the surface there is opaque.
 
@@ -199,11 +199,14 @@ def exact_rim_alpha(alpha: np.ndarray, centre_hit: np.ndarray,
 
     The guard keeps the render's alpha wherever it is not the coverage of an opaque surface:
     (1) at a rim pixel whose exact coverage ``c`` is fractional, the render's alpha must lie
-    within ``z`` standard deviations of its sampling noise, ``z · sqrt(c (1 − c) / samples) +
-    level_tol`` (a cut-out texture, a transmissive or holdout material shows far less);
-    (2) no pixel inside the object (centre hit, off the rim) within ``translucent_px`` pixels
-    may have a render alpha below ``1 − level_tol`` (a semi-transparent material: its rim
-    then keeps the render's alpha, even where (1) cannot tell); (3) a pixel the render left at
+    within ``z`` standard deviations of its sampling noise, ``z · sqrt(c' (1 − c') / samples) +
+    level_tol`` with ``c'`` = ``c`` clipped to ``[1/samples, 1 − 1/samples]`` (a binomial's
+    noise near 0 or 1 is one sample, not less; a cut-out texture, a transmissive or holdout
+    material shows far less alpha than the coverage);
+    (2) no pixel inside the object (centre hit, off the geometric rim) within ``translucent_px``
+    pixels may have a render alpha below ``1 − level_tol`` (a semi-transparent material: its
+    rim then keeps the render's alpha, even where (1) cannot tell; a translucent part too thin
+    to have an inside is guarded by (1) alone); (3) a pixel the render left at
     alpha 0 keeps it (no ray hit it, so it holds no colour to scale). Elsewhere the alpha is
     the render's."""
     a = np.asarray(alpha, dtype=np.float64)
@@ -214,9 +217,13 @@ def exact_rim_alpha(alpha: np.ndarray, centre_hit: np.ndarray,
     rows, cols = np.nonzero(rim)
     ac = a[rows, cols]
     frac = (cov > 1e-6) & (cov < 1 - 1e-6) & (ac > 0)
-    sigma = np.sqrt(cov * (1 - cov) / max(int(samples), 1))
+    n = max(int(samples), 1)
+    c = np.clip(cov, 1.0 / n, 1.0 - 1.0 / n)  # a binomial of n draws is no finer than 1/n
+    sigma = np.sqrt(c * (1 - c) / n)
     noise_ok = np.abs(ac - cov) <= z * sigma + level_tol
-    inside = hit & ~rim
+    # inside: centre hits off the geometric rim (a translucent surface makes the whole object
+    # fractional, so the alpha's part of the rim cannot say what is inside)
+    inside = hit & ~_dilate(_dilate(hit, 1) & _dilate(~hit, 1), r)
     see_through = _dilate(inside & (a < 1 - level_tol), translucent_px)[rows, cols]
     take = frac & noise_ok & ~see_through
     out = a.copy()
