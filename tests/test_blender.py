@@ -444,11 +444,11 @@ def test_check_refuses_settings_blender_rejects(session):
 
 # --- issue 13: every new render option keeps alpha/mask and depth aligned ---------------------
 #: Every option of the new paper spec at once: adaptive sampling, OIDN with the FAST prefilter,
-#: contact shadows (a second render), light tree off, caustics off and the render cropped to the
-#: object's pixel rectangle (the other values).
+#: contact shadows (a second render), light tree off, caustics off, the render cropped to the
+#: object's pixel rectangle and the exact rim alpha (the other values).
 NEW_OPTIONS = dict(adaptive_threshold=0.05, denoise=True, denoise_prefilter="FAST", denoise_quality="BALANCED",
                    contact_shadows=True, shadow_samples=4, light_tree=False, caustics=False, max_bounces=4,
-                   crop_to_object=True)
+                   crop_to_object=True, exact_rim_alpha=True)
 
 
 def _forest(rotation=30.0):
@@ -621,3 +621,64 @@ def test_crop_to_object_renders_the_same_object_pixels(session, tmp_path):
                                  hdri=_forest()).shadow_alpha
     assert (s_whole[~inside] > 0.05).sum() > 20  # the shadow reaches outside the object's rectangle
     np.testing.assert_allclose(s_crop, s_whole, atol=1e-6)
+
+
+# --- issue 27: the exact rim alpha -------------------------------------------------------------
+def _rim_view(session, path, size=128):
+    lo = session.load_object(path)
+    c, r = _sphere(lo.triangles)
+    sv = sample_view(SPEC.camera, size, size, 5, "rim", 0, c, r)
+    lights, world = sample_lights(SPEC.lights, 5, "rim", 0, c, r)
+    return sv.camera, lights, world
+
+
+def test_exact_rim_alpha_is_closer_to_a_high_spp_render(session):
+    """``exact_rim_alpha``: on the sword's rim (thin blade) the alpha of an 8-spp render is
+    much closer to a 512-spp render's than the plain 8-spp alpha; the straight colour, and the
+    alpha off the rim, are the plain render's."""
+    cam, lights, world = _rim_view(session, ASSETS / "sword.obj")
+    st = dataclasses.replace(SPEC.render, samples=8, denoise=False, crop_to_object=True, device="cpu")
+    plain = session.render_view(cam, lights, world, st, hdri=_forest()).rgba
+    exact = session.render_view(cam, lights, world, dataclasses.replace(st, exact_rim_alpha=True),
+                                hdri=_forest()).rgba
+    ref = session.render_view(cam, lights, world, dataclasses.replace(st, samples=512), hdri=_forest()).rgba
+    ra, pa, ea = (x[..., 3] / 255.0 for x in (ref, plain, exact))
+    rim = ((ra > 0) & (ra < 1)) | ((pa > 0) & (pa < 1))
+    d_plain, d_exact = np.abs(pa - ra)[rim].mean(), np.abs(ea - ra)[rim].mean()
+    print(f"rim pixels {rim.sum()}: mean |Δα| vs 512 spp: plain {d_plain:.4f}, exact {d_exact:.4f}")
+    assert rim.sum() > 100
+    assert d_exact < 0.5 * d_plain
+    assert np.array_equal(exact[..., :3], plain[..., :3])
+    assert (exact[..., 3] != plain[..., 3]).sum() > 50
+    assert np.array_equal(exact[..., 3][~rim & (pa == 0)], plain[..., 3][~rim & (pa == 0)])
+
+
+def test_exact_rim_alpha_keeps_a_translucent_material(session, tmp_path):
+    """A material of alpha 0.5 (Principled BSDF ``Alpha``): a box seen through its front and
+    back faces has Cycles' alpha about 1 − 0.5² = 0.75 inside (16 spp), and the exact rim alpha leaves every
+    pixel of it as Cycles rendered it (never made opaque); the same box opaque gets its rim
+    replaced."""
+    import bpy
+
+    path, _ = _procedural(tmp_path, "box.obj")
+    cam, lights, world = _rim_view(session, path, size=96)
+    st = dataclasses.replace(SPEC.render, samples=16, denoise=False, crop_to_object=True, device="cpu")
+    opaque = session.render_view(cam, lights, world, st, hdri=_forest()).rgba
+    opaque_x = session.render_view(cam, lights, world, dataclasses.replace(st, exact_rim_alpha=True),
+                                   hdri=_forest()).rgba
+    assert (opaque_x[..., 3] != opaque[..., 3]).sum() > 20  # the guard is not simply always on
+    mat = bpy.data.materials.new("half_alpha")
+    if not mat.node_tree:  # Blender 5 gives a new material its node tree already
+        mat.use_nodes = True
+    mat.node_tree.nodes["Principled BSDF"].inputs["Alpha"].default_value = 0.5
+    for ob in bpy.context.scene.objects:
+        if ob.type == "MESH" and not ob.name.startswith("orgdata_"):
+            ob.data.materials.clear()
+            ob.data.materials.append(mat)
+    plain = session.render_view(cam, lights, world, st, hdri=_forest()).rgba
+    exact = session.render_view(cam, lights, world, dataclasses.replace(st, exact_rim_alpha=True),
+                                hdri=_forest()).rgba
+    inside = binary_erosion(opaque[..., 3] == 255, iterations=2)
+    a_in = plain[..., 3][inside] / 255.0
+    assert inside.sum() > 100 and 0.6 < a_in.mean() < 0.9 and (a_in < 0.98).mean() > 0.9
+    assert np.array_equal(exact, plain)

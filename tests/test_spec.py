@@ -237,7 +237,9 @@ def test_paper_settings_before_issue_27_are_spec_keys(tmp_path):
     old = re.sub(r"(?m)^samples = \d+", "samples = 32", old)
     old = re.sub(r"(?m)^light_tree = \w+", "light_tree = true", old)
     old = re.sub(r"(?m)^shadow_scale = [\d.]+", "shadow_scale = 0.5", old)
+    old = re.sub(r"(?m)^exact_rim_alpha = true", "exact_rim_alpha = false", old)
     before = load_spec(_write(tmp_path, old, "before.toml")).render
+    assert before.exact_rim_alpha is False
     assert (before.crop_to_object, before.samples, before.light_tree, before.shadow_scale) == (False, 32, True, 0.5)
     assert before.denoise_prefilter == "NONE" and before.shadow_samples == 8 and before.contact_shadows
     assert RenderSettings().crop_to_object is False  # a spec without the key renders the whole frame
@@ -246,3 +248,18 @@ def test_paper_settings_before_issue_27_are_spec_keys(tmp_path):
     assert a.hash != b.hash
     with pytest.raises(Exception, match="crop_to_object"):
         load_spec(_write(tmp_path, BASE + "[render]\ncrop_to_object = \"yes\"\n", "c.toml"))
+
+
+def test_exact_rim_alpha_is_an_added_spec_key(tmp_path):
+    """``[render] exact_rim_alpha`` (issue 27): off by default, so a spec without it renders
+    Cycles' own alpha and keeps the hash it had before the key existed; on, it is part of the
+    identity; the paper spec ships it on; a non-boolean is refused naming the key."""
+    assert RenderSettings().exact_rim_alpha is False
+    assert load_spec("paper").render.exact_rim_alpha is True
+    plain = load_spec(_write(tmp_path, BASE, "plain.toml"))
+    off = load_spec(_write(tmp_path, BASE + "[render]\nexact_rim_alpha = false\n", "off.toml"))
+    on = load_spec(_write(tmp_path, BASE + "[render]\nexact_rim_alpha = true\n", "on.toml"))
+    assert plain.hash == off.hash != on.hash
+    assert "exact_rim_alpha" not in json.dumps(plain.identity())
+    with pytest.raises(Exception, match="exact_rim_alpha"):
+        load_spec(_write(tmp_path, BASE + "[render]\nexact_rim_alpha = 1\n", "bad.toml"))
