@@ -682,3 +682,23 @@ def test_exact_rim_alpha_keeps_a_translucent_material(session, tmp_path):
     a_in = plain[..., 3][inside] / 255.0
     assert inside.sum() > 100 and 0.6 < a_in.mean() < 0.9 and (a_in < 0.98).mean() > 0.9
     assert np.array_equal(exact, plain)
+
+
+def test_exact_rim_alpha_uses_the_shared_tracer_once(session):
+    """The worker offers its label tracer (``share_tracer``): the rim step asks for it once per
+    object, after the render, and renders the same pixels as with a tracer of its own; the
+    next load forgets it."""
+    cam, lights, world = _rim_view(session, ASSETS / "sword.obj", size=64)
+    st = dataclasses.replace(SPEC.render, samples=4, denoise=False, crop_to_object=True, exact_rim_alpha=True,
+                             device="cpu")
+    own = session.render_view(cam, lights, world, st).rgba
+    calls = []
+    cam, lights, world = _rim_view(session, ASSETS / "sword.obj", size=64)
+    tracer = Tracer(session._loaded.triangles)
+    session.share_tracer(lambda: calls.append(1) or tracer)
+    shared = [session.render_view(cam, lights, world, st).rgba for _ in range(2)]
+    assert len(calls) == 1
+    assert np.array_equal(shared[0], own) and np.array_equal(shared[1], own)
+    _rim_view(session, ASSETS / "sword.obj", size=64)
+    session.render_view(cam, lights, world, st)
+    assert len(calls) == 1

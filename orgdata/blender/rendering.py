@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import OpenEXR
@@ -278,11 +278,13 @@ def set_border(scene, box: tuple[int, int, int, int] | None) -> None:
 def render_view(scene, camera: Camera, lights, world_strength: float, settings: RenderSettings,
                 env: RenderEnv, want_depth: bool = False, hdri=None,
                 exposure: ExposureSpec | None = None, box: tuple[int, int, int, int] | None = None,
-                rim_tracer: Tracer | None = None) -> RenderOutput:
+                rim_tracer: Callable[[], Tracer] | None = None) -> RenderOutput:
     """Render ``scene`` (an object loaded) from ``camera``; see
     :meth:`~orgdata.blender.session.BlenderSession.render_view`. ``box``: the pixel rectangle
-    to render (:func:`set_border`; None: the whole frame). ``rim_tracer``: the tracer of the
-    rendered triangles, for ``settings.exact_rim_alpha`` (:func:`apply_exact_rim_alpha`)."""
+    to render (:func:`set_border`; None: the whole frame). ``rim_tracer``: returns the tracer of
+    the rendered triangles, for ``settings.exact_rim_alpha`` (:func:`apply_exact_rim_alpha`;
+    called after the render, so a tracer built on another thread meanwhile is waited for only
+    then)."""
     import bpy  # lazy: bpy, worker only
 
     # Setting the Cycles device and denoiser makes Cycles list its devices, which prints a
@@ -320,7 +322,7 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
     with Image.open(png) as im:
         rgba = np.array(im.convert("RGBA"), dtype=np.uint8)
     if cycles and settings.exact_rim_alpha and rim_tracer is not None:
-        rgba = apply_exact_rim_alpha(rgba, rim_tracer, camera, settings.samples, box)
+        rgba = apply_exact_rim_alpha(rgba, rim_tracer(), camera, settings.samples, box)
     depth = _depth_of(passes, exr) if want_depth else None
     if depth is not None and box is not None:  # outside the border nothing was rendered: background
         inside = np.zeros(depth.shape, bool)

@@ -13,7 +13,7 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import dataclasses
@@ -68,9 +68,10 @@ class BlenderSession:
         self._loaded: LoadedObject | None = None
         self._job_tmp: Path | None = None
         self._views_of_object = 0
-        #: Embree scene of the loaded object's triangles, built at its first view that needs
-        #: it (``exact_rim_alpha``).
+        #: Embree scene of the loaded object's triangles for ``exact_rim_alpha``: the one
+        #: :meth:`share_tracer` offers, or built at the object's first view that needs it.
         self._rim_tracer: Tracer | None = None
+        self._tracer_source: Callable[[], Tracer] | None = None
         #: Keep Cycles' synced scene between views of one object (benchmarks switch it off).
         self.use_persistent_data = True
         try:
@@ -215,6 +216,7 @@ class BlenderSession:
         self._loaded = None
         self._views_of_object = 0
         self._rim_tracer = None
+        self._tracer_source = None
 
     # ---------------------------------------------------------------------------------------
     def load_object(self, path, up_axis: str = "y", limits: Limits | None = None) -> LoadedObject:
@@ -277,16 +279,26 @@ class BlenderSession:
         box = None
         if settings.crop_to_object and settings.engine == "CYCLES":
             box = image_bbox_px(camera, self._loaded.triangles)
-        tracer = None
-        if settings.exact_rim_alpha and settings.engine == "CYCLES":
-            if self._rim_tracer is None:
-                self._rim_tracer = Tracer(self._loaded.triangles)
-            tracer = self._rim_tracer
+        rim = self._object_tracer if settings.exact_rim_alpha and settings.engine == "CYCLES" else None
         out = rendering.render_view(bpy.context.scene, camera, lights, world_strength, settings, self._env(),
                                     want_depth=want_depth, hdri=hdri, exposure=exposure, box=box,
-                                    rim_tracer=tracer)
+                                    rim_tracer=rim)
         self._views_of_object += 1
         return out
+
+    def share_tracer(self, source: Callable[[], Tracer]) -> None:
+        """Use the tracer ``source()`` returns (a :class:`~orgdata.geometry.tracer.Tracer` of
+        the loaded object's triangles, e.g. the labels' one, being built on another thread) for
+        ``exact_rim_alpha`` instead of building a second one; called after :meth:`load_object`,
+        it holds until the next load. ``source`` is called only once a render needs it."""
+        self._tracer_source = source
+
+    def _object_tracer(self) -> Tracer:
+        """The loaded object's tracer for the exact rim alpha (see :meth:`share_tracer`)."""
+        if self._rim_tracer is None:
+            self._rim_tracer = (self._tracer_source() if self._tracer_source is not None
+                                else Tracer(self._loaded.triangles))
+        return self._rim_tracer
 
     def close(self) -> None:
         """Free the scene and temporary files (the bpy module itself stays loaded)."""

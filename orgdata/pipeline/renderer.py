@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Callable, ClassVar
 
 import numpy as np
 
@@ -19,7 +19,7 @@ from ..errors import ParameterError
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..geometry.camera import Camera
-    from ..geometry.tracer import TraceResult
+    from ..geometry.tracer import TraceResult, Tracer
     from ..meshes import Limits
     from ..spec import ExposureSpec, RenderSettings, RenderSpec
 
@@ -105,6 +105,12 @@ class Renderer(abc.ABC):
         """One view of the loaded object. ``lights``: LightSample list; ``hdri``: ``(map name,
         rotation_deg, hdri_dir)`` of a ``world = "hdri"`` view or None; ``trace``: the view's
         TraceResult when :attr:`needs_trace`."""
+
+    @abc.abstractmethod
+    def share_tracer(self, source: Callable[[], Tracer]) -> None:
+        """Offer the loaded object's label tracer (``source()`` returns it once the worker's
+        side thread has built it) to a renderer that traces the same triangles itself (the
+        Blender renderer's ``exact_rim_alpha``), so it builds no second Embree scene."""
 
     @abc.abstractmethod
     def end_object(self) -> None:

@@ -134,6 +134,9 @@ class EmbreeRenderer(Renderer):
         level = light_level(np.repeat(shade[:, None], 3, axis=1), np.ones(len(shade), dtype=bool), gain)
         return Rendered(rgba, None, gain, level)
 
+    def share_tracer(self, source) -> None:
+        pass  # it shades the worker's own trace
+
     def end_object(self) -> None:
         pass
 
@@ -189,6 +192,9 @@ class BlenderRenderer(Renderer):
             hdri = (resolve_hdri(hdri[0], hdri[2]), hdri[1])
         out = self.session.render_view(camera, lights, world_strength, settings, hdri=hdri, exposure=exposure)
         return Rendered(out.rgba, out.shadow_alpha, out.exposure_scale, out.light_level)
+
+    def share_tracer(self, source) -> None:
+        self.session.share_tracer(source)
 
     def end_object(self) -> None:
         """The object is done: Blender's output no longer goes to its log (which is removed on
