@@ -505,7 +505,7 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
     per = [[lab] + [f"{r['psnr']:.1f} / {r['psnr_true']:.1f} ({r['cpu_s']:.1f} s)"
                     for n in names for r in rows if r["asset"] == n and r["label"] == lab] for lab in labels]
     rep.table("Per asset: PSNR vs reference / vs converged (dB), CPU s", ["setting"] + names, per)
-    sl = [lab for lab, _, _ in [SHADOW_BEFORE] + SHADOW_CANDIDATES]
+    sl = [lab for lab, _, _ in [SHADOW_BEFORE] + SHADOW_CANDIDATES] if shadow_rows else []
     sagg = []
     for lab in sl:
         sel = [r for r in shadow_rows if r["label"] == lab]
@@ -513,13 +513,14 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
                      max(r["p99_abs"] for r in sel), nanmin([r["iou_02"] for r in sel]),
                      nanmin([r["iou_05"] for r in sel]),
                      min(r["mass_ratio"] for r in sel), max(r["mass_ratio"] for r in sel)])
-    rep.table("Contact-shadow render vs the one before (worst asset)",
-              ["shadow render", "CPU s/view", "mean |Δ| max", "p99 |Δ| max", "IoU > 0.2 min", "IoU > 0.5 min",
-               "shadow mass ratio min", "max"], sagg)
-    rep.table("Contact shadow per asset", ["asset", "shadow render", "CPU s", "mean |Δ|", "p99 |Δ|", "IoU > 0.2",
-                                           "IoU > 0.5", "mass ratio"],
-              [[r["asset"], r["label"], r["cpu_s"], r["mean_abs"], r["p99_abs"], r["iou_02"], r["iou_05"],
-                r["mass_ratio"]] for r in shadow_rows])
+    if shadow_rows:
+        rep.table("Contact-shadow render vs the one before (worst asset)",
+                  ["shadow render", "CPU s/view", "mean |Δ| max", "p99 |Δ| max", "IoU > 0.2 min", "IoU > 0.5 min",
+                   "shadow mass ratio min", "max"], sagg)
+        rep.table("Contact shadow per asset", ["asset", "shadow render", "CPU s", "mean |Δ|", "p99 |Δ|", "IoU > 0.2",
+                                               "IoU > 0.5", "mass ratio"],
+                  [[r["asset"], r["label"], r["cpu_s"], r["mean_abs"], r["p99_abs"], r["iou_02"], r["iou_05"],
+                    r["mass_ratio"]] for r in shadow_rows])
     paper = load_spec("paper").render
     keys = ("samples", "light_tree", "crop_to_object", "adaptive_threshold", "denoise_prefilter", "exact_rim_alpha")
     mine = next((lab for lab, kw in SPEED_CANDIDATES
@@ -605,7 +606,7 @@ def speed_rows_from_log(path: Path) -> tuple[list[dict], list[dict], list[str]]:
 
     kw = {"32 spp + OIDN (NONE), whole frame (paper before)": ("before", PAPER_BEFORE)}
     kw.update({lab: ("candidate", k) for lab, k in SPEED_CANDIDATES})
-    names = ASSETS + ["procedural composite"] + HELD_OUT
+    names = list(dict.fromkeys(ASSETS + ["procedural composite"] + HELD_OUT))
     rows, shadow = [], []
     for line in path.read_text().splitlines():
         line = line.strip()
@@ -618,7 +619,8 @@ def speed_rows_from_log(path: Path) -> tuple[list[dict], list[dict], list[str]]:
             cpu, dd = d.split(" CPU s, ", 1)
             shadow.append({"asset": name, "label": lab, "cpu_s": float(cpu), **ast.literal_eval(dd)})
             continue
-        m = re.match(r"(.*): ([\d.]+) CPU s, ([\d.]+) / ([\d.]+) dB, SSIM ([\d.]+), alpha IoU ([\d.]+)", rest)
+        m = re.match(r"(.*): ([\d.]+) CPU s, ([\d.]+) / ([\d.]+) dB, SSIM ([\d.]+), alpha IoU ([\d.]+)"
+                     r"(?:, rim \|Δα\| mean ([\d.]+) max ([\d.]+))?", rest)
         if not m or m.group(1) not in kw:
             continue
         g, k = kw[m.group(1)]
@@ -626,7 +628,10 @@ def speed_rows_from_log(path: Path) -> tuple[list[dict], list[dict], list[str]]:
                      "cpu_s": float(m.group(2)), "wall_s": float("nan"), "psnr": float(m.group(3)),
                      "psnr_true": float(m.group(4)), "ssim": float(m.group(5)),
                      "alpha_iou_vs_before": float(m.group(6))})
-    nset, nsh = len({r["label"] for r in rows}), 1 + len(SHADOW_CANDIDATES)
+        if m.group(7):
+            rows[-1].update(rim_dalpha_mean=float(m.group(7)), rim_dalpha_max=float(m.group(8)))
+    nset = len({r["label"] for r in rows})
+    nsh = 1 + len(SHADOW_CANDIDATES) if shadow else 0  # a run with --no-shadows printed none
     done = [n for n in dict.fromkeys(r["asset"] for r in rows)
             if sum(r["asset"] == n for r in rows) == nset and sum(r["asset"] == n for r in shadow) == nsh]
     return ([r for r in rows if r["asset"] in done], [r for r in shadow if r["asset"] in done], done)
@@ -644,7 +649,7 @@ def main():
     ap.add_argument("--rerun", nargs="+", metavar="LABEL",
                     help="with --reanalyse: render these settings again on every asset (cached references) "
                          "and replace their measurements before rebuilding the report")
-    ap.add_argument("--note", default="", help="with --reanalyse: a sentence to keep in the report")
+    ap.add_argument("--note", default="", help="with --reanalyse or --speed-from-log: a sentence to keep in the report")
     ap.add_argument("--importance", nargs="*", metavar="ASSET",
                     help="only the environment-light sampling sweep, on these assets (default: all)")
     ap.add_argument("--speed", nargs="*", metavar="ASSET",
@@ -663,9 +668,11 @@ def main():
         rows, shadow_rows, done = speed_rows_from_log(Path(args.speed_from_log[0]))
         rep = speed_report(rows, shadow_rows, args.size, len(done), float(args.speed_from_log[1]), os.getloadavg()[0],
                            args.report_name)
-        rep.text(f"The run was stopped at the session's deadline before every asset was done; this report was "
-                 f"built from the lines it printed for the {len(done)} complete assets ({', '.join(done)}) "
-                 "(`--speed-from-log`; run time = the last printed line's time minus the process start).")
+        rep.text((args.note + " ") if args.note else "The run was stopped at the session's deadline before every asset "
+                 "was done; ")
+        rep.text(f"This report was built from the lines the run printed for the {len(done)} complete assets "
+                 f"({', '.join(done)}) (`--speed-from-log`; run time = the last printed line's time minus the "
+                 "process start; wall times are not in the lines: NaN).")
         return rep.write()
     if args.speed_reanalyse:
         old = json.loads(Path(args.speed_reanalyse).read_text())
