@@ -415,11 +415,12 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int, candid
                 name: str = "quality_speed", shadows: bool = True) -> None:
     """Issue 27, side by side per asset in one warm session: the paper setting before (whole
     frame) vs the candidates (Cycles renders only the object's pixel rectangle, more samples,
-    light tree), object PSNR/SSIM against the cached 1024-spp reference and against the
+    light tree, the exact rim alpha), object PSNR/SSIM against the cached 1024-spp reference and against the
     converged image (the reference's own noise estimated from a plain 128-spp render, as in the
     main study), CPU seconds per render; and the contact-shadow render before (half size, 8 spp)
-    vs cheaper ones: CPU seconds and the matte's agreement with the one before. Writes
-    docs/benchmarks/quality_speed.json."""
+    vs cheaper ones: CPU seconds and the matte's agreement with the one before; the rim's
+    alpha against the reference's (mean and max |Δα| where either is fractional). Writes
+    docs/benchmarks/NAME.json (``--report-name``, default quality_speed)."""
     import bpy
 
     from orgdata.blender import rendering
