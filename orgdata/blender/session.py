@@ -13,13 +13,14 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import dataclasses
 
 from ..errors import SetupError
 from ..geometry.camera import image_bbox_px
+from ..geometry.tracer import Tracer
 from ..tempdirs import process_tmpdir
 from . import rendering
 from ._bpy import capture_fds as _capture_fds
@@ -67,6 +68,10 @@ class BlenderSession:
         self._loaded: LoadedObject | None = None
         self._job_tmp: Path | None = None
         self._views_of_object = 0
+        #: Embree scene of the loaded object's triangles for ``exact_rim_alpha``: the one
+        #: :meth:`share_tracer` offers, or built at the object's first view that needs it.
+        self._rim_tracer: Tracer | None = None
+        self._tracer_source: Callable[[], Tracer] | None = None
         #: Keep Cycles' synced scene between views of one object (benchmarks switch it off).
         self.use_persistent_data = True
         try:
@@ -210,6 +215,8 @@ class BlenderSession:
         bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
         self._loaded = None
         self._views_of_object = 0
+        self._rim_tracer = None
+        self._tracer_source = None
 
     # ---------------------------------------------------------------------------------------
     def load_object(self, path, up_axis: str = "y", limits: Limits | None = None) -> LoadedObject:
@@ -272,10 +279,26 @@ class BlenderSession:
         box = None
         if settings.crop_to_object and settings.engine == "CYCLES":
             box = image_bbox_px(camera, self._loaded.triangles)
+        rim = self._object_tracer if settings.exact_rim_alpha and settings.engine == "CYCLES" else None
         out = rendering.render_view(bpy.context.scene, camera, lights, world_strength, settings, self._env(),
-                                    want_depth=want_depth, hdri=hdri, exposure=exposure, box=box)
+                                    want_depth=want_depth, hdri=hdri, exposure=exposure, box=box,
+                                    rim_tracer=rim)
         self._views_of_object += 1
         return out
+
+    def share_tracer(self, source: Callable[[], Tracer]) -> None:
+        """Use the tracer ``source()`` returns (a :class:`~orgdata.geometry.tracer.Tracer` of
+        the loaded object's triangles, e.g. the labels' one, being built on another thread) for
+        ``exact_rim_alpha`` instead of building a second one; called after :meth:`load_object`,
+        it holds until the next load. ``source`` is called only once a render needs it."""
+        self._tracer_source = source
+
+    def _object_tracer(self) -> Tracer:
+        """The loaded object's tracer for the exact rim alpha (see :meth:`share_tracer`)."""
+        if self._rim_tracer is None:
+            self._rim_tracer = (self._tracer_source() if self._tracer_source is not None
+                                else Tracer(self._loaded.triangles))
+        return self._rim_tracer
 
     def close(self) -> None:
         """Free the scene and temporary files (the bpy module itself stays loaded)."""
