@@ -63,3 +63,29 @@ def test_sigterm_ends_a_local_engine_with_the_driver(tmp_path, backend):
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "manifest.json").read_text())
     assert m["complete"] and m["objects_done_count"] == 4 and not m["failures"]
+
+
+_STOP_SCRIPT = """
+import sys, time
+from orgdata.pipeline.backends import _dask_client
+from orgdata.pipeline.interrupt import descendants, end_run_processes, _trackers
+
+client, _ = _dask_client(2, None)
+client.wait_for_workers(2, timeout=120)
+end_run_processes("dask")
+time.sleep(4)  # a nanny restarts a killed worker within about a second
+trackers = {pid for _, pid in _trackers()}
+print("LEFT", sorted(p.pid for p in descendants() if p.pid not in trackers), flush=True)
+"""
+
+
+def test_a_stopped_local_dask_run_gets_no_replacement_workers(tmp_path):
+    """A local cluster's nannies live in the driver: when a stop kills their workers, a nanny
+    must not spawn a replacement, which would outlive the stop (its own parent gone, it
+    printed a multiprocessing traceback into the driver's stderr after "stopped by SIGTERM")."""
+    pytest.importorskip("distributed")
+    r = subprocess.run([sys.executable, "-c", _STOP_SCRIPT], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path, env={**os.environ, "TMPDIR": str(tmp_path)})
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "LEFT []" in r.stdout, r.stdout + r.stderr[-3000:]
+    assert "Restarting worker" not in r.stderr and "Traceback" not in r.stderr, r.stderr[-3000:]

@@ -213,14 +213,14 @@ def test_the_key_is_identity_and_absent_means_off():
     """Identity, but only when on: off (the default, what orgdata did before the key) keeps the
     spec's hash, so rows rendered with it off carry the spec_hash they carried before."""
     assert "job.texture_max_side_px" not in EXECUTION_KEYS
-    assert ADDED_KEYS == {"job.texture_max_side_px": 0}
+    assert ADDED_KEYS["job.texture_max_side_px"] == 0
     assert SPEC.job.texture_max_side_px == 0
     on = dataclasses.replace(SPEC, job=dataclasses.replace(SPEC.job, texture_max_side_px=512))
     assert on.hash != SPEC.hash
     # the hash as computed without the key: sha256 of the identity keys' JSON
     d = SPEC.to_dict()
     d.pop("name")
-    for k in EXECUTION_KEYS | {"job.texture_max_side_px"}:
+    for k in EXECUTION_KEYS | set(ADDED_KEYS):  # every added key is at its default in SPEC
         sec, key = k.split(".")
         del d[sec][key]
     assert SPEC.hash == hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()

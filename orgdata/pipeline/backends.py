@@ -99,6 +99,20 @@ def shutdown() -> None:
 atexit.register(shutdown)
 
 
+def stop_local_restarts() -> None:
+    """Tell the local Dask cluster's nannies not to replace a worker that dies: a stopped run
+    kills its workers, and a nanny (an object in this process, not a process of its own that a
+    stop could freeze) would spawn a replacement that outlives the stop."""
+    entry = _LOCAL_DASK.get("cluster")
+    if entry is None:
+        return
+    for nanny in list(entry[1].workers.values()):
+        try:
+            nanny.close_gracefully(reason="orgdata-stop")
+        except Exception:  # noqa: BLE001 - best effort: the worker is killed either way
+            pass
+
+
 def forget_local_cluster() -> None:
     """Drop the local Dask cluster whose processes were killed (a stopped run): closing it
     would only wait on their timeouts. Its client is closed without waiting."""

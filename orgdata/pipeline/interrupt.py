@@ -158,6 +158,10 @@ def end_run_processes(backend: str, timeout_s: float = 5.0) -> list[int]:
     is released. The resource trackers stay: they exit as soon as this process does, after
     removing whatever is still registered with them."""
     t0 = time.monotonic()
+    if backend == "dask":  # before any worker dies: its nanny would replace it
+        from .backends import stop_local_restarts  # lazy: the backends load numpy and pyarrow
+
+        _bounded(stop_local_restarts, 1.0)
     before = descendants()
     tracker_pids = {pid for _, pid in _trackers()}
     workers = _freeze(before, tracker_pids)
