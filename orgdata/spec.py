@@ -127,6 +127,13 @@ class RenderSettings:
     shadow_scale: float = _key(0.5, lo=0.05, hi=1.0)
     #: OIDN on the shadow render's catcher pass (one pass, FAST prefilter; few samples speckle).
     shadow_denoise: bool = _key(True)
+    #: How the contact shadow is made: ``cycles`` the shadow-catcher render above; ``traced``
+    #: occlusion rays from the ground towards the view's lights and environment through the
+    #: object's triangles (orgdata.geometry.ground_shadow), at ``shadow_scale``, no second render.
+    shadow_method: str = _key("cycles", choices=("cycles", "traced"), added=True)
+    #: ``traced``: environment sample directions per view (each point or area light gets a
+    #: quarter of them, at least 4; a sun 4), shared by every ground pixel.
+    shadow_rays: int = _key(64, lo=1, hi=1 << 16, added=True)
 
 
 @dataclass(frozen=True)

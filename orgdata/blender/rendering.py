@@ -18,6 +18,7 @@ from ._bpy import capture_fds
 from . import world as _world
 from ..dataset.quality import LIT_ALBEDO_MIN, light_level
 from ..geometry.exposure import luminance, exposure_gain as _gain
+from ..geometry.ground_shadow import EnvironmentLight, contact_shadow, upsample_bilinear
 from .shadow_catcher import add_shadow_catcher
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -25,7 +26,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..spec import ExposureSpec, RenderSettings
 
 __all__ = ["RenderEnv", "RenderOutput", "blender_camera_matrix", "render_view", "setup_render",
-           "setup_camera", "setup_lights", "set_border", "exposure_gain", "render_contact_shadow", "light_level_of",
+           "setup_camera", "setup_lights", "set_border", "exposure_gain", "render_contact_shadow", "traced_contact_shadow",
+           "light_level_of",
            "save_passes"]
 
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
@@ -87,25 +89,6 @@ def _read_alpha(path: Path) -> np.ndarray:
     with OpenEXR.File(str(path), separate_channels=True) as f:
         ch = f.channels()
         return np.array(ch["A"].pixels, dtype=np.float32)
-
-
-def _upsample(img: np.ndarray, H: int, W: int) -> np.ndarray:
-    """Bilinear resize of ``img`` (h, w) to (H, W) with pixel centres aligned: output pixel
-    ``u`` samples input ``(u + ½)·w/W − ½`` (edges clamped)."""
-    h, w = img.shape
-    if (h, w) == (H, W):
-        return img
-
-    def axis(n_out, n_in):
-        x = np.clip((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5, 0, n_in - 1)
-        i0 = np.minimum(np.floor(x).astype(np.int64), max(n_in - 2, 0))
-        return i0, np.minimum(i0 + 1, n_in - 1), (x - i0).astype(np.float32)
-
-    y0, y1, fy = axis(H, h)
-    x0, x1, fx = axis(W, w)
-    top = img[y0][:, x0] * (1 - fx) + img[y0][:, x1] * fx
-    bot = img[y1][:, x0] * (1 - fx) + img[y1][:, x1] * fx
-    return top * (1 - fy)[:, None] + bot * fy[:, None]
 
 
 def enable_gpu(scene, backend: str) -> None:
@@ -269,10 +252,12 @@ def set_border(scene, box: tuple[int, int, int, int] | None) -> None:
 
 def render_view(scene, camera: Camera, lights, world_strength: float, settings: RenderSettings,
                 env: RenderEnv, want_depth: bool = False, hdri=None,
-                exposure: ExposureSpec | None = None, box: tuple[int, int, int, int] | None = None) -> RenderOutput:
+                exposure: ExposureSpec | None = None, box: tuple[int, int, int, int] | None = None,
+                tracer=None) -> RenderOutput:
     """Render ``scene`` (an object loaded) from ``camera``; see
     :meth:`~orgdata.blender.session.BlenderSession.render_view`. ``box``: the pixel rectangle
-    to render (:func:`set_border`; None: the whole frame)."""
+    to render (:func:`set_border`; None: the whole frame). ``tracer``: the loaded object's
+    :class:`~orgdata.geometry.tracer.Tracer` (``shadow_method = "traced"`` only)."""
     import bpy  # lazy: bpy, worker only
 
     # Setting the Cycles device and denoiser makes Cycles list its devices, which prints a
@@ -317,7 +302,10 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
     level = light_level_of(passes, gain) if cycles and passes is not None else float("nan")
     shadow = None
     if cycles and settings.contact_shadows:
-        shadow = render_contact_shadow(scene, settings, rgba, env)
+        if settings.shadow_method == "traced":
+            shadow = traced_contact_shadow(tracer, camera, lights, world_strength, scene.world, hdri, settings, rgba)
+        else:
+            shadow = render_contact_shadow(scene, settings, rgba, env)
     return RenderOutput(rgba=rgba, depth=depth, shadow_alpha=shadow, exposure_scale=gain, light_level=level)
 
 
@@ -428,8 +416,24 @@ def render_contact_shadow(scene, settings: RenderSettings, rgba: np.ndarray, env
          c.max_bounces, scene.view_layers[0].use_pass_z, c.denoising_prefilter, r.use_border) = saved
     s = _read_alpha(exr)
     H, W = rgba.shape[:2]
-    s = np.clip(_upsample(s, H, W), 0.0, 1.0)
+    s = np.clip(upsample_bilinear(s, H, W), 0.0, 1.0)
     a = rgba[..., 3].astype(np.float32) / 255.0
+    return (s * (1.0 - a)).astype(np.float32)
+
+
+def traced_contact_shadow(tracer, camera: Camera, lights, world_strength: float, world, hdri,
+                          settings: RenderSettings, rgba: np.ndarray) -> np.ndarray:
+    """The contact shadow without a second render (``shadow_method = "traced"``): the same
+    ``(1 - alpha) · s`` as :func:`render_contact_shadow`, with the density ``s`` traced through
+    the object's triangles towards the view's lights and its world (the environment map the
+    world shows, its strength and rotation; :func:`orgdata.geometry.ground_shadow.contact_shadow`)
+    at ``shadow_scale`` with ``shadow_rays`` environment directions."""
+    radiance = _world.environment_radiance(world) if hdri is not None else None
+    envl = EnvironmentLight(radiance, float(world_strength), float(hdri[1]) if hdri is not None else 0.0)
+    a = rgba[..., 3].astype(np.float32) / 255.0
+    rays = int(settings.shadow_rays)
+    s = contact_shadow(tracer, camera, lights, envl, scale=float(settings.shadow_scale), rays=rays,
+                       light_rays=max(4, rays // 4), alpha=a)
     return (s * (1.0 - a)).astype(np.float32)
 
 

@@ -20,6 +20,7 @@ import dataclasses
 
 from ..errors import SetupError
 from ..geometry.camera import image_bbox_px
+from ..geometry.tracer import Tracer
 from ..tempdirs import process_tmpdir
 from . import rendering
 from ._bpy import capture_fds as _capture_fds
@@ -65,6 +66,7 @@ class BlenderSession:
         self._saved_tmpdir = os.environ.get("TMPDIR")
         os.environ["TMPDIR"] = str(self._tmp)
         self._loaded: LoadedObject | None = None
+        self._shadow_tracer: Tracer | None = None
         self._job_tmp: Path | None = None
         self._views_of_object = 0
         #: Keep Cycles' synced scene between views of one object (benchmarks switch it off).
@@ -176,7 +178,7 @@ class BlenderSession:
                 if settings.denoise:  # OIDN is a separate library: check it loads too
                     scene.cycles.use_denoising = True
                     bpy.ops.render.render(write_still=False)
-                if settings.engine == "CYCLES" and settings.contact_shadows:
+                if settings.engine == "CYCLES" and settings.contact_shadows and settings.shadow_method == "cycles":
                     rendering.render_contact_shadow(scene, probe, np.zeros((height, width, 4), np.uint8), env)
         except Exception as e:
             msg = " ".join(str(e).split())[:400]
@@ -209,6 +211,7 @@ class BlenderSession:
         bpy.ops.wm.read_factory_settings(use_empty=True)
         bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
         self._loaded = None
+        self._shadow_tracer = None
         self._views_of_object = 0
 
     # ---------------------------------------------------------------------------------------
@@ -261,7 +264,8 @@ class BlenderSession:
         (LightSample list), a world of ``world_strength`` and ``settings``
         (orgdata.spec.RenderSettings). ``hdri``: ``(path, rotation_deg)`` of an environment map
         for the world (None: a uniform white world). With ``settings.contact_shadows`` the
-        output also has ``shadow_alpha`` (a second, shadow-catcher render). ``exposure`` (a
+        output also has ``shadow_alpha`` (a second, shadow-catcher render; with ``shadow_method =
+        "traced"`` occlusion rays through the object's triangles instead). ``exposure`` (a
         spec's ExposureSpec, mode ``median``): develop the image as if every light and the world
         were scaled by the factor that puts the object's median luminance in range
         (orgdata.geometry.exposure; one render)."""
@@ -272,8 +276,13 @@ class BlenderSession:
         box = None
         if settings.crop_to_object and settings.engine == "CYCLES":
             box = image_bbox_px(camera, self._loaded.triangles)
+        tracer = None
+        if settings.contact_shadows and settings.shadow_method == "traced" and settings.engine == "CYCLES":
+            if self._shadow_tracer is None:  # once per object: the triangles Cycles renders
+                self._shadow_tracer = Tracer(self._loaded.triangles)
+            tracer = self._shadow_tracer
         out = rendering.render_view(bpy.context.scene, camera, lights, world_strength, settings, self._env(),
-                                    want_depth=want_depth, hdri=hdri, exposure=exposure, box=box)
+                                    want_depth=want_depth, hdri=hdri, exposure=exposure, box=box, tracer=tracer)
         self._views_of_object += 1
         return out
 

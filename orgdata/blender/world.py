@@ -16,10 +16,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import SetupError
+from ..geometry.ground_shadow import EnvironmentLight
 
 __all__ = ["BUILTIN_HDRIS", "HDRI_SUFFIXES", "hdri_names", "resolve_hdri", "builtin_hdri_dir",
-           "apply_hdri", "clear_hdri", "check_hdris"]
+           "apply_hdri", "clear_hdri", "check_hdris", "environment_radiance"]
 
 #: The maps in Blender 5.0's ``datafiles/studiolights/world`` (CC0, Poly Haven).
 BUILTIN_HDRIS = ("city.exr", "courtyard.exr", "forest.exr", "interior.exr", "night.exr",
@@ -139,3 +142,29 @@ def clear_hdri(world) -> None:
     for lk in list(nt.links):
         if lk.to_socket == bg.inputs["Color"]:
             nt.links.remove(lk)
+
+
+_RADIANCE: dict[tuple[str, str], object] = {}
+
+
+def environment_radiance(world):
+    """The linear RGB pixels of the map the world's Environment Texture shows, ``(h, w, 3)``
+    float32, row 0 = the top (the zenith of an equirectangular map), averaged down to
+    :data:`orgdata.geometry.ground_shadow.ENV_MAP_WIDTH` columns; None when the world has no
+    map (a uniform world). Kept per process by image and file (a run draws from a few maps)."""
+    nt, bg = _background(world)
+    env = nt.nodes.get(_ENV)
+    if env is None or env.image is None or not any(lk.to_socket == bg.inputs["Color"] for lk in nt.links):
+        return None
+    img = env.image
+    key = (img.name, img.filepath)
+    px = _RADIANCE.get(key)
+    if px is None:
+        w, h = img.size
+        buf = np.empty(w * h * img.channels, np.float32)
+        img.pixels.foreach_get(buf)  # scene-linear floats, row 0 = the bottom
+        rgb = buf.reshape(h, w, img.channels)[::-1, :, :3]
+        if len(_RADIANCE) >= 16:  # a folder of many maps: keep the last few
+            _RADIANCE.clear()
+        px = _RADIANCE[key] = EnvironmentLight.reduced(rgb)
+    return px

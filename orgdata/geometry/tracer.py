@@ -215,6 +215,30 @@ class Tracer:
                 t[bad] = np.where(np.asarray(res["primID"]) >= 0, res["tfar"], np.nan)
         return t, prim
 
+    def occluded(self, origins: np.ndarray, directions: np.ndarray, tfar: np.ndarray) -> np.ndarray:
+        """Shadow rays: ``(n,)`` bool, True where the ray from ``origins`` (n, 3) along
+        ``directions`` (n, 3) hits a triangle before ``tfar`` (n,) (in the directions' units;
+        ``inf``: unbounded). Embree's occlusion query (any hit, float32)."""
+        n = len(origins)
+        if n == 0:
+            return np.zeros(0, dtype=bool)
+        o32 = (np.asarray(origins, dtype=np.float64) - self.origin).astype(np.float32)
+        d32 = np.asarray(directions, dtype=np.float32)
+        far = np.minimum(np.asarray(tfar, dtype=np.float64), 1e30).astype(np.float32)
+        threads = min(self.threads, max(1, n // 32768))
+        cuts = np.linspace(0, n, threads + 1).astype(int)
+
+        def part(i):
+            a, b = cuts[i], cuts[i + 1]
+            return self._scene.run(o32[a:b], d32[a:b], dists=far[a:b].copy(), query="OCCLUDED")
+
+        if threads <= 1:
+            res = part(0)
+        else:
+            with ThreadPoolExecutor(threads) as ex:
+                res = np.concatenate(list(ex.map(part, range(threads))))
+        return np.asarray(res) == 0  # embreex: 0 occluded, -1 free
+
     def coverage(self, camera: Camera, pad: int = 1) -> np.ndarray | None:
         """Conservative ``(H, W)`` mask of pixels whose centre can hit the object: the union of
         the projected triangles' pixel boxes (each grown by ``pad``), built with a 2D difference
