@@ -246,3 +246,25 @@ def test_paper_settings_before_issue_27_are_spec_keys(tmp_path):
     assert a.hash != b.hash
     with pytest.raises(Exception, match="crop_to_object"):
         load_spec(_write(tmp_path, BASE + "[render]\ncrop_to_object = \"yes\"\n", "c.toml"))
+
+
+def test_contact_shadow_method_defaults_to_the_cycles_render(tmp_path):
+    """``[render] shadow_method``: a spec without it (every spec before issue 27) makes the
+    contact shadow with the Cycles shadow-catcher render and keeps its hash; ``traced`` is
+    identity (another hash, as is another ``shadow_rays``); anything else is refused by name."""
+    assert RenderSettings().shadow_method == "cycles"
+    plain = load_spec(_write(tmp_path, BASE + "[render]\ncontact_shadows = true\n", "p.toml"))
+    assert plain.render.shadow_method == "cycles"
+    cyc = load_spec(_write(tmp_path, BASE + "[render]\ncontact_shadows = true\nshadow_method = \"cycles\"\n",
+                           "c.toml"))
+    assert cyc.hash == plain.hash and "shadow_method" not in cyc.identity()["render"]
+    tr = load_spec(_write(tmp_path, BASE + "[render]\ncontact_shadows = true\nshadow_method = \"traced\"\n",
+                          "t.toml"))
+    assert tr.render.shadow_method == "traced" and tr.hash != plain.hash
+    more = load_spec(_write(tmp_path, BASE + "[render]\ncontact_shadows = true\nshadow_method = \"traced\"\n"
+                            "shadow_rays = 128\n", "m.toml"))
+    assert more.hash != tr.hash
+    with pytest.raises(SpecError, match="shadow_method"):
+        load_spec(_write(tmp_path, BASE + "[render]\nshadow_method = \"raytraced\"\n", "b.toml"))
+    for name in ("preview", "test"):
+        assert load_spec(name).render.shadow_method == "cycles"
