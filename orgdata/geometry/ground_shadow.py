@@ -299,9 +299,39 @@ def contact_shadow(tracer, camera: Camera, lights, environment: EnvironmentLight
     g = P[gi]
     eps = 1e-5 * max(float(np.max(hi - lo)), 1e-6)
 
-    # every (ground point, sample) pair whose ray can meet the object's box
-    pair_pt, pair_src, pair_k = [], [], []
-    for si, s in enumerate(srcs):
+    # every (ground point, sample) pair whose ray can meet the object's box, traced in batches
+    lost = np.zeros((len(g), 3))
+    batch: list[tuple[_Samples, int, np.ndarray]] = []
+    queued = 0
+
+    def flush():
+        if not batch:
+            return
+        org = np.concatenate([g[idx] for _, _, idx in batch])
+        org[:, 2] += eps
+        dirs = np.empty_like(org)
+        far = np.full(len(org), np.inf)
+        off = 0
+        for s, k, idx in batch:
+            sl = slice(off, off + len(idx))
+            if s.dirs is not None:
+                dirs[sl] = s.dirs[k]
+            else:
+                vec = s.points[k] - org[sl]
+                dist = np.sqrt(np.einsum("ij,ij->i", vec, vec))
+                dirs[sl] = vec / dist[:, None]
+                far[sl] = dist * (1.0 - 1e-6)
+            off += len(idx)
+        blocked = tracer.occluded(org, dirs, far)
+        off = 0
+        for s, k, idx in batch:
+            b = idx[blocked[off:off + len(idx)]]
+            off += len(idx)
+            if len(b):  # idx holds each ground point once: a plain fancy-index add
+                lost[b] += s.rgb[k] if s.dirs is not None else _point_weight(s, k, g[b])[:, None]
+        batch.clear()
+
+    for s in srcs:
         n = len(s.dirs) if s.dirs is not None else len(s.points)
         for k in range(n):
             box = (_cast_box(lo, hi, direction=s.dirs[k]) if s.dirs is not None
@@ -314,51 +344,26 @@ def contact_shadow(tracer, camera: Camera, lights, environment: EnvironmentLight
                 idx = np.flatnonzero((g[:, 0] >= box[0]) & (g[:, 0] <= box[2]) & (g[:, 1] >= box[1])
                                      & (g[:, 1] <= box[3]))
             if len(idx):
-                pair_pt.append(idx)
-                pair_src.append(np.full(len(idx), si, np.int32))
-                pair_k.append(np.full(len(idx), k, np.int32))
-    dens = np.zeros(h * w, np.float32)
-    if not pair_pt:
-        return upsample_bilinear(dens.reshape(h, w), H, W)
-    pt = np.concatenate(pair_pt)
-    src = np.concatenate(pair_src)
-    kk = np.concatenate(pair_k)
-    org = g[pt] + np.array([0.0, 0.0, eps])
-    dirs = np.empty((len(pt), 3))
-    far = np.full(len(pt), np.inf)
-    for si, s in enumerate(srcs):
-        sel = src == si
-        if s.dirs is not None:
-            dirs[sel] = s.dirs[kk[sel]]
-        else:
-            vec = s.points[kk[sel]] - org[sel]
-            far[sel] = np.linalg.norm(vec, axis=1)
-            dirs[sel] = vec / far[sel][:, None]
-            far[sel] *= 1.0 - 1e-6
-    blocked = tracer.occluded(org, dirs, far)
-    pt, src, kk = pt[blocked], src[blocked], kk[blocked]
-    hit_pts = np.unique(pt)
-    if not len(hit_pts):
-        return upsample_bilinear(dens.reshape(h, w), H, W)
+                batch.append((s, k, idx))
+                queued += len(idx)
+                if queued >= 1 << 18:
+                    flush()
+                    queued = 0
+    flush()
 
-    # irradiance at the shadowed points: all of it, and the blocked part, per channel
-    m = len(hit_pts)
-    gp = g[hit_pts]
-    where = np.searchsorted(hit_pts, pt)
-    total = np.zeros((m, 3))
-    lost = np.zeros((m, 3))
-    for si, s in enumerate(srcs):
-        sel = src == si
-        if s.dirs is not None:
-            total += s.rgb.sum(axis=0)
-            np.add.at(lost, where[sel], s.rgb[kk[sel]])
-        else:
-            for k in range(len(s.points)):
-                e = _point_weight(s, k, gp)
-                total += e[:, None]
-                q = sel & (kk == k)
-                lost[where[q]] += e[where[q], None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.where(total > 0, lost / total, 0.0)
-    dens[gi[hit_pts]] = np.clip(frac.mean(axis=1), 0.0, 1.0)
+    # the irradiance at the shadowed points, all of it, per channel
+    dens = np.zeros(h * w, np.float32)
+    hit = np.flatnonzero(lost.any(axis=1))
+    if len(hit):
+        gp = g[hit]
+        total = np.zeros((len(hit), 3))
+        for s in srcs:
+            if s.dirs is not None:
+                total += s.rgb.sum(axis=0)
+            else:
+                for k in range(len(s.points)):
+                    total += _point_weight(s, k, gp)[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(total > 0, lost[hit] / total, 0.0)
+        dens[gi[hit]] = np.clip(frac.mean(axis=1), 0.0, 1.0)
     return np.clip(upsample_bilinear(dens.reshape(h, w), H, W), 0.0, 1.0).astype(np.float32)
