@@ -50,8 +50,7 @@ def agreement(ref: np.ndarray, m: np.ndarray) -> dict:
 
 
 def _cpu() -> float:
-    t = os.times()
-    return t.user + t.system
+    return time.process_time()  # every thread of this process (Cycles', Embree's), ns resolution
 
 
 def main():

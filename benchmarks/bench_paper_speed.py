@@ -3,7 +3,7 @@
 
 - **before**: the paper spec before issue 27 (32 spp + OIDN with prefilter NONE over the whole
   frame, the contact-shadow render at half size and 8 spp); the spec keys ``crop_to_object =
-  false``, ``samples = 32``, ``shadow_scale = 0.5`` reproduce it;
+  false``, ``samples = 32``, ``shadow_scale = 0.5``, ``shadow_method = "cycles"`` reproduce it;
 - **now**: `render_specs/paper.toml` as shipped.
 
 Both are rendered by `render_dataset` with one worker at 512² on the licensed test meshes plus
@@ -45,7 +45,7 @@ def before_spec(now):
     """The paper spec's render settings before issue 27 (from its git history)."""
     r = dataclasses.replace(now.render, samples=32, denoise=True, denoise_prefilter="NONE", denoise_quality="HIGH",
                             adaptive_threshold=0.0, light_tree=True, contact_shadows=True, shadow_samples=8,
-                            shadow_scale=0.5, shadow_denoise=True, crop_to_object=False)
+                            shadow_scale=0.5, shadow_denoise=True, crop_to_object=False, shadow_method="cycles")
     return dataclasses.replace(now, name="paper-before", render=r)
 
 

@@ -237,7 +237,9 @@ def test_paper_settings_before_issue_27_are_spec_keys(tmp_path):
     old = re.sub(r"(?m)^samples = \d+", "samples = 32", old)
     old = re.sub(r"(?m)^light_tree = \w+", "light_tree = true", old)
     old = re.sub(r"(?m)^shadow_scale = [\d.]+", "shadow_scale = 0.5", old)
+    old = re.sub(r'(?m)^shadow_method = "\w+"', 'shadow_method = "cycles"', old)
     before = load_spec(_write(tmp_path, old, "before.toml")).render
+    assert before.shadow_method == "cycles"
     assert (before.crop_to_object, before.samples, before.light_tree, before.shadow_scale) == (False, 32, True, 0.5)
     assert before.denoise_prefilter == "NONE" and before.shadow_samples == 8 and before.contact_shadows
     assert RenderSettings().crop_to_object is False  # a spec without the key renders the whole frame
