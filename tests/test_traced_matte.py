@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.blender
 bpy = pytest.importorskip("bpy")
 
 from orgdata.blender.world import resolve_hdri  # noqa: E402
@@ -17,7 +18,7 @@ from orgdata.spec import load_spec  # noqa: E402
 
 ASSETS = Path(__file__).parent / "assets"
 #: docs/render.md, "The traced contact shadow": the traced matte against a converged Cycles one.
-MEAN_ABS, P99_ABS, IOU_02, MASS = 0.015, 0.15, 0.7, (0.8, 1.2)
+MEAN_ABS, P99_ABS, IOU_02, MASS = 0.01, 0.12, 0.7, (0.85, 1.15)
 
 
 def _agree(ref, m):
