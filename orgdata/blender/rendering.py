@@ -303,6 +303,8 @@ def render_view(scene, camera: Camera, lights, world_strength: float, settings: 
     shadow = None
     if cycles and settings.contact_shadows:
         if settings.shadow_method == "traced":
+            if tracer is None:
+                raise ValueError("render_view: shadow_method = \"traced\" needs the loaded object's tracer")
             shadow = traced_contact_shadow(tracer, camera, lights, world_strength, scene.world, hdri, settings, rgba)
         else:
             shadow = render_contact_shadow(scene, settings, rgba, env)
