@@ -18,7 +18,7 @@ import numpy as np
 from .camera import Camera
 from .fields import up_at
 
-__all__ = ["Tracer", "TraceResult", "heights_from_depth", "bounding_sphere"]
+__all__ = ["Tracer", "TraceResult", "heights_from_depth", "bounding_sphere", "occlusion_query"]
 
 
 def bounding_sphere(triangles: np.ndarray) -> tuple[np.ndarray, float]:
@@ -133,6 +133,33 @@ def heights_from_depth(camera: Camera, u, v, depth, dtype=np.float64, feet: bool
     return ph, foot, ~behind & np.isfinite(k)
 
 
+def occlusion_query(scene, origin: np.ndarray, origins, directions, t_max=None, threads: int = 1) -> np.ndarray:
+    """Embree's occlusion query (any hit, float32) on an ``embreex`` ``scene`` whose vertices
+    are stored relative to ``origin``: ``(n,)`` bool, True where the ray from ``origins`` (n, 3)
+    along ``directions`` (n, 3) hits within ``(0, t_max]`` (scalar or ``(n,)``; None:
+    unbounded). Batches of ≥ 64k rays are split over ``threads`` threads."""
+    o32 = (np.asarray(origins, dtype=np.float64) - origin).astype(np.float32)
+    d32 = np.asarray(directions, dtype=np.float32)
+    n = len(o32)
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    far = None if t_max is None else np.broadcast_to(
+        np.minimum(np.asarray(t_max, dtype=np.float64), 1e30).astype(np.float32), (n,))
+    k = min(int(threads), max(1, n // 32768))
+    cuts = np.linspace(0, n, k + 1).astype(int)
+
+    def part(i):
+        a, b = cuts[i], cuts[i + 1]
+        return scene.run(o32[a:b], d32[a:b], dists=None if far is None else far[a:b].copy(), query="OCCLUDED")
+
+    if k <= 1:
+        res = part(0)
+    else:
+        with ThreadPoolExecutor(k) as ex:
+            res = np.concatenate(list(ex.map(part, range(k))))
+    return np.asarray(res) >= 0  # embreex: 0 occluded, -1 free
+
+
 class Tracer:
     """Embree scene over a triangle soup ``(n, 3, 3)`` in world coordinates (float64 kept for
     the exact re-intersection).
@@ -215,29 +242,11 @@ class Tracer:
                 t[bad] = np.where(np.asarray(res["primID"]) >= 0, res["tfar"], np.nan)
         return t, prim
 
-    def occluded(self, origins: np.ndarray, directions: np.ndarray, tfar: np.ndarray) -> np.ndarray:
+    def occluded(self, origins: np.ndarray, directions: np.ndarray, t_max=None) -> np.ndarray:
         """Shadow rays: ``(n,)`` bool, True where the ray from ``origins`` (n, 3) along
-        ``directions`` (n, 3) hits a triangle before ``tfar`` (n,) (in the directions' units;
-        ``inf``: unbounded). Embree's occlusion query (any hit, float32)."""
-        n = len(origins)
-        if n == 0:
-            return np.zeros(0, dtype=bool)
-        o32 = (np.asarray(origins, dtype=np.float64) - self.origin).astype(np.float32)
-        d32 = np.asarray(directions, dtype=np.float32)
-        far = np.minimum(np.asarray(tfar, dtype=np.float64), 1e30).astype(np.float32)
-        threads = min(self.threads, max(1, n // 32768))
-        cuts = np.linspace(0, n, threads + 1).astype(int)
-
-        def part(i):
-            a, b = cuts[i], cuts[i + 1]
-            return self._scene.run(o32[a:b], d32[a:b], dists=far[a:b].copy(), query="OCCLUDED")
-
-        if threads <= 1:
-            res = part(0)
-        else:
-            with ThreadPoolExecutor(threads) as ex:
-                res = np.concatenate(list(ex.map(part, range(threads))))
-        return np.asarray(res) == 0  # embreex: 0 occluded, -1 free
+        ``directions`` (n, 3) hits a triangle within ``(0, t_max]`` (in the directions' units;
+        a scalar or ``(n,)``; None: unbounded). :func:`occlusion_query` on this scene."""
+        return occlusion_query(self._scene, self.origin, origins, directions, t_max, self.threads)
 
     def coverage(self, camera: Camera, pad: int = 1) -> np.ndarray | None:
         """Conservative ``(H, W)`` mask of pixels whose centre can hit the object: the union of

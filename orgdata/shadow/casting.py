@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.camera import Camera
-from ..geometry.tracer import Tracer
+from ..geometry.tracer import Tracer, occlusion_query
 
 __all__ = ["OccluderScene", "Light", "light_direction", "ground_points", "hard_shadow", "soft_shadow",
            "reflection", "disc_samples", "image_window", "box_corners", "sample_colour", "premultiplied",
@@ -70,11 +70,7 @@ class OccluderScene:
 
     def occluded(self, origins, directions, t_max=None) -> np.ndarray:
         """Bool per ray: any hit within ``(0, t_max]`` (None = unbounded)."""
-        o = (np.asarray(origins, dtype=np.float64) - self.origin).astype(np.float32)
-        d = np.asarray(directions, dtype=np.float32)
-        dists = None if t_max is None else np.broadcast_to(
-            np.asarray(t_max, dtype=np.float32), (len(o),)).copy()
-        return np.asarray(self._scene.run(o, d, dists=dists, query="OCCLUDED")) >= 0
+        return occlusion_query(self._scene, self.origin, origins, directions, t_max)
 
 
 #: Glossy normal slopes are clipped at this many standard deviations (bounds the lobe).
