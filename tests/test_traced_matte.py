@@ -48,7 +48,7 @@ def test_traced_matte_agrees_with_the_cycles_render(blender_session, world):
     cyc = s.render_view(cam, lights, 0.8, dataclasses.replace(base, shadow_samples=256, shadow_scale=0.5,
                                                                shadow_denoise=False, shadow_method="cycles"), hdri=hdri)
     tr = s.render_view(cam, lights, 0.8, dataclasses.replace(base, shadow_method="traced", shadow_scale=0.5,
-                                                              shadow_rays=64), hdri=hdri)
+                                                              shadow_rays=128), hdri=hdri)
     plain = s.render_view(cam, lights, 0.8, dataclasses.replace(base, contact_shadows=False), hdri=hdri)
     assert np.array_equal(tr.rgba, plain.rgba) and np.array_equal(cyc.rgba, plain.rgba)
     sa, alpha = tr.shadow_alpha, tr.rgba[..., 3] / 255.0
@@ -60,5 +60,5 @@ def test_traced_matte_agrees_with_the_cycles_render(blender_session, world):
     assert (cyc.shadow_alpha > 0.2).sum() > 100  # a real shadow to compare
     assert mean <= MEAN_ABS and p99 <= P99_ABS and iou >= IOU_02 and MASS[0] <= mass <= MASS[1]
     again = s.render_view(cam, lights, 0.8, dataclasses.replace(base, shadow_method="traced", shadow_scale=0.5,
-                                                                 shadow_rays=64), hdri=hdri)
+                                                                 shadow_rays=128), hdri=hdri)
     assert np.array_equal(again.shadow_alpha, sa)  # the same view: the same matte
