@@ -4,7 +4,9 @@
 - **before**: the paper spec before issue 27 (32 spp + OIDN with prefilter NONE over the whole
   frame, the contact-shadow render at half size and 8 spp); the spec keys ``crop_to_object =
   false``, ``samples = 32``, ``shadow_scale = 0.5``, ``shadow_method = "cycles"`` reproduce it;
-- **now**: `render_specs/paper.toml` as shipped.
+- **now**: `render_specs/paper.toml` as shipped;
+- **now, Cycles shadow** (``--cycles-shadow``): paper.toml with ``shadow_method = "cycles"``, the
+  quarter-size shadow render instead of the traced matte (what the traced matte saves).
 
 Both are rendered by `render_dataset` with one worker at 512² on the licensed test meshes plus
 procedural shapes (environment maps plus lights, contact shadows and the exposure rule in
@@ -13,7 +15,7 @@ exposure, labels, encode, commit), images/min from the worker's own time. The pa
 scales the measured CPU seconds and bytes per view to the paper's 3.36M views. Writes
 docs/benchmarks/paper_speed.json.
 
-    .venv/bin/python benchmarks/bench_paper_speed.py [--objects 6] [--views 1] [--repeats 2]
+    .venv/bin/python benchmarks/bench_paper_speed.py [--objects 6] [--views 1] [--repeats 2] [--cycles-shadow]
 """
 from __future__ import annotations
 
@@ -67,6 +69,8 @@ def main():
     ap.add_argument("--objects", type=int, default=6)
     ap.add_argument("--views", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2, help="interleaved before/now pairs")
+    ap.add_argument("--cycles-shadow", action="store_true",
+                    help="also paper.toml with shadow_method = \"cycles\" (the shadow render instead of the traced matte)")
     args = ap.parse_args()
     rep = Report("paper_speed", "The paper spec end to end: before vs after issue 27",
                  description=__doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0])
@@ -83,9 +87,11 @@ def main():
     write_procedural_assets(src / "shapes", max(1, args.objects - len(names)), seed=5)
     now = load_spec("paper").with_overrides(views=args.views)
     before = before_spec(now)
+    # paper.toml with the contact shadow rendered by Cycles (quarter size), as before the traced matte
+    cycles_shadow = dataclasses.replace(now, render=dataclasses.replace(now.render, shadow_method="cycles"))
     rows, res = [], {}
     for k in range(args.repeats):
-        for label, spec in (("before", before), ("now", now)):
+        for label, spec in (("before", before), ("now", now), ("now, Cycles shadow", cycles_shadow))[:3 if args.cycles_shadow else 2]:
             tag = f"{label} ({k + 1})"
             r = run(src, tmp / f"{label}_{k}", spec)
             res.setdefault(label, []).append(r)
@@ -111,6 +117,11 @@ def main():
              f"{bpv['before'] / 1e3:.0f} → {bpv['now'] / 1e3:.0f} KB per view. At the paper's size "
              f"({PAPER_VIEWS:,} views) that is {hours['before']:,.0f} → {hours['now']:,.0f} CPU-hours and "
              f"{tb['before']:.2f} → {tb['now']:.2f} TB.")
+    if "now, Cycles shadow" in cpv:
+        c = cpv["now, Cycles shadow"]
+        rep.summary("the traced contact shadow end to end: CPU per view, paper.toml ÷ paper.toml with the Cycles "
+                    "shadow render", "< 1×", f"{cpv['now'] / c:.2f}× ({cpv['now']:.2f} vs {c:.2f} CPU s per view; "
+                    f"{c / cpv['before']:.2f}× before issue 27 with the shadow render)", met=cpv["now"] < c)
     rep.text("On a GPU node (Cycles OptiX/CUDA, not measurable here) we expect the same relative gain from "
              "`crop_to_object` (a border render is a device-independent Cycles feature: fewer pixels "
              "sampled and denoised) and from the smaller shadow render, but a smaller absolute share: on "
