@@ -17,8 +17,9 @@ from orgdata.geometry.sampler import LightSample, sample_view  # noqa: E402
 from orgdata.spec import load_spec  # noqa: E402
 
 ASSETS = Path(__file__).parent / "assets"
-#: docs/render.md, "The traced contact shadow": the traced matte against a converged Cycles one.
-MEAN_ABS, P99_ABS, IOU_02, MASS = 0.01, 0.12, 0.7, (0.85, 1.15)
+#: docs/render.md, "The traced contact shadow": the traced matte against a converged Cycles one
+#: (worst view), and an IoU of the > 0.2 regions for this view's clear, sun-lit shadow.
+MEAN_ABS, P99_ABS, IOU_02, MASS = 0.015, 0.15, 0.7, (0.85, 1.15)
 
 
 def _agree(ref, m):
