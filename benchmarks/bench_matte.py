@@ -129,7 +129,8 @@ def main():
                           flush=True)
     finally:
         session.close()
-    report(rows, args, traced, time.perf_counter() - t0).write()
+    rep = report(rows, args, traced, time.perf_counter() - t0)
+    rep.write()
 
 
 def _worst(sel: list[dict], key="") -> list:
