@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -129,6 +130,7 @@ def main():
                           flush=True)
     finally:
         session.close()
+        shutil.rmtree(tmp, ignore_errors=True)
     rep = report(rows, args, traced, time.perf_counter() - t0)
     rep.write()
 
