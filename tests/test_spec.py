@@ -238,8 +238,9 @@ def test_paper_settings_before_issue_27_are_spec_keys(tmp_path):
     old = re.sub(r"(?m)^light_tree = \w+", "light_tree = true", old)
     old = re.sub(r"(?m)^shadow_scale = [\d.]+", "shadow_scale = 0.5", old)
     old = re.sub(r"(?m)^exact_rim_alpha = true", "exact_rim_alpha = false", old)
+    old = re.sub(r'(?m)^shadow_method = "\w+"', 'shadow_method = "cycles"', old)
     before = load_spec(_write(tmp_path, old, "before.toml")).render
-    assert before.exact_rim_alpha is False
+    assert before.exact_rim_alpha is False and before.shadow_method == "cycles"
     assert (before.crop_to_object, before.samples, before.light_tree, before.shadow_scale) == (False, 32, True, 0.5)
     assert before.denoise_prefilter == "NONE" and before.shadow_samples == 8 and before.contact_shadows
     assert RenderSettings().crop_to_object is False  # a spec without the key renders the whole frame
@@ -263,3 +264,25 @@ def test_exact_rim_alpha_is_an_added_spec_key(tmp_path):
     assert "exact_rim_alpha" not in json.dumps(plain.identity())
     with pytest.raises(Exception, match="exact_rim_alpha"):
         load_spec(_write(tmp_path, BASE + "[render]\nexact_rim_alpha = 1\n", "bad.toml"))
+
+
+def test_contact_shadow_method_defaults_to_the_cycles_render(tmp_path):
+    """``[render] shadow_method``: a spec without it (every spec before issue 27) makes the
+    contact shadow with the Cycles shadow-catcher render and keeps its hash; ``traced`` is
+    identity (another hash, as is another ``shadow_rays``); anything else is refused by name."""
+    assert RenderSettings().shadow_method == "cycles"
+    plain = load_spec(_write(tmp_path, BASE + "[render]\ncontact_shadows = true\n", "p.toml"))
+    assert plain.render.shadow_method == "cycles"
+    cyc = load_spec(_write(tmp_path, BASE + "[render]\ncontact_shadows = true\nshadow_method = \"cycles\"\n",
+                           "c.toml"))
+    assert cyc.hash == plain.hash and "shadow_method" not in cyc.identity()["render"]
+    tr = load_spec(_write(tmp_path, BASE + "[render]\ncontact_shadows = true\nshadow_method = \"traced\"\n",
+                          "t.toml"))
+    assert tr.render.shadow_method == "traced" and tr.hash != plain.hash
+    more = load_spec(_write(tmp_path, BASE + "[render]\ncontact_shadows = true\nshadow_method = \"traced\"\n"
+                            "shadow_rays = 128\n", "m.toml"))
+    assert more.hash != tr.hash
+    with pytest.raises(SpecError, match="shadow_method"):
+        load_spec(_write(tmp_path, BASE + "[render]\nshadow_method = \"raytraced\"\n", "b.toml"))
+    for name in ("preview", "test"):
+        assert load_spec(name).render.shadow_method == "cycles"

@@ -181,7 +181,7 @@ class BlenderSession:
                 if settings.denoise:  # OIDN is a separate library: check it loads too
                     scene.cycles.use_denoising = True
                     bpy.ops.render.render(write_still=False)
-                if settings.engine == "CYCLES" and settings.contact_shadows:
+                if settings.engine == "CYCLES" and settings.contact_shadows and settings.shadow_method == "cycles":
                     rendering.render_contact_shadow(scene, probe, np.zeros((height, width, 4), np.uint8), env)
         except Exception as e:
             msg = " ".join(str(e).split())[:400]
@@ -268,7 +268,8 @@ class BlenderSession:
         (LightSample list), a world of ``world_strength`` and ``settings``
         (orgdata.spec.RenderSettings). ``hdri``: ``(path, rotation_deg)`` of an environment map
         for the world (None: a uniform white world). With ``settings.contact_shadows`` the
-        output also has ``shadow_alpha`` (a second, shadow-catcher render). ``exposure`` (a
+        output also has ``shadow_alpha`` (a second, shadow-catcher render; with ``shadow_method =
+        "traced"`` occlusion rays through the object's triangles instead). ``exposure`` (a
         spec's ExposureSpec, mode ``median``): develop the image as if every light and the world
         were scaled by the factor that puts the object's median luminance in range
         (orgdata.geometry.exposure; one render)."""
@@ -279,10 +280,11 @@ class BlenderSession:
         box = None
         if settings.crop_to_object and settings.engine == "CYCLES":
             box = image_bbox_px(camera, self._loaded.triangles)
-        rim = self._object_tracer if settings.exact_rim_alpha and settings.engine == "CYCLES" else None
+        rim = settings.exact_rim_alpha and settings.engine == "CYCLES"
+        traced = settings.contact_shadows and settings.shadow_method == "traced" and settings.engine == "CYCLES"
         out = rendering.render_view(bpy.context.scene, camera, lights, world_strength, settings, self._env(),
                                     want_depth=want_depth, hdri=hdri, exposure=exposure, box=box,
-                                    rim_tracer=rim)
+                                    tracer=self._object_tracer if rim or traced else None)
         self._views_of_object += 1
         return out
 
