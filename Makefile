@@ -4,9 +4,12 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
-# The suite runs on every core (pytest-xdist; PYTEST_WORKERS=0: in one process). conftest.py keeps
-# each test file on one worker (its module fixtures are built once) unless it lists it as safe to split.
-PYTEST_WORKERS ?= auto
+# The suite runs one pytest-xdist worker per core plus one (PYTEST_WORKERS=0: in one process):
+# many tests wait on processes they start (kills, engines, signals), and the extra worker fills
+# that idle core time; at most 8, for memory (each worker may hold a Blender session).
+# conftest.py keeps each test file on one worker (its module fixtures are built once) unless it
+# lists it as safe to split.
+PYTEST_WORKERS ?= $(shell $(PY) -c "import os; print(min((os.cpu_count() or 1) + 1, 8))")
 PYTEST_PARALLEL := -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 DEMO_OUT ?= demo-out
 # The train extra takes a torch range; this build goes in first so pip keeps it (the CPU wheel

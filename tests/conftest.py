@@ -29,7 +29,7 @@ Rules enforced here:
   missing (``pytest.importorskip``) fails instead of passing as "skipped" (:func:`required_skip`).
 - ``make test-fast`` (``-m "not slow"``) is the inner loop; ``make test`` runs everything.
 - One OpenMP/BLAS thread per test process and per process a test starts (:data:`THREAD_CAPS`,
-  unless the caller's environment sets them): xdist already runs one worker per core, and a
+  unless the caller's environment sets them): xdist already runs a worker per core, and a
   second torch thread on a busy core spin-waits (a 10-step tiny training took 47 CPU-s with two
   threads beside another worker, 14 CPU-s with one). Results do not depend on it.
 
@@ -94,7 +94,7 @@ def pytest_make_collect_report(collector):
     _fail_required_skip(outcome.get_result())
 
 
-# --- one thread per process: xdist keeps every core busy ----------------------------------------
+# --- one thread per process: xdist's workers keep every core busy ------------------------------
 
 #: Thread-pool sizes every test process (and what it starts) gets, unless already set.
 THREAD_CAPS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
