@@ -155,8 +155,54 @@ def test_doc_commands_run_as_written(doc, tmp_path, request):
                            capture_output=True, text=True, timeout=1200)
         assert r.returncode == 0, (f"{doc.relative_to(ROOT)}:{line}: block failed (exit {r.returncode})\n"
                                    f"{body}\n--- stdout ---\n{r.stdout[-3000:]}\n--- stderr ---\n{r.stderr[-3000:]}")
-        assert "Traceback (most recent call last)" not in r.stdout + r.stderr, \
+        assert not tracebacks(r.stdout + r.stderr), \
             f"{doc.relative_to(ROOT)}:{line}: a traceback in the output\n{body}\n{r.stderr[-3000:]}"
+
+
+#: The prefix Ray puts on a line its worker process forwards to the driver: ``(Name pid=N)``,
+#: coloured or not, optionally with ``, ip=...``.
+_RAY_FORWARDED = re.compile(r"^(?:\x1b\[\d+m)?\(([\w:.-]+ )?pid=(\d+)(?:, ip=[\d.]+)?\)(?:\x1b\[0m)? ?")
+
+
+def tracebacks(text: str) -> list[str]:
+    """The tracebacks in ``text`` a reader of the docs must never see: every one, except one
+    that a Ray worker forwards from Ray's own code (its lines carry Ray's ``(Name pid=N)``
+    prefix and no frame is orgdata's), e.g. Ray Data's ``InterruptedError`` from a ListFiles
+    actor's thread when a dataset read ends while it is still signalling (Ray's race, seen
+    under load). A block's own error still fails it by its exit status."""
+    lines, out, i = text.splitlines(), [], 0
+    while i < len(lines):
+        if "Traceback (most recent call last)" not in lines[i]:
+            i += 1
+            continue
+        m = _RAY_FORWARDED.match(lines[i])
+        block = [lines[i]]
+        i += 1
+        while i < len(lines):
+            rest = _RAY_FORWARDED.sub("", lines[i]) if m else lines[i]
+            if m and (_RAY_FORWARDED.match(lines[i]) or [None, None, None])[2] != m.group(2):
+                break  # another process's line: this traceback's lines have ended
+            block.append(lines[i])
+            i += 1
+            if rest and not rest.startswith((" ", "\t")):
+                break  # the exception line ends a traceback
+        if not (m and not any("orgdata" in b for b in block)):
+            out.append("\n".join(block))
+    return out
+
+
+def test_tracebacks_ignores_only_rays_own_forwarded_ones():
+    ray_own = ("\x1b[36m(ListFiles pid=32194)\x1b[0m Traceback (most recent call last):\n"
+               "\x1b[36m(ListFiles pid=32194)\x1b[0m   File \"/x/site-packages/ray/data/util.py\", line 1097, in put\n"
+               "\x1b[36m(ListFiles pid=32194)\x1b[0m     raise InterruptedError()\n"
+               "\x1b[36m(ListFiles pid=32194)\x1b[0m InterruptedError\n")
+    ours = ("(MapBatches pid=7) Traceback (most recent call last):\n"
+            "(MapBatches pid=7)   File \"/x/orgdata/dataset/reader.py\", line 3, in get\n"
+            "(MapBatches pid=7) KeyError: 'rgb'\n")
+    driver = "Traceback (most recent call last):\n  File \"/x/ray/data/util.py\", line 1\nValueError: x\n"
+    assert tracebacks("ok\n" + ray_own + "done\n") == []
+    assert len(tracebacks(ray_own + ours)) == 1 and "orgdata" in tracebacks(ray_own + ours)[0]
+    assert len(tracebacks(driver)) == 1 and len(tracebacks(ray_own + driver)) == 1
 
 
 def test_skip_markers_are_parsed():
