@@ -47,7 +47,8 @@ def before_spec(now):
     """The paper spec's render settings before issue 27 (from its git history)."""
     r = dataclasses.replace(now.render, samples=32, denoise=True, denoise_prefilter="NONE", denoise_quality="HIGH",
                             adaptive_threshold=0.0, light_tree=True, contact_shadows=True, shadow_samples=8,
-                            shadow_scale=0.5, shadow_denoise=True, crop_to_object=False, shadow_method="cycles")
+                            shadow_scale=0.5, shadow_denoise=True, crop_to_object=False, shadow_method="cycles",
+                            exact_rim_alpha=False)
     return dataclasses.replace(now, name="paper-before", render=r)
 
 
