@@ -68,9 +68,10 @@ class BlenderSession:
         self._loaded: LoadedObject | None = None
         self._job_tmp: Path | None = None
         self._views_of_object = 0
-        #: Embree scene of the loaded object's triangles for ``exact_rim_alpha``: the one
-        #: :meth:`share_tracer` offers, or built at the object's first view that needs it.
-        self._rim_tracer: Tracer | None = None
+        #: Embree scene of the loaded object's triangles for ``exact_rim_alpha`` and the traced
+        #: contact shadow: the one :meth:`share_tracer` offers, or built at the object's first
+        #: view that needs it.
+        self._tracer: Tracer | None = None
         self._tracer_source: Callable[[], Tracer] | None = None
         #: Keep Cycles' synced scene between views of one object (benchmarks switch it off).
         self.use_persistent_data = True
@@ -215,7 +216,7 @@ class BlenderSession:
         bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
         self._loaded = None
         self._views_of_object = 0
-        self._rim_tracer = None
+        self._tracer = None
         self._tracer_source = None
 
     # ---------------------------------------------------------------------------------------
@@ -291,16 +292,17 @@ class BlenderSession:
     def share_tracer(self, source: Callable[[], Tracer]) -> None:
         """Use the tracer ``source()`` returns (a :class:`~orgdata.geometry.tracer.Tracer` of
         the loaded object's triangles, e.g. the labels' one, being built on another thread) for
-        ``exact_rim_alpha`` instead of building a second one; called after :meth:`load_object`,
+        ``exact_rim_alpha`` and ``shadow_method = "traced"`` instead of building a second one; called after :meth:`load_object`,
         it holds until the next load. ``source`` is called only once a render needs it."""
         self._tracer_source = source
 
     def _object_tracer(self) -> Tracer:
-        """The loaded object's tracer for the exact rim alpha (see :meth:`share_tracer`)."""
-        if self._rim_tracer is None:
-            self._rim_tracer = (self._tracer_source() if self._tracer_source is not None
-                                else Tracer(self._loaded.triangles))
-        return self._rim_tracer
+        """The loaded object's tracer for the exact rim alpha and the traced contact shadow (see
+        :meth:`share_tracer`)."""
+        if self._tracer is None:
+            self._tracer = (self._tracer_source() if self._tracer_source is not None
+                            else Tracer(self._loaded.triangles))
+        return self._tracer
 
     def close(self) -> None:
         """Free the scene and temporary files (the bpy module itself stays loaded)."""

@@ -198,28 +198,27 @@ class Tracer:
         TriangleMesh(scene=self._scene, vertices=local, indices=faces)
 
     # low level ------------------------------------------------------------------------------
-    def _run(self, origins32: np.ndarray, directions32: np.ndarray, output=None, query: str = "INTERSECT"):
+    def _run(self, origins32: np.ndarray, directions32: np.ndarray, output=None):
         """Embree query, split over threads for large batches (embreex releases the GIL)."""
         n = len(origins32)
         threads = min(self.threads, max(1, n // 32768))
         if threads <= 1:
-            return self._scene.run(origins32, directions32, output=output, query=query)
+            return self._scene.run(origins32, directions32, output=output)
 
         cuts = np.linspace(0, n, threads + 1).astype(int)
         with ThreadPoolExecutor(threads) as ex:
             parts = list(ex.map(lambda i: self._scene.run(origins32[cuts[i]:cuts[i + 1]],
                                                           directions32[cuts[i]:cuts[i + 1]],
-                                                          output=output, query=query), range(threads)))
+                                                          output=output), range(threads)))
         if output is None:
             return np.concatenate(parts)
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def any_hits(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """``(n,)`` bool: whether each ray ``origins + t · directions`` (``(n, 3)`` world, t > 0)
-        hits any triangle (Embree's occlusion query: no nearest hit, no distance)."""
-        o32 = (np.asarray(origins, dtype=np.float64) - self.origin).astype(np.float32)
-        d32 = np.asarray(directions, dtype=np.float64).astype(np.float32)
-        return np.asarray(self._run(o32, d32, query="OCCLUDED")) >= 0
+        hits any triangle (Embree's occlusion query: no nearest hit, no distance); :meth:`occluded`
+        without a bound."""
+        return self.occluded(origins, directions)
 
     def first_hits(self, origins: np.ndarray, directions: np.ndarray):
         """Nearest hit per ray. Returns ``(t, prim)``: distance along ``directions`` (in their

@@ -110,7 +110,8 @@ class Renderer(abc.ABC):
     def share_tracer(self, source: Callable[[], Tracer]) -> None:
         """Offer the loaded object's label tracer (``source()`` returns it once the worker's
         side thread has built it) to a renderer that traces the same triangles itself (the
-        Blender renderer's ``exact_rim_alpha``), so it builds no second Embree scene."""
+        Blender renderer's ``exact_rim_alpha`` and traced contact shadow), so it builds no second
+        Embree scene."""
 
     @abc.abstractmethod
     def end_object(self) -> None:

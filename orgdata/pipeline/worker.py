@@ -333,7 +333,7 @@ def render_object(task: ObjectTask) -> ObjectResult:
         shift_px = _misalign_px(task.object_id)
         side = ThreadPoolExecutor(1)
         tracer_job = side.submit(_tracer_and_facts, task, mesh)
-        renderer.share_tracer(lambda: tracer_job.result()[0])  # exact_rim_alpha traces the same triangles
+        renderer.share_tracer(lambda: tracer_job.result()[0])  # rim alpha, traced shadow: same triangles
 
         def label_job(cam, v):
             ts = time.perf_counter()
