@@ -149,21 +149,14 @@ def _pad_bounds(tracer: Tracer, rel: float = 1e-3) -> np.ndarray:
     return np.stack([lo - pad, hi + pad])
 
 
-def _occluded(tracer: Tracer, origins, dirs, t_max=None) -> np.ndarray:
+def _occluded(tracer: Tracer | OccluderScene, origins, dirs, t_max=None) -> np.ndarray:
     """Bool per ray: the mesh is hit within ``(0, t_max]`` (``t_max`` None = anywhere ahead)."""
     out = np.zeros(len(origins), dtype=bool)
     cand = _box_candidates(origins, dirs, _pad_bounds(tracer),
                            None if t_max is None else t_max)
-    if cand.any() and hasattr(tracer, "occluded"):
+    if cand.any():
         tm = None if t_max is None else (t_max[cand] if np.ndim(t_max) else t_max)
         out[cand] = tracer.occluded(origins[cand], dirs[cand], tm)
-    elif cand.any():
-        t, prim = tracer.first_hits(origins[cand], dirs[cand])
-        hit = prim >= 0
-        if t_max is not None:
-            tm = t_max[cand] if np.ndim(t_max) else t_max
-            hit &= t <= tm
-        out[cand] = hit
     return out
 
 
