@@ -10,7 +10,11 @@
 Both environments install the wheel that ``pip wheel`` builds once from a clean copy of the
 checkout (``pip install WHEEL[extras]``, non-editable: what a registry serves), side by side; the
 install times are printed (``pytest -s``) for the docs. pip runs with ``--no-compile``: byte-compiling
-torch, scipy and pyarrow was half of the install's CPU time, and Python compiles what it imports."""
+torch, scipy and pyarrow was half of the install's CPU time, and Python compiles what it imports —
+and caches it, as on a user's machine: the environments' processes run without
+``PYTHONDONTWRITEBYTECODE`` (which a container image may set), so the first import of torch and
+transformers writes their bytecode and the later processes read it (a 2-step training took 12
+CPU-s without the cache, 4.5 with it)."""
 from __future__ import annotations
 
 import json
@@ -53,6 +57,12 @@ ROW = "spot/spot.obj:0"
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
+def _venv_env() -> dict[str, str]:
+    """The environment of the venvs' processes: no ``PYTHONPATH`` (a checkout there reads as
+    installed) and bytecode cached as a user's machine caches it (see the module docstring)."""
+    return {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONDONTWRITEBYTECODE")}
+
+
 def _run(args, **kw):
     return subprocess.run([str(a) for a in args], capture_output=True, text=True, **kw)
 
@@ -61,15 +71,13 @@ def _make_venv(python: str, where: Path, steps: list[list[str]]) -> subprocess.P
     """Start creating a venv at ``where`` and running ``pip install`` steps in it (a shell chain)."""
     pip = f"{where}/bin/python -m pip install -q --no-input --no-compile"
     chain = [f"{python} -m venv {where}"] + [f"{pip} {' '.join(s)}" for s in steps]
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # a checkout there reads as installed
     return subprocess.Popen(["bash", "-c", " && ".join(chain)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, env=env)
+                            stderr=subprocess.STDOUT, text=True, env=_venv_env())
 
 
 def _wheel(src: Path, out: Path) -> Path:
     """The orgdata wheel of checkout copy ``src``, built once for both environments."""
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    r = _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-input", "--no-deps", "-w", out, src], env=env,
+    r = _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-input", "--no-deps", "-w", out, src], env=_venv_env(),
              timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     (wheel,) = out.glob("orgdata-*.whl")
@@ -108,7 +116,7 @@ def _versions(venv: Path, *mods: str) -> dict:
             f"for m in {list(mods)!r}:\n"
             "    try:\n        out[m] = importlib.import_module(m).__version__\n"
             "    except ImportError:\n        out[m] = None\nprint(json.dumps(out))")
-    r = _run([venv / "bin" / "python", "-c", code], check=True)
+    r = _run([venv / "bin" / "python", "-c", code], check=True, env=_venv_env())
     return json.loads(r.stdout)
 
 
@@ -127,8 +135,7 @@ def _test_views(ds) -> int:
 
 
 def _orgdata(venv: Path, *args, cwd):
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    env["MPLBACKEND"] = "Agg"
+    env = {**_venv_env(), "MPLBACKEND": "Agg"}
     return _run([venv / "bin" / "orgdata", *args], cwd=cwd, env=env, timeout=900)
 
 
@@ -140,7 +147,7 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     pipl = _run([venv / "bin" / "python", "-m", "pip", "list", "--format=json"], check=True).stdout
     assert not [p["name"] for p in json.loads(pipl) if p["name"].startswith("nvidia-")]
     where = _run([venv / "bin" / "python", "-c", "import orgdata; print(orgdata.__file__)"], cwd=tmp_path,
-                 env={k: x for k, x in os.environ.items() if k != "PYTHONPATH"}).stdout
+                 env=_venv_env()).stdout
     assert where.startswith(str(venv)), where  # the installed copy, not the checkout
 
     r = _orgdata(venv, "train", "--data", dataset, "--config", "tiny", "--out", "run", "--steps", "2",
@@ -160,7 +167,7 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     # the low end of the transformers range trains too (torch's low end is a CUDA download on PyPI)
     low = _run([venv / "bin" / "python", "-m", "pip", "install", "-q", "--no-input", "--no-compile",
                 f"transformers=={TRANSFORMERS_LOW}"],
-               env={k: x for k, x in os.environ.items() if k != "PYTHONPATH"}, timeout=900)
+               env=_venv_env(), timeout=900)
     assert low.returncode == 0, low.stdout[-2000:] + low.stderr[-2000:]
     assert _versions(venv, "transformers")["transformers"] == TRANSFORMERS_LOW
     r = _orgdata(venv, "train", "--data", dataset, "--config", "tiny", "--out", "run_low", "--steps", "2",
