@@ -89,6 +89,13 @@ def write_shapes(folder: str | Path, names=SHAPES, y_up: bool = True) -> list[Pa
     return [write_obj(shape(n), folder / f"{n}.obj", y_up=y_up) for n in names]
 
 
+#: The DDP tests' training config (conftest's ``ddp_reference``; tests/test_model_ddp.py and
+#: tests/test_train_signals.py): one global batch of 4, checkpoints every 4 steps.
+DDP_STEPS = 16
+DDP_CONFIG = {"base": "tiny", "steps": DDP_STEPS, "batch_size": 4, "size": 32, "workers": 0, "log_every": 1,
+              "val_every": 8, "val_batches": 1, "ckpt_every": 4, "seed": 3, "device": "cpu", "lr": 1e-3}
+
+
 def build_once(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:
     """``build(folder)`` once per test session, also when pytest-xdist runs it in several worker
     processes: the first worker to ask builds it under a file lock in the session's shared

@@ -16,6 +16,8 @@ those marked *shared* once per whole run, across workers, through ``_support.bui
   session) with bucket ``_support.BUCKET``; yields a pyarrow S3 filesystem. The environment is
   restored after the module; keys written by one module stay in the bucket (use your own prefix).
 - ``one_torch_thread`` (module): one torch intra-op thread for a module.
+- ``ddp_reference`` (session, shared): training shards, a config and the uninterrupted
+  ``orgdata train --nproc 2`` run on them, for the DDP tests. Read only.
 
 Helpers (``from _support import ...``): ``write_spec(path, shard_max_bytes=60000)`` /
 ``spec_text(...)`` (a built-in spec with some settings changed), ``write_shapes(folder)``
@@ -34,8 +36,9 @@ Rules enforced here:
   threads beside another worker, 14 CPU-s with one). Results do not depend on it.
 
 To rebalance :data:`SLOW_FIRST`, run with ``PYTEST_TIMELINE=FILE``: each test process appends one
-JSON line per test to FILE (worker, test id, start and end time, CPU seconds of the process and of
-its finished children), which shows the CPU each test costs and when each worker sat idle.
+JSON line per test to FILE (worker, its pid, test id, start and end time, CPU seconds of the
+process and of its finished children), which shows the CPU each test costs and when each worker
+sat idle (the pid ties the processes a test started, in process accounting, to the test).
 """
 from __future__ import annotations
 
@@ -50,7 +53,7 @@ from pathlib import Path
 
 import pytest
 
-from _support import BUCKET, build_once, write_shapes
+from _support import BUCKET, DDP_CONFIG, build_once, write_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -100,9 +103,36 @@ def pytest_make_collect_report(collector):
 THREAD_CAPS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+#: Dask's housekeeping cadence in every Dask process a test starts (unless the caller's
+#: environment sets it): a module's scheduler and workers idle for minutes between its tests,
+#: and by default each wakes 50 times a second (the event-loop tick) and samples memory 10 times
+#: a second; an idle scheduler, nanny and worker took 2.2 CPU-s per 30 s with the defaults and
+#: 0.24 with these. Only monitoring changes: heartbeats, retries and worker deaths do not.
+DASK_CALM = {
+    "DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL": "1s",
+    "DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL": "5s",
+    "DASK_DISTRIBUTED__WORKER__MEMORY__MONITOR_INTERVAL": "1s",
+    "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False",
+}
+
+
 def pytest_configure(config):
     for name in THREAD_CAPS:
         os.environ.setdefault(name, "1")
+    for name, value in DASK_CALM.items():
+        os.environ.setdefault(name, value)
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        _compile_package()
+
+
+def _compile_package() -> None:
+    """Write the package's bytecode once, before any test process starts: the suite starts
+    hundreds of ``python -m orgdata`` processes and render workers, and where the environment
+    sets ``PYTHONDONTWRITEBYTECODE`` (container images do) none of them would cache what it
+    compiles, so each would compile the package again (0.2 CPU-s a process)."""
+    import compileall
+
+    compileall.compile_dir(str(ROOT / "orgdata"), quiet=1, workers=1)
 
 
 # --- a timeline of the run, for balancing (PYTEST_TIMELINE) -----------------------------------
@@ -118,7 +148,7 @@ def pytest_runtest_protocol(item, nextitem):
     t0, c0 = time.time(), _cpu_s()
     yield
     if path:
-        line = {"worker": os.environ.get("PYTEST_XDIST_WORKER", "main"), "test": item.nodeid,
+        line = {"worker": os.environ.get("PYTEST_XDIST_WORKER", "main"), "pid": os.getpid(), "test": item.nodeid,
                 "start": round(t0, 3), "end": round(time.time(), 3), "cpu_s": round(_cpu_s() - c0, 3)}
         with open(path, "a", encoding="utf-8") as f:
             f.write(json.dumps(line) + "\n")
@@ -237,6 +267,28 @@ def quickstart(tmp_path_factory) -> Path:
     """The README quick start's outputs (``my-dataset/``, ``run/``, ``pred/``; module docstring),
     made once per run."""
     return build_once(tmp_path_factory, "quickstart", _build_quickstart) / "out"
+
+
+def _build_ddp_reference(base):
+    from orgdata.model._testdata import write_shards
+
+    write_shards(base / "data", [f"d-{i}" for i in range(8)], views=2, size=32, row_group_size=4)
+    (base / "c.json").write_text(json.dumps(DDP_CONFIG))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("WORLD_SIZE", None)
+    r = subprocess.run([sys.executable, "-m", "orgdata", "train", "--data", str(base / "data"), "--config",
+                        str(base / "c.json"), "--out", str(base / "ddp"), "--nproc", "2"], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.fixture(scope="session")
+def ddp_reference(tmp_path_factory) -> Path:
+    """``data/`` (8 objects × 2 views of 32² shards), ``c.json`` (``_support.DDP_CONFIG``) and ``ddp/``,
+    the run of ``orgdata train --nproc 2`` (which launches torchrun) to the end: the
+    uninterrupted job the DDP tests compare with, made once per run (three torch processes
+    each importing torch and transformers: ~28 CPU-s). Read only."""
+    return build_once(tmp_path_factory, "ddp_reference", _build_ddp_reference)
 
 
 @pytest.fixture

@@ -13,31 +13,23 @@ import time
 
 import numpy as np
 import pytest
+from _support import DDP_STEPS
 
 torch = pytest.importorskip("torch")
 pytestmark = [pytest.mark.torch, pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
-from orgdata.model._testdata import write_shards  # noqa: E402
 from orgdata.model.distributed import free_port  # noqa: E402
 from orgdata.model.train import latest_checkpoint, load_checkpoint, load_config, train  # noqa: E402
 
-STEPS = 16
-CONFIG = {"base": "tiny", "steps": STEPS, "batch_size": 4, "size": 32, "workers": 0, "log_every": 1,
-          "val_every": 8, "val_batches": 1, "ckpt_every": 4, "seed": 3, "device": "cpu", "lr": 1e-3}
-#: Tolerances of the 2-process losses against 1 process. The arithmetic is the same in another
-#: order (half batches, partial sums), so they agree to float rounding at first (step 1: ~1e-7
-#: relative); AdamW's first steps (update ≈ lr · sign(g)) then amplify rounding for near-zero
-#: gradients, and the two trajectories drift apart slowly (measured: 3e-5 by step 4, ~1e-3 later).
+STEPS = DDP_STEPS
 K, RTOL_K = 4, 1e-4
 RTOL_RUN = 1e-2
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ddp")
-    write_shards(root / "data", [f"d-{i}" for i in range(8)], views=2, size=32, row_group_size=4)
-    (root / "c.json").write_text(json.dumps(CONFIG))
-    return root
+def setup(ddp_reference):
+    """conftest's shared DDP data and config (read only: runs write into ``tmp_path``)."""
+    return ddp_reference
 
 
 def _env():
@@ -61,13 +53,9 @@ def _log(run):
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(setup):
-    """`orgdata train --nproc 2` (which launches torchrun) run to the end."""
-    out = setup / "ddp"
-    r = subprocess.run([sys.executable, "-m", "orgdata", *_args(setup, out), "--nproc", "2"], env=_env(),
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stdout + r.stderr
-    return out
+def uninterrupted(ddp_reference):
+    """`orgdata train --nproc 2` (which launches torchrun) run to the end (conftest)."""
+    return ddp_reference / "ddp"
 
 
 def test_two_processes_train_like_one_with_the_same_global_batch(setup, uninterrupted, tmp_path):
@@ -91,8 +79,8 @@ def test_two_processes_train_like_one_with_the_same_global_batch(setup, uninterr
     assert latest_checkpoint(uninterrupted)["step"] == STEPS
 
 
-def test_sigkill_and_restart_gives_the_uninterrupted_weights(setup, uninterrupted):
-    out = setup / "killed"
+def test_sigkill_and_restart_gives_the_uninterrupted_weights(setup, uninterrupted, tmp_path):
+    out = tmp_path / "killed"
     p = _torchrun(setup, out, start_new_session=True)
     killed_at = None
     deadline = time.time() + 300

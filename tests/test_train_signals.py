@@ -11,6 +11,7 @@ import time
 
 import psutil
 import pytest
+from _support import DDP_STEPS
 
 torch = pytest.importorskip("torch")
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("one_torch_thread")]
@@ -28,7 +29,6 @@ def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("train-signals")
     write_shards(root / "data", [f"s-{i}" for i in range(8)], views=2, size=32, row_group_size=4)
     (root / "c.json").write_text(json.dumps(CONFIG))
-    (root / "c0.json").write_text(json.dumps({**CONFIG, "workers": 0}))
     return root
 
 
@@ -111,19 +111,20 @@ def test_single_process_checkpoints_on_signal_and_resumes_exactly(setup, single_
 
 
 @pytest.mark.slow
-def test_ddp_nproc_2_checkpoints_on_sigterm_and_resumes_exactly(setup, tmp_path):
-    ref = tmp_path / "ref"
-    r = subprocess.run(_cmd(setup, ref, "c0.json", "--nproc", "2"), env=_env(), capture_output=True,
-                       text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
+def test_ddp_nproc_2_checkpoints_on_sigterm_and_resumes_exactly(ddp_reference, tmp_path):
+    # conftest's uninterrupted `--nproc 2` job, on its data and config (the same STEPS)
+    ref = ddp_reference / "ddp"
+    assert DDP_STEPS == STEPS
     out = tmp_path / "run"
-    cmd = _cmd(setup, out, "c0.json", "--nproc", "2")
+    cmd = [sys.executable, "-m", "orgdata", "train", "--data", str(ddp_reference / "data"), "--config",
+           str(ddp_reference / "c.json"), "--out", str(out), "--nproc", "2"]
     rc, err, seen = _interrupt(cmd, out, signal.SIGTERM, at_step=5)
     assert rc == 143, err
     line = [ln for ln in err.splitlines() if "stopped by" in ln]
     assert len(line) == 1 and "SIGTERM" in line[0], err
     assert "Traceback" not in err and "ChildFailedError" not in err, err
-    assert 5 <= latest_checkpoint(out)["step"] < STEPS
+    step = latest_checkpoint(out)["step"]
+    assert 5 <= step < STEPS and f"the checkpoint of step {step} is saved" in line[0], line  # not only the periodic one
     assert len(seen) >= 3 and all(_gone(p) for p in seen)  # torchrun and both ranks
     r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
