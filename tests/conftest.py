@@ -164,6 +164,11 @@ BLENDER_FIXTURES = {"blender_session"}
 #: (``xdist_group`` = its name), so its module-scoped fixtures are built once.
 SPLIT_FILES = {"test_docs.py"}
 
+#: Files that run on one worker together, in one xdist group: they share a session fixture
+#: that ``build_once`` makes, which on two workers at once would keep one of them waiting for
+#: the other's build (``ddp_reference``: ~30 s of three torch processes).
+SHARED_GROUPS = {"test_train_signals.py": "ddp", "test_model_ddp.py": "ddp"}
+
 #: The slowest work units first, longest first (a grouped file or group is one unit; a test of a
 #: file in :data:`SPLIT_FILES` is one unit), so that no long unit starts last and keeps one worker
 #: busy after the other has finished (``--no-loadscope-reorder`` keeps this order). The order is
@@ -206,6 +211,8 @@ def pytest_collection_modifyitems(config, items):
             # Local Dask/Ray clusters two at a time would fight for the same cores and Ray's
             # per-machine session folder: one worker runs them all.
             item.add_marker(pytest.mark.xdist_group("cluster"))
+        elif item.path.name in SHARED_GROUPS:
+            item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS[item.path.name]))
         elif item.path.name not in SPLIT_FILES:
             item.add_marker(pytest.mark.xdist_group(item.path.name))
     items.sort(key=_slow_rank)  # stable: a grouped file stays whole and in order
