@@ -140,6 +140,20 @@ class RenderSettings:
     #: ``traced``: environment sample directions per view (each point or area light gets a
     #: quarter of them, at least 4; a sun 4), shared by every ground pixel.
     shadow_rays: int = _key(64, lo=1, hi=1 << 16, added=True)
+    #: Cycles: the largest value of one indirect-light sample (``sample_clamp_indirect``;
+    #: brighter samples are scaled down: fewer fireflies, a little bias); 0 = no clamp. 10 is
+    #: Blender's default, what every render got before the key existed.
+    sample_clamp_indirect: float = _key(10.0, lo=0.0, hi=1e7, added=True)
+    #: Cycles: blur glossy closures after blurry bounces (``blur_glossy``, 0 = off; Blender's
+    #: default 1, as before the key existed): fewer glossy-caustic fireflies, a little bias.
+    blur_glossy: float = _key(1.0, lo=0.0, hi=10.0, added=True)
+    #: Cycles path guiding (``use_guiding``, surface and volume; CPU only: OptiX, CUDA and the
+    #: other GPU backends ignore it) trained on the first ``guiding_training_samples`` samples.
+    path_guiding: bool = _key(False, added=True)
+    guiding_training_samples: int = _key(128, lo=0, hi=1 << 24, added=True)
+    #: With ``adaptive_threshold`` > 0: the samples every pixel gets before Cycles may stop it
+    #: (0 = Cycles' automatic minimum, as before the key existed).
+    adaptive_min_samples: int = _key(0, lo=0, hi=1 << 24, added=True)
 
 
 @dataclass(frozen=True)

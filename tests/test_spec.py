@@ -266,6 +266,30 @@ def test_exact_rim_alpha_is_an_added_spec_key(tmp_path):
         load_spec(_write(tmp_path, BASE + "[render]\nexact_rim_alpha = 1\n", "bad.toml"))
 
 
+#: The Cycles sampling keys of the quality floor (issue 27): key, Blender's default (what every
+#: render got before the key existed), another valid value, a refused value.
+FLOOR_KEYS = [("sample_clamp_indirect", 10.0, "2.0", "-1.0"), ("blur_glossy", 1.0, "0.0", "11.0"),
+              ("path_guiding", False, "true", "1"), ("guiding_training_samples", 128, "32", "-1"),
+              ("adaptive_min_samples", 0, "16", "-4")]
+
+
+@pytest.mark.parametrize("key,default,other,bad", FLOOR_KEYS, ids=[k[0] for k in FLOOR_KEYS])
+def test_floor_sampling_keys_are_added_spec_keys(tmp_path, key, default, other, bad):
+    """Each new ``[render]`` sampling key defaults to Blender's own value, so a spec without it
+    keeps its hash and its pixels; written at that default it still keeps the hash; another
+    value is identity (a new hash, named in the identity); an out-of-range or mistyped value is
+    refused naming the key."""
+    assert getattr(RenderSettings(), key) == default
+    plain = load_spec(_write(tmp_path, BASE, "plain.toml"))
+    lit = str(default).lower() if isinstance(default, bool) else repr(default)
+    same = load_spec(_write(tmp_path, BASE + f"[render]\n{key} = {lit}\n", "same.toml"))
+    changed = load_spec(_write(tmp_path, BASE + f"[render]\n{key} = {other}\n", "other.toml"))
+    assert plain.hash == same.hash != changed.hash
+    assert key not in json.dumps(plain.identity()) and key in json.dumps(changed.identity())
+    with pytest.raises(SpecError, match=key):
+        load_spec(_write(tmp_path, BASE + f"[render]\n{key} = {bad}\n", "bad.toml"))
+
+
 def test_contact_shadow_method_defaults_to_the_cycles_render(tmp_path):
     """``[render] shadow_method``: a spec without it (every spec before issue 27) makes the
     contact shadow with the Cycles shadow-catcher render and keeps its hash; ``traced`` is

@@ -162,7 +162,7 @@ def _setup_sampling(c, settings: RenderSettings, env: RenderEnv) -> None:
     c.use_adaptive_sampling = thr > 0
     if thr > 0:
         c.adaptive_threshold = thr
-        c.adaptive_min_samples = 0  # Cycles' automatic minimum
+        c.adaptive_min_samples = int(settings.adaptive_min_samples)  # 0: Cycles' automatic minimum
     c.denoiser = "OPENIMAGEDENOISE"
     c.denoising_input_passes = "RGB_ALBEDO_NORMAL"
     c.denoising_prefilter = settings.denoise_prefilter
@@ -174,6 +174,13 @@ def _setup_sampling(c, settings: RenderSettings, env: RenderEnv) -> None:
     c.filter_width = FILTER_WIDTH_PX
     c.use_light_tree = bool(settings.light_tree)
     c.caustics_reflective = c.caustics_refractive = bool(settings.caustics)
+    c.sample_clamp_indirect = float(settings.sample_clamp_indirect)
+    c.blur_glossy = float(settings.blur_glossy)
+    # Path guiding runs on the CPU only (Cycles ignores it on OptiX/CUDA/HIP/Metal/oneAPI).
+    c.use_guiding = bool(settings.path_guiding)
+    if settings.path_guiding:
+        c.use_surface_guiding = c.use_volume_guiding = True
+        c.guiding_training_samples = int(settings.guiding_training_samples)
 
 
 def setup_camera(scene, camera: Camera) -> None:
