@@ -144,6 +144,8 @@ class RenderSettings:
     #: brighter samples are scaled down: fewer fireflies, a little bias); 0 = no clamp. 10 is
     #: Blender's default, what every render got before the key existed.
     sample_clamp_indirect: float = _key(10.0, lo=0.0, hi=1e7, added=True)
+    #: Cycles: the same for direct light (``sample_clamp_direct``; 0 = none, Blender's default).
+    sample_clamp_direct: float = _key(0.0, lo=0.0, hi=1e7, added=True)
     #: Cycles: blur glossy closures after blurry bounces (``blur_glossy``, 0 = off; Blender's
     #: default 1, as before the key existed): fewer glossy-caustic fireflies, a little bias.
     blur_glossy: float = _key(1.0, lo=0.0, hi=10.0, added=True)

@@ -702,3 +702,47 @@ def test_exact_rim_alpha_uses_the_shared_tracer_once(session):
     _rim_view(session, ASSETS / "sword.obj", size=64)
     session.render_view(cam, lights, world, st)
     assert len(calls) == 1
+
+
+# --- issue 27: the quality floor's Cycles sampling keys -------------------------------------
+def test_floor_sampling_keys_reach_cycles(session):
+    """``sample_clamp_indirect``, ``sample_clamp_direct``, ``blur_glossy``, ``path_guiding``
+    (with its training samples) and ``adaptive_min_samples`` are set on Cycles for the render; each changes the pixels (so
+    Cycles used it), and the defaults come back on the next render at Blender's values, with
+    the pixels of a render that never set them (nothing carries over between views). The cow:
+    a convex shape has no indirect light to clamp."""
+    lo = session.load_object(ASSETS / "spot.obj")
+    c, r = _sphere(lo.triangles)
+    sv = sample_view(SPEC.camera, 40, 40, 1, "f", 0, c, r)
+    lights, world = sample_lights(SPEC.lights, 1, "f", 0, c, r)
+    base = dataclasses.replace(SPEC.render, samples=8, denoise=False, max_bounces=4)
+    hdri = _forest()
+    a = session.render_view(sv.camera, lights, world, base, hdri=hdri).rgba
+    cyc = bpy.context.scene.cycles
+    defaults = (10.0, 0.0, 1.0, False)  # Blender's own
+    assert (cyc.sample_clamp_indirect, cyc.sample_clamp_direct, cyc.blur_glossy, cyc.use_guiding) == defaults
+    cases = [(dict(sample_clamp_indirect=0.05), lambda: cyc.sample_clamp_indirect == pytest.approx(0.05)),
+             (dict(sample_clamp_direct=0.05), lambda: cyc.sample_clamp_direct == pytest.approx(0.05)),
+             (dict(path_guiding=True, guiding_training_samples=4),
+              lambda: cyc.use_guiding and cyc.use_surface_guiding and cyc.guiding_training_samples == 4)]
+    for kw, on_cycles in cases:
+        b = session.render_view(sv.camera, lights, world, dataclasses.replace(base, **kw), hdri=hdri).rgba
+        assert on_cycles(), kw
+        assert not np.array_equal(a, b), f"{kw}: the pixels did not change"
+    # the adaptive minimum: a loose threshold stops pixels early; a minimum of every sample
+    # gives the non-adaptive render's pixels
+    loose = dataclasses.replace(base, samples=32, adaptive_threshold=0.5)
+    early = session.render_view(sv.camera, lights, world, dataclasses.replace(loose, adaptive_min_samples=4),
+                                hdri=hdri).rgba
+    assert cyc.use_adaptive_sampling and cyc.adaptive_min_samples == 4
+    full = session.render_view(sv.camera, lights, world, dataclasses.replace(loose, adaptive_min_samples=32),
+                               hdri=hdri).rgba
+    assert cyc.adaptive_min_samples == 32
+    plain = session.render_view(sv.camera, lights, world, dataclasses.replace(base, samples=32), hdri=hdri).rgba
+    assert not np.array_equal(early, full) and np.array_equal(full, plain)
+    session.render_view(sv.camera, lights, world, dataclasses.replace(base, blur_glossy=0.0), hdri=hdri)
+    assert cyc.blur_glossy == 0.0
+    again = session.render_view(sv.camera, lights, world, base, hdri=hdri).rgba
+    defaults = (10.0, 0.0, 1.0, False)  # Blender's own
+    assert (cyc.sample_clamp_indirect, cyc.sample_clamp_direct, cyc.blur_glossy, cyc.use_guiding) == defaults
+    assert np.array_equal(a, again)

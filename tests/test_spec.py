@@ -268,7 +268,8 @@ def test_exact_rim_alpha_is_an_added_spec_key(tmp_path):
 
 #: The Cycles sampling keys of the quality floor (issue 27): key, Blender's default (what every
 #: render got before the key existed), another valid value, a refused value.
-FLOOR_KEYS = [("sample_clamp_indirect", 10.0, "2.0", "-1.0"), ("blur_glossy", 1.0, "0.0", "11.0"),
+FLOOR_KEYS = [("sample_clamp_indirect", 10.0, "2.0", "-1.0"), ("sample_clamp_direct", 0.0, "4.0", "\"high\""),
+              ("blur_glossy", 1.0, "0.0", "11.0"),
               ("path_guiding", False, "true", "1"), ("guiding_training_samples", 128, "32", "-1"),
               ("adaptive_min_samples", 0, "16", "-4")]
 

@@ -175,6 +175,7 @@ def _setup_sampling(c, settings: RenderSettings, env: RenderEnv) -> None:
     c.use_light_tree = bool(settings.light_tree)
     c.caustics_reflective = c.caustics_refractive = bool(settings.caustics)
     c.sample_clamp_indirect = float(settings.sample_clamp_indirect)
+    c.sample_clamp_direct = float(settings.sample_clamp_direct)
     c.blur_glossy = float(settings.blur_glossy)
     # Path guiding runs on the CPU only (Cycles ignores it on OptiX/CUDA/HIP/Metal/oneAPI).
     c.use_guiding = bool(settings.path_guiding)
