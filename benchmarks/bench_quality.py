@@ -35,6 +35,7 @@ Writes docs/benchmarks/quality.json and docs/quality_curve.png.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -70,6 +71,19 @@ REF = dict(samples=1024, denoise=False, adaptive_threshold=0.0, max_bounces=12, 
            caustics=True, crop_to_object=True)
 GOAL_PSNR = 40.0
 GOAL_SPEEDUP = 3.0
+#: ``--speed``: the second reference's seed (rendered by ``--refs-only``): the first one's own
+#: noise is half the mean squared difference of the two (no model of how noise falls with
+#: samples). Without it, the 128-spp render's (seed ``NOISE_SEED``): MSE · n / (N + n), which
+#: assumes the variance falls as 1/n.
+REF_SEED_B = 1
+NOISE_SEED = 1
+#: ``--speed``: the candidates' seed, independent of both references' samples (the session's
+#: seed 0 shares its first samples with reference A, whose noise then partly cancels).
+CANDIDATE_SEED = 2
+#: The exposure rule every render is developed with (and the reference, whose key includes it):
+#: the paper spec's [exposure], what a user's rows get; None (``--no-exposure``): undeveloped,
+#: the scores before issue 27's floor work.
+EXPOSURE = load_spec("paper").exposure
 
 
 def settings_list(quick: bool) -> list[tuple[str, str, dict]]:
@@ -141,6 +155,7 @@ class Scene:
     lights: list
     world: object  # WorldSample
     textured: bool
+    desc: dict | None = None  # camera, lights and world as drawn (the reference's cache key)
 
 
 def _cpu() -> float:
@@ -148,9 +163,56 @@ def _cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
+@contextlib.contextmanager
+def cycles_seed(seed: int):
+    """Render with Cycles seed ``seed`` inside the block (the session renders with seed 0): the
+    second reference, independent of the first and of the candidates."""
+    from orgdata.blender import rendering
+
+    orig = rendering._setup_sampling
+
+    def seeded(c, settings, env):
+        orig(c, settings, env)
+        c.seed = seed
+
+    rendering._setup_sampling = seeded
+    try:
+        yield
+    finally:
+        rendering._setup_sampling = orig
+
+
+@contextlib.contextmanager
+def fixed_exposure(gain: float | None):
+    """Inside the block the exposure rule develops every render with the light factor ``gain``
+    (None: the rule's own factor, as in a user's rows); the factor the rule itself chose for the
+    last render is in ``fixed_exposure.own``. The rule reads the render's brightest 2 % (its
+    clipping limit), which noise moves: the raw 1024-spp reference gets another factor than a
+    denoised render of the same scene (hand: 0.307 against 0.32), a brightness difference of the
+    whole object that would swamp the noise this study measures. So references and candidates
+    are developed alike, with the first reference's factor, and each candidate's own factor is
+    reported next to its score."""
+    from orgdata.blender import rendering
+
+    orig = rendering.exposure_gain
+
+    def gain_of(combined, exposure):
+        fixed_exposure.own = orig(combined, exposure)
+        return fixed_exposure.own if gain is None else float(gain)
+
+    rendering.exposure_gain = gain_of
+    try:
+        yield
+    finally:
+        rendering.exposure_gain = orig
+
+
+fixed_exposure.own = float("nan")
+
+
 def timed_render(session, sc: Scene, st: RenderSettings, hdri):
     t0, c0 = time.perf_counter(), _cpu()
-    out = session.render_view(sc.camera, sc.lights, sc.world.strength, st, hdri=hdri)
+    out = session.render_view(sc.camera, sc.lights, sc.world.strength, st, hdri=hdri, exposure=EXPOSURE)
     return out, time.perf_counter() - t0, _cpu() - c0
 
 
@@ -163,11 +225,15 @@ def make_scenes(tmp: Path, n_assets: int, size: int) -> list[tuple[str, Path, bo
     return items
 
 
-def ref_key(name: str, path: Path, sc_desc: dict, size: int, spp: int, blender: str) -> str:
+def ref_key(name: str, path: Path, sc_desc: dict, size: int, spp: int, blender: str, exposure=None) -> str:
+    """The reference's cache key; ``exposure`` (an ExposureSpec or None) only enters it when set,
+    so the undeveloped references keep their keys."""
     h = hashlib.sha256()
     h.update(path.read_bytes())
-    h.update(json.dumps({"name": name, "scene": sc_desc, "size": size, "spp": spp, "ref": REF,
-                         "blender": blender}, sort_keys=True, default=str).encode())
+    key = {"name": name, "scene": sc_desc, "size": size, "spp": spp, "ref": REF, "blender": blender}
+    if exposure is not None:
+        key["exposure"] = dataclasses.asdict(exposure)
+    h.update(json.dumps(key, sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
 
 
@@ -278,6 +344,54 @@ def plot(results: list[dict], today_cpu: float, out: Path, chosen: str | None) -
     plt.close(fig)
 
 
+def reference(session, sc: Scene, hdri, size: int, out: Path, ref_spp: int, seed: int = 0, render: bool = True):
+    """The scene's ``ref_spp`` reference rendered with Cycles seed ``seed``, cached under
+    ``out/ref`` (the key has the seed only when it is not 0, so the seed-0 references keep theirs):
+    ``(RGBA, render wall s, cached)``; ``render=False``: ``(None, nan, False)`` when it is not
+    cached. With ``EXPOSURE`` the undeveloped image of the same render is cached too, under the
+    key of a run without it."""
+    from PIL import Image
+
+    name, path, desc = sc.name, sc.path, sc.desc
+    if seed:
+        desc = {**desc, "seed": seed}
+    ref_png = out / "ref" / f"{ref_key(name, path, desc, size, ref_spp, session.blender_version, EXPOSURE)}.png"
+    if ref_png.exists():
+        ref = np.asarray(Image.open(ref_png).convert("RGBA"))
+        return ref, json.loads(ref_png.with_suffix(".json").read_text())["wall_s"], True
+    st = RenderSettings(**{**REF, "samples": ref_spp, "device": "cpu"})
+    gain = None
+    if seed and EXPOSURE is not None:  # developed with reference A's factor (fixed_exposure)
+        gain = reference_gain(session, sc, size, out, ref_spp)
+        desc["gain"] = gain
+        ref_png = out / "ref" / f"{ref_key(name, path, desc, size, ref_spp, session.blender_version, EXPOSURE)}.png"
+        if ref_png.exists():
+            ref = np.asarray(Image.open(ref_png).convert("RGBA"))
+            return ref, json.loads(ref_png.with_suffix(".json").read_text())["wall_s"], True
+    if not render:
+        return None, float("nan"), False
+    with cycles_seed(seed), fixed_exposure(gain):
+        o, ref_s, _ = timed_render(session, sc, st, hdri)
+    Image.fromarray(o.rgba).save(ref_png)
+    ref_png.with_suffix(".json").write_text(json.dumps({"asset": name, "wall_s": ref_s,
+                                                        "exposure_scale": o.exposure_scale, **desc}))
+    if EXPOSURE is not None:  # the same render undeveloped: the --no-exposure run's reference, free
+        import bpy
+
+        plain = {k: v for k, v in desc.items() if k != "gain"}
+        raw_png = out / "ref" / f"{ref_key(name, path, plain, size, ref_spp, session.blender_version)}.png"
+        bpy.context.scene.view_settings.exposure = 0.0
+        bpy.data.images["Render Result"].save_render(str(raw_png), scene=bpy.context.scene)
+        raw_png.with_suffix(".json").write_text(json.dumps({"asset": name, "wall_s": ref_s, **plain}))
+    return o.rgba, ref_s, False
+
+
+def reference_gain(session, sc: Scene, size: int, out: Path, ref_spp: int) -> float:
+    """The exposure factor the rule gave reference A (seed 0) of the scene (rendered first)."""
+    key = ref_key(sc.name, sc.path, sc.desc, size, ref_spp, session.blender_version, EXPOSURE)
+    return float(json.loads((out / "ref" / f"{key}.json").read_text())["exposure_scale"])
+
+
 def load_scene(session, name, path, textured, size, maps, out: Path, ref_spp: int):
     """Load an asset, draw its view (paper camera, ``LIGHTS``) and get its reference (cached
     under ``out/ref``): ``(Scene, hdri, reference RGBA, assets-table row)``."""
@@ -296,16 +410,8 @@ def load_scene(session, name, path, textured, size, maps, out: Path, ref_spp: in
     hdri = (resolve_hdri(ws.hdri, ""), ws.rotation_deg)
     desc = {"camera": [sv.vfov_deg, sv.elevation_deg, sv.roll_deg, sv.yaw_deg, sv.fill],
             "lights": [l.__dict__ for l in lights], "world": ws.record()}
-    ref_png = out / "ref" / f"{ref_key(name, path, desc, size, ref_spp, session.blender_version)}.png"
-    if ref_png.exists():
-        ref = np.asarray(Image.open(ref_png).convert("RGBA"))
-        ref_s, cached = json.loads(ref_png.with_suffix(".json").read_text())["wall_s"], True
-    else:
-        st = RenderSettings(**{**REF, "samples": ref_spp, "device": "cpu"})
-        o, ref_s, _ = timed_render(session, sc, st, hdri)
-        ref, cached = o.rgba, False
-        Image.fromarray(ref).save(ref_png)
-        ref_png.with_suffix(".json").write_text(json.dumps({"asset": name, "wall_s": ref_s, **desc}))
+    sc.desc = desc
+    ref, ref_s, cached = reference(session, sc, hdri, size, out, ref_spp)
     info = [name, "yes" if textured else "no", len(lo.triangles), ws.hdri, len(lights),
             f"{ref_s:.0f} s" + (" (cached)" if cached else "")]
     return sc, hdri, ref, info
@@ -381,7 +487,18 @@ SPEED_CANDIDATES = [
      {**PAPER_NOW, "exact_rim_alpha": True, "light_tree": False}),
     ("24 spp + OIDN (NONE), cropped, exact rim alpha, light tree off",
      {**PAPER_NOW, "samples": 24, "exact_rim_alpha": True, "light_tree": False}),
+    # the floor (issue 27): inside the object, half the hand's error at 32 spp is the denoiser's
+    # bias (the same across seeds), which falls with samples; spend them where the noise is
+    ("≤48 spp adaptive 0.02, min 16 + OIDN (NONE), cropped, exact rim alpha",
+     {**PAPER_NOW, "samples": 48, "adaptive_threshold": 0.02, "adaptive_min_samples": 16, "exact_rim_alpha": True}),
+    # OIDN HIGH is about a third of the main render's CPU: a cheaper denoiser, more samples
+    ("40 spp + OIDN (NONE, BALANCED), cropped, exact rim alpha",
+     {**PAPER_NOW, "samples": 40, "denoise_quality": "BALANCED", "exact_rim_alpha": True}),
+    ("32 spp + OIDN (NONE), cropped, exact rim alpha, direct clamp 4",
+     {**PAPER_NOW, "exact_rim_alpha": True, "sample_clamp_direct": 4.0}),
 ]
+#: The paper spec's main render before the floor work (32 spp, cropped, exact rim alpha).
+TODAY = "32 spp + OIDN (NONE), cropped, exact rim alpha"
 #: (label, shadow_samples, shadow_scale) of the contact-shadow render: before, and candidates.
 SHADOW_BEFORE = ("half size, 8 spp, denoised (before)", 8, 0.5)
 SHADOW_CANDIDATES = [("quarter size, 8 spp, denoised", 8, 0.25), ("quarter size, 16 spp, denoised", 16, 0.25)]
@@ -412,7 +529,7 @@ def _matte_agreement(a: np.ndarray, b: np.ndarray) -> dict:
 
 
 def speed_study(session, items, maps, out: Path, size: int, ref_spp: int, candidates=None,
-                name: str = "quality_speed", shadows: bool = True) -> None:
+                name: str = "quality_speed", shadows: bool = True, undeveloped=()) -> None:
     """Issue 27, side by side per asset in one warm session: the paper setting before (whole
     frame) vs the candidates (Cycles renders only the object's pixel rectangle, more samples,
     light tree, the exact rim alpha), object PSNR/SSIM against the cached 1024-spp reference and against the
@@ -421,34 +538,83 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int, candid
     vs cheaper ones: CPU seconds and the matte's agreement with the one before; the rim's
     alpha against the reference's (mean and max |Δα| where either is fractional). Writes
     docs/benchmarks/NAME.json (``--report-name``, default quality_speed)."""
+    global EXPOSURE
     import bpy
 
     from orgdata.blender import rendering
 
+    report_name = name  # (the loop below names assets)
     settings = [("before", "32 spp + OIDN (NONE), whole frame (paper before)", PAPER_BEFORE)]
     settings += [("candidate", lab, kw) for lab, kw in SPEED_CANDIDATES if not candidates or lab in candidates]
-    rows, shadow_rows, t0 = [], [], time.perf_counter()
+    rows, shadow_rows, floors, t0 = [], [], [], time.perf_counter()
     for name, path, textured in items:
-        sc, hdri, ref, info = load_scene(session, name, path, textured, size, maps, out, ref_spp)
+        sc, hdri, ref_a, info = load_scene(session, name, path, textured, size, maps, out, ref_spp)
+        ref = ref_a
+        ref_b, _, _ = reference(session, sc, hdri, size, out, ref_spp, REF_SEED_B, render=False)
         raw = RenderSettings(**{**PAPER_BEFORE, "samples": 128, "denoise": False, "crop_to_object": True,
                                 "device": "cpu"})
-        o, _, _ = timed_render(session, sc, raw, hdri)
-        floor = 10 ** (-psnr(ref, o.rgba) / 10) * 128 / (ref_spp + 128)
+        gain = reference_gain(session, sc, size, out, ref_spp) if EXPOSURE is not None else None
+        floor_model = float("nan")
+        if ref_b is None:
+            with cycles_seed(NOISE_SEED), fixed_exposure(gain):
+                o, _, _ = timed_render(session, sc, raw, hdri)
+            floor_model = 10 ** (-psnr(ref_a, o.rgba) / 10) * 128 / (ref_spp + 128)
+        with fixed_exposure(gain):
+            o, _, _ = timed_render(session, sc, raw, hdri)  # the estimate before: seed 0, nested in A's samples
+        floor_same = 10 ** (-psnr(ref_a, o.rgba) / 10) * 128 / (ref_spp + 128)
+        if ref_b is not None:  # model-free: half the squared difference of two independent references
+            m_ab = object_pixels(ref_a, ref_b)
+            floor = float(((premultiplied(ref_a) - premultiplied(ref_b))[m_ab] ** 2).mean()) / 2
+            method = "two references"
+        else:
+            floor, method = floor_model, "128-spp model"
+        db = lambda mse: float(10 * np.log10(1 / mse)) if mse == mse else float("nan")  # noqa: E731
+        print(f"   {name} reference A vs converged: {db(floor):.2f} dB ({method}; the 128-spp model with an "
+              f"independent seed {db(floor_model):.2f} dB, with seed 0 as before {db(floor_same):.2f} dB)", flush=True)
+        floors.append({"asset": name, "method": method, "reference_psnr_true": db(floor),
+                       "model_independent_seed": db(floor_model), "model_seed_0": db(floor_same)})
         alpha0 = None
         for group, label, kw in settings:
             st = RenderSettings(**{**kw, "device": "cpu"})
-            o, w, c = timed_render(session, sc, st, hdri)
+            with fixed_exposure(gain), cycles_seed(CANDIDATE_SEED):
+                o, w, c = timed_render(session, sc, st, hdri)
+            own = fixed_exposure.own / gain if gain else 1.0
             p, s = psnr(ref, o.rgba), ssim(ref, o.rgba)
             pt = float(10 * np.log10(1 / max(10 ** (-p / 10) - floor, 1e-12)))
+            p_a = psnr(ref_a, o.rgba)  # the measurement before: reference A and the 128-spp estimate
+            pt_before = float(10 * np.log10(1 / max(10 ** (-p_a / 10) - floor_same, 1e-12)))
             a = o.rgba[..., 3] > 0
             alpha0 = a if alpha0 is None else alpha0
             iou = float((a & alpha0).sum() / max((a | alpha0).sum(), 1))
             rim = rim_alpha_error(ref, o.rgba)
             rows.append({"asset": name, "held_out": name in HELD_OUT, "group": group, "label": label,
                          "settings": kw, "cpu_s": c, "wall_s": w, "psnr": p, "psnr_true": pt, "ssim": s,
-                         "alpha_iou_vs_before": iou, **rim})
+                         "alpha_iou_vs_before": iou, "psnr_true_measured_before": pt_before,
+                         "reference_psnr_true": db(floor), "floor_method": method,
+                         "exposure_scale": o.exposure_scale, "own_exposure_vs_reference": own, **rim})
             print(f"   {name} {label}: {c:.2f} CPU s, {p:.2f} / {pt:.2f} dB, SSIM {s:.4f}, alpha IoU {iou:.4f}, "
-                  f"rim |Δα| mean {rim['rim_dalpha_mean']:.4f} max {rim['rim_dalpha_max']:.3f}", flush=True)
+                  f"rim |Δα| mean {rim['rim_dalpha_mean']:.4f} max {rim['rim_dalpha_max']:.3f}, "
+                  f"measured before {pt_before:.2f} dB, own exposure factor {own:.3f}× the reference's", flush=True)
+        if EXPOSURE is not None and undeveloped:  # how the exposure rule moves the score
+            kept, EXPOSURE = EXPOSURE, None
+            try:
+                ra, _, _ = reference(session, sc, hdri, size, out, ref_spp)
+                rb, _, _ = reference(session, sc, hdri, size, out, ref_spp, REF_SEED_B, render=False)
+                m_ab = object_pixels(ra, rb) if rb is not None else None
+                f0 = float(((premultiplied(ra) - premultiplied(rb))[m_ab] ** 2).mean()) / 2 if rb is not None else 0
+                for label in (undeveloped if rb is not None else ()):  # only with the model-free floor
+                    kw = next(k for g, lab, k in settings if lab == label)
+                    with cycles_seed(CANDIDATE_SEED):
+                        o, w, c = timed_render(session, sc, RenderSettings(**{**kw, "device": "cpu"}), hdri)
+                    p = psnr(ra, o.rgba)
+                    pt = float(10 * np.log10(1 / max(10 ** (-p / 10) - f0, 1e-12)))
+                    rows.append({"asset": name, "held_out": name in HELD_OUT, "group": "undeveloped",
+                                 "label": label + ", no exposure rule", "settings": kw, "cpu_s": c, "wall_s": w,
+                                 "psnr": p, "psnr_true": pt, "ssim": ssim(ra, o.rgba),
+                                 "reference_psnr_true": float(10 * np.log10(1 / f0))})
+                    print(f"   {name} {label}, no exposure rule: {c:.2f} CPU s, {p:.2f} / {pt:.2f} dB", flush=True)
+            finally:
+                EXPOSURE = kept
         scene = bpy.context.scene
         mattes = {}
         for label, spp, scale in ([SHADOW_BEFORE] + SHADOW_CANDIDATES if shadows else []):
@@ -460,12 +626,14 @@ def speed_study(session, items, maps, out: Path, size: int, ref_spp: int, candid
             agree = _matte_agreement(mattes[SHADOW_BEFORE[0]], m)
             shadow_rows.append({"asset": name, "label": label, "cpu_s": _cpu() - c0, **agree})
             print(f"   {name} shadow {label}: {shadow_rows[-1]['cpu_s']:.2f} CPU s, {agree}", flush=True)
-    speed_report(rows, shadow_rows, size, len(items), time.perf_counter() - t0, os.getloadavg()[0], name).write()
+    speed_report(rows, shadow_rows, size, len(items), time.perf_counter() - t0, os.getloadavg()[0], report_name,
+                 floors=floors).write()
 
 
 def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: int, run_s: float,
-                 load_end: float, name: str = "quality_speed") -> Report:
-    """The ``--speed`` study's tables from its raw rows (also ``--speed-reanalyse``)."""
+                 load_end: float, name: str = "quality_speed", floors=None) -> Report:
+    """The ``--speed`` study's tables from its raw rows (also ``--speed-reanalyse``); ``floors``:
+    per asset, the reference's own noise by each estimate."""
     for r in shadow_rows:  # a matte compared with itself that has no pixel above t: nothing to compare
         for k in ("iou_02", "iou_05"):
             if r[k] == 0.0 and r["label"] == SHADOW_BEFORE[0]:
@@ -473,6 +641,8 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
                 for x in shadow_rows:
                     if x["asset"] == r["asset"]:
                         x[k] = float("nan")
+    undeveloped = [r for r in rows if r["group"] == "undeveloped"]
+    rows = [r for r in rows if r["group"] != "undeveloped"]
     settings = list(dict.fromkeys((r["group"], r["label"]) for r in rows))
     rep = Report(name, f"Issue 27: half the CPU per paper view, every asset ≥ {GOAL_PSNR:.0f} dB ({size}²)",
                  description=" ".join(speed_study.__doc__.split()))
@@ -523,7 +693,8 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
                   [[r["asset"], r["label"], r["cpu_s"], r["mean_abs"], r["p99_abs"], r["iou_02"], r["iou_05"],
                     r["mass_ratio"]] for r in shadow_rows])
     paper = load_spec("paper").render
-    keys = ("samples", "light_tree", "crop_to_object", "adaptive_threshold", "denoise_prefilter", "exact_rim_alpha")
+    keys = ("samples", "light_tree", "crop_to_object", "adaptive_threshold", "denoise_prefilter", "exact_rim_alpha",
+            "caustics", "max_bounces", "sample_clamp_indirect", "blur_glossy", "path_guiding", "adaptive_min_samples")
     mine = next((lab for lab, kw in SPEED_CANDIDATES
                  if all(getattr(RenderSettings(**kw), k) == getattr(paper, k) for k in keys)), None)
     shadow_now = next((lab for lab, spp, sc in [SHADOW_BEFORE] + SHADOW_CANDIDATES
@@ -589,13 +760,42 @@ def speed_report(rows: list[dict], shadow_rows: list[dict], size: int, n_items: 
         rep.summary("paper spec now: PSNR per asset not lower than before issue 27", "none lower",
                     ", ".join(f"{a} {next(r['psnr_true'] for r in sel if r['asset'] == a) - ps_b[a]:+.2f} dB"
                               for a in worse) or "none lower", met=not worse)
+    if any("psnr_true_measured_before" in r for r in rows):
+        rep.table("How the measurement moved (the paper setting's rows, PSNR vs converged, dB): the score as "
+                  "measured before the floor work (against reference A, its noise estimated from a seed-0 "
+                  "128-spp render) and as measured now (against the independent reference B, its noise from "
+                  "the two references)",
+                  ["setting", "asset", "reference A vs converged", "as measured before", "now"],
+                  [[r["label"], r["asset"], r["reference_psnr_true"], r["psnr_true_measured_before"], r["psnr_true"]]
+                   for r in rows if r["label"] in (labels[0], TODAY, mine)])
+    if floors:
+        rep.table("The 1024-spp reference's own noise (PSNR of reference A against the converged image, dB), "
+                  "by three estimates: used (two independent references where both are rendered, else the "
+                  "128-spp render with another seed), the 128-spp model with another seed, and with seed 0 "
+                  "(the estimate before: its samples are A's first 128, so it reads A as cleaner)",
+                  ["asset", "used", "from", "128-spp model, independent seed", "128-spp model, seed 0 (before)"],
+                  [[f["asset"], f["reference_psnr_true"], f["method"], f["model_independent_seed"],
+                    f["model_seed_0"]] for f in floors])
+    if undeveloped:
+        dev = {(r["asset"], r["label"]): r for r in rows}
+        rep.table("The exposure rule: the same setting scored without it (undeveloped, as the bench did before) "
+                  "and with it (what a user's rows get), against the references developed alike",
+                  ["setting", "asset", "exposure × (reference A's)", "the setting's own ÷ it",
+                   "PSNR vs converged, undeveloped", "developed", "Δ dB", "SSIM undeveloped", "developed"],
+                  [[u["label"], u["asset"], dev[(u["asset"], lab)]["exposure_scale"],
+                    dev[(u["asset"], lab)]["own_exposure_vs_reference"], u["psnr_true"],
+                    dev[(u["asset"], lab)]["psnr_true"], dev[(u["asset"], lab)]["psnr_true"] - u["psnr_true"],
+                    u["ssim"], dev[(u["asset"], lab)]["ssim"]]
+                   for u in undeveloped for lab in [u["label"].removesuffix(", no exposure rule")]
+                   if (u["asset"], lab) in dev])
     rep.text(f"{len(names)} assets ({', '.join(names)}; held out: {', '.join(HELD_OUT)}); run time "
              f"{run_s:.0f} s, load average at the end {load_end:.1f} on "
              f"{os.cpu_count()} CPUs (shared: CPU seconds are the comparison, wall times are not). "
              "IoU is NaN where neither matte has a pixel above the threshold.")
-    rep.figures["rows"] = rows
+    rep.figures["rows"] = rows + undeveloped
     rep.figures["shadow_rows"] = shadow_rows
     rep.figures["meta"] = {"size": size, "n_items": n_items, "run_s": run_s, "load_end": load_end}
+    rep.figures["floors"] = floors or []
     return rep
 
 
@@ -661,10 +861,17 @@ def main():
     ap.add_argument("--candidates", nargs="+", metavar="LABEL", help="with --speed: only these candidates")
     ap.add_argument("--report-name", default="quality_speed", help="with --speed: the result file's name")
     ap.add_argument("--no-shadows", action="store_true", help="with --speed: leave out the shadow renders")
+    ap.add_argument("--undeveloped", nargs="+", metavar="LABEL", default=(),
+                    help="with --speed: also render these settings without the exposure rule (how it moves the score)")
+    ap.add_argument("--no-exposure", action="store_true",
+                    help="develop no render with the paper spec's exposure rule (the scores before the floor work)")
     ap.add_argument("--speed-reanalyse", metavar="JSON", help="rebuild the --speed report from its JSON")
     ap.add_argument("--speed-from-log", nargs=2, metavar=("LOG", "RUN_S"),
                     help="rebuild the --speed report from the lines a stopped run printed, and its run time")
     args = ap.parse_args()
+    global EXPOSURE
+    if args.no_exposure:
+        EXPOSURE = None
     if args.speed_from_log:
         rows, shadow_rows, done = speed_rows_from_log(Path(args.speed_from_log[0]))
         rep = speed_report(rows, shadow_rows, args.size, len(done), float(args.speed_from_log[1]), os.getloadavg()[0],
@@ -685,7 +892,7 @@ def main():
             "load_end": next(float(x.group(1)) for t in old["texts"]
                              for x in [re.search(r"load average at the end ([\d.]+)", t)] if x)}
         rep = speed_report(f["rows"], f["shadow_rows"], m["size"], m["n_items"], m["run_s"], m["load_end"],
-                           old["name"])
+                           old["name"], floors=f.get("floors"))
         rep.command, rep.started, rep.machine_start = old["command"], old["started"], old["machine"]
         if not rep.command.startswith(".venv/bin/python benchmarks/"):  # run from a wrapper script
             rep.command = rep.command.replace(".venv/bin/python bench_quality.py", ".venv/bin/python benchmarks/bench_quality.py")
@@ -737,11 +944,14 @@ def main():
             sel.sort(key=lambda it: args.speed.index(it[0]))
         if args.refs_only:
             for name, path, textured in sel:
-                info = load_scene(session, name, path, textured, size, maps, out, args.ref_spp)[3]
+                sc, hdri, _, info = load_scene(session, name, path, textured, size, maps, out, args.ref_spp)
                 print(f"reference {name}: {info[-1]}", flush=True)
+                _, ref_s, cached = reference(session, sc, hdri, size, out, args.ref_spp, REF_SEED_B)
+                print(f"reference {name} (seed {REF_SEED_B}): {ref_s:.0f} s" + (" (cached)" if cached else ""),
+                      flush=True)
             return None
         return speed_study(session, sel, maps, out, size, args.ref_spp, candidates=args.candidates,
-                           name=args.report_name, shadows=not args.no_shadows)
+                           name=args.report_name, shadows=not args.no_shadows, undeveloped=args.undeveloped)
     if args.importance is not None:
         sel = [it for it in items if not args.importance or it[0] in args.importance]
         return importance_sweep(session, sel, maps, out, size, args.ref_spp)
