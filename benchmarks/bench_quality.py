@@ -496,6 +496,13 @@ SPEED_CANDIDATES = [
      {**PAPER_NOW, "samples": 40, "denoise_quality": "BALANCED", "exact_rim_alpha": True}),
     ("32 spp + OIDN (NONE), cropped, exact rim alpha, direct clamp 4",
      {**PAPER_NOW, "exact_rim_alpha": True, "sample_clamp_direct": 4.0}),
+    # one factor at a time against fireflies and for the light's sampling
+    ("32 spp + OIDN (NONE), cropped, exact rim alpha, indirect clamp 3",
+     {**PAPER_NOW, "exact_rim_alpha": True, "sample_clamp_indirect": 3.0}),
+    ("32 spp + OIDN (NONE), cropped, exact rim alpha, caustics off",
+     {**PAPER_NOW, "exact_rim_alpha": True, "caustics": False}),
+    ("32 spp + OIDN (NONE), cropped, exact rim alpha, path guiding",
+     {**PAPER_NOW, "exact_rim_alpha": True, "path_guiding": True}),
 ]
 #: The paper spec's main render before the floor work (32 spp, cropped, exact rim alpha).
 TODAY = "32 spp + OIDN (NONE), cropped, exact rim alpha"
