@@ -18,7 +18,10 @@ Metrics, over the object's pixels (reference or test alpha > 0), on premultiplie
 Environment light is noisy: the 1024-spp reference is itself only ~40–46 dB from converged on
 these scenes, which caps any PSNR measured against it. Its noise is estimated per asset from the
 plain 128-spp render (both unbiased means: MSE = σ²/n + σ²/N) and subtracted from every MSE:
-"PSNR vs converged", the number the choice uses.
+"PSNR vs converged", the number the choice uses. (``--speed``, issue 27's study, measures it
+without that model: two independent references, see ``REF_SEED_B``; and develops every render
+with the paper spec's exposure rule, references and candidates with one light factor, see
+``fixed_exposure``.)
 Time: wall seconds of ``render_view`` (render + PNG/EXR I/O) and the process CPU seconds it
 used (all Cycles/OIDN threads). This machine is shared, so wall time swings with other work;
 CPU seconds do not, and the speed-up against today's setting is computed from them (a render

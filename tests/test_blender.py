@@ -707,8 +707,8 @@ def test_exact_rim_alpha_uses_the_shared_tracer_once(session):
 # --- issue 27: the quality floor's Cycles sampling keys -------------------------------------
 def test_floor_sampling_keys_reach_cycles(session):
     """``sample_clamp_indirect``, ``sample_clamp_direct``, ``blur_glossy``, ``path_guiding``
-    (with its training samples) and ``adaptive_min_samples`` are set on Cycles for the render; each changes the pixels (so
-    Cycles used it), and the defaults come back on the next render at Blender's values, with
+    (with its training samples) and ``adaptive_min_samples`` are set on Cycles for the render;
+    each changes the pixels (so Cycles used it), and the defaults come back on the next render at Blender's values, with
     the pixels of a render that never set them (nothing carries over between views). The cow:
     a convex shape has no indirect light to clamp."""
     lo = session.load_object(ASSETS / "spot.obj")
