@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "benchmarks"
 OUT = ROOT / "docs" / "benchmarks.md"
 #: Sections in reading order; result files not named here follow alphabetically.
-ORDER = ["tracer", "render", "render_bytes", "blender", "quality", "quality_speed", "quality_rim", "matte", "paper_speed", "validate", "cluster", "soak", "corpus", "qc",
+ORDER = ["tracer", "render", "render_bytes", "blender", "quality", "quality_speed", "quality_rim", "matte", "paper_speed", "paper_profile", "validate", "cluster", "soak", "corpus", "qc",
          "formats",
          "bigmesh", "recover", "loader", "stream", "learn", "learn_rotate", "shadow", "compose"]
 

@@ -337,3 +337,52 @@ def test_blender_rows_carry_hdri_draw_and_contact_shadow(tmp_path):
         assert sa.dtype == np.float32 and np.array_equal(np.round(sa * 255), k.astype(np.float32))
         assert float(sa.max()) > 0.1  # the object stands on the ground: some shadow
     assert validate_dataset(tmp_path / "o").ok
+
+
+def test_side_work_beside_a_gpu_render_and_in_turn_with_a_cpu_render(tmp_path, monkeypatch):
+    """Tracing, labels and row encoding run in the calling thread when the render is on the CPU
+    (no side thread competing with Cycles for the cores) and on one side thread beside a GPU
+    render; either way an object's rows are the same, bit for bit."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+    import orgdata.pipeline.run as run
+    import orgdata.pipeline.worker as worker
+
+    cpu, gpu = worker.side_executor("cpu"), worker.side_executor("optix:NVIDIA H100")
+    assert isinstance(gpu, ThreadPoolExecutor) and not isinstance(cpu, ThreadPoolExecutor)
+    me = threading.get_ident()
+    f = cpu.submit(threading.get_ident)
+    assert f.done() and f.result() == me  # at once, in this thread
+    assert gpu.submit(threading.get_ident).result() != me
+    gpu.shutdown()
+    failed = cpu.submit(lambda: 1 / 0)
+    assert isinstance(failed.exception(), ZeroDivisionError)  # raised where the result is asked for
+
+    src = tmp_path / "in"
+    write_procedural_assets(src, 2, seed=4)
+    threads_used = []
+
+    def in_process(tasks, workers, on_result):  # the worker's code in this process
+        for t in tasks:
+            on_result(worker.render_object(t))
+        return False
+
+    def spy(render_device):
+        ex = ThreadPoolExecutor(1) if side == "thread" else worker.InlineExecutor()
+        threads_used.append(side)
+        return ex
+
+    monkeypatch.setattr(run, "_execute_loky", in_process)
+    monkeypatch.setattr(worker, "side_executor", spy)
+    rows = {}
+    for side in ("inline", "thread"):
+        s = render_dataset([src], tmp_path / side, SPEC.with_overrides(views=2), workers=1, renderer="embree",
+                           progress=False)
+        assert (s.done, s.failed, s.views) == (2, 0, 4), s.failures
+        rows[side] = sorted(Dataset(tmp_path / side).records(), key=lambda r: (r["object_id"], r["view"]))
+    assert threads_used == ["inline"] * 2 + ["thread"] * 2
+    assert len(rows["inline"]) == 4
+    for a, b in zip(rows["inline"], rows["thread"]):
+        assert a.keys() == b.keys()
+        for k in a:  # NaN (no meters_per_unit) equals NaN here
+            assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), k

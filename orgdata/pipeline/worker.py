@@ -15,7 +15,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 
 from ..dataset.format import ViewRow, row_to_record
 from ..fileio import atomic_write_json
@@ -33,7 +33,7 @@ from ..geometry.tracer import bounding_sphere, Tracer
 from ..dataset.quality import ground_contact_fraction, object_bodies
 from .renderers import get_renderer
 
-__all__ = ["ObjectTask", "ObjectResult", "ProbeResult", "render_object", "probe_renderer",
+__all__ = ["ObjectTask", "ObjectResult", "ProbeResult", "render_object", "probe_renderer", "side_executor",
            "TIMEOUT_EXIT_CODE"]
 
 TIMEOUT_EXIT_CODE = 75
@@ -326,12 +326,10 @@ def render_object(task: ObjectTask) -> ObjectResult:
         res.load_s = time.perf_counter() - tl
         center, radius = bounding_sphere(mesh.triangles)
         W, H = spec.image.width, spec.image.height
-        # Tracing and encoding run on a side thread while Cycles renders (Cycles releases the
-        # GIL during its render call), so they cost almost no wall time. So does building the
-        # tracer's Embree scene (seconds for a 1M-triangle mesh): it overlaps the first render.
-
+        # Tracing, encoding and the tracer's Embree scene: beside a GPU render on a side
+        # thread, in turn with a CPU render (side_executor).
         shift_px = _misalign_px(task.object_id)
-        side = ThreadPoolExecutor(1)
+        side = side_executor(execution["render_device"])
         tracer_job = side.submit(_tracer_and_facts, task, mesh)
         renderer.share_tracer(lambda: tracer_job.result()[0])  # rim alpha, traced shadow: same triangles
 
@@ -436,6 +434,29 @@ def render_object(task: ObjectTask) -> ObjectResult:
             or res.rss_mb > spec.job.worker_max_rss_mb or _data_mb() > cap_mb / 2):
         _request_recycle()
     return res
+
+
+class InlineExecutor(Executor):
+    """An executor that runs each task at once in the calling thread (the returned future is
+    already done, holding the result or the exception)."""
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        f = Future()
+        try:
+            f.set_result(fn(*args, **kwargs))
+        except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
+            f.set_exception(e)
+        return f
+
+
+def side_executor(render_device: str) -> Executor:
+    """Where a worker runs an object's tracing, labels and row encoding: on one side thread
+    while the render runs elsewhere (``render_device`` a GPU, e.g. ``optix:NVIDIA H100``: the
+    CPU is free during the render, so they cost no wall time), or in turn with the render when
+    it runs on the CPU (``cpu``). Cycles' CPU render already keeps every core busy; a side
+    thread beside it only competes for the cores, and cost 0.33 CPU s more per paper view
+    (5.18 against 4.84, bench_paper_speed's objects on the 2-core machine, issue 27)."""
+    return InlineExecutor() if render_device == "cpu" else ThreadPoolExecutor(1)
 
 
 def _tracer_and_facts(task: ObjectTask, mesh):
