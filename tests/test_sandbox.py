@@ -520,19 +520,53 @@ def test_an_import_text_node_on_a_huge_file_fails_fast_as_input(hostile, tmp_pat
         assert part in f["reason"], (part, f["reason"])
 
 
+def _strace_calls(log: Path) -> list[str]:
+    """The lines of an ``strace -f`` log with each call whole: a call that another process
+    interrupted is printed in two lines (``PID openat(... <unfinished ...>`` and later
+    ``PID <... openat resumed>) = 3</path>``), which are joined here by pid, so that a busy
+    machine's interleaving hides no open from the checks."""
+    import re
+
+    resumed = re.compile(r"^(\d+) +<\.\.\. \w+ resumed>(.*)$")
+    heads: dict[str, str] = {}
+    out = []
+    for line in log.read_text(errors="replace").splitlines():
+        if line.endswith(" <unfinished ...>"):
+            heads[line.split(" ", 1)[0]] = line[: -len(" <unfinished ...>")]
+            continue
+        m = resumed.match(line)
+        if m and m.group(1) in heads:
+            line = heads.pop(m.group(1)) + m.group(2)
+        out.append(line)
+    return out
+
+
 def _strace_opens(log: Path) -> list[tuple[bool, str]]:
     """(a folder?, absolute path) of every open/openat/openat2 in an ``strace -f -y`` log that
     returned a file descriptor (a refused or missing file is not a read); the path is the
     kernel's own for the new descriptor (``= 5</abs/path>``), whatever the call's arguments."""
     import re
 
-    pat = re.compile(r'^\d+ +(?:open|openat|openat2)\(.*\) = \d+<(.*)>$')
+    pat = re.compile(r'^\d+ +(?:open|openat|openat2)\(.*\) += \d+<(.*)>$')  # (a resumed call is padded)
     out = []
-    for line in log.read_text(errors="replace").splitlines():
+    for line in _strace_calls(log):
         m = pat.match(line)
         if m:
             out.append(("O_DIRECTORY" in line, m.group(1)))
     return out
+
+
+def test_strace_calls_joins_a_call_another_process_interrupted(tmp_path):
+    log = tmp_path / "strace.log"
+    log.write_text('11 openat(AT_FDCWD, "/a/x", O_RDONLY|O_CLOEXEC <unfinished ...>\n'
+                   '12 openat(AT_FDCWD, "/b/y", O_RDONLY) = 4</b/y>\n'
+                   '11 <... openat resumed>) = -1 EACCES (Permission denied)\n'
+                   '12 openat(AT_FDCWD, "/c", O_RDONLY|O_DIRECTORY <unfinished ...>\n'
+                   '12 <... openat resumed>)             = 5</c>\n')
+    assert _strace_calls(log) == ['12 openat(AT_FDCWD, "/b/y", O_RDONLY) = 4</b/y>',
+                                  '11 openat(AT_FDCWD, "/a/x", O_RDONLY|O_CLOEXEC) = -1 EACCES (Permission denied)',
+                                  '12 openat(AT_FDCWD, "/c", O_RDONLY|O_DIRECTORY)             = 5</c>']
+    assert _strace_opens(log) == [(False, "/b/y"), (True, "/c")]
 
 
 @pytest.mark.blender
@@ -593,9 +627,8 @@ def test_strace_sees_nothing_opened_outside_the_allowed_roots(hostile, tmp_path)
 
     outside_roots = sorted({p for is_dir, p in opens if not inside(p) and not (is_dir and ancestor(p))})
     assert outside_roots == [], outside_roots
-    text = log.read_text(errors="replace")
     canary = str(outside.resolve())
-    refused = {ln.split('"')[1] for ln in text.splitlines() if "EACCES" in ln and '"' in ln}
+    refused = {ln.split('"')[1] for ln in _strace_calls(log) if "EACCES" in ln and '"' in ln}
     for name in ("canary.blend", "canary.vdb", "canary.mtl", "canary.usda", "canary.png", "box.obj"):
         assert f"{canary}/{name}" in refused, name  # tried, and refused by the kernel
     assert "/etc/passwd" not in {p for _, p in opens}
