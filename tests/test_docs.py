@@ -243,6 +243,7 @@ def test_make_demo(tmp_path):
 
 
 def test_cluster_doc_plan_numbers_come_from_the_code():
+    from orgdata.bulk import gc_paused
     from orgdata.meshes import Asset
     from orgdata.pipeline.run import make_plan
     from orgdata.spec import load_spec
@@ -251,7 +252,9 @@ def test_cluster_doc_plan_numbers_come_from_the_code():
     m = re.search(r"for ([\d,]+) objects with the paper spec: ([\d,]+) shards of (\d+) objects, ([\d,]+) rows", text)
     assert m, "docs/cluster.md no longer states the plan of the paper spec"
     n, shards, per, rows = (int(g.replace(",", "")) for g in m.groups())
-    p = make_plan([Asset(f"{i:07d}.glb", f"/d/{i:07d}.glb") for i in range(n)], load_spec("paper"), 0)
+    with gc_paused():  # 800,000 assets, as discover makes them
+        assets = [Asset(f"{i:07d}.glb", f"/d/{i:07d}.glb") for i in range(n)]
+    p = make_plan(assets, load_spec("paper"), 0)
     assert (p.num_shards, p.objects_per_shard, n * p.views) == (shards, per, rows)
 
 

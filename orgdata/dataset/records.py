@@ -25,6 +25,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from ..bulk import gc_paused
 from ..fileio import atomic_write_json
 
 __all__ = ["FailureClass", "Failure", "PlanObject", "Plan", "Manifest", "ShardRecord", "LeftOutList",
@@ -166,6 +167,7 @@ class Plan:
         return self.renderer or "blender"
 
     @classmethod
+    @gc_paused()
     def from_json(cls, d: dict) -> "Plan":
         return cls(spec=d["spec"], spec_hash=d["spec_hash"], seed=int(d["seed"]), views=int(d["views"]),
                    objects_per_shard=int(d.get("objects_per_shard", 0)), num_shards=int(d["num_shards"]),
@@ -186,7 +188,8 @@ class Plan:
         path = Path(path)
         if not path.exists():
             return None
-        return cls.from_json(json.loads(path.read_text()))
+        with gc_paused():  # the decoder's millions of lists (orgdata.bulk)
+            return cls.from_json(json.loads(path.read_text()))
 
     def write(self, path: Path, tmp_dir: Path | None = None) -> None:
         atomic_write_json(path, self.to_json(), tmp_dir)

@@ -16,6 +16,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..bulk import gc_paused
 from ..errors import ParameterError, SetupError
 from .formats import SIDECAR_SUFFIXES, SUPPORTED_SUFFIXES, format_of, suffixes_read_by
 from .usd import usd_layer_dependencies
@@ -290,6 +291,7 @@ def _without_usd_parts(found: list, root: Path, show, left_out: list) -> list:
     return [(rel, f) for rel, f in found if rel not in part_of]
 
 
+@gc_paused()  # one Asset per file of a corpus (orgdata.bulk)
 def discover(inputs: list[str | Path], up_axis: str | None = None, renderer: str | None = None,
              read_headers: bool = True) -> Discovery:
     """Every mesh file of a registered format (:data:`~orgdata.meshes.formats.FORMATS`) under

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 import pyarrow.parquet as pq
 
+from ..bulk import gc_paused
 from ..errors import ParameterError
 from ..dataset.licenses import license_matches, normalize_license
 from ..meshes import (UP_AXES, UP_AXIS_CHOICES, Asset, LeftOut, ObjectMeta, renderer_problem,
@@ -235,6 +236,7 @@ def _relative_id(p: str, base: Path) -> str:
     return Path(p.replace("\\", "/")).as_posix()
 
 
+@gc_paused()  # one Asset and ObjectMeta per row (orgdata.bulk)
 def read_object_table(path: str | Path, id_from: str = "auto", licenses: list[str] | None = None,
                       up_axis: str | None = None) -> ObjectTable:
     """Read an object table (module docstring) into assets sorted by id.

@@ -17,6 +17,7 @@ from typing import Callable
 import contextlib
 from concurrent.futures.process import BrokenProcessPool
 
+from ..bulk import gc_paused
 from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
@@ -50,6 +51,7 @@ _THREAD_CAPS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _TMP_PREFIXES = ("orgdata_blender_", "orgdata_embree_", "orgdata_run_")
 
 
+@gc_paused()  # one PlanObject per object (orgdata.bulk)
 def make_plan(assets: list[Asset], spec: RenderSpec, seed: int, renderer: str = DEFAULT_RENDERER) -> Plan:
     """Deterministic plan: objects sorted by id, consecutive runs of them per shard, the shard
     size derived from the spec only (so every machine computes the same plan)."""
