@@ -493,8 +493,9 @@ def test_slurm_array_recipe_as_written(work, reference, tmp_path):
 
 def test_a_local_dask_run_leaves_nothing_in_tmpdir(tmp_path):
     """Dask's own ``dask-scratch-space`` (worker folders, spill, locks) of the driver's local
-    cluster lives in a folder named for the driver: a finished run leaves TMPDIR as it found it,
-    and the folder of a driver killed with SIGKILL is removed by the next run."""
+    cluster lives in a folder named for the driver: the folder of a driver killed with SIGKILL
+    is removed by the next run, and that run, finished, leaves TMPDIR empty (its own folder
+    gone too: one finished run shows both)."""
     inputs = _write_meshes(tmp_path / "in", 2)
     spec = _write_spec(tmp_path / "t.toml")
     tmpdir = tmp_path / "tmp"
@@ -505,10 +506,6 @@ def test_a_local_dask_run_leaves_nothing_in_tmpdir(tmp_path):
         return [sys.executable, "-m", "orgdata", "render", str(inputs), "--out", str(tmp_path / out),
                 "--spec", str(spec), "--renderer", "embree", "--backend", "dask", "--workers", "1", "--quiet"]
 
-    r = subprocess.run(cmd("ds"), env=env, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert objects_done(tmp_path / "ds") == ["obj000.obj", "obj001.obj"]
-    assert sorted(p.name for p in tmpdir.iterdir()) == []
     # a driver killed mid-run leaves its Dask folder; the next run removes it
     env["ORGDATA_FAULT_INJECT"] = "hang:obj000.obj"  # (the run is in flight when it is killed)
     p = subprocess.Popen(cmd("ds_killed"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -523,4 +520,5 @@ def test_a_local_dask_run_leaves_nothing_in_tmpdir(tmp_path):
     del env["ORGDATA_FAULT_INJECT"]
     r = subprocess.run(cmd("ds2"), env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
+    assert objects_done(tmp_path / "ds2") == ["obj000.obj", "obj001.obj"]
     assert sorted(p.name for p in tmpdir.iterdir()) == []
