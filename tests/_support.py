@@ -6,6 +6,7 @@
   :mod:`orgdata.geometry.shapes` (the one implementation of procedural shapes).
 - :func:`build_once`: a costly folder built once per test session, shared by xdist workers.
 - :func:`clean_copy`: the checkout's tracked files, as a clean clone has them.
+- :func:`train_env`: the environment of an ``orgdata train`` process a test starts.
 - :data:`BUCKET`: the bucket of conftest's moto S3 server.
 """
 from __future__ import annotations
@@ -94,6 +95,14 @@ def write_shapes(folder: str | Path, names=SHAPES, y_up: bool = True) -> list[Pa
 DDP_STEPS = 16
 DDP_CONFIG = {"base": "tiny", "steps": DDP_STEPS, "batch_size": 4, "size": 32, "workers": 0, "log_every": 1,
               "val_every": 8, "val_batches": 1, "ckpt_every": 4, "seed": 3, "device": "cpu", "lr": 1e-3}
+
+
+def train_env() -> dict[str, str]:
+    """The environment of an ``orgdata train`` process a test starts: one OpenMP thread, and no
+    ``WORLD_SIZE`` from an outer launcher (the run decides its own processes)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("WORLD_SIZE", None)
+    return env
 
 
 def build_once(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:

@@ -53,7 +53,7 @@ from pathlib import Path
 
 import pytest
 
-from _support import BUCKET, DDP_CONFIG, build_once, write_shapes
+from _support import BUCKET, DDP_CONFIG, build_once, train_env, write_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -281,10 +281,8 @@ def _build_ddp_reference(base):
 
     write_shards(base / "data", [f"d-{i}" for i in range(8)], views=2, size=32, row_group_size=4)
     (base / "c.json").write_text(json.dumps(DDP_CONFIG))
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    env.pop("WORLD_SIZE", None)
     r = subprocess.run([sys.executable, "-m", "orgdata", "train", "--data", str(base / "data"), "--config",
-                        str(base / "c.json"), "--out", str(base / "ddp"), "--nproc", "2"], env=env,
+                        str(base / "c.json"), "--out", str(base / "ddp"), "--nproc", "2"], env=train_env(),
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
 

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from _support import DDP_STEPS
+from _support import DDP_STEPS, train_env
 
 torch = pytest.importorskip("torch")
 pytestmark = [pytest.mark.torch, pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
@@ -22,6 +22,10 @@ from orgdata.model.distributed import free_port  # noqa: E402
 from orgdata.model.train import latest_checkpoint, load_checkpoint, load_config, train  # noqa: E402
 
 STEPS = DDP_STEPS
+#: Tolerances of the 2-process losses against 1 process. The arithmetic is the same in another
+#: order (half batches, partial sums), so they agree to float rounding at first (step 1: ~1e-7
+#: relative); AdamW's first steps (update ≈ lr · sign(g)) then amplify rounding for near-zero
+#: gradients, and the two trajectories drift apart slowly (measured: 3e-5 by step 4, ~1e-3 later).
 K, RTOL_K = 4, 1e-4
 RTOL_RUN = 1e-2
 
@@ -32,12 +36,6 @@ def setup(ddp_reference):
     return ddp_reference
 
 
-def _env():
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    env.pop("WORLD_SIZE", None)
-    return env
-
-
 def _args(root, out):
     return ["train", "--data", str(root / "data"), "--config", str(root / "c.json"), "--out", str(out)]
 
@@ -45,7 +43,7 @@ def _args(root, out):
 def _torchrun(root, out, **kw):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2",
            "--master-addr", "127.0.0.1", "--master-port", str(free_port()), "-m", "orgdata", *_args(root, out)]
-    return subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+    return subprocess.Popen(cmd, env=train_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
 
 
 def _log(run):

@@ -11,7 +11,7 @@ import time
 
 import psutil
 import pytest
-from _support import DDP_STEPS
+from _support import DDP_STEPS, train_env
 
 torch = pytest.importorskip("torch")
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("one_torch_thread")]
@@ -32,12 +32,6 @@ def setup(tmp_path_factory):
     return root
 
 
-def _env():
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    env.pop("WORLD_SIZE", None)
-    return env
-
-
 def _cmd(root, out, config="c.json", *extra):
     return [sys.executable, "-m", "orgdata", "train", "--data", str(root / "data"), "--config",
             str(root / config), "--out", str(out), *extra]
@@ -54,7 +48,7 @@ def _logged_step(out) -> int:
 def _interrupt(cmd, out, sig, at_step: int):
     """Start ``cmd`` in its own session, send ``sig`` to the whole session once ``at_step`` is
     logged; returns (exit status, stderr, processes seen)."""
-    p = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    p = subprocess.Popen(cmd, env=train_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)
     seen = {}
     deadline = time.time() + 300
@@ -103,7 +97,7 @@ def test_single_process_checkpoints_on_signal_and_resumes_exactly(setup, single_
     step = latest_checkpoint(out)["step"]
     assert 3 <= step < STEPS and f"at step {step} of {STEPS}" in line[0]  # not only the periodic one
     assert all(_gone(p) for p in seen), [p.pid for p in seen if not _gone(p)]  # DataLoader workers too
-    r = subprocess.run(_cmd(setup, out), env=_env(), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(_cmd(setup, out), env=train_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     _same_weights(ref, out)
     log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
@@ -116,8 +110,7 @@ def test_ddp_nproc_2_checkpoints_on_sigterm_and_resumes_exactly(ddp_reference, t
     ref = ddp_reference / "ddp"
     assert DDP_STEPS == STEPS
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "orgdata", "train", "--data", str(ddp_reference / "data"), "--config",
-           str(ddp_reference / "c.json"), "--out", str(out), "--nproc", "2"]
+    cmd = _cmd(ddp_reference, out, "c.json", "--nproc", "2")
     rc, err, seen = _interrupt(cmd, out, signal.SIGTERM, at_step=5)
     assert rc == 143, err
     line = [ln for ln in err.splitlines() if "stopped by" in ln]
@@ -126,7 +119,7 @@ def test_ddp_nproc_2_checkpoints_on_sigterm_and_resumes_exactly(ddp_reference, t
     step = latest_checkpoint(out)["step"]
     assert 5 <= step < STEPS and f"the checkpoint of step {step} is saved" in line[0], line  # not only the periodic one
     assert len(seen) >= 3 and all(_gone(p) for p in seen)  # torchrun and both ranks
-    r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(cmd, env=train_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     resumed = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
     assert [x["processes"] for x in resumed if x.get("event") == "resume"] == [2]
