@@ -29,8 +29,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from _report import Report, asset_path  # noqa: E402
-from bench_paper_speed import ASSETS, before_spec  # noqa: E402
+from _report import Report  # noqa: E402
+from bench_paper_speed import before_spec, write_inputs  # noqa: E402
 from orgdata.blender import rendering  # noqa: E402
 from orgdata.blender.world import hdri_names  # noqa: E402
 from orgdata.dataset import format as fmt  # noqa: E402
@@ -38,7 +38,6 @@ from orgdata.dataset.format import ViewRow, row_to_record  # noqa: E402
 from orgdata.dataset.store import DatasetStore  # noqa: E402
 from orgdata.geometry.labels import view_labels  # noqa: E402
 from orgdata.geometry.sampler import sample_lights, sample_view, sample_world  # noqa: E402
-from orgdata.geometry.shapes import write_procedural_assets  # noqa: E402
 from orgdata.geometry.tracer import Tracer, bounding_sphere  # noqa: E402
 from orgdata.pipeline.renderers import get_renderer  # noqa: E402
 from orgdata.pipeline.worker import _object_facts, ObjectTask  # noqa: E402
@@ -151,17 +150,7 @@ def main():
     rep = Report("paper_profile", "Where a paper view's CPU goes (issue 27)",
                  description=__doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0])
     tmp = Path(tempfile.mkdtemp(prefix="bench-paper-profile-"))
-    src = tmp / "in"
-    src.mkdir()
-    names = ASSETS[:max(1, min(len(ASSETS), args.objects - 1))]
-    sources = []
-    for nm in names:
-        shutil.copy2(asset_path(nm), src / nm)
-        if nm == "spot.obj":
-            for side in ("cow.mtl", "cow_texture.png"):
-                shutil.copy2(asset_path(side), src / side)
-        sources.append(src / nm)
-    sources += write_procedural_assets(src / "shapes", max(1, args.objects - len(names)), seed=5)
+    sources = write_inputs(tmp / "in", args.objects)
 
     c_bpy = time.process_time()
     import bpy  # noqa: E402 - the session's start: counted with it below

@@ -43,6 +43,21 @@ PAPER_VIEWS = 3_360_000
 GOAL_CPU_RATIO = 0.5
 
 
+def write_inputs(src: Path, objects: int) -> list[Path]:
+    """The bench's objects in folder ``src``: the first ``objects - 1`` of :data:`ASSETS` (at
+    least one; spot.obj with its material and texture) and procedural shapes for the rest (at
+    least one). Returns the mesh files."""
+    src.mkdir(parents=True)
+    sources = []
+    for name in ASSETS[:max(1, min(len(ASSETS), objects - 1))]:
+        shutil.copy2(asset_path(name), src / name)
+        if name == "spot.obj":  # its material and texture
+            for side in ("cow.mtl", "cow_texture.png"):
+                shutil.copy2(asset_path(side), src / side)
+        sources.append(src / name)
+    return sources + write_procedural_assets(src / "shapes", max(1, objects - len(sources)), seed=5)
+
+
 def before_spec(now):
     """The paper spec's render settings before issue 27 (from its git history)."""
     r = dataclasses.replace(now.render, samples=32, denoise=True, denoise_prefilter="NONE", denoise_quality="HIGH",
@@ -77,15 +92,7 @@ def main():
                  description=__doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0])
     tmp = Path(tempfile.mkdtemp(prefix="bench-paper-speed-"))
     src = tmp / "in"
-    src.mkdir()
-    names = ASSETS[:max(1, min(len(ASSETS), args.objects - 1))]
-    for n in names:
-        p = asset_path(n)
-        shutil.copy2(p, src / n)
-        if n == "spot.obj":  # its material and texture
-            for side in ("cow.mtl", "cow_texture.png"):
-                shutil.copy2(asset_path(side), src / side)
-    write_procedural_assets(src / "shapes", max(1, args.objects - len(names)), seed=5)
+    write_inputs(src, args.objects)
     now = load_spec("paper").with_overrides(views=args.views)
     before = before_spec(now)
     # paper.toml with the contact shadow rendered by Cycles (quarter size), as before the traced matte
