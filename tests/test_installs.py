@@ -1,8 +1,8 @@
 """The package installs where its users are, from the registry, the way they install it:
 
 - a trainer's machine: Python 3.11, numpy 2, ``orgdata[train]`` without bpy (its own torch already
-  there, which the range keeps) trains a few steps, predicts and evaluates a dataset rendered by
-  the main environment;
+  there, which the range keeps; no transformers: the encoder is orgdata's own) trains a few steps,
+  predicts and evaluates a dataset rendered by the main environment;
 - an analysis machine: Python 3.12, numpy 2, neither bpy nor torch, runs validate, stats, qc,
   reconstruct, shadow, compose and export on it, and `render` says in one line why Blender is
   not there (exit 2) while ``--renderer embree`` renders.
@@ -12,8 +12,8 @@ checkout (``pip install WHEEL[extras]``, non-editable: what a registry serves), 
 install times are printed (``pytest -s``) for the docs. pip runs with ``--no-compile``: byte-compiling
 torch, scipy and pyarrow was half of the install's CPU time, and Python compiles what it imports —
 and caches it, as on a user's machine: the environments' processes run without
-``PYTHONDONTWRITEBYTECODE`` (which a container image may set), so the first import of torch and
-transformers writes their bytecode and the later processes read it (a 2-step training took 12
+``PYTHONDONTWRITEBYTECODE`` (which a container image may set), so the first import of torch writes
+its bytecode and the later processes read it (a 2-step training took 12
 CPU-s without the cache, 4.5 with it)."""
 from __future__ import annotations
 
@@ -49,8 +49,6 @@ def interpreter(version: str) -> str | None:
 
 #: The trainer's own torch: the CPU build (on this machine's disk); `orgdata[train]` must keep it.
 TORCH = "torch==2.13.0"
-#: The lowest transformers the train extra accepts (pyproject.toml: transformers>=4.45).
-TRANSFORMERS_LOW = "4.45.2"
 #: A row of the quick-start dataset (the demo's textured cow).
 ROW = "spot/spot.obj:0"
 
@@ -144,6 +142,7 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     v = _versions(venv, "numpy", "torch", "transformers", "pyarrow", "bpy", "orgdata")
     assert v["python"] == "3.11" and int(v["numpy"].split(".")[0]) >= 2 and v["bpy"] is None, v
     assert v["torch"] == "2.13.0+cpu", v  # the image's torch stayed: the range pulled no other build
+    assert v["transformers"] is None, v  # training needs no transformers (orgdata/model/pvt.py)
     pipl = _run([venv / "bin" / "python", "-m", "pip", "list", "--format=json"], check=True).stdout
     assert not [p["name"] for p in json.loads(pipl) if p["name"].startswith("nvidia-")]
     where = _run([venv / "bin" / "python", "-c", "import orgdata; print(orgdata.__file__)"], cwd=tmp_path,
@@ -164,15 +163,6 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     r = _orgdata(venv, "eval", "pred", dataset, "--split", "test", "--quiet", "--json", cwd=tmp_path)
     assert r.returncode == (1 if int(m[2]) else 0), r.stderr[-3000:]  # 1: a method missed views
     assert "Traceback" not in r.stderr
-    # the low end of the transformers range trains too (torch's low end is a CUDA download on PyPI)
-    low = _run([venv / "bin" / "python", "-m", "pip", "install", "-q", "--no-input", "--no-compile",
-                f"transformers=={TRANSFORMERS_LOW}"],
-               env=_venv_env(), timeout=900)
-    assert low.returncode == 0, low.stdout[-2000:] + low.stderr[-2000:]
-    assert _versions(venv, "transformers")["transformers"] == TRANSFORMERS_LOW
-    r = _orgdata(venv, "train", "--data", dataset, "--config", "tiny", "--out", "run_low", "--steps", "2",
-                 "--size", "32", "--json", cwd=tmp_path)
-    assert r.returncode == 0 and json.loads(r.stdout.splitlines()[-1])["step"] == 2, r.stderr[-3000:]
 
 
 def test_analysis_env_py312_numpy2_without_bpy_or_torch(envs, dataset, tmp_path):

@@ -10,7 +10,7 @@ pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("one_torch_thread")]
 
 from orgdata.model.network import NET_CONFIGS, build_network  # noqa: E402
 
-ENC = "encoder."  # ORGNet.encoder is the PvtV2Backbone
+ENC = "encoder."  # ORGNet.encoder: orgdata.model.pvt.PvtV2, keyed as transformers' PvtV2Backbone
 
 
 def _hf_config(name, **kw):
@@ -73,7 +73,7 @@ def test_b3_from_huggingface_dir_and_from_original_pvt_checkpoint(tmp_path):
     # The loaded encoder computes what the transformers model computes.
     x = torch.rand(1, 3, 64, 64)
     with torch.no_grad():
-        ours = net.eval().encoder(pixel_values=x).feature_maps[-1]
+        ours = net.eval().encoder(x)[-1]
         ref = hf(pixel_values=x).last_hidden_state
     assert torch.equal(ours, ref)
 

@@ -23,7 +23,7 @@ Exit status (every command):
   2  usage or setup error (bad option, missing input, missing extra), found before any work"""
 
 #: top-level module of an optional dependency → the extra that installs it
-EXTRAS = {"torch": "train", "transformers": "train", "safetensors": "train", "bpy": "render",
+EXTRAS = {"torch": "train", "safetensors": "train", "bpy": "render",
           "dask": "cluster", "flask": "view", "werkzeug": "view", "jinja2": "view", "distributed": "cluster", "ray": "cluster", "submitit": "cluster",
           "embreex": None, "OpenEXR": None, "pyarrow": None, "trimesh": None, "rembg": None}
 

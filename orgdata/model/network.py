@@ -1,7 +1,8 @@
 """The ORG network: PVTv2 encoder + SegFormer all-MLP decoder + a full-resolution CNN stem.
 
-- Encoder: ``transformers.PvtV2Backbone``, four stages at strides 4/8/16/32; randomly
-  initialised unless ``init`` names pretrained weights (:mod:`orgdata.model.pretrained`).
+- Encoder: PVTv2 (:class:`orgdata.model.pvt.PvtV2`, transformers' ``PvtV2Backbone`` key for
+  key), four stages at strides 4/8/16/32; randomly initialised unless ``init`` names pretrained
+  weights (:mod:`orgdata.model.pretrained`).
 - Decoder (SegFormer): per stage a linear projection to ``embed_dim``, bilinear upsampling to
   stride 4, concatenation, a 1×1 fuse conv + BatchNorm + ReLU.
 - Stem residual: two 3×3 convs on the full-resolution image (``stem_dim`` channels). The fused
@@ -22,6 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .pretrained import load_init
+from .pvt import PvtV2
 
 __all__ = ["NetConfig", "NET_CONFIGS", "ORGNet", "build_network", "count_parameters"]
 
@@ -61,14 +63,9 @@ def _conv_bn_relu(cin, cout, k):
 class ORGNet(nn.Module):
     def __init__(self, cfg: NetConfig):
         super().__init__()
-        from transformers import PvtV2Backbone, PvtV2Config  # lazy: seconds to import; the backbone only
-
         self.cfg = cfg
-        pc = PvtV2Config(depths=list(cfg.depths), hidden_sizes=list(cfg.hidden_sizes),
-                         num_attention_heads=list(cfg.num_heads), mlp_ratios=list(cfg.mlp_ratios),
-                         sr_ratios=list(cfg.sr_ratios), drop_path_rate=cfg.drop_path_rate,
-                         out_features=["stage1", "stage2", "stage3", "stage4"])
-        self.encoder = PvtV2Backbone(pc)
+        self.encoder = PvtV2(cfg.depths, cfg.hidden_sizes, cfg.num_heads, cfg.mlp_ratios, cfg.sr_ratios,
+                             drop_path_rate=cfg.drop_path_rate)
         E = cfg.embed_dim
         self.proj = nn.ModuleList(nn.Linear(c, E) for c in cfg.hidden_sizes)
         self.fuse = _conv_bn_relu(4 * E, E, 1)
@@ -83,7 +80,7 @@ class ORGNet(nn.Module):
         """``image`` (B, 3, H, W) RGB in [0, 1] → (B, 5, H, W) encoded predictions."""
         H, W = image.shape[-2:]
         x = (image - self.mean) / self.std
-        feats = self.encoder(pixel_values=x).feature_maps
+        feats = self.encoder(x)
         size4 = feats[0].shape[-2:]
         ups = []
         for f, proj in zip(feats, self.proj):

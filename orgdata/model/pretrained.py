@@ -59,7 +59,7 @@ _RE_BLOCK = re.compile(r"^block(\d+)\.(\d+)\.(.+)\.(weight|bias)$")
 #: heads of the source models that the ORG network has no use for
 _PVT_HEADS = ("head.",)
 _HF_HEADS = ("classifier.",)
-_ENC = "encoder."  # ORGNet.encoder is the PvtV2Backbone
+_ENC = "encoder."  # ORGNet.encoder: orgdata.model.pvt.PvtV2 (transformers' PvtV2Backbone keys)
 
 
 @dataclass
