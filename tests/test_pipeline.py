@@ -386,3 +386,30 @@ def test_side_work_beside_a_gpu_render_and_in_turn_with_a_cpu_render(tmp_path, m
         assert a.keys() == b.keys()
         for k in a:  # NaN (no meters_per_unit) equals NaN here
             assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), k
+
+
+def test_render_processes_never_import_pandas(assets, tmp_path):
+    """pyarrow imports pandas (~0.3 CPU-s a process) to ask whether what it converts is pandas'.
+    Neither the driver nor a loky render worker loads it: Python's own import log of a real
+    two-worker run (driver and workers share its stderr) names pandas nowhere."""
+    env = {**os.environ, "PYTHONPROFILEIMPORTTIME": "1"}
+    r = subprocess.run([sys.executable, "-m", "orgdata", "render", str(assets), "--out", str(tmp_path / "ds"),
+                        "--spec", "test", "--renderer", "embree", "--workers", "2", "--quiet"],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert objects_done(tmp_path / "ds") == sorted(a.object_id for a in discover_assets([assets]))
+    imported = {line.rsplit("|", 1)[1].strip() for line in r.stderr.splitlines() if line.startswith("import time:")}
+    assert "orgdata.pipeline.worker" in imported and "pyarrow" in imported  # the log is the run's
+    # (a worker's refused probe logs a bare "pandas" of a few µs; pandas' own modules never load)
+    assert not [m for m in imported if m.startswith("pandas.")] and "pyarrow.dataset" not in imported
+
+
+def test_the_pandas_probe_answer_keeps_to_pandas_working():
+    """After the workers' answer (orgdata.dataset.store.answer_pandas_probe) rows convert
+    without pandas, and a conversion that needs pandas still gets it."""
+    code = ("import sys\nfrom orgdata.dataset.store import answer_pandas_probe\nanswer_pandas_probe()\n"
+            "import pyarrow as pa\nt = pa.Table.from_pylist([{'a': 1, 'b': 'x'}])\n"
+            "before = 'pandas' in sys.modules\ndf = t.to_pandas()\n"
+            "print(before, type(df).__module__.split('.')[0], df.to_dict('records'))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split(None, 2) == ["False", "pandas", "[{'a': 1, 'b': 'x'}]\n"], r.stdout + r.stderr

@@ -111,6 +111,35 @@ def _normalised(spec: dict) -> dict:
 ObjectEntry = PlanObject
 
 
+
+class _RefusePandas:
+    """A meta-path finder under which ``import pandas`` raises ImportError."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "pandas":
+            raise ImportError("pandas is not for this process's pyarrow probe")
+        return None
+
+
+def answer_pandas_probe() -> None:
+    """Tell pyarrow, in a process of orgdata's own, that pandas is not there.
+
+    The first time pyarrow converts Python objects (``Table.from_pylist`` in :meth:`DatasetStore.
+    stage_rows`) it imports pandas, if installed, only to ask whether the objects are pandas
+    objects: ~0.3 CPU-s in every render worker process, for rows that never are. This makes that
+    one probe fail, so pyarrow records "no pandas" for its optional checks; a conversion that
+    needs pandas (``to_pandas``) still imports it, as pyarrow retries there. Only for processes
+    that run no user code (the loky render workers): a user's own process keeps pyarrow's
+    pandas handling as it is. Nothing happens where pandas is already imported."""
+    if "pandas" in sys.modules:
+        return
+    finder = _RefusePandas()
+    sys.meta_path.insert(0, finder)
+    try:
+        pa.array([0])
+    finally:
+        sys.meta_path.remove(finder)
+
 class DatasetStore:
     """All reads and writes of a dataset directory's bookkeeping."""
 
@@ -262,7 +291,7 @@ class DatasetStore:
         return self.logs_dir / f"{object_key(object_id)}.log"
 
     def stage_rows(self, object_id: str, records: list[dict]) -> None:
-        table = pa.Table.from_pylist(records, schema=SCHEMA)
+        table = pa.Table.from_pylist(records, schema=SCHEMA)  # (render workers: see answer_pandas_probe)
         with atomic_path(self.staged_rows_path(object_id), self.tmp_dir) as tmp:
             pq.write_table(table, tmp, compression="zstd")
 
@@ -350,7 +379,10 @@ class DatasetStore:
         """The rows of a staged or committed file in this version's :data:`SCHEMA` (rows an older
         orgdata wrote are converted: :func:`~orgdata.dataset.format.conform`), so a shard
         rewritten from old and new rows has one schema."""
-        return conform(pq.read_table(path), SCHEMA, str(path))
+        # ParquetFile, not read_table: read_table goes through pyarrow.dataset, whose import
+        # imports pandas (~0.3 CPU-s in every process that commits a shard).
+        with pq.ParquetFile(path) as f:
+            return conform(f.read(), SCHEMA, str(path))
 
     def finalize_shard(self, plan: Plan, index: int, row_group_rows: int) -> bool:
         """Assemble shard ``index`` from staging if all its objects are staged. Returns True
@@ -424,8 +456,11 @@ class DatasetStore:
         """The indices (into ``manifest``'s table, appended when new) of the distinct execution
         records of a shard's rows: its render device and Blender and orgdata versions."""
         keys = [k for k in EXECUTION_KEYS if k in table.column_names]
-        seen = table.select(keys).group_by(keys).aggregate([]).to_pylist() if keys else []
-        return sorted({manifest.execution_index({k: r.get(k) or "" for k in EXECUTION_KEYS}) for r in seen})
+        # distinct in order of first appearance, in Python: Table.group_by imports pyarrow's
+        # Acero and dataset modules, and pandas with them (~0.3 CPU-s per committing process)
+        seen = dict.fromkeys(zip(*(table.column(k).to_pylist() for k in keys))) if keys else {}
+        return sorted({manifest.execution_index({k: dict(zip(keys, r)).get(k) or "" for k in EXECUTION_KEYS})
+                       for r in seen})
 
     def shard_files(self) -> list[Path]:
         """The ``shard-*.parquet`` files under ``shards/`` (committed or left by a lost manifest)."""

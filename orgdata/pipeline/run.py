@@ -23,7 +23,7 @@ from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
 from ..errors import FAILURE_CLASSES, SetupError, in_words
 from ..meshes import Asset, discover, left_out_lines
-from ..signals import catch as catch_signals, ignore_in_worker
+from ..signals import catch as catch_signals
 from ..spec import RenderSpec
 from ..sandbox.policy import arrange, withdraw
 from ..tempdirs import pid_alive, sweep_stale
@@ -31,7 +31,7 @@ from .environment import (EnvironmentProblem, describe, environment_errno, free_
                           probe_writable, temp_folder)
 from .interrupt import RunInterrupted, StopRequest, end_run_processes
 from .renderer import check_device
-from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
+from .worker import ObjectResult, ObjectTask, ProbeResult, init_loky_worker, probe_renderer, render_object
 from ..dataset.format import warning_counts
 from ..fileio import atomic_write_json
 
@@ -162,7 +162,7 @@ def _loky_executor(workers: int):
                             category=UserWarning)
     # Workers ignore stop signals (Ctrl-C reaches the whole process group, Slurm signals every
     # process of the step): the driver stops them itself once it has decided (pipeline/interrupt).
-    return get_memmapping_executor(workers, timeout=120, env=env, initializer=ignore_in_worker)
+    return get_memmapping_executor(workers, timeout=120, env=env, initializer=init_loky_worker)
 
 
 def _execute_loky(tasks, workers, on_result) -> bool:

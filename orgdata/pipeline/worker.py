@@ -19,8 +19,9 @@ from concurrent.futures import Executor, Future, ThreadPoolExecutor
 
 from ..dataset.format import ViewRow, row_to_record
 from ..fileio import atomic_write_json
-from ..dataset.store import DatasetStore
+from ..dataset.store import DatasetStore, answer_pandas_probe
 from ..errors import InputError, SetupError
+from ..signals import ignore_in_worker
 from ..meshes import AUTO_UP_AXIS, Limits, resolve_up_axis
 from ..sandbox.policy import denied_path, sandbox_reason, confine_from_env
 from ..spec import spec_from_dict
@@ -89,6 +90,14 @@ class ProbeResult:
     ok: bool
     message: str = ""  # the setup error, when not ok
     device_note: str = ""  # one line for the user: what renders (and any fallback)
+
+
+def init_loky_worker() -> None:
+    """Initializer of the loky render workers: stop signals are the driver's to act on
+    (:func:`orgdata.signals.ignore_in_worker`), and pyarrow's pandas probe is answered without
+    importing pandas (:func:`orgdata.dataset.store.answer_pandas_probe`: ~0.3 CPU-s a worker)."""
+    ignore_in_worker()
+    answer_pandas_probe()
 
 
 def _renderer(name: str, device: str):
