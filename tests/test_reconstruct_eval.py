@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 from orgdata.cli import main
 from orgdata.dataset.format import SCHEMA, ViewRow, encode_labels, rgb_png_of, row_to_record
 from orgdata.dataset.reader import Dataset
-from orgdata.dataset.viewfiles import view_stem, write_map
+from orgdata.dataset.viewfiles import point_cloud_ply, view_stem, write_map
 from orgdata.geometry.camera import Camera
 from orgdata.geometry.labels import view_labels
 from orgdata.geometry.tracer import Tracer
@@ -78,6 +78,27 @@ def data(tmp_path_factory):
     stored = {k: Dataset(gt).get(*k) for k in Dataset(gt).keys()}  # the labels as stored (float16/24)
     return {"gt": gt, "same": same, "pert": _write(pert, root / "pert"), "rows": rows,
             "traces": traces, "stored": stored, "root": root}
+
+
+def test_point_cloud_ply_reads_back_in_trimesh_and_matches_its_writer():
+    """orgdata's PLY writer against trimesh's reader and writer: the same points and colours
+    read back, and the same bytes as trimesh's binary export except the comment line."""
+    rng = np.random.default_rng(4)
+    pts = rng.normal(size=(257, 3)) * [1, 10, 0.01]
+    cols = rng.integers(0, 256, size=(257, 4), dtype=np.uint8)
+    data = point_cloud_ply(pts, cols)
+    back = trimesh.load(trimesh.util.wrap_as_stream(data), file_type="ply")
+    assert np.array_equal(np.asarray(back.vertices), pts.astype(np.float32).astype(np.float64))
+    assert np.array_equal(np.asarray(back.colors), cols)
+    theirs = trimesh.PointCloud(pts, colors=cols).export(file_type="ply", encoding="binary")
+    strip = lambda b: b"\n".join(line for line in b.split(b"\n", 12) if not line.startswith(b"comment"))  # noqa: E731
+    assert strip(data) == strip(theirs)
+    assert point_cloud_ply(np.zeros((0, 3)), np.zeros((0, 4))).endswith(b"element vertex 0\n" + b"".join(
+        b"property %s %s\n" % (t, k) for t, k in [(b"float", b"x"), (b"float", b"y"), (b"float", b"z"),
+                                                  (b"uchar", b"red"), (b"uchar", b"green"), (b"uchar", b"blue"),
+                                                  (b"uchar", b"alpha")]) + b"end_header\n")
+    with pytest.raises(ValueError, match="3 points but 2 colours"):
+        point_cloud_ply(np.zeros((3, 3)), np.zeros((2, 4)))
 
 
 def test_reconstruct_gt_and_predictions(data, tmp_path):

@@ -42,7 +42,7 @@ from ..geometry.camera import Camera
 if TYPE_CHECKING:  # pragma: no cover
     from ..geometry.camera import Camera
 
-__all__ = ["view_stem", "MAX_STEM_BYTES", "parse_view_stem", "find_view_file", "read_map", "write_map", "read_camera",
+__all__ = ["point_cloud_ply", "view_stem", "MAX_STEM_BYTES", "parse_view_stem", "find_view_file", "read_map", "write_map", "read_camera",
            "read_camera_file", "CameraFile", "exr_bytes",
            "MAP_SUFFIXES"]
 
@@ -137,6 +137,30 @@ def exr_bytes(chans: dict[str, np.ndarray]) -> bytes:
     buf = io.BytesIO()
     OpenEXR.File(header, {k: np.ascontiguousarray(v, np.float32) for k, v in chans.items()}).write(buf)
     return buf.getvalue()
+
+
+#: A PLY vertex of :func:`point_cloud_ply`: position (float32) and RGBA colour.
+_PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                        ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")])
+
+
+def point_cloud_ply(points: np.ndarray, colors: np.ndarray) -> bytes:
+    """A binary little-endian PLY file of a coloured point cloud: ``points`` (N, 3) in any
+    frame and unit (stored as float32), ``colors`` (N, 4) uint8 RGBA. The vertex layout is
+    trimesh's and MeshLab's (``x y z`` float, ``red green blue alpha`` uchar); written here,
+    not by trimesh, whose import costs ~1 CPU-s in every ``orgdata predict``."""
+    p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    c = np.asarray(colors, dtype=np.uint8).reshape(-1, 4)
+    if len(p) != len(c):
+        raise ValueError(f"{len(p)} points but {len(c)} colours")
+    v = np.empty(len(p), dtype=_PLY_VERTEX)
+    for i, k in enumerate("xyz"):
+        v[k] = p[:, i]
+    for i, k in enumerate(("red", "green", "blue", "alpha")):
+        v[k] = c[:, i]
+    props = "".join(f"property {'float' if _PLY_VERTEX[k].kind == 'f' else 'uchar'} {k}\n" for k in _PLY_VERTEX.names)
+    header = f"ply\nformat binary_little_endian 1.0\ncomment orgdata\nelement vertex {len(v)}\n{props}end_header\n"
+    return header.encode("ascii") + v.tobytes()
 
 
 def write_map(directory: str | Path, object_id: str, view: int, arr: np.ndarray, suffix: str = ".npy") -> Path:

@@ -28,7 +28,7 @@ import numpy as np
 from ..dataset.format import ViewRow, camera_of
 from ..dataset.reader import Dataset
 from ..fileio import atomic_write_bytes, atomic_write_json
-from ..dataset.viewfiles import exr_bytes  # re-exported
+from ..dataset.viewfiles import exr_bytes, point_cloud_ply  # exr_bytes: re-exported
 from ..geometry.camera import Camera
 from ..geometry.from_fields import FieldGeometry, geometry_from_labels
 from ..geometry.reproject import Reprojection, reproject
@@ -185,14 +185,12 @@ def write_geometry_files(rec: Reconstruction, out_dir, source: str, extra: dict 
     """``camera.json`` (with ``extra`` keys), ``depth.exr`` and ``cloud.ply`` of ``rec`` into
     ``out_dir``, each atomically. Raises ``ValueError`` (before writing anything) when no pixel
     could be reconstructed. Returns counts and the cloud's lowest object point."""
-    import trimesh  # lazy: seconds to import; only the PLY writer needs it
-
     out = Path(out_dir)
     pts, cols, ground = _cloud(rec)
     allp = np.vstack([pts, ground])
     allc = np.vstack([np.hstack([cols, np.full((len(cols), 1), 255)]),
                       np.tile([*GROUND_GREY, 255], (len(ground), 1))]).astype(np.uint8)
-    ply = trimesh.PointCloud(allp, colors=allc).export(file_type="ply", encoding="binary")
+    ply = point_cloud_ply(allp, allc)
     depth = exr_bytes({"depth_front": rec.front.depth, "depth_back": rec.back.depth,
                        "valid_front": rec.front.valid.astype(np.float32),
                        "valid_back": rec.back.valid.astype(np.float32)})
