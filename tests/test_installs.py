@@ -12,8 +12,8 @@ checkout (``pip install WHEEL[extras]``, non-editable: what a registry serves), 
 install times are printed (``pytest -s``) for the docs. pip runs with ``--no-compile``: byte-compiling
 torch, scipy and pyarrow was half of the install's CPU time, and Python compiles what it imports —
 and caches it, as on a user's machine: the environments' processes run without
-``PYTHONDONTWRITEBYTECODE`` (which a container image may set), so the first import of torch writes
-its bytecode and the later processes read it (a 2-step training took 12
+``PYTHONDONTWRITEBYTECODE`` (which a container image may set), so the first import of numpy,
+pyarrow or orgdata writes their bytecode and the later processes read it (a 2-step training took 12
 CPU-s without the cache, 4.5 with it)."""
 from __future__ import annotations
 
@@ -47,8 +47,8 @@ def interpreter(version: str) -> str | None:
     return None
 
 
-#: The trainer's own torch: the CPU build (on this machine's disk); `orgdata[train]` must keep it.
-TORCH = "torch==2.13.0"
+#: The trainer's own torch: the CPU build of this suite's environment; `orgdata[train]` must keep it.
+TORCH = "2.13.0+cpu"
 #: A row of the quick-start dataset (the demo's textured cow).
 ROW = "spot/spot.obj:0"
 
@@ -65,10 +65,27 @@ def _run(args, **kw):
     return subprocess.run([str(a) for a in args], capture_output=True, text=True, **kw)
 
 
-def _make_venv(python: str, where: Path, steps: list[list[str]]) -> subprocess.Popen:
-    """Start creating a venv at ``where`` and running ``pip install`` steps in it (a shell chain)."""
+def _preinstalled_torch(where: Path) -> str:
+    """A shell command that gives the venv at ``where`` a torch of its own before pip runs, as a
+    trainer's image has one: this environment's torch (its packages and metadata), linked in.
+    Unpacking the 0.7 GB wheel again (and byte-compiling it at the first import) tested nothing
+    of orgdata; what the test needs is pip finding a torch that satisfies the range and keeping it."""
+    import importlib.metadata
+    import importlib.util
+
+    assert importlib.metadata.version("torch") == TORCH  # (found, not imported: seconds)
+    site = Path(importlib.util.find_spec("torch").origin).parents[1]
+    parts = [site / n for n in ("torch", "torchgen", "functorch", f"torch-{TORCH}.dist-info")]
+    assert all(p.exists() for p in parts), parts
+    return f"ln -s {' '.join(map(str, parts))} {where}/lib/python3.11/site-packages/"
+
+
+def _make_venv(python: str, where: Path, steps: list[list[str]], before=None) -> subprocess.Popen:
+    """Start creating a venv at ``where`` and running ``pip install`` steps in it (a shell chain);
+    ``before(where)``: a shell command run between the two."""
     pip = f"{where}/bin/python -m pip install -q --no-input --no-compile"
-    chain = [f"{python} -m venv {where}"] + [f"{pip} {' '.join(s)}" for s in steps]
+    chain = ([f"{python} -m venv {where}"] + ([before(where)] if before else [])
+             + [f"{pip} {' '.join(s)}" for s in steps])
     return subprocess.Popen(["bash", "-c", " && ".join(chain)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=_venv_env())
 
@@ -91,7 +108,7 @@ def envs(tmp_path_factory):
     t0 = time.monotonic()
     wheel = _wheel(src, base / "wheel")
     jobs = {
-        "py311": _make_venv(py311, base / "py311", [[TORCH], ["'numpy>=2'", f"'{wheel}[train]'"]]),
+        "py311": _make_venv(py311, base / "py311", [["'numpy>=2'", f"'{wheel}[train]'"]], before=_preinstalled_torch),
         "py312": _make_venv(py312, base / "py312", [["'numpy>=2'", f"'{wheel}'"]]),
     }
     took, logs = {}, {}
@@ -141,7 +158,7 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     venv = envs / "py311"
     v = _versions(venv, "numpy", "torch", "transformers", "pyarrow", "bpy", "orgdata")
     assert v["python"] == "3.11" and int(v["numpy"].split(".")[0]) >= 2 and v["bpy"] is None, v
-    assert v["torch"] == "2.13.0+cpu", v  # the image's torch stayed: the range pulled no other build
+    assert v["torch"] == TORCH, v  # the image's torch stayed: the range pulled no other build
     assert v["transformers"] is None, v  # training needs no transformers (orgdata/model/pvt.py)
     pipl = _run([venv / "bin" / "python", "-m", "pip", "list", "--format=json"], check=True).stdout
     assert not [p["name"] for p in json.loads(pipl) if p["name"].startswith("nvidia-")]
