@@ -56,6 +56,7 @@ import pytest
 from _support import BUCKET, DDP_CONFIG, build_once, train_env, write_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
+TESTS = ROOT / "tests"
 
 pytest_plugins = ["pytester"]  # tests/test_suite_rules.py runs the rules above on a small suite
 
@@ -123,6 +124,7 @@ def pytest_configure(config):
         os.environ.setdefault(name, value)
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         _compile_package()
+        _rewrite_tests_once(config)
 
 
 def _compile_package() -> None:
@@ -133,6 +135,30 @@ def _compile_package() -> None:
     import compileall
 
     compileall.compile_dir(str(ROOT / "orgdata"), quiet=1, workers=1)
+
+
+def _rewrite_tests_once(config) -> None:
+    """Cache pytest's assertion rewriting of the test files once, before any worker starts.
+
+    Every xdist worker imports every test file to collect it, and rewriting their asserts was
+    ~7 of the ~13 CPU-s of a worker's collection. pytest reads a cached rewrite (keyed by the
+    source's hash) even where ``PYTHONDONTWRITEBYTECODE`` (container images set it) stops it
+    from writing one, so the controller writes them. pytest has no public call for this; where
+    its private functions have moved, the workers rewrite for themselves, as before."""
+    try:
+        from _pytest.assertion import assertstate_key
+        from _pytest.assertion.rewrite import (PYC_TAIL, _read_pyc, _rewrite_test, _write_pyc, get_cache_dir,
+                                               try_makedirs)
+    except ImportError:
+        return
+    if config.getoption("assertmode") != "rewrite" or assertstate_key not in config.stash:
+        return
+    state = config.stash[assertstate_key]
+    for fn in sorted(TESTS.glob("test_*.py")) + [TESTS / "conftest.py"]:
+        pyc = get_cache_dir(fn) / (fn.name[:-3] + PYC_TAIL)
+        if _read_pyc(fn, pyc, state.trace) is None and try_makedirs(pyc.parent):
+            source_hash, code = _rewrite_test(fn, config)
+            _write_pyc(state, code, source_hash, pyc)
 
 
 # --- a timeline of the run, for balancing (PYTEST_TIMELINE) -----------------------------------
