@@ -56,7 +56,6 @@ import pytest
 from _support import BUCKET, DDP_CONFIG, build_once, train_env, write_shapes
 
 ROOT = Path(__file__).resolve().parents[1]
-TESTS = ROOT / "tests"
 
 pytest_plugins = ["pytester"]  # tests/test_suite_rules.py runs the rules above on a small suite
 
@@ -154,7 +153,8 @@ def _rewrite_tests_once(config) -> None:
     if config.getoption("assertmode") != "rewrite" or assertstate_key not in config.stash:
         return
     state = config.stash[assertstate_key]
-    for fn in sorted(TESTS.glob("test_*.py")) + [TESTS / "conftest.py"]:
+    here = Path(__file__)  # (a copy of this file that a test runs elsewhere: that folder's files)
+    for fn in sorted(here.parent.glob("test_*.py")) + [here]:
         pyc = get_cache_dir(fn) / (fn.name[:-3] + PYC_TAIL)
         if _read_pyc(fn, pyc, state.trace) is None and try_makedirs(pyc.parent):
             source_hash, code = _rewrite_test(fn, config)
