@@ -391,7 +391,9 @@ def test_side_work_beside_a_gpu_render_and_in_turn_with_a_cpu_render(tmp_path, m
 def test_render_processes_never_import_pandas(assets, tmp_path):
     """pyarrow imports pandas (~0.3 CPU-s a process) to ask whether what it converts is pandas'.
     Neither the driver nor a loky render worker loads it: Python's own import log of a real
-    two-worker run (driver and workers share its stderr) names pandas nowhere."""
+    two-worker run (driver and workers share its stderr) names pandas nowhere. (Blender workers:
+    tests/test_sandbox.py's plain run checks pandas and scipy.ndimage; trimesh, which the
+    Embree renderer loads meshes with, imports scipy.ndimage itself.)"""
     env = {**os.environ, "PYTHONPROFILEIMPORTTIME": "1"}
     r = subprocess.run([sys.executable, "-m", "orgdata", "render", str(assets), "--out", str(tmp_path / "ds"),
                         "--spec", "test", "--renderer", "embree", "--workers", "2", "--quiet"],

@@ -197,3 +197,44 @@ def test_object_bodies_counts_separate_bodies_in_3d():
     assert object_bodies(cat([cube, speck]).triangles) == 1
     assert object_bodies(cat([cube, speck]).triangles, min_share=0.001) == 2
     assert object_bodies(np.zeros((0, 3, 3))) == 0
+
+
+def _same_partition(a, b) -> bool:
+    """Two label arrays that split the same cells into the same components (numbers aside)."""
+    if a.max() != b.max() or not np.array_equal(a > 0, b > 0):
+        return False
+    return np.unique(np.stack([a[a > 0], b[b > 0]]), axis=1).shape[1] == a.max()
+
+
+def test_grid_morphology_is_scipys():
+    """The numpy grid morphology of view_measures and object_bodies against scipy.ndimage (the
+    reference) on random grids of every density and shape, 1 cell wide included: the same
+    components up to numbering (6- and 26-connected in 3D, 8-connected in 2D), the same cube
+    dilation, filled holes, and cross dilation and erosion."""
+    from scipy import ndimage
+
+    from orgdata.dataset import quality as Q
+
+    rng = np.random.default_rng(7)
+    cube, square = np.ones((3, 3, 3), dtype=bool), np.ones((3, 3), dtype=bool)
+    for _ in range(150):
+        m = rng.random(tuple(int(x) for x in rng.integers(1, 20, 3))) < rng.uniform(0.05, 0.75)
+        for diagonal, structure in ((True, cube), (False, None)):
+            ours, n = Q.grid_components(m, diagonal=diagonal)
+            ref, k = ndimage.label(m, structure=structure)
+            assert n == k and _same_partition(ours, ref)
+        assert np.array_equal(Q.dilate_cube(m), ndimage.binary_dilation(m, structure=cube))
+        assert np.array_equal(Q.fill_holes(m), ndimage.binary_fill_holes(m))
+        flat = m[0]
+        assert np.array_equal(Q._cross_dilation(flat), ndimage.binary_dilation(flat))
+        assert np.array_equal(Q._cross_erosion(flat), ndimage.binary_erosion(flat))
+        ours, n = Q.grid_components(flat[None], diagonal=True)
+        ref, k = ndimage.label(flat, structure=square)
+        assert n == k and _same_partition(ours[0], ref)
+    shell = np.zeros((7, 7, 7), dtype=bool)
+    shell[1:6, 1:6, 1:6] = True
+    shell[2:5, 2:5, 2:5] = False  # a closed hollow fills ...
+    assert Q.fill_holes(shell).sum() == 125
+    shell[3, 3, 1] = False  # ... one open to the outside through a face does not
+    assert Q.fill_holes(shell).sum() == shell.sum()
+    assert Q.grid_components(np.zeros((3, 4, 5), dtype=bool), diagonal=True)[1] == 0

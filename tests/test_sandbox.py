@@ -345,13 +345,19 @@ def test_killed_workers_leave_nothing_in_tmpdir(tmp_path):
     for name in ("spot.obj", "penguin.obj"):
         (tmp_path / "plain").mkdir(exist_ok=True)
         shutil.copy(HERE / "assets" / name, tmp_path / "plain" / name)
+    # (with Python's import log: a Blender worker's start-up loads neither pandas, which pyarrow
+    # probes for, nor scipy.ndimage, ~0.3 CPU-s each; orgdata.dataset.quality does the morphology)
     r = subprocess.run([sys.executable, "-m", "orgdata", "render", str(tmp_path / "plain"), "--out",
                         str(tmp_path / "ds_plain"), "--spec", str(_spec_file(tmp_path, "off")),
                         "--views", "1", "--workers", "2", "--quiet"],
-                       capture_output=True, text=True, env={**os.environ, "TMPDIR": str(tmpdir)}, timeout=600)
+                       capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "TMPDIR": str(tmpdir), "PYTHONPROFILEIMPORTTIME": "1"})
     assert r.returncode == 0, r.stderr
     said = r.stdout + r.stderr
     assert "CUEW" not in said and "HIPEW" not in said, said
+    imported = {ln.rsplit("|", 1)[1].strip() for ln in r.stderr.splitlines() if ln.startswith("import time:")}
+    assert "bpy" in imported and "orgdata.pipeline.worker" in imported  # the workers' log is there
+    assert not [m for m in imported if m.startswith(("pandas.", "scipy.ndimage"))]
 
 
 def test_the_driver_never_confines_itself(tmp_path, one_box):

@@ -45,7 +45,7 @@ from ..geometry.exposure import REC709, luminance, srgb_encode
 
 __all__ = ["view_measures", "ground_contact_fraction", "object_bodies", "light_level", "VIEW_MEASURES",
            "DARK_LUMA", "COMPONENT_MIN_SHARE", "CONTACT_HEIGHT_SHARE", "BODY_GRID", "BODY_MIN_SHARE",
-           "LIT_ALBEDO_MIN"]
+           "LIT_ALBEDO_MIN", "grid_components", "dilate_cube", "fill_holes"]
 
 DARK_LUMA = 0.04
 COMPONENT_MIN_SHARE = 0.005
@@ -64,12 +64,10 @@ VIEW_MEASURES = {"alpha_iou": "float32", "clipped_fraction": "float32", "dark_fr
 def view_measures(rgba: np.ndarray, mask: np.ndarray) -> dict:
     """The per-view measures (module docstring) of ``rgba`` ``(H, W, 4)`` uint8 and the traced
     ``mask`` ``(H, W)`` bool."""
-    from scipy import ndimage  # lazy: scipy, start-up time
-
     rgba = np.asarray(rgba)
     m = np.asarray(mask, dtype=bool)
     alpha = rgba[..., 3] > 127
-    rim = ndimage.binary_dilation(m) & ~ndimage.binary_erosion(m)
+    rim = _cross_dilation(m) & ~_cross_erosion(m)
     off = ~rim
     union = int(np.count_nonzero((alpha | m) & off))
     iou = float(np.count_nonzero(alpha & m & off)) / union if union else float("nan")
@@ -86,7 +84,7 @@ def view_measures(rgba: np.ndarray, mask: np.ndarray) -> dict:
     comps = 0
     area = int(np.count_nonzero(m))
     if area:
-        lab, k = ndimage.label(m, structure=np.ones((3, 3), dtype=bool))
+        lab, k = grid_components(m[None], diagonal=True)  # one layer: 8-connected
         sizes = np.bincount(lab.ravel())[1:]
         comps = int(np.count_nonzero(sizes > COMPONENT_MIN_SHARE * area))
     return {"alpha_iou": iou, "clipped_fraction": clipped, "dark_fraction": dark,
@@ -136,8 +134,6 @@ def object_bodies(triangles: np.ndarray, grid: int = BODY_GRID, min_share: float
     The surface is sampled at half-cell spacing (a triangle larger than a cell gets a
     barycentric lattice), the occupied cells dilated by one cell, enclosed cells filled, and the
     26-connected components weighted by the area of the triangles whose centroid they hold."""
-    from scipy import ndimage  # lazy: scipy, start-up time
-
     t = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
     t = t[np.isfinite(t).all(axis=(1, 2))]
     if not len(t):
@@ -167,9 +163,7 @@ def object_bodies(triangles: np.ndarray, grid: int = BODY_GRID, min_share: float
             sl = idx[s0:s0 + step]
             p = a[sl, None] + uv[None, :, :1] * e1[sl, None] + uv[None, :, 1:] * e2[sl, None]
             occ[cells(p.reshape(-1, 3))] = True
-    occ = ndimage.binary_dilation(occ, structure=np.ones((3, 3, 3), dtype=bool))
-    occ = ndimage.binary_fill_holes(occ)
-    lab, n = ndimage.label(occ, structure=np.ones((3, 3, 3), dtype=bool))
+    lab, n = grid_components(fill_holes(dilate_cube(occ)), diagonal=True)
     if n <= 1:
         return int(n)
     area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
@@ -179,3 +173,118 @@ def object_bodies(triangles: np.ndarray, grid: int = BODY_GRID, min_share: float
     if not total > 0:
         return 1
     return int(np.count_nonzero(per >= min_share * total))
+
+
+# --- grid morphology for view_measures and object_bodies, in numpy -------------------------------
+# scipy.ndimage does the same (tests/test_qc.py compares them), but importing it costs ~0.3 CPU-s
+# in every render worker process, for milliseconds of work per view and per object.
+
+
+def _cross_dilation(m: np.ndarray) -> np.ndarray:
+    """2D ``m`` grown by its four face neighbours (``scipy.ndimage.binary_dilation``'s default)."""
+    out = m.copy()
+    out[1:] |= m[:-1]
+    out[:-1] |= m[1:]
+    out[:, 1:] |= m[:, :-1]
+    out[:, :-1] |= m[:, 1:]
+    return out
+
+
+def _cross_erosion(m: np.ndarray) -> np.ndarray:
+    """2D ``m`` kept where its four face neighbours are set too, outside the image counting as
+    unset (``scipy.ndimage.binary_erosion``'s default)."""
+    out = m.copy()
+    out[1:] &= m[:-1]
+    out[:-1] &= m[1:]
+    out[:, 1:] &= m[:, :-1]
+    out[:, :-1] &= m[:, 1:]
+    out[0] = out[-1] = False
+    out[:, 0] = out[:, -1] = False
+    return out
+
+#: Neighbour rows ``(d0, d1)`` of a row of a 3D grid (forward half: each pair once) and the
+#: slack along the row: faces only (6-connectivity), or faces, edges and corners (26).
+_ROWS_6 = ((0, 1, 0), (1, 0, 0))
+_ROWS_26 = ((0, 1, 1), (1, -1, 1), (1, 0, 1), (1, 1, 1))
+
+
+def _ramps(counts: np.ndarray) -> np.ndarray:
+    """``0..c-1`` for each ``c`` of ``counts``, concatenated."""
+    return np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
+def grid_components(mask: np.ndarray, diagonal: bool) -> tuple[np.ndarray, int]:
+    """Connected components of a 3D bool grid: ``(labels, n)``, ``labels`` int32 of ``mask``'s
+    shape (0 outside the mask, components 1..n), as ``scipy.ndimage.label`` with a full 3×3×3
+    structure (``diagonal``: 26-connected) or the default cross (6-connected).
+
+    The mask is cut into runs along its last axis; runs of neighbouring rows that touch are
+    joined (union-find with hooking to the smaller root and pointer jumping), so the work
+    grows with the number of runs, not of cells."""
+    m = np.asarray(mask, dtype=bool)
+    if m.ndim != 3:
+        raise ValueError(f"expected a 3D grid, got shape {m.shape}")
+    X, Y, Z = m.shape
+    if not m.any():
+        return np.zeros(m.shape, np.int32), 0
+    edges = np.diff(np.pad(m.reshape(-1, Z), ((0, 0), (1, 1))).astype(np.int8), axis=1)
+    row, start = np.nonzero(edges == 1)  # runs [start, end) in raster order
+    end = np.nonzero(edges == -1)[1]
+    W = Z + 2  # keys row·W + position never reach a neighbouring row's
+    skey, ekey = row * W + start, row * W + end
+    ri, rj = np.divmod(row, Y)
+    pa, pb = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    for di, dj, slack in _ROWS_26 if diagonal else _ROWS_6:
+        ni, nj = ri + di, rj + dj
+        a = np.flatnonzero((ni < X) & (nj >= 0) & (nj < Y))
+        base = (ni[a] * Y + nj[a]) * W
+        lo = np.searchsorted(ekey, base + start[a] - slack, side="right")
+        cnt = np.maximum(np.searchsorted(skey, base + end[a] + slack, side="left") - lo, 0)
+        pa.append(np.repeat(a, cnt))
+        pb.append(np.repeat(lo, cnt) + _ramps(cnt))
+    a, b = np.concatenate(pa), np.concatenate(pb)
+    root = np.arange(len(start))
+    while True:
+        ra, rb = root[a], root[b]
+        apart = ra != rb
+        if not apart.any():
+            break
+        ra, rb = ra[apart], rb[apart]
+        np.minimum.at(root, np.maximum(ra, rb), np.minimum(ra, rb))
+        while True:
+            nxt = root[root]
+            if np.array_equal(nxt, root):
+                break
+            root = nxt
+    roots, comp = np.unique(root, return_inverse=True)
+    out = np.zeros(m.size, np.int32)
+    length = end - start
+    out[np.repeat(row * Z + start, length) + _ramps(length)] = np.repeat(comp.astype(np.int32) + 1, length)
+    return out.reshape(m.shape), len(roots)
+
+
+def dilate_cube(mask: np.ndarray) -> np.ndarray:
+    """``mask`` dilated by one cell in every direction (the 3×3×3 cube; outside is empty), as
+    ``scipy.ndimage.binary_dilation`` with a full structure: the cube is separable, one axis at a time."""
+    m = np.asarray(mask, dtype=bool)
+    for ax in range(m.ndim):
+        grown = m.copy()
+        lo = [slice(None)] * m.ndim
+        hi = [slice(None)] * m.ndim
+        lo[ax], hi[ax] = slice(None, -1), slice(1, None)
+        grown[tuple(hi)] |= m[tuple(lo)]
+        grown[tuple(lo)] |= m[tuple(hi)]
+        m = grown
+    return m
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` with every empty cell that cannot reach the grid's border through empty cells
+    (face neighbours) filled, as ``scipy.ndimage.binary_fill_holes``."""
+    m = np.asarray(mask, dtype=bool)
+    empty, n = grid_components(~m, diagonal=False)
+    outside = np.zeros(n + 1, dtype=bool)
+    for face in (empty[0], empty[-1], empty[:, 0], empty[:, -1], empty[:, :, 0], empty[:, :, -1]):
+        outside[face] = True
+    outside[0] = True  # the mask's own cells
+    return m | ~outside[empty]
