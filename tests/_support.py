@@ -105,6 +105,12 @@ def train_env() -> dict[str, str]:
     return env
 
 
+def imported_modules(stderr: str) -> set[str]:
+    """The modules named in Python's import log (``PYTHONPROFILEIMPORTTIME=1``) in ``stderr``,
+    of every process that shared it. A refused import (a probe) is logged too, bare."""
+    return {ln.rsplit("|", 1)[1].strip() for ln in stderr.splitlines() if ln.startswith("import time:")}
+
+
 def build_once(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:
     """``build(folder)`` once per test session, also when pytest-xdist runs it in several worker
     processes: the first worker to ask builds it under a file lock in the session's shared

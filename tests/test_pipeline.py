@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from _support import write_spec
+from _support import imported_modules, write_spec
 
 from orgdata.dataset.reader import Dataset
 from orgdata.fileio import sha256_file
@@ -400,7 +400,7 @@ def test_render_processes_never_import_pandas(assets, tmp_path):
                        env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert objects_done(tmp_path / "ds") == sorted(a.object_id for a in discover_assets([assets]))
-    imported = {line.rsplit("|", 1)[1].strip() for line in r.stderr.splitlines() if line.startswith("import time:")}
+    imported = imported_modules(r.stderr)
     assert "orgdata.pipeline.worker" in imported and "pyarrow" in imported  # the log is the run's
     # (a worker's refused probe logs a bare "pandas" of a few µs; pandas' own modules never load)
     assert not [m for m in imported if m.startswith("pandas.")] and "pyarrow.dataset" not in imported

@@ -26,6 +26,7 @@ import psutil
 import pytest
 import trimesh
 from _shards import shard_rows
+from _support import imported_modules
 from test_containment import MARKER, _gltf, _obj, _OpenWatch, _png
 
 from orgdata.dataset.records import objects_done
@@ -355,7 +356,7 @@ def test_killed_workers_leave_nothing_in_tmpdir(tmp_path):
     assert r.returncode == 0, r.stderr
     said = r.stdout + r.stderr
     assert "CUEW" not in said and "HIPEW" not in said, said
-    imported = {ln.rsplit("|", 1)[1].strip() for ln in r.stderr.splitlines() if ln.startswith("import time:")}
+    imported = imported_modules(r.stderr)
     assert "bpy" in imported and "orgdata.pipeline.worker" in imported  # the workers' log is there
     assert not [m for m in imported if m.startswith(("pandas.", "scipy.ndimage"))]
 
