@@ -193,14 +193,11 @@ def _cross_dilation(m: np.ndarray) -> np.ndarray:
 def _cross_erosion(m: np.ndarray) -> np.ndarray:
     """2D ``m`` kept where its four face neighbours are set too, outside the image counting as
     unset (``scipy.ndimage.binary_erosion``'s default)."""
-    out = m.copy()
-    out[1:] &= m[:-1]
-    out[:-1] &= m[1:]
-    out[:, 1:] &= m[:, :-1]
-    out[:, :-1] &= m[:, 1:]
-    out[0] = out[-1] = False
-    out[:, 0] = out[:, -1] = False
+    out = ~_cross_dilation(~m)  # every neighbour inside the image set ...
+    out[[0, -1]] = False  # ... and the border's neighbours outside it count as unset
+    out[:, [0, -1]] = False
     return out
+
 
 #: Neighbour rows ``(d0, d1)`` of a row of a 3D grid (forward half: each pair once) and the
 #: slack along the row: faces only (6-connectivity), or faces, edges and corners (26).
