@@ -111,7 +111,6 @@ def _normalised(spec: dict) -> dict:
 ObjectEntry = PlanObject
 
 
-
 class _RefusePandas:
     """A meta-path finder under which ``import pandas`` raises ImportError."""
 
@@ -139,6 +138,7 @@ def answer_pandas_probe() -> None:
         pa.array([0])
     finally:
         sys.meta_path.remove(finder)
+
 
 class DatasetStore:
     """All reads and writes of a dataset directory's bookkeeping."""
@@ -458,9 +458,9 @@ class DatasetStore:
         keys = [k for k in EXECUTION_KEYS if k in table.column_names]
         # distinct in order of first appearance, in Python: Table.group_by imports pyarrow's
         # Acero and dataset modules, and pandas with them (~0.3 CPU-s per committing process)
-        seen = dict.fromkeys(zip(*(table.column(k).to_pylist() for k in keys))) if keys else {}
-        return sorted({manifest.execution_index({k: dict(zip(keys, r)).get(k) or "" for k in EXECUTION_KEYS})
-                       for r in seen})
+        rows = dict.fromkeys(zip(*(table.column(k).to_pylist() for k in keys))) if keys else {}
+        seen = [dict(zip(keys, r)) for r in rows]
+        return sorted({manifest.execution_index({k: r.get(k) or "" for k in EXECUTION_KEYS}) for r in seen})
 
     def shard_files(self) -> list[Path]:
         """The ``shard-*.parquet`` files under ``shards/`` (committed or left by a lost manifest)."""
