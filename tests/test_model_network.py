@@ -36,7 +36,8 @@ def _ours(drop_path_rate=0.0):
 
 
 def _reference(drop_path_rate=0.0):
-    """transformers' PvtV2Backbone (the reference, from the dev extra) of the same shape."""
+    """transformers' PvtV2Backbone (``transformers/models/pvt_v2/modeling_pvt_v2.py``, the
+    reference, from the dev extra) of the same shape."""
     from transformers import PvtV2Backbone, PvtV2Config
 
     return PvtV2Backbone(PvtV2Config(num_attention_heads=PVT_HEADS, drop_path_rate=drop_path_rate,

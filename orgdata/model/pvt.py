@@ -2,6 +2,7 @@
 plain ``torch.nn`` module: the ORG network's encoder.
 
 The module tree, and so every state-dict key, is that of transformers' ``PvtV2Backbone``
+(``transformers/models/pvt_v2/modeling_pvt_v2.py``, checked against 5.27.1)
 (``encoder.layers.{stage}.patch_embedding.proj.weight``, ``...blocks.{j}.attention.query.weight``,
 ...), and the arithmetic is the same operation for operation, so a Hugging Face PvtV2 state dict
 loads strictly and computes bit-identical features (tests/test_model_network.py checks both
