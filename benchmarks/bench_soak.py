@@ -100,7 +100,7 @@ def _stale_tmp() -> list[str]:
 
 
 def _shutdown_pool():
-    from joblib.externals.loky import get_reusable_executor
+    from loky import get_reusable_executor
 
     get_reusable_executor().shutdown(wait=True)
 

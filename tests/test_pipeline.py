@@ -166,7 +166,7 @@ def test_a_pool_that_breaks_while_tasks_are_submitted_loses_nothing(assets, tmp_
     """A worker killed while a round submits its tasks makes loky refuse further submissions;
     the tasks not submitted wait for the next round (bench_soak.py found this)."""
     import orgdata.pipeline.run as run
-    from joblib.externals.loky.process_executor import TerminatedWorkerError
+    from loky.process_executor import TerminatedWorkerError
 
     real = run._loky_executor
     state = {"submits": 0}

@@ -89,7 +89,7 @@ def _trackers():
     """(tracker object, pid) of the loky and multiprocessing resource trackers running for us."""
     out = []
     with contextlib.suppress(Exception):
-        from joblib.externals.loky.backend.resource_tracker import _resource_tracker as t
+        from loky.backend.resource_tracker import _resource_tracker as t
 
         out.append(t)
     with contextlib.suppress(Exception):
@@ -171,7 +171,7 @@ def end_run_processes(backend: str, timeout_s: float = 5.0) -> list[int]:
         # Its workers are dead: loky's own manager thread sees a broken pool and cleans up
         # (queues, semaphores, memory-mapped folders). Not shutdown(): run from this thread it
         # races that manager over the queued work items (a KeyError traceback in loky).
-        from joblib.externals.loky import reusable_executor
+        from loky import reusable_executor
 
         ex = reusable_executor._executor
         thread = getattr(ex, "_executor_manager_thread", None) if ex is not None else None

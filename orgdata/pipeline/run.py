@@ -141,10 +141,11 @@ class RenderSummary:
 
 
 def _loky_executor(workers: int):
-    from joblib.executor import get_memmapping_executor  # lazy: joblib, 0.3 s, not for make_plan
+    # loky itself, not joblib's copy: importing joblib costs each worker and each resource
+    # tracker ~0.15 CPU-s more, and this pool never needs joblib's memory-mapped arguments
+    from loky import get_reusable_executor  # lazy: loky, not for make_plan
 
-    # Forward ORGDATA_* settings (a changed env makes loky start fresh workers). joblib's
-    # own factory, so that joblib.Parallel keeps working in this process afterwards.
+    # Forward ORGDATA_* settings (a changed env makes loky start fresh workers).
     env = {k: v for k, v in os.environ.items() if k.startswith("ORGDATA_")}
     # One BLAS/OpenMP thread per worker unless the user says otherwise: Cycles already uses every
     # core, and numpy's threads in the label side thread fought it (loky rendered 2x slower than
@@ -155,20 +156,21 @@ def _loky_executor(workers: int):
     # under job.worker_max_rss_mb refused small objects after a large one (tests/test_memcap.py);
     # the system allocator keeps the cap about the object. A user's own choice stays.
     env["ARROW_DEFAULT_MEMORY_POOL"] = os.environ.get("ARROW_DEFAULT_MEMORY_POOL", "system")
-    # loky says "A worker stopped ... memory leak" whenever a process retires with tasks queued:
-    # that is our own recycling (worker_max_objects / worker_max_rss_mb) or its idle timeout,
-    # never a lost task (a real death raises TerminatedWorkerError), so it would only alarm users.
-    warnings.filterwarnings("ignore", message="A worker stopped while some jobs were given",
+    # loky says "A worker stopped (3.7: was restarted) ... memory leak" whenever a process retires
+    # with tasks queued: that is our own recycling (worker_max_objects / worker_max_rss_mb) or its
+    # idle timeout, never a lost task (a real death raises TerminatedWorkerError), so it would only
+    # alarm users.
+    warnings.filterwarnings("ignore", message="A worker (stopped|was restarted) while some jobs were given",
                             category=UserWarning)
     # Workers ignore stop signals (Ctrl-C reaches the whole process group, Slurm signals every
     # process of the step): the driver stops them itself once it has decided (pipeline/interrupt).
-    return get_memmapping_executor(workers, timeout=120, env=env, initializer=init_loky_worker)
+    return get_reusable_executor(workers, timeout=120, env=env, initializer=init_loky_worker)
 
 
 def _execute_loky(tasks, workers, on_result) -> bool:
     """Run tasks on loky's reusable pool; returns True if a worker died (pool broken). Stops
     submitting at the first ``setup_error`` result (``on_result`` returns False)."""
-    from joblib.externals.loky.process_executor import TerminatedWorkerError  # lazy: joblib, 0.3 s
+    from loky.process_executor import TerminatedWorkerError  # lazy: loky
 
     ex = _loky_executor(workers)
     futs, broken = [], False
@@ -207,7 +209,7 @@ def _execute_joblib(tasks, workers, on_result, backend: str, address: str | None
 def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: str | None) -> ProbeResult:
     """Start a renderer in a worker of ``backend`` and check the spec on it (once per run)."""
     if backend == "loky":
-        from joblib.externals.loky.process_executor import TerminatedWorkerError  # lazy: joblib, 0.3 s
+        from loky.process_executor import TerminatedWorkerError  # lazy: loky
 
         for attempt in range(2):  # a pool broken by a worker killed since the last run: a fresh one
             try:

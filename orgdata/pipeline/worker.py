@@ -160,7 +160,7 @@ def _request_recycle() -> None:
     task and never retires it then, so a process serves at least 2 objects. No effect under
     Dask/Ray workers."""
     try:
-        from joblib.externals.loky import process_executor as pe
+        from loky import process_executor as pe
 
         pe._MAX_MEMORY_LEAK_SIZE = -(1 << 62)
         pe._MEMORY_LEAK_CHECK_DELAY = -1.0

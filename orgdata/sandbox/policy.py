@@ -189,7 +189,7 @@ def engine_call(policy: tuple[str, str] | None, fn, *args, die_with_child: bool 
         _close_child()
         import multiprocessing
 
-        from joblib.externals.loky import ProcessPoolExecutor
+        from loky import ProcessPoolExecutor
 
         # A Dask worker is a daemonic process, which multiprocessing forbids children. The
         # flag only guards that rule here (the child watches this process and ends with it).

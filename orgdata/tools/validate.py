@@ -18,7 +18,7 @@ Four layers of checks, each problem reported with its shard, row, object and rea
 - ``deep`` (optional): re-import the source with the plan's renderer, re-trace every stored
   view and compare mask, depth and pixel heights.
 
-Work is split into (shard, row group) units and run in parallel with joblib; sha256 of each shard
+Work is split into (shard, row group) units and run in parallel on loky's process pool; sha256 of each shard
 is its own unit. Tolerances are derived from the stored precision (docs/format.md): FLOAT
 channels are PXR24 (24-bit float, relative error ≤ 2⁻¹⁶; format-5 depths keep the mantissa
 bits their header's ``orgdata_depth_bits`` says), HALF channels float16.
@@ -647,8 +647,7 @@ def _run_units(calls, jobs: int, bar=None, weights=None) -> list:
     """Run ``[(fn, args), ...]`` in order of submission, in-process for ``jobs == 1``; ``bar``
     (a tqdm) advances by ``weights[i]`` as unit ``i`` finishes.
 
-    Uses joblib's reusable loky executor (the render driver's pool too), so a validate after a
-    render in one process reuses the warm workers."""
+    Uses loky's reusable executor, the one the render driver uses too."""
     weights = weights or [1] * len(calls)
     if jobs == 1 or len(calls) <= 1:
         out = []
@@ -659,9 +658,9 @@ def _run_units(calls, jobs: int, bar=None, weights=None) -> list:
         return out
 
     n = (os.cpu_count() or 1) if jobs < 0 else jobs
-    from joblib.executor import get_memmapping_executor  # lazy: joblib (0.3 s), --jobs > 1 only
+    from loky import get_reusable_executor  # lazy: loky, --jobs > 1 only
 
-    ex = get_memmapping_executor(max(1, min(n, len(calls))), timeout=60)
+    ex = get_reusable_executor(max(1, min(n, len(calls))), timeout=60)
     futs = [ex.submit(fn, *args) for fn, args in calls]
     out = []
     for f, w in zip(futs, weights):
