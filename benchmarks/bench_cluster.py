@@ -28,9 +28,9 @@ DEFAULTS = {"embree": ("test", 128, 24, 3), "blender": ("preview", 128, 8, 2)}
 def stop_engine(backend: str, workers: int) -> None:
     """End the engine a backend started, so that the next "cold" run starts it afresh."""
     if backend == "loky":
-        from loky import get_reusable_executor
+        from orgdata.pools import reusable_executor
 
-        get_reusable_executor(workers, timeout=120).shutdown(wait=True)
+        reusable_executor(workers, timeout=120).shutdown(wait=True)
     elif backend == "dask":
         from orgdata.pipeline import backends as bk
 

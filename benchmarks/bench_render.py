@@ -66,10 +66,10 @@ def ours(src, out, spec, workers):
 
     "Warm" leaves out each worker process's first object, whose time includes ``import bpy``
     and the first Cycles start: what is left is the steady state of a long run."""
-    from loky import get_reusable_executor
+    from orgdata.pools import reusable_executor
 
     # A fresh pool, so that every run pays its workers' `import bpy` as a real run does.
-    get_reusable_executor(workers, timeout=120).shutdown(wait=True)
+    reusable_executor(workers, timeout=120).shutdown(wait=True)
     t0 = time.perf_counter()
     s = render_dataset([src], out, spec, seed=0, workers=workers, renderer="blender", progress=False)
     wall = time.perf_counter() - t0

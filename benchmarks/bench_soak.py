@@ -100,9 +100,9 @@ def _stale_tmp() -> list[str]:
 
 
 def _shutdown_pool():
-    from loky import get_reusable_executor
+    from orgdata.pools import reusable_executor
 
-    get_reusable_executor().shutdown(wait=True)
+    reusable_executor().shutdown(wait=True)
 
 
 def _rows(root):

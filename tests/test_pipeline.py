@@ -406,6 +406,34 @@ def test_render_processes_never_import_pandas(assets, tmp_path):
     assert not [m for m in imported if m.startswith("pandas.")] and "pyarrow.dataset" not in imported
 
 
+def test_pools_start_lokys_own_workers_after_joblib_is_imported(assets, tmp_path):
+    """joblib's copy of loky registers the same start method name; imported after loky (as the
+    Dask and Ray backends import it), it would make a default loky pool start joblib's worker
+    processes, which import all of joblib. The render and validate pools are loky's own."""
+    code = f"""
+import loky, psutil
+import joblib  # after loky, as a Dask or Ray run after a local one: the table's "loky" is joblib's
+from orgdata.pipeline.run import render_dataset
+from orgdata.pools import last_reusable_executor
+from orgdata.spec import load_spec
+from orgdata.tools.validate import validate_dataset
+
+def workers():
+    return sorted(" ".join(psutil.Process(p).cmdline()[1:3]) for p in last_reusable_executor()._processes)
+
+s = render_dataset([{str(assets)!r}], {str(tmp_path / "ds")!r}, load_spec("test"), seed=0, workers=2,
+                   renderer="embree", progress=False)
+print(s.exit_code, workers())
+rep = validate_dataset({str(tmp_path / "ds")!r}, jobs=2)
+print(rep.ok, workers())
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = r.stdout.splitlines()
+    own = str(["-m loky.backend.popen_loky_posix"] * 2)
+    assert lines == [f"0 {own}", f"True {own}"], r.stdout + r.stderr[-2000:]
+
+
 def test_the_pandas_probe_answer_keeps_to_pandas_working():
     """After the workers' answer (orgdata.dataset.store.answer_pandas_probe) rows convert
     without pandas, and a conversion that needs pandas still gets it."""

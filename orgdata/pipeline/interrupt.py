@@ -18,6 +18,7 @@ import time
 import psutil
 
 from ..signals import signal_name
+from ..pools import last_reusable_executor
 
 __all__ = ["RunInterrupted", "StopRequest", "end_run_processes", "descendants"]
 
@@ -171,9 +172,7 @@ def end_run_processes(backend: str, timeout_s: float = 5.0) -> list[int]:
         # Its workers are dead: loky's own manager thread sees a broken pool and cleans up
         # (queues, semaphores, memory-mapped folders). Not shutdown(): run from this thread it
         # races that manager over the queued work items (a KeyError traceback in loky).
-        from loky import reusable_executor
-
-        ex = reusable_executor._executor
+        ex = last_reusable_executor()
         thread = getattr(ex, "_executor_manager_thread", None) if ex is not None else None
         if thread is not None:
             thread.join(3.0)

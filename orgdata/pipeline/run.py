@@ -18,6 +18,7 @@ import contextlib
 from concurrent.futures.process import BrokenProcessPool
 
 from ..bulk import gc_paused
+from ..pools import reusable_executor
 from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
@@ -143,8 +144,6 @@ class RenderSummary:
 def _loky_executor(workers: int):
     # loky itself, not joblib's copy: importing joblib costs each worker and each resource
     # tracker ~0.15 CPU-s more, and this pool never needs joblib's memory-mapped arguments
-    from loky import get_reusable_executor  # lazy: loky, not for make_plan
-
     # Forward ORGDATA_* settings (a changed env makes loky start fresh workers).
     env = {k: v for k, v in os.environ.items() if k.startswith("ORGDATA_")}
     # One BLAS/OpenMP thread per worker unless the user says otherwise: Cycles already uses every
@@ -164,7 +163,7 @@ def _loky_executor(workers: int):
                             category=UserWarning)
     # Workers ignore stop signals (Ctrl-C reaches the whole process group, Slurm signals every
     # process of the step): the driver stops them itself once it has decided (pipeline/interrupt).
-    return get_reusable_executor(workers, timeout=120, env=env, initializer=init_loky_worker)
+    return reusable_executor(workers, timeout=120, env=env, initializer=init_loky_worker)
 
 
 def _execute_loky(tasks, workers, on_result) -> bool:

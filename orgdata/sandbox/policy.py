@@ -25,6 +25,7 @@ from pathlib import Path
 import importlib.util
 
 from ..errors import SetupError, warning
+from ..pools import process_pool
 from ..tempdirs import _host, process_tmpdir, sweep_stale
 from .landlock import LandlockUnavailable, Ruleset, abi_version, restrict
 
@@ -189,14 +190,11 @@ def engine_call(policy: tuple[str, str] | None, fn, *args, die_with_child: bool 
         _close_child()
         import multiprocessing
 
-        from loky import ProcessPoolExecutor
-
         # A Dask worker is a daemonic process, which multiprocessing forbids children. The
         # flag only guards that rule here (the child watches this process and ends with it).
         multiprocessing.current_process()._config["daemon"] = False
-        pool = ProcessPoolExecutor(max_workers=1, env={ENV: local, _MAIN_DIR_ENV: main_dir,
-                                                       _DRIVER_ENV: ""},
-                                   initializer=_end_with_parent, initargs=(os.getpid(),))
+        pool = process_pool(1, env={ENV: local, _MAIN_DIR_ENV: main_dir, _DRIVER_ENV: ""},
+                            initializer=_end_with_parent, initargs=(os.getpid(),))
         _CHILD.update(key=local, pool=pool)
     try:
         return pool.submit(fn, *args).result()

@@ -44,6 +44,7 @@ from tqdm import tqdm
 from ..dataset.records import (FailureClass, done_ids_json, ids_by_shard_json, read_json_tolerant,
                                shard_ids_json)
 from ..errors import SetupError, in_words
+from ..pools import reusable_executor
 from ..dataset.format import (LABEL_CHANNELS, RowRecord, OPTIONAL_CHANNELS, PH_BUDGET_PX, REQUIRED_COLUMNS, SCHEMA,
                               STORED_CHANNELS, STORED_OPTIONAL, decode_png, exr_version, labels_of,
                               rgb_png_of, camera_of, exr_header, RGB_STRUCT_VERSION, RGB_TYPE,
@@ -658,9 +659,7 @@ def _run_units(calls, jobs: int, bar=None, weights=None) -> list:
         return out
 
     n = (os.cpu_count() or 1) if jobs < 0 else jobs
-    from loky import get_reusable_executor  # lazy: loky, --jobs > 1 only
-
-    ex = get_reusable_executor(max(1, min(n, len(calls))), timeout=60)
+    ex = reusable_executor(max(1, min(n, len(calls))), timeout=60)
     futs = [ex.submit(fn, *args) for fn, args in calls]
     out = []
     for f, w in zip(futs, weights):
