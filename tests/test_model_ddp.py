@@ -113,3 +113,18 @@ def test_nproc_refuses_a_batch_it_cannot_split_before_launching(setup, tmp_path)
     r = CliRunner().invoke(main, _args(setup, tmp_path / "x") + ["--nproc", "3"])
     assert r.exit_code == 2 and "global batch size 4 must be a multiple of --nproc 3" in r.output, r.output
     assert not (tmp_path / "x").exists()
+
+
+def test_the_nproc_launcher_imports_no_torch(setup, tmp_path):
+    """`--nproc` reads the config and launches torchrun; the ranks import torch, the launcher
+    does not (~2 CPU-s per job). Python's import log of a launcher that stops at its last check
+    before torchrun starts, in a process of its own."""
+    from _support import imported_modules
+
+    env = dict(train_env(), PYTHONPROFILEIMPORTTIME="1")
+    r = subprocess.run([sys.executable, "-m", "orgdata", *_args(setup, tmp_path / "x"), "--nproc", "3"],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "must be a multiple of --nproc 3" in r.stderr, r.stderr[-2000:]
+    mods = imported_modules(r.stderr)
+    assert "orgdata.model.config" in mods  # the log is the launcher's
+    assert not {m for m in mods if m == "torch" or m.startswith("torch.")}, sorted(mods)[:20]

@@ -1,6 +1,7 @@
 """Training steps, kill/resume reproducibility, resume rules, config files, the qc index, the
 depth objective, predicting with the trained run (prediction folders themselves: tests/test_predict.py)."""
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -67,6 +68,22 @@ def test_config_file_and_overrides(tmp_path):
     p.write_text("split_fractions = [0.8, 0.1]\n")
     with pytest.raises(ValueError, match=r"c\.toml: split_fractions must be three"):
         load_config(p)
+
+
+def test_the_configs_names_are_the_implementations():
+    """The torch-free config (orgdata.model.config, read by the `--nproc` launcher) lists the
+    objectives, samplers and loaders that the torch modules implement."""
+    from orgdata.model import config, objectives, stream
+    from orgdata.model.data import StepBatchSampler
+
+    assert config.OBJECTIVE_NAMES == tuple(objectives.OBJECTIVES)
+    assert stream.LOADERS is config.LOADERS == ("map", "stream")
+    index = SimpleNamespace(file=[0] * 8, group=[0] * 4 + [1] * 4, object_id=[f"o{i}" for i in range(8)])
+    for name in config.SAMPLERS:  # each one is a sampler
+        batch = next(iter(StepBatchSampler(index, batch_size=2, steps=1, mode=name)))
+        assert len({i for i, _ in batch}) == 2
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        StepBatchSampler(index, batch_size=2, steps=1, mode="nope")
 
 
 def test_few_steps_reduce_loss(shards, tmp_path):

@@ -78,7 +78,7 @@ def predict(checkpoint, images, dataset, split, index, limit, masks, mask_model,
                 "give --mask FILE per image (nonzero = object; e.g. cut out with rembg), or "
                 "--mask-model U2NET.onnx (needs rembg). A whole-image mask gives meaningless pixel heights.")
     try:
-        from ..model.train import checkpoint_objective
+        from ..model.config import checkpoint_objective
 
         if dataset and checkpoint_objective(checkpoint) == "depth":  # Table-3 ablation: depth maps
             from ..model.depth import predict_depth_dataset

@@ -47,18 +47,28 @@ from ._common import say, SetupFailed, UsageProblem, json_text, rerun_command
 @click.pass_context
 def train(ctx, data, config, out, objective, steps, batch_size, lr, size, workers, init, index,
           split_seed, loader, device, force, time_limit, nproc, as_json):
-    try:
-        from ..model.train import TrainingInterrupted, load_config, train as run_train
-        from ..signals import exit_code
-    except ImportError as e:
-        raise SetupFailed(f"training needs the 'train' extra (pip install 'orgdata[train]'): {e}") from None
+    import importlib.util
+
+    from ..model.config import load_config  # torch-free: `--nproc` only launches torchrun
+    from ..signals import exit_code
+
+    if importlib.util.find_spec("torch") is None:
+        raise SetupFailed("training needs the 'train' extra (pip install 'orgdata[train]'): "
+                          "No module named 'torch'")
     try:
         cfg = load_config(config, steps=steps, batch_size=batch_size, lr=lr, size=size, workers=workers,
                           init=init, device=device, objective=objective, split_seed=split_seed, loader=loader,
                           index=os.path.abspath(index) if index else None)
-        if nproc is not None:
-            _launch(ctx, nproc, cfg.batch_size)
-            return
+    except ValueError as e:
+        raise UsageProblem(say(e)) from None
+    if nproc is not None:
+        _launch(ctx, nproc, cfg.batch_size)
+        return
+    try:
+        from ..model.train import TrainingInterrupted, train as run_train
+    except ImportError as e:
+        raise SetupFailed(f"training needs the 'train' extra (pip install 'orgdata[train]'): {e}") from None
+    try:
         last = run_train(data, cfg, out, force=force, time_limit_s=time_limit,
                          echo=lambda s: click.echo(s, err=True))
     except TrainingInterrupted as e:
@@ -75,7 +85,7 @@ def train(ctx, data, config, out, objective, steps, batch_size, lr, size, worker
 
 def _summary_line(out, last: dict) -> str:
     """How the run ended, for a person: step, losses, the checkpoint to predict with."""
-    from ..model.train import latest_checkpoint
+    from ..model.config import latest_checkpoint
 
     info = latest_checkpoint(out)
     parts = [f"trained to step {last.get('step', info['step'] if info else 0)}"]
@@ -102,7 +112,7 @@ def _launch(ctx, nproc: int, batch_size: int) -> None:
     """Rerun this command under torchrun in ``nproc`` processes; exit with its status."""
     import subprocess
 
-    from ..model.distributed import launch_command
+    from ..model.config import launch_command
 
     if "WORLD_SIZE" in os.environ:
         raise click.UsageError("--nproc given inside a torchrun job: run `orgdata train` without it")
@@ -139,7 +149,7 @@ def _launch(ctx, nproc: int, batch_size: int) -> None:
             with contextlib.suppress(psutil.Error):
                 p.send_signal(signum)
 
-    from ..model.train import TRAIN_STOP_SIGNALS, latest_checkpoint
+    from ..model.config import TRAIN_STOP_SIGNALS, latest_checkpoint
     from ..signals import catch, exit_code, signal_name
 
     with catch(forward, TRAIN_STOP_SIGNALS):

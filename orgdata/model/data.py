@@ -32,6 +32,7 @@ from ..dataset.splits import DEFAULT_FRACTIONS, SPLITS, ViewIndex, object_splits
 from . import malloc
 from .augment import AugmentConfig, View, augment, center_square, to_planes
 from .backgrounds import composite_view
+from .config import SAMPLERS
 from .targets import encode_targets
 
 __all__ = ["ShardDataset", "StepBatchSampler", "SAMPLERS", "object_splits", "shard_paths",
@@ -40,9 +41,6 @@ __all__ = ["ShardDataset", "StepBatchSampler", "SAMPLERS", "object_splits", "sha
 #: the stored columns an item is made from
 ROW_COLUMNS = ["object_id", "view", "width", "height", "K", "R", "camera_position", "rgb_png",
                "labels_exr"]
-#: ``window`` (default): row-group locality and ~one view per object per batch;
-#: ``grouped``: one row group at a time (the former default); ``shuffle``: a plain permutation.
-SAMPLERS = ("window", "grouped", "shuffle")
 
 
 def shard_paths(root) -> list:

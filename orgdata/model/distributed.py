@@ -17,19 +17,19 @@ A distributed step computes what one process computes on the whole global batch:
 
 Only rank 0 writes (config, log, checkpoints) and prints; every rank reads the checkpoint when
 resuming, so a run can resume under another process count (same global batch, same batches).
+The launcher's command line (:func:`launch_command`) lives in :mod:`orgdata.model.config`, which
+imports no torch.
 """
 from __future__ import annotations
 
 import os
-import socket
-import sys
 from dataclasses import dataclass
 from datetime import timedelta
 
 import torch
 import torch.nn as nn
 
-from ..errors import ParameterError
+from .config import free_port, launch_command  # torch-free, for the launcher; kept importable here
 
 __all__ = ["DistEnv", "env_from_os", "init_process_group", "shutdown", "all_reduce_sum",
            "GlobalBatchNorm2d", "convert_batchnorm", "launch_command", "free_port"]
@@ -154,20 +154,3 @@ def convert_batchnorm(module: nn.Module) -> nn.Module:
         else:
             convert_batchnorm(child)
     return module
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port free on ``host`` right now (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def launch_command(nproc: int, args: list[str], port: int | None = None) -> list[str]:
-    """The ``torchrun`` command line that runs ``python -m orgdata ARGS`` in ``nproc`` local
-    processes (rendezvous on 127.0.0.1 at ``port``, a free one by default)."""
-    if nproc < 1:
-        raise ParameterError(f"$nproc must be ≥ 1, got {nproc}")
-    return [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1",
-            "--nproc-per-node", str(int(nproc)), "--master-addr", "127.0.0.1",
-            "--master-port", str(port or free_port()), "-m", "orgdata", *args]

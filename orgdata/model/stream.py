@@ -46,14 +46,13 @@ import torch
 
 from ..dataset.remote import is_remote
 from ..errors import ParameterError
+from .config import LOADERS
 from .data import ROW_COLUMNS, ShardDataset, open_parquet
 
 
 __all__ = ["StreamDataset", "StreamPosition", "DEFAULT_SHUFFLE_BUFFER", "LOADERS", "stream_loader",
            "ResumeRefused"]
 
-#: the training loaders (``TrainConfig.loader``): map-style (data.py) or this module's stream
-LOADERS = ("map", "stream")
 
 
 class ResumeRefused(ParameterError):
