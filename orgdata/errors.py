@@ -21,7 +21,7 @@ from __future__ import annotations
 import re
 from typing import Callable
 
-__all__ = ["in_words", "NamesParameters", "ParameterError", "InputError", "SetupError", "FAILURE_CLASSES", "RETRY_DEFAULT_CLASSES", "WARNING_KINDS",
+__all__ = ["in_words", "NamesParameters", "ParameterError", "BackendUnavailable", "InputError", "SetupError", "FAILURE_CLASSES", "RETRY_DEFAULT_CLASSES", "WARNING_KINDS",
            "warning", "warning_kind"]
 
 FAILURE_CLASSES = ("input", "timeout", "crash", "internal")
@@ -78,6 +78,12 @@ class ParameterError(NamesParameters, ValueError):
 
     def __reduce__(self):
         return type(self), (self._text(), self.value)
+
+
+class BackendUnavailable(ParameterError):
+    """The requested engine (``$backend``: Dask, Ray) is not installed or its cluster cannot be
+    reached. Here, not in :mod:`orgdata.pipeline.backends`, so that catching it costs a local run
+    no engine imports."""
 
 
 class InputError(Exception):

@@ -388,10 +388,11 @@ def test_side_work_beside_a_gpu_render_and_in_turn_with_a_cpu_render(tmp_path, m
             assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), k
 
 
-def test_render_processes_never_import_pandas(assets, tmp_path):
+def test_render_processes_never_import_pandas_or_joblib(assets, tmp_path):
     """pyarrow imports pandas (~0.3 CPU-s a process) to ask whether what it converts is pandas'.
     Neither the driver nor a loky render worker loads it: Python's own import log of a real
-    two-worker run (driver and workers share its stderr) names pandas nowhere. (Blender workers:
+    two-worker run (driver and workers share its stderr) names pandas nowhere, nor joblib (~0.2
+    CPU-s, only Ray's joblib backend needs it). (Blender workers:
     tests/test_sandbox.py's plain run checks pandas and scipy.ndimage; trimesh, which the
     Embree renderer loads meshes with, imports scipy.ndimage itself.)"""
     env = {**os.environ, "PYTHONPROFILEIMPORTTIME": "1"}
@@ -404,6 +405,7 @@ def test_render_processes_never_import_pandas(assets, tmp_path):
     assert "orgdata.pipeline.worker" in imported and "pyarrow" in imported  # the log is the run's
     # (a worker's refused probe logs a bare "pandas" of a few µs; pandas' own modules never load)
     assert not [m for m in imported if m.startswith("pandas.")] and "pyarrow.dataset" not in imported
+    assert "joblib" not in imported  # (Ray's joblib backend only; the local pool is loky's, orgdata/pools.py)
 
 
 def test_pools_start_lokys_own_workers_after_joblib_is_imported(assets, tmp_path):

@@ -52,8 +52,7 @@ def render(inputs, objects, id_from, licenses, up_axis, out, spec_path, views, s
     from ..dataset.store import DatasetLocked, ManifestDamaged, PlanMismatch
     from ..pipeline.interrupt import RunInterrupted
     from ..signals import exit_code
-    from ..errors import FAILURE_CLASSES, RETRY_DEFAULT_CLASSES, SetupError
-    from ..pipeline.backends import BackendUnavailable
+    from ..errors import FAILURE_CLASSES, RETRY_DEFAULT_CLASSES, BackendUnavailable, SetupError
     from ..pipeline.run import render as run_render
     from ..spec import SpecError, load_spec
 

@@ -30,7 +30,7 @@ from joblib import Parallel, delayed, parallel_config
 import signal
 import threading
 
-from ..errors import ParameterError
+from ..errors import BackendUnavailable
 from ..dataset.store import DatasetStore, object_key
 from ..sandbox.policy import engine_call, for_engine
 from ..tempdirs import process_tmpdir
@@ -45,10 +45,6 @@ DASK_TMP_PREFIX = "orgdata_dask_"
 
 #: The local Dask cluster of this driver process: (workers, LocalCluster, Client).
 _LOCAL_DASK: dict = {}
-
-
-class BackendUnavailable(ParameterError):
-    """The requested engine is not installed or its cluster cannot be reached."""
 
 
 def run_task(task: ObjectTask, sandbox: tuple[str, str] | None = None) -> ObjectResult:
