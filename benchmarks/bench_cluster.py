@@ -107,10 +107,9 @@ def main() -> None:
         "the engine is stopped "
         f"before the next backend's cold run. Images/min are compared with {ref}'s in the same phase, "
         f"and every run's shard files with {ref}'s first run (byte for byte; RGB too, for Blender). "
-        "Dask runs one future per object on a `LocalCluster` (one thread per worker); Ray goes through "
-        "its joblib backend, which creates a new actor pool for every `Parallel` call, so its workers "
-        "re-import trimesh/bpy in the warm run too, while loky and Dask keep their worker processes (and "
-        "their Blender) between calls. The tests start a scheduler and two workers with the `dask` CLI "
+        "Dask runs one future per object on a `LocalCluster` (one thread per worker), Ray one task per "
+        "object (`num_cpus=1`) on a local instance; all three keep their worker processes (and their "
+        "Blender) between calls. The tests start a scheduler and two workers with the `dask` CLI "
         "and a local Ray instance: see `tests/test_cluster.py` (marker `cluster`)."))
     tmp = Path(tempfile.mkdtemp(prefix="bench-cluster-"))
     results = {}

@@ -3,9 +3,10 @@ engine worker's confined child).
 
 loky and joblib's vendored copy of it both register their start method as ``"loky"`` in
 ``multiprocessing``'s one table of contexts, and the one imported last wins. A pool asked for
-loky's default context after joblib was imported (the Dask and Ray backends import it) would
-start joblib's worker processes, which import all of joblib (~0.2 CPU-s each) and run another
-version of loky's worker loop. These pools name loky's own context instead.
+loky's default context after joblib was imported (by a user's code or a library of theirs, in a
+process that renders or validates) would start joblib's worker processes, which import all of
+joblib (~0.2 CPU-s each) and run another version of loky's worker loop. These pools name loky's
+own context instead.
 """
 from __future__ import annotations
 

@@ -392,7 +392,7 @@ def test_render_processes_never_import_pandas_or_joblib(assets, tmp_path):
     """pyarrow imports pandas (~0.3 CPU-s a process) to ask whether what it converts is pandas'.
     Neither the driver nor a loky render worker loads it: Python's own import log of a real
     two-worker run (driver and workers share its stderr) names pandas nowhere, nor joblib (~0.2
-    CPU-s, only Ray's joblib backend needs it). (Blender workers:
+    CPU-s, which orgdata never needs). (Blender workers:
     tests/test_sandbox.py's plain run checks pandas and scipy.ndimage; trimesh, which the
     Embree renderer loads meshes with, imports scipy.ndimage itself.)"""
     env = {**os.environ, "PYTHONPROFILEIMPORTTIME": "1"}
@@ -405,16 +405,16 @@ def test_render_processes_never_import_pandas_or_joblib(assets, tmp_path):
     assert "orgdata.pipeline.worker" in imported and "pyarrow" in imported  # the log is the run's
     # (a worker's refused probe logs a bare "pandas" of a few µs; pandas' own modules never load)
     assert not [m for m in imported if m.startswith("pandas.")] and "pyarrow.dataset" not in imported
-    assert "joblib" not in imported  # (Ray's joblib backend only; the local pool is loky's, orgdata/pools.py)
+    assert "joblib" not in imported  # (the local pool is loky's own, orgdata/pools.py)
 
 
 def test_pools_start_lokys_own_workers_after_joblib_is_imported(assets, tmp_path):
-    """joblib's copy of loky registers the same start method name; imported after loky (as the
-    Dask and Ray backends import it), it would make a default loky pool start joblib's worker
+    """joblib's copy of loky registers the same start method name; imported after loky (by a
+    user's code or one of their libraries), it would make a default loky pool start joblib's worker
     processes, which import all of joblib. The render and validate pools are loky's own."""
     code = f"""
 import loky, psutil
-import joblib  # after loky, as a Dask or Ray run after a local one: the table's "loky" is joblib's
+import joblib  # after loky, as a user's library may: the table's "loky" is joblib's now
 from orgdata.pipeline.run import render_dataset
 from orgdata.pools import last_reusable_executor
 from orgdata.spec import load_spec

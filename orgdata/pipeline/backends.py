@@ -1,10 +1,9 @@
-"""Dask and Ray as joblib backends: the same tasks, the same on-disk commits, other machines.
+"""Dask and Ray: the same tasks, the same on-disk commits, other machines.
 
 Nothing here schedules anything itself: the tasks go to Dask's distributed scheduler (its
-futures) or, through joblib's ``parallel_config``, to Ray's joblib integration (``backend="ray"``).
-Every task (:func:`orgdata.pipeline.worker.render_object`) stages its object on the shared
-dataset directory before it returns, so a lost result costs nothing but a redo, and the
-driver's shard commits need no answer from the worker beyond "done".
+futures) or to Ray's (its tasks). Every task (:func:`orgdata.pipeline.worker.render_object`)
+stages its object on the shared dataset directory before it returns, so a lost result costs
+nothing but a redo, and the driver's shard commits need no answer from the worker beyond "done".
 
 - **Dask**: ``address`` is a scheduler (``tcp://host:8786`` or a scheduler file); without it a
   ``LocalCluster`` of ``workers`` processes is started once per driver process and reused.
@@ -14,9 +13,10 @@ driver's shard commits need no answer from the worker beyond "done".
   local cluster is built that way. A killed worker's tasks are rescheduled by Dask itself;
   a task that keeps killing workers ends as ``KilledWorker``, which is reported as a broken
   pool so the driver's crash attribution (isolation, then quarantine) takes over.
-- **Ray**: ``ray.init(address=...)`` (or a local instance of ``workers`` CPUs). Ray's joblib
-  backend only returns a list at the end, so results are passed to ``on_result`` afterwards;
-  progress and commits already live on disk.
+- **Ray**: ``ray.init(address=...)`` (or a local instance of ``workers`` CPUs). One Ray task per
+  object, one CPU each, never retried by Ray: a worker that dies fails its own object's task
+  only, reported as a broken pool like Dask's ``KilledWorker``. Ray keeps its task workers (and
+  the renderer each started) for later tasks of the same driver.
 """
 from __future__ import annotations
 
@@ -26,7 +26,6 @@ import logging
 import os
 from pathlib import Path
 import uuid
-from joblib import Parallel, delayed, parallel_config
 import signal
 import threading
 
@@ -36,7 +35,7 @@ from ..sandbox.policy import engine_call, for_engine
 from ..tempdirs import process_tmpdir
 from .worker import ObjectResult, ObjectTask, ProbeResult, probe_renderer, render_object
 
-__all__ = ["execute_joblib", "BackendUnavailable", "run_task", "shutdown", "probe"]
+__all__ = ["execute_on_engine", "BackendUnavailable", "run_task", "shutdown", "probe"]
 
 log = logging.getLogger(__name__)
 
@@ -254,28 +253,52 @@ def _ray_start(ray, workers: int, address: str | None) -> None:
 
 
 def _execute_ray(tasks, workers, on_result, address) -> bool:
-    try:
-        from ray.util.joblib import register_ray  # lazy: ray, the cluster extra
-    except ImportError as e:  # pragma: no cover
-        raise BackendUnavailable("$backend ray needs the cluster extra: "
-                                 "pip install '.[cluster]'") from e
+    """One Ray task per object, results handed to ``on_result`` as they finish, at most two per
+    CPU in flight (millions of objects, few references).
 
+    Not Ray's joblib backend: it starts a pool of actors (new worker processes, Blender imported
+    again) for every call and returns the results only once the whole list is done."""
     _ray_init(workers, address)
-    register_ray()
-    n_jobs = workers if not address else -1
+    import ray  # lazy: ray, the cluster extra
+
     sandbox = for_engine()
+    # max_retries=0: a task whose worker died is the driver's to retry (after it reads the run
+    # markers), not Ray's, which would render an object that crashes its worker again at once
+    remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+    cpus = int(ray.cluster_resources().get("CPU", workers) or workers)
+    todo = iter(tasks)
+    pending = [remote.remote(t, sandbox) for _, t in zip(range(max(4, 2 * cpus)), todo)]
+    broken = False
+    while pending:
+        done, pending = _ray_call(ray.wait, pending, num_returns=1)
+        try:
+            r = _ray_call(ray.get, done[0])
+        except Exception as e:  # noqa: BLE001 - WorkerCrashedError, a lost node, ...: nothing is lost on disk
+            log.warning("Ray task failed (%s: %s); unfinished objects are retried",
+                        type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+            broken = True
+        else:
+            if on_result(r) is False:  # a setup error: stop, cancel what has not run
+                for ref in pending:
+                    ray.cancel(ref)
+                break
+        t = next(todo, None)
+        if t is not None:
+            pending.append(remote.remote(t, sandbox))
+    return broken
+
+
+def _ray_call(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, a blocking Ray call (``ray.wait``, ``ray.get``). A stop
+    signal's handler runs inside Ray's C code, which turns the exception it raises
+    (:class:`~orgdata.pipeline.interrupt.RunInterrupted`) into a ``SystemError`` caused by it:
+    the stop is raised as itself."""
     try:
-        # One actor per job, one task at a time each (actors are single-threaded).
-        with parallel_config(backend="ray", n_jobs=n_jobs):
-            results = Parallel(batch_size=1, return_as="list")(delayed(run_task)(t, sandbox) for t in tasks)
-    except Exception as e:  # RayActorError (worker died), ...
-        log.warning("Ray run interrupted (%s: %s); unfinished objects are retried",
-                    type(e).__name__, str(e).splitlines()[0] if str(e) else "")
-        return True
-    for r in results:
-        if on_result(r) is False:
-            break
-    return False
+        return fn(*args, **kwargs)
+    except SystemError as e:
+        if e.__cause__ is not None:
+            raise e.__cause__ from None
+        raise
 
 
 def probe(renderer: str, spec: dict, workers: int, backend: str, address: str | None) -> ProbeResult:
@@ -301,8 +324,8 @@ def probe(renderer: str, spec: dict, workers: int, backend: str, address: str | 
     raise ValueError(f"unknown backend {backend!r}")
 
 
-def execute_joblib(tasks: list[ObjectTask], workers: int, on_result, backend: str,
-                   address: str | None) -> bool:
+def execute_on_engine(tasks: list[ObjectTask], workers: int, on_result, backend: str,
+                      address: str | None) -> bool:
     """Run ``tasks`` on ``backend`` (``"dask"`` or ``"ray"``), calling ``on_result`` for each
     :class:`ObjectResult`. Returns True if workers died and some tasks may be unfinished
     (the driver then looks at the run markers on disk)."""
@@ -312,4 +335,4 @@ def execute_joblib(tasks: list[ObjectTask], workers: int, on_result, backend: st
         return _execute_dask(tasks, workers, on_result, address)
     if backend == "ray":
         return _execute_ray(tasks, workers, on_result, address)
-    raise ValueError(f"unknown joblib backend {backend!r} (dask or ray)")
+    raise ValueError(f"unknown engine backend {backend!r} (dask or ray)")

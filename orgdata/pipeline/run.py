@@ -1,7 +1,7 @@
 """The render driver: plan → schedule objects on workers → commit shards → manifest.
 
 All progress lives on disk (see :mod:`orgdata.dataset.store`), so the driver can be killed at
-any moment and rerun; backends that only return lists (Ray's joblib backend) lose nothing.
+any moment and rerun; a result an engine never returns (a lost worker) costs only a redo.
 """
 from __future__ import annotations
 
@@ -198,11 +198,11 @@ def _execute_loky(tasks, workers, on_result) -> bool:
     return broken
 
 
-def _execute_joblib(tasks, workers, on_result, backend: str, address: str | None) -> bool:
+def _execute_on_engine(tasks, workers, on_result, backend: str, address: str | None) -> bool:
     """Dask / Ray; bpy only ever runs in their workers."""
-    from .backends import execute_joblib  # lazy: the backends load joblib (0.3 s); make_plan needs none
+    from .backends import execute_on_engine  # lazy: the backends load the engines; make_plan needs none
 
-    return execute_joblib(tasks, workers, on_result, backend, address)
+    return execute_on_engine(tasks, workers, on_result, backend, address)
 
 
 def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: str | None) -> ProbeResult:
@@ -217,7 +217,7 @@ def _probe(renderer: str, spec_dict: dict, workers: int, backend: str, address: 
                 err = e
         return ProbeResult(False, message=f"the worker process died while starting the {renderer} "
                                           f"renderer ({err})")
-    from .backends import probe  # lazy: the backends load joblib (0.3 s); make_plan needs none
+    from .backends import probe  # lazy: the backends load the engines; make_plan needs none
 
     return probe(renderer, spec_dict, workers, backend, address)
 
@@ -524,7 +524,7 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
             if backend == "loky":
                 broken = _execute_loky(tasks, n, on_result)
             else:
-                broken = _execute_joblib(tasks, n, on_result, backend, address)
+                broken = _execute_on_engine(tasks, n, on_result, backend, address)
             stop.check()  # (an engine that swallowed the interruption)
             if broken and not setup_error:
                 with stop.deferred():
