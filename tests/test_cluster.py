@@ -316,7 +316,7 @@ def test_blender_through_local_dask_cluster_matches_loky(work):
             assert np.array_equal(np.asarray(ra[k][c]), np.asarray(rb[k][c])), (k, c)
 
 
-def test_ray_local_matches_loky_and_survives_a_killed_actor(work, reference):
+def test_ray_local_matches_loky_and_survives_a_killed_worker(work, reference):
     ray = pytest.importorskip("ray")
     out = work["dir"] / "ray"
     spec = load_spec(work["spec_path"])
@@ -327,7 +327,7 @@ def test_ray_local_matches_loky_and_survives_a_killed_actor(work, reference):
         assert os.getpid() not in {r.pid for r in s.results}
         _manifest_ok(out)
         _assert_same_dataset(reference, out)
-        # Kill the actor rendering an object: the batch fails (ActorDiedError), the driver
+        # Kill the worker rendering an object: its task fails (WorkerCrashedError), the driver
         # retries what is not staged, and the rows equal the undisturbed run.
         out_k = work["dir"] / "ray-kill"
         result = {}
