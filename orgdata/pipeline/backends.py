@@ -28,6 +28,7 @@ from pathlib import Path
 import uuid
 import signal
 import threading
+import time
 
 from ..errors import BackendUnavailable
 from ..dataset.store import DatasetStore, object_key
@@ -270,7 +271,7 @@ def _execute_ray(tasks, workers, on_result, address) -> bool:
     pending = [remote.remote(t, sandbox) for _, t in zip(range(max(4, 2 * cpus)), todo)]
     broken = False
     while pending:
-        done, pending = _ray_call(ray.wait, pending, num_returns=1)
+        done, pending = _ray_ready(ray, pending)
         try:
             r = _ray_call(ray.get, done[0])
         except Exception as e:  # noqa: BLE001 - WorkerCrashedError, a lost node, ...: nothing is lost on disk
@@ -288,11 +289,24 @@ def _execute_ray(tasks, workers, on_result, address) -> bool:
     return broken
 
 
+def _ray_ready(ray, refs: list) -> tuple[list, list]:
+    """``([one finished ref], the others)``, waited for in Python: a ``ray.wait`` that does not
+    wait (``timeout=0``) between short sleeps, so that a stop signal's handler raises in this
+    frame and not inside Ray's C code (see :func:`_ray_call`)."""
+    while True:
+        done, rest = _ray_call(ray.wait, refs, num_returns=1, timeout=0)
+        if done:
+            return done, rest
+        time.sleep(0.05)
+
+
 def _ray_call(fn, *args, **kwargs):
-    """``fn(*args, **kwargs)``, a blocking Ray call (``ray.wait``, ``ray.get``). A stop
-    signal's handler runs inside Ray's C code, which turns the exception it raises
-    (:class:`~orgdata.pipeline.interrupt.RunInterrupted`) into a ``SystemError`` caused by it:
-    the stop is raised as itself."""
+    """``fn(*args, **kwargs)``, a Ray call (``ray.wait``, ``ray.get``) that returns at once.
+
+    A blocking Ray call runs a stop signal's handler inside Ray's C code, which turns the
+    :class:`~orgdata.pipeline.interrupt.RunInterrupted` it raises into a ``SystemError``, and a
+    driver stopped that way hung on its way out; :func:`_ray_ready` therefore waits in Python.
+    Should a handler still run inside a call, the stop is raised as itself."""
     try:
         return fn(*args, **kwargs)
     except SystemError as e:
@@ -318,7 +332,8 @@ def probe(renderer: str, spec: dict, workers: int, backend: str, address: str | 
         import ray  # lazy: ray, the cluster extra
 
         try:
-            return ray.get(ray.remote(num_cpus=1)(probe_task).remote(renderer, spec, for_engine()))
+            ref = ray.remote(num_cpus=1)(probe_task).remote(renderer, spec, for_engine())
+            return _ray_call(ray.get, _ray_ready(ray, [ref])[0][0])
         except Exception as e:  # noqa: BLE001
             return ProbeResult(False, message=f"Ray could not run the renderer check: {type(e).__name__}: {e}")
     raise ValueError(f"unknown backend {backend!r}")
