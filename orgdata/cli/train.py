@@ -52,9 +52,8 @@ def train(ctx, data, config, out, objective, steps, batch_size, lr, size, worker
     from ..model.config import load_config  # torch-free: `--nproc` only launches torchrun
     from ..signals import exit_code
 
-    if importlib.util.find_spec("torch") is None:
-        raise SetupFailed("training needs the 'train' extra (pip install 'orgdata[train]'): "
-                          "No module named 'torch'")
+    if importlib.util.find_spec("torch") is None:  # before `--nproc` launches ranks that would fail
+        raise SetupFailed(f"{_NEEDS_TRAIN_EXTRA}: No module named 'torch'")
     try:
         cfg = load_config(config, steps=steps, batch_size=batch_size, lr=lr, size=size, workers=workers,
                           init=init, device=device, objective=objective, split_seed=split_seed, loader=loader,
@@ -67,7 +66,7 @@ def train(ctx, data, config, out, objective, steps, batch_size, lr, size, worker
     try:
         from ..model.train import TrainingInterrupted, train as run_train
     except ImportError as e:
-        raise SetupFailed(f"training needs the 'train' extra (pip install 'orgdata[train]'): {e}") from None
+        raise SetupFailed(f"{_NEEDS_TRAIN_EXTRA}: {e}") from None
     try:
         last = run_train(data, cfg, out, force=force, time_limit_s=time_limit,
                          echo=lambda s: click.echo(s, err=True))
@@ -173,6 +172,9 @@ def _end_with_parent() -> None:
     with contextlib.suppress(Exception):
         ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
 
+
+#: The setup error of a machine without torch (or with a broken one).
+_NEEDS_TRAIN_EXTRA = "training needs the 'train' extra (pip install 'orgdata[train]')"
 
 #: Set by `--nproc` for the processes it launches: they leave the signal's exit status to it.
 _LAUNCHED = "ORGDATA_TRAIN_LAUNCHED"
