@@ -162,6 +162,30 @@ def test_a_run_whose_workers_keep_being_killed_still_finishes(assets, tmp_path, 
     assert len(calls) == 16  # 16 rounds, each with a dead worker
 
 
+def test_objects_whose_results_a_broken_pool_lost_are_counted_with_their_views(tmp_path, monkeypatch):
+    """A worker that dies breaks the pool: the results of objects other workers had already
+    staged never come back, but the objects are done on disk. The summary counts them, views
+    included (a crash under load once reported 2 of 4 views)."""
+    import orgdata.pipeline.run as run
+    from orgdata.pipeline.worker import render_object
+
+    src = tmp_path / "in"
+    write_procedural_assets(src, 3, seed=7)
+
+    def results_lost(tasks, workers, on_result):  # every object staged, one result reported
+        for i, t in enumerate(tasks):
+            r = render_object(t)
+            if i == 0:
+                on_result(r)
+        return True
+
+    monkeypatch.setattr(run, "_execute_loky", results_lost)
+    s = render_dataset([src], tmp_path / "ds", SPEC.with_overrides(views=2), workers=2, renderer="embree",
+                       progress=False)
+    assert (s.done, s.failed, s.complete) == (3, 0, True), s.failures
+    assert s.views == 6 == len(Dataset(tmp_path / "ds"))
+
+
 def test_a_pool_that_breaks_while_tasks_are_submitted_loses_nothing(assets, tmp_path, monkeypatch):
     """A worker killed while a round submits its tasks makes loky refuse further submissions;
     the tasks not submitted wait for the next round (bench_soak.py found this)."""

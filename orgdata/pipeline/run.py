@@ -563,6 +563,9 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
     summary.failed = sum(f["object_id"] in todo_ids for f in summary.failures)
     done_ids = set(manifest.done_ids(plan))
     summary.done = len(todo_ids & done_ids)
+    # A done object holds all its views; those whose results a broken pool lost count as well.
+    reported = {r.object_id for r in summary.results if r.status == "done"}
+    summary.views += spec.job.views * len((todo_ids & done_ids) - reported)
     accounted = done_ids | {f["object_id"] for f in summary.failures}
     summary.complete = (my_shards <= store.committed_shards(manifest)
                         and not (store.retrying(manifest) & mine) and mine <= accounted)
