@@ -139,6 +139,33 @@ def test_worker_crash_costs_only_its_object_and_timeouts_fail(assets, tmp_path, 
     assert (s.done, s.failed) == (2, 2)  # quarantined and timed-out objects are counted
 
 
+def test_a_stop_leaves_no_marker_of_an_object_its_worker_had_staged(tmp_path):
+    """A worker ended between staging an object and removing its run marker (after the last
+    view) leaves a done object with a marker. The driver's stop clean-up removes it, as it
+    removes the markers of the objects in flight (seen under load: test_signals_engines' Ray
+    run), and the resumed run keeps the staged rows and finishes."""
+    from orgdata.dataset.store import DatasetStore
+
+    src, out = tmp_path / "in", tmp_path / "ds"
+    write_procedural_assets(src, 2, seed=8)
+    first = sorted(p.relative_to(src).as_posix() for p in src.rglob("*.obj"))[0]
+    cmd = [sys.executable, "-m", "orgdata", "render", str(src), "--out", str(out), "--spec", "test",
+           "--renderer", "embree", "--workers", "1", "--quiet"]
+    p = subprocess.Popen(cmd, env={**os.environ, "ORGDATA_FAULT_INJECT": f"hang-staged:{first}"},
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    store, t0 = DatasetStore(out), time.monotonic()
+    while not (store.is_staged(first) and store.run_marker_path(first).exists()):
+        assert p.poll() is None and time.monotonic() - t0 < 120, p.communicate()
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143 and "stopped by SIGTERM" in err, err
+    assert not list((out / "staging").glob("*.run.json"))
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert objects_done(out) == sorted(p.relative_to(src).as_posix() for p in src.rglob("*.obj"))
+
+
 def test_a_run_whose_workers_keep_being_killed_still_finishes(assets, tmp_path, monkeypatch):
     """Each worker death ends a round of the driver. A long run whose workers are killed now and
     then (OOM killer, preemption: more rounds than any fixed bound) must not give up on the

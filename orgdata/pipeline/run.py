@@ -382,7 +382,10 @@ def _abort(ctx: _RunState, signum: int | None) -> RunInterrupted | None:
     with contextlib.suppress(OSError):
         for e in (x for s in sorted(ctx.my_shards) for x in store.shard_members(plan, s)):
             marker = store.run_marker_path(e.object_id)
-            if store.is_staged(e.object_id) or not marker.exists():
+            if not marker.exists():
+                continue
+            if store.is_staged(e.object_id):  # done: its worker ended before letting go of it
+                marker.unlink(missing_ok=True)
                 continue
             try:
                 info = json.loads(marker.read_text())

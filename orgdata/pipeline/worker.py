@@ -174,11 +174,15 @@ def _faults_for(object_id: str) -> list[str]:
     return [kind for kind, _, oid in (item.partition(":") for item in items) if oid == object_id]
 
 
-def _inject_fault(object_id: str, cap_mb: int) -> None:
+def _inject_fault(object_id: str, cap_mb: int, staged: bool = False) -> None:
     """Fault injection for tests and drills: ``ORGDATA_FAULT_INJECT="crash:ID,hang:ID,alloc:ID"``
     makes the worker segfault (SIGSEGV), hang, or allocate (and touch) 512 MB more than its
-    memory cap (``cap_mb``) on that object, as a broken importer or a resource bomb would."""
+    memory cap (``cap_mb``) on that object, as a broken importer or a resource bomb would.
+    ``hang-staged:ID`` hangs once the object is staged, before its run marker is removed (called
+    there with ``staged=True``): a worker ended in that window leaves a done object with a marker."""
     for kind in _faults_for(object_id):
+        if staged:
+            kind = {"hang-staged": "hang"}.get(kind, "")
         if kind == "crash":
             os.kill(os.getpid(), signal.SIGSEGV)
         elif kind == "hang":
@@ -391,6 +395,7 @@ def render_object(task: ObjectTask) -> ObjectResult:
                 pending.append(side.submit(row_to_record, row))  # PNG, EXR during the next render
             records = [f.result() for f in pending]
         store.stage_rows(task.object_id, records)
+        _inject_fault(task.object_id, cap_mb, staged=True)
         res.status, res.views, res.warnings = "done", len(records), list(mesh.warnings)
         res.finished = time.time()
         log_path.unlink(missing_ok=True)  # logs are kept for failures only
