@@ -459,6 +459,22 @@ def test_render_processes_never_import_pandas_or_joblib(assets, tmp_path):
     assert "joblib" not in imported  # (the local pool is loky's own, orgdata/pools.py)
 
 
+def test_a_run_starts_no_more_workers_than_objects_to_render(tmp_path):
+    """`--workers 3` for one object left to render (a resume on a many-core machine) starts one
+    render worker, not three idle ones that each import numpy and pyarrow. Counted in Python's
+    import log: each process of the run imports orgdata.pipeline.worker once, the driver too."""
+    src = tmp_path / "in"
+    write_procedural_assets(src, 1, seed=9)
+    r = subprocess.run([sys.executable, "-m", "orgdata", "render", str(src), "--out", str(tmp_path / "ds"),
+                        "--spec", "test", "--renderer", "embree", "--workers", "3", "--quiet"],
+                       env={**os.environ, "PYTHONPROFILEIMPORTTIME": "1"}, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    loads = [ln for ln in r.stderr.splitlines()
+             if ln.startswith("import time:") and ln.rsplit("|", 1)[1].strip() == "orgdata.pipeline.worker"]
+    assert len(loads) == 2, loads  # the driver and one worker
+
+
 def test_pools_start_lokys_own_workers_after_joblib_is_imported(assets, tmp_path):
     """joblib's copy of loky registers the same start method name; imported after loky (by a
     user's code or one of their libraries), it would make a default loky pool start joblib's worker

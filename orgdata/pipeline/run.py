@@ -18,7 +18,7 @@ import contextlib
 from concurrent.futures.process import BrokenProcessPool
 
 from ..bulk import gc_paused
-from ..pools import reusable_executor
+from ..pools import last_reusable_executor, reusable_executor
 from ..dataset.records import LEFT_OUT_FILE, Failure, FailureClass, Plan, PlanObject, failures_by_class
 from ..dataset.staged import RemoteUnavailable, StagedStore, open_store
 from ..dataset.store import DatasetLocked, DatasetStore, slice_shards
@@ -458,6 +458,11 @@ def _render_locked(ctx: _RunState, req: RenderRequest, assets: list[Asset], left
     if todo:
         _warn_free_space(store, spec, len(todo), say)
 
+    if backend == "loky" and todo and last_reusable_executor() is None:
+        # This process's first pool starts no more workers than there are objects to render (a
+        # resume with a few objects left on a many-core machine); a pool already running is
+        # reused as it is (resizing it between runs would restart workers and their renderers).
+        workers = min(workers, len(todo))
     setup_error: list[str] = []
     if todo:  # the workers' containment (docs/render.md), decided before any worker starts
         arrange(spec.job.sandbox, backend, [e.source for e in todo], [store.root],
