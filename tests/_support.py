@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -105,10 +106,17 @@ def train_env() -> dict[str, str]:
     return env
 
 
+def import_counts(stderr: str) -> Counter[str]:
+    """How many times each module is named in Python's import log (``PYTHONPROFILEIMPORTTIME=1``)
+    in ``stderr``: once per process that shared it and imported the module. A refused import (a
+    probe) is logged too, bare."""
+    return Counter(ln.rsplit("|", 1)[1].strip() for ln in stderr.splitlines() if ln.startswith("import time:"))
+
+
 def imported_modules(stderr: str) -> set[str]:
-    """The modules named in Python's import log (``PYTHONPROFILEIMPORTTIME=1``) in ``stderr``,
-    of every process that shared it. A refused import (a probe) is logged too, bare."""
-    return {ln.rsplit("|", 1)[1].strip() for ln in stderr.splitlines() if ln.startswith("import time:")}
+    """The modules named in Python's import log in ``stderr`` (:func:`import_counts`), of every
+    process that shared it."""
+    return set(import_counts(stderr))
 
 
 def build_once(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:

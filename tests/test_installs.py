@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -80,18 +81,18 @@ def _preinstalled_torch(where: Path) -> str:
     return f"ln -s {' '.join(map(str, parts))} {where}/lib/python3.11/site-packages/"
 
 
-def _pip(where: Path) -> str:
+def _pip(where: Path) -> list[str]:
     """The pip command that works on the venv at ``where``: this environment's pip, run by the
     venv's interpreter (``pip --python``: the resolver and installer of the pip a user would
     have there). The venvs are made without pip of their own: ensurepip installing pip into
     each took ~5 CPU-s a venv and tested nothing of orgdata."""
-    return f"{sys.executable} -m pip --python {where}/bin/python"
+    return [sys.executable, "-m", "pip", "--python", f"{where}/bin/python"]
 
 
 def _make_venv(python: str, where: Path, steps: list[list[str]], before=None) -> subprocess.Popen:
     """Start creating a venv at ``where`` and running ``pip install`` steps in it (a shell chain);
     ``before(where)``: a shell command run between the two."""
-    pip = f"{_pip(where)} install -q --no-input --no-compile"
+    pip = shlex.join([*_pip(where), "install", "-q", "--no-input", "--no-compile"])
     chain = ([f"{python} -m venv --without-pip {where}"] + ([before(where)] if before else [])
              + [f"{pip} {' '.join(s)}" for s in steps])
     return subprocess.Popen(["bash", "-c", " && ".join(chain)], stdout=subprocess.PIPE,
@@ -168,7 +169,7 @@ def test_trainer_env_py311_numpy2_trains_predicts_evaluates(envs, dataset, tmp_p
     assert v["python"] == "3.11" and int(v["numpy"].split(".")[0]) >= 2 and v["bpy"] is None, v
     assert v["torch"] == TORCH, v  # the image's torch stayed: the range pulled no other build
     assert v["transformers"] is None, v  # training needs no transformers (orgdata/model/pvt.py)
-    pipl = _run([*_pip(venv).split(), "list", "--format=json"], check=True).stdout
+    pipl = _run([*_pip(venv), "list", "--format=json"], check=True).stdout
     assert not [p["name"] for p in json.loads(pipl) if p["name"].startswith("nvidia-")]
     where = _run([venv / "bin" / "python", "-c", "import orgdata; print(orgdata.__file__)"], cwd=tmp_path,
                  env=_venv_env()).stdout

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from _support import imported_modules, write_spec
+from _support import import_counts, imported_modules, write_spec
 
 from orgdata.dataset.reader import Dataset
 from orgdata.fileio import sha256_file
@@ -470,9 +470,7 @@ def test_a_run_starts_no_more_workers_than_objects_to_render(tmp_path):
                        env={**os.environ, "PYTHONPROFILEIMPORTTIME": "1"}, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    loads = [ln for ln in r.stderr.splitlines()
-             if ln.startswith("import time:") and ln.rsplit("|", 1)[1].strip() == "orgdata.pipeline.worker"]
-    assert len(loads) == 2, loads  # the driver and one worker
+    assert import_counts(r.stderr)["orgdata.pipeline.worker"] == 2  # the driver and one worker
 
 
 def test_pools_start_lokys_own_workers_after_joblib_is_imported(assets, tmp_path):
